@@ -1,0 +1,541 @@
+//! Elementwise activations, in place over `f32` slices: ReLU, SiLU, GELU (exact erf form and
+//! tanh form). Also home of the vectorized `exp` the softmax and attention kernels share.
+//!
+//! Accuracy (measured against an f64 reference in the tests, finite inputs):
+//! - `exp`: range reduction `x = n·ln2 + r`, |r| ≤ ln2/2, degree-7 Taylor polynomial, scaling
+//!   by `2^n` split in two factors so subnormal results and overflow to `inf` come out right.
+//!   Relative error ≤ 4e-7 (a few ulp); `exp(-inf) = 0`, NaN propagates.
+//! - SiLU `x·σ(x) = x / (1 + e^{−x})`; GELU-tanh `0.5·x·(1 + tanh(u))` is evaluated through the
+//!   identity `0.5·(1 + tanh(u)) = 1 / (1 + e^{−2u})`, `u = √(2/π)·(x + 0.044715·x³)`.
+//!   Both inherit the relative accuracy of `exp`.
+//! - GELU-erf `0.5·x·(1 + erf(x/√2))` = `x·(1 − ½·erfc(z))` for x ≥ 0 and `½·x·erfc(z)` for
+//!   x < 0, `z = |x|/√2`, so the negative tail keeps its relative accuracy. `erfc(z) ≈
+//!   t·exp(−z² + P(t))`, `t = 1/(1 + z/2)`, with P a degree-9 polynomial fitted for this crate
+//!   (weighted least squares towards minimax on Chebyshev nodes over z ∈ [0, 10]; 4.5e-8
+//!   relative error in exact arithmetic). `−z² = −½·x·x` is formed without rounding `z`.
+//!
+//! All three: relative error ≤ 1e-6 for x ≥ −3 and ≤ 1e-6 + 2.5e-7·|a| everywhere (tested on
+//! every ISA), where `a` is the
+//! argument of the exponential (−x, −2u, −x²/2). The second term is the f32 rounding of that
+//! argument amplified by |a|; it only shows in the far negative tails (x < −4), where the
+//! results are below 1e-6·|x| (e.g. GELU-tanh(−9.3) ≈ 2e-31, 6e-6 relative).
+
+use rayon::prelude::*;
+
+use crate::cpu::Cpu;
+use crate::Isa;
+
+/// An elementwise activation.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Hash)]
+pub enum Activation {
+    Relu,
+    /// `x·σ(x)` (Llama's SwiGLU gate).
+    Silu,
+    /// Exact GELU, `0.5·x·(1 + erf(x/√2))` (PyTorch `nn.GELU()`, the ViTs of Prismatic).
+    GeluErf,
+    /// Tanh-approximated GELU (PyTorch `approximate='tanh'`, `gelu_pytorch_tanh`: Gemma, SigLIP
+    /// in PaliGemma, the CogACT DiT).
+    GeluTanh,
+}
+
+impl Activation {
+    /// The activation of one value, with the same approximations as the slice kernels (the
+    /// portable path).
+    pub fn apply_scalar(self, x: f32) -> f32 {
+        match self {
+            Activation::Relu => relu1(x),
+            Activation::Silu => silu1(x),
+            Activation::GeluErf => gelu_erf1(x),
+            Activation::GeluTanh => gelu_tanh1(x),
+        }
+    }
+}
+
+/// Applies `act` to every element of `x`, in place, on `cpu`'s ISA and threads.
+pub fn activate(cpu: &Cpu, act: Activation, x: &mut [f32]) {
+    const CHUNK: usize = 1 << 14;
+    let simd = Simd::for_isa(cpu.isa());
+    if x.len() <= 2 * CHUNK || cpu.threads() == 1 {
+        activate_simd(simd, act, x);
+    } else {
+        cpu.pool().install(|| {
+            x.par_chunks_mut(CHUNK)
+                .for_each(|c| activate_simd(simd, act, c))
+        });
+    }
+}
+
+/// Applies `act` in place on the calling thread with the given ISA (for kernels that fuse an
+/// activation into their own tiles). An ISA this CPU lacks falls back to the best it has.
+pub fn activate_with_isa(isa: Isa, act: Activation, x: &mut [f32]) {
+    activate_simd(Simd::for_isa(isa), act, x);
+}
+
+pub fn relu(cpu: &Cpu, x: &mut [f32]) {
+    activate(cpu, Activation::Relu, x)
+}
+
+pub fn silu(cpu: &Cpu, x: &mut [f32]) {
+    activate(cpu, Activation::Silu, x)
+}
+
+pub fn gelu_erf(cpu: &Cpu, x: &mut [f32]) {
+    activate(cpu, Activation::GeluErf, x)
+}
+
+pub fn gelu_tanh(cpu: &Cpu, x: &mut [f32]) {
+    activate(cpu, Activation::GeluTanh, x)
+}
+
+/// The vector path a kernel takes, resolved once per call from the context's [`Isa`].
+/// `Avx2` is chosen only when AVX2 and FMA are detected at run time, which makes the
+/// `target_feature` functions behind it sound to call. AVX-512 machines take the AVX2 path.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub(crate) enum Simd {
+    Scalar,
+    Avx2,
+}
+
+impl Simd {
+    pub(crate) fn for_isa(isa: Isa) -> Simd {
+        #[cfg(target_arch = "x86_64")]
+        {
+            if isa >= Isa::Avx2Fma
+                && std::arch::is_x86_feature_detected!("avx2")
+                && std::arch::is_x86_feature_detected!("fma")
+            {
+                return Simd::Avx2;
+            }
+        }
+        let _ = isa;
+        Simd::Scalar
+    }
+}
+
+fn activate_simd(simd: Simd, act: Activation, x: &mut [f32]) {
+    match simd {
+        Simd::Scalar => match act {
+            Activation::Relu => x.iter_mut().for_each(|v| *v = relu1(*v)),
+            Activation::Silu => x.iter_mut().for_each(|v| *v = silu1(*v)),
+            Activation::GeluErf => x.iter_mut().for_each(|v| *v = gelu_erf1(*v)),
+            Activation::GeluTanh => x.iter_mut().for_each(|v| *v = gelu_tanh1(*v)),
+        },
+        #[cfg(target_arch = "x86_64")]
+        // SAFETY: `Simd::Avx2` is only constructed after detecting AVX2 and FMA.
+        Simd::Avx2 => unsafe { avx2::activate(act, x) },
+        #[cfg(not(target_arch = "x86_64"))]
+        Simd::Avx2 => unreachable!("Simd::Avx2 is never selected off x86-64"),
+    }
+}
+
+// ---- scalar definitions (the portable path and the reference for the vector paths) ----
+
+pub(crate) const EXP_HI: f32 = 89.0; // e^89 overflows f32: the scaling produces inf
+pub(crate) const EXP_LO: f32 = -110.0; // e^-110 underflows f32 to 0
+const LOG2E: f32 = std::f32::consts::LOG2_E;
+// ln 2 split so that n·LN2_HI is exact for |n| < 2^15.
+const LN2_HI: f32 = 0.693_359_4; // 355/512
+const LN2_LO: f32 = -2.121_944_4e-4; // ln 2 − 355/512
+const ROUND_MAGIC: f32 = 12_582_912.0; // 1.5·2^23: (v + M) − M rounds |v| < 2^22 to nearest
+                                       // 1/k! for k = 2..7, Horner order from the highest degree.
+const EXP_C: [f32; 6] = [
+    1.0 / 5040.0,
+    1.0 / 720.0,
+    1.0 / 120.0,
+    1.0 / 24.0,
+    1.0 / 6.0,
+    0.5,
+];
+const SQRT_2_OVER_PI: f32 = 0.797_884_6;
+const GELU_TANH_C: f32 = 0.044_715;
+const FRAC_1_SQRT_2: f32 = std::f32::consts::FRAC_1_SQRT_2;
+// erfc(z) ≈ t·exp(−z² + P(t)), t = 1/(1 + z/2); P's coefficients from degree 9 down to 0.
+const ERFC_P: [f32; 10] = [
+    0.142_216_16,
+    -0.666_182,
+    1.122_679_2,
+    -0.651_615_56,
+    -0.116_487_66,
+    0.020_039_357,
+    0.028_409_189,
+    0.387_889_15,
+    0.998_493_73,
+    -1.265_441_5,
+];
+
+/// `e^x` for one value (the algorithm of the vector paths, without FMA).
+#[inline(always)]
+pub(crate) fn exp1(x: f32) -> f32 {
+    let x = x.clamp(EXP_LO, EXP_HI); // NaN stays NaN
+    let n = (x * LOG2E + ROUND_MAGIC) - ROUND_MAGIC;
+    let r = (x - n * LN2_HI) - n * LN2_LO;
+    let mut p = EXP_C[0];
+    for &c in &EXP_C[1..] {
+        p = p * r + c;
+    }
+    let p = (p * r + 1.0) * r + 1.0;
+    // n ∈ [−159, 128]: each half lies in the normal exponent range.
+    let ni = n as i32;
+    let n1 = ni >> 1;
+    let n2 = ni - n1;
+    p * pow2i(n1) * pow2i(n2)
+}
+
+#[inline(always)]
+fn pow2i(n: i32) -> f32 {
+    f32::from_bits(((n + 127) as u32) << 23)
+}
+
+#[inline(always)]
+fn relu1(x: f32) -> f32 {
+    if x > 0.0 {
+        x
+    } else {
+        0.0
+    }
+}
+
+#[inline(always)]
+fn silu1(x: f32) -> f32 {
+    x / (1.0 + exp1(-x))
+}
+
+#[inline(always)]
+fn gelu_tanh1(x: f32) -> f32 {
+    let u = SQRT_2_OVER_PI * (x + GELU_TANH_C * x * x * x);
+    x / (1.0 + exp1(-2.0 * u))
+}
+
+#[inline(always)]
+fn gelu_erf1(x: f32) -> f32 {
+    let z = x.abs() * FRAC_1_SQRT_2;
+    let t = 1.0 / (1.0 + 0.5 * z);
+    let mut p = ERFC_P[0];
+    for &c in &ERFC_P[1..] {
+        p = p * t + c;
+    }
+    let e = t * exp1(-0.5 * x * x + p); // erfc(z)
+    if x >= 0.0 {
+        x * (1.0 - 0.5 * e)
+    } else {
+        0.5 * x * e
+    }
+}
+
+/// `x[i] = e^{x[i]}` in place on the given path (the tests' handle on the vector exp).
+#[cfg(test)]
+pub(crate) fn exp_slice(simd: Simd, x: &mut [f32]) {
+    match simd {
+        Simd::Scalar => x.iter_mut().for_each(|v| *v = exp1(*v)),
+        #[cfg(target_arch = "x86_64")]
+        // SAFETY: `Simd::Avx2` is only constructed after detecting AVX2 and FMA.
+        Simd::Avx2 => unsafe { avx2::exp_inplace(x) },
+        #[cfg(not(target_arch = "x86_64"))]
+        Simd::Avx2 => unreachable!("Simd::Avx2 is never selected off x86-64"),
+    }
+}
+
+#[cfg(target_arch = "x86_64")]
+pub(crate) mod avx2 {
+    //! AVX2+FMA versions, 8 lanes. Tails go through a zero-padded 8-lane buffer so every
+    //! element sees the same arithmetic.
+    use std::arch::x86_64::*;
+
+    use super::*;
+
+    /// `e^x` lane-wise; see the module docs for accuracy.
+    #[inline]
+    #[target_feature(enable = "avx2,fma")]
+    pub(crate) unsafe fn exp8(x: __m256) -> __m256 {
+        // min/max return their second operand when either is NaN: NaN propagates.
+        let x = _mm256_min_ps(_mm256_set1_ps(EXP_HI), x);
+        let x = _mm256_max_ps(_mm256_set1_ps(EXP_LO), x);
+        let n = _mm256_round_ps::<{ _MM_FROUND_TO_NEAREST_INT | _MM_FROUND_NO_EXC }>(
+            _mm256_mul_ps(x, _mm256_set1_ps(LOG2E)),
+        );
+        let r = _mm256_fnmadd_ps(n, _mm256_set1_ps(LN2_HI), x);
+        let r = _mm256_fnmadd_ps(n, _mm256_set1_ps(LN2_LO), r);
+        let mut p = _mm256_set1_ps(EXP_C[0]);
+        for &c in &EXP_C[1..] {
+            p = _mm256_fmadd_ps(p, r, _mm256_set1_ps(c));
+        }
+        let one = _mm256_set1_ps(1.0);
+        let p = _mm256_fmadd_ps(_mm256_fmadd_ps(p, r, one), r, one);
+        let ni = _mm256_cvtps_epi32(n);
+        let n1 = _mm256_srai_epi32::<1>(ni);
+        let n2 = _mm256_sub_epi32(ni, n1);
+        let bias = _mm256_set1_epi32(127);
+        let s1 = _mm256_castsi256_ps(_mm256_slli_epi32::<23>(_mm256_add_epi32(n1, bias)));
+        let s2 = _mm256_castsi256_ps(_mm256_slli_epi32::<23>(_mm256_add_epi32(n2, bias)));
+        _mm256_mul_ps(_mm256_mul_ps(p, s1), s2)
+    }
+
+    #[inline]
+    #[target_feature(enable = "avx2,fma")]
+    unsafe fn relu8(x: __m256) -> __m256 {
+        // max(x, 0) with 0 second: NaN maps to 0, like the scalar `x > 0 ? x : 0`.
+        _mm256_max_ps(x, _mm256_setzero_ps())
+    }
+
+    #[inline]
+    #[target_feature(enable = "avx2,fma")]
+    unsafe fn silu8(x: __m256) -> __m256 {
+        let e = exp8(_mm256_sub_ps(_mm256_setzero_ps(), x));
+        _mm256_div_ps(x, _mm256_add_ps(_mm256_set1_ps(1.0), e))
+    }
+
+    #[inline]
+    #[target_feature(enable = "avx2,fma")]
+    unsafe fn gelu_tanh8(x: __m256) -> __m256 {
+        let x3 = _mm256_mul_ps(_mm256_mul_ps(x, x), x);
+        let inner = _mm256_fmadd_ps(_mm256_set1_ps(GELU_TANH_C), x3, x);
+        let m2u = _mm256_mul_ps(_mm256_set1_ps(-2.0 * SQRT_2_OVER_PI), inner);
+        _mm256_div_ps(x, _mm256_add_ps(_mm256_set1_ps(1.0), exp8(m2u)))
+    }
+
+    #[inline]
+    #[target_feature(enable = "avx2,fma")]
+    unsafe fn gelu_erf8(x: __m256) -> __m256 {
+        let abs_mask = _mm256_castsi256_ps(_mm256_set1_epi32(0x7fff_ffff));
+        let z = _mm256_mul_ps(_mm256_and_ps(x, abs_mask), _mm256_set1_ps(FRAC_1_SQRT_2));
+        let one = _mm256_set1_ps(1.0);
+        let half = _mm256_set1_ps(0.5);
+        let t = _mm256_div_ps(one, _mm256_fmadd_ps(half, z, one));
+        let mut p = _mm256_set1_ps(ERFC_P[0]);
+        for &c in &ERFC_P[1..] {
+            p = _mm256_fmadd_ps(p, t, _mm256_set1_ps(c));
+        }
+        // −x²/2 + P(t) with a single rounding.
+        let arg = _mm256_fmadd_ps(_mm256_mul_ps(_mm256_set1_ps(-0.5), x), x, p);
+        let e = _mm256_mul_ps(t, exp8(arg));
+        let pos = _mm256_mul_ps(x, _mm256_fnmadd_ps(half, e, one));
+        let neg = _mm256_mul_ps(_mm256_mul_ps(half, x), e);
+        let is_pos = _mm256_cmp_ps::<_CMP_GE_OQ>(x, _mm256_setzero_ps());
+        _mm256_blendv_ps(neg, pos, is_pos)
+    }
+
+    macro_rules! map_lanes {
+        ($x:expr, $f:ident) => {{
+            let x: &mut [f32] = $x;
+            let mut chunks = x.chunks_exact_mut(8);
+            for c in &mut chunks {
+                let v = _mm256_loadu_ps(c.as_ptr());
+                _mm256_storeu_ps(c.as_mut_ptr(), $f(v));
+            }
+            let rem = chunks.into_remainder();
+            if !rem.is_empty() {
+                let mut buf = [0.0f32; 8];
+                buf[..rem.len()].copy_from_slice(rem);
+                let v = _mm256_loadu_ps(buf.as_ptr());
+                _mm256_storeu_ps(buf.as_mut_ptr(), $f(v));
+                rem.copy_from_slice(&buf[..rem.len()]);
+            }
+        }};
+    }
+
+    /// In-place activation. Caller guarantees AVX2 and FMA.
+    #[target_feature(enable = "avx2,fma")]
+    pub(crate) unsafe fn activate(act: Activation, x: &mut [f32]) {
+        // Loads and stores stay inside `chunks_exact_mut` chunks or the local buffer.
+        match act {
+            Activation::Relu => map_lanes!(x, relu8),
+            Activation::Silu => map_lanes!(x, silu8),
+            Activation::GeluErf => map_lanes!(x, gelu_erf8),
+            Activation::GeluTanh => map_lanes!(x, gelu_tanh8),
+        }
+    }
+
+    /// `x[i] = e^{x[i]}` in place. Caller guarantees AVX2 and FMA.
+    #[cfg(test)]
+    #[target_feature(enable = "avx2,fma")]
+    pub(crate) unsafe fn exp_inplace(x: &mut [f32]) {
+        map_lanes!(x, exp8)
+    }
+}
+
+#[cfg(test)]
+pub(crate) mod tests {
+    use super::*;
+
+    /// erf in f64: Maclaurin series for |z| < 2.5 (terms ≤ e^{z²}, so ≥ 13 correct digits),
+    /// Laplace continued fraction for erfc beyond.
+    pub(crate) fn erf_f64(z: f64) -> f64 {
+        if z < 0.0 {
+            return -erf_f64(-z);
+        }
+        if z < 2.5 {
+            let mut term = z;
+            let mut sum = z;
+            let z2 = z * z;
+            for n in 1..200 {
+                term *= -z2 / n as f64;
+                let t = term / (2 * n + 1) as f64;
+                sum += t;
+                if t.abs() < 1e-17 * sum.abs() {
+                    break;
+                }
+            }
+            sum * 2.0 / std::f64::consts::PI.sqrt()
+        } else {
+            1.0 - erfc_f64(z)
+        }
+    }
+
+    /// erfc in f64 for z ≥ 2.5 (continued fraction, evaluated bottom-up), else 1 − erf.
+    pub(crate) fn erfc_f64(z: f64) -> f64 {
+        if z < 2.5 {
+            return 1.0 - erf_f64(z);
+        }
+        // erfc z = e^{−z²}/√π · 1/(z + (1/2)/(z + 1/(z + (3/2)/(z + …))))
+        let mut f = z;
+        for k in (1..300).rev() {
+            f = z + (k as f64 / 2.0) / f;
+        }
+        (-z * z).exp() / (std::f64::consts::PI.sqrt() * f)
+    }
+
+    fn reference(act: Activation, x: f64) -> f64 {
+        match act {
+            Activation::Relu => x.max(0.0),
+            Activation::Silu => x / (1.0 + (-x).exp()),
+            Activation::GeluTanh => {
+                // 0.5·(1 + tanh u) written as a logistic: f64 tanh rounds to −1 for u < −19.
+                let u = (2.0 / std::f64::consts::PI).sqrt() * (x + 0.044715 * x * x * x);
+                x / (1.0 + (-2.0 * u).exp())
+            }
+            Activation::GeluErf => {
+                let z = x / std::f64::consts::SQRT_2;
+                if x >= 0.0 {
+                    x * (1.0 - 0.5 * erfc_f64(z))
+                } else {
+                    0.5 * x * erfc_f64(-z)
+                }
+            }
+        }
+    }
+
+    /// Tolerance at `x` (see the module docs): relative `1e-6 + 2.5e-7·|a|`, where `a` is the
+    /// argument of the exponential in the formula (its own f32 rounding, ~4 ulp, is amplified
+    /// by |a|: visible only in the far negative tails); absolute floor 1e-36 for results that
+    /// are subnormal or flushed.
+    fn tolerance(act: Activation, x: f64, r: f64) -> f64 {
+        let a = match act {
+            Activation::Relu => return 0.0,
+            Activation::Silu => x.abs(),
+            Activation::GeluTanh => {
+                (2.0 * (2.0 / std::f64::consts::PI).sqrt() * (x + 0.044715 * x * x * x)).abs()
+            }
+            Activation::GeluErf => x * x / 2.0,
+        };
+        (1e-6 + 2.5e-7 * a) * r.abs() + 1e-36
+    }
+
+    fn inputs() -> Vec<f32> {
+        // Dense grid over [−12, 12] plus awkward values; length not a multiple of 8.
+        let mut v: Vec<f32> = (0..24_001).map(|i| -12.0 + i as f32 * 1e-3).collect();
+        v.extend([
+            0.0, -0.0, 1e-30, -1e-30, 1e-7, -1e-7, 30.0, 80.0, -20.0, -100.0,
+        ]);
+        v
+    }
+
+    #[test]
+    fn erf_reference_is_sane() {
+        // Values of erf/erfc to 16 digits (from CPython's math.erf / math.erfc).
+        assert!((erf_f64(0.5) - 0.520_499_877_813_046_5).abs() < 1e-15);
+        assert!((erf_f64(1.0) - 0.842_700_792_949_714_9).abs() < 1e-15);
+        assert!((erfc_f64(3.0) / 2.209_049_699_858_543_8e-5 - 1.0).abs() < 1e-13);
+        assert!((erfc_f64(2.49) / (1.0 - erf_f64(2.49)) - 1.0).abs() < 1e-10);
+        assert!((erfc_f64(2.51) / 3.857_054_817_242_798e-4 - 1.0).abs() < 1e-13);
+        assert!((erfc_f64(5.0) / 1.537_459_794_428_035e-12 - 1.0).abs() < 1e-13);
+        // continuity across the switch
+        assert!((erfc_f64(2.5 - 1e-12) / erfc_f64(2.5) - 1.0).abs() < 1e-9);
+    }
+
+    #[test]
+    fn activations_match_f64_reference_on_every_isa() {
+        let xs = inputs();
+        for isa in Isa::available() {
+            for act in [
+                Activation::Relu,
+                Activation::Silu,
+                Activation::GeluErf,
+                Activation::GeluTanh,
+            ] {
+                let mut y = xs.clone();
+                activate_with_isa(isa, act, &mut y);
+                let (mut worst, mut at) = (0.0f64, 0.0f32);
+                for (&x, &v) in xs.iter().zip(&y) {
+                    let r = reference(act, x as f64);
+                    let err = (v as f64 - r).abs();
+                    let tol = tolerance(act, x as f64, r);
+                    assert!(err <= tol, "{isa} {act:?} x={x}: got {v}, want {r}");
+                    // Away from the tails, plain 1e-6 relative.
+                    if x >= -3.0 {
+                        assert!(err <= 1e-6 * r.abs() + 1e-36, "{isa} {act:?} x={x}");
+                    }
+                    if r.abs() > 1e-30 && err / r.abs() > worst {
+                        (worst, at) = (err / r.abs(), x);
+                    }
+                }
+                eprintln!("{isa} {act:?}: worst relative error {worst:.2e} at x = {at}");
+            }
+        }
+    }
+
+    #[test]
+    fn threads_and_scalar_agree_with_slice_kernel() {
+        let xs: Vec<f32> = (0..100_003)
+            .map(|i| ((i * 7919) % 2001) as f32 * 0.01 - 10.0)
+            .collect();
+        for isa in Isa::available() {
+            let mut single = xs.clone();
+            activate_with_isa(isa, Activation::GeluTanh, &mut single);
+            for threads in [1, 2] {
+                let cpu = Cpu::with_isa(isa, Some(threads)).unwrap();
+                let mut y = xs.clone();
+                gelu_tanh(&cpu, &mut y);
+                assert_eq!(y, single, "{isa} threads={threads}");
+            }
+        }
+        let mut s = xs.clone();
+        activate_with_isa(Isa::Portable, Activation::Silu, &mut s);
+        for (&x, &v) in xs.iter().zip(&s) {
+            assert_eq!(Activation::Silu.apply_scalar(x), v);
+        }
+    }
+
+    #[test]
+    fn exp_matches_f64_and_handles_the_ends() {
+        let xs: Vec<f32> = (0..40_001)
+            .map(|i| -100.0 + i as f32 * 0.0047)
+            .chain([
+                f32::NEG_INFINITY,
+                f32::INFINITY,
+                88.7,
+                89.5,
+                -87.5,
+                -103.0,
+                -120.0,
+            ])
+            .collect();
+        for isa in Isa::available() {
+            let mut y = xs.clone();
+            exp_slice(Simd::for_isa(isa), &mut y);
+            for (&x, &v) in xs.iter().zip(&y) {
+                let r = (x as f64).exp();
+                if r > f32::MAX as f64 {
+                    assert_eq!(v, f32::INFINITY, "{isa} x={x}");
+                } else if r < f32::MIN_POSITIVE as f64 {
+                    // subnormal range: absolute error within one subnormal step
+                    assert!((v as f64 - r).abs() <= 1.5e-45, "{isa} x={x}: {v} vs {r}");
+                } else {
+                    assert!((v as f64 - r).abs() <= 4e-7 * r, "{isa} x={x}: {v} vs {r}");
+                }
+            }
+            let mut nan = [f32::NAN; 3];
+            exp_slice(Simd::for_isa(isa), &mut nan);
+            assert!(nan.iter().all(|v| v.is_nan()), "{isa}");
+        }
+    }
+}

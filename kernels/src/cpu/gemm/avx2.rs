@@ -1,0 +1,184 @@
+//! AVX2 + FMA microkernel: a `6 × 16` tile held in 12 ymm accumulators (two 8-wide B
+//! vectors and one broadcast A value per step: 15 of the 16 ymm registers).
+//!
+//! On Zen1 a 256-bit FMA issues as two 128-bit halves, so one ymm FMA retires per cycle;
+//! 12 independent accumulators cover the 5-cycle FMA latency, and the two loads plus six
+//! broadcasts per step stay well under the two load ports.
+
+#[cfg(target_arch = "x86_64")]
+use std::arch::x86_64::*;
+
+#[cfg(target_arch = "x86_64")]
+use super::pack::{self, Lane};
+#[cfg(target_arch = "x86_64")]
+use crate::{DType, WeightView};
+
+pub(crate) const MR: usize = 6;
+pub(crate) const NR: usize = 16;
+
+/// `C[0..6, 0..16] (+)= Σ_k A[k, 0..6]ᵀ · B[k, 0..16]` over packed panels.
+///
+/// # Safety
+/// The CPU supports AVX2 and FMA; `a` points to `kc · 6` floats, `b` to `kc · 16` floats,
+/// `c` to a `6 × 16` tile with row stride `ldc` valid for reads and writes.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2,fma")]
+pub(crate) unsafe fn kernel(
+    kc: usize,
+    a: *const f32,
+    b: *const f32,
+    c: *mut f32,
+    ldc: usize,
+    accumulate: bool,
+) {
+    let mut acc = [[_mm256_setzero_ps(); 2]; MR];
+    let mut a = a;
+    let mut b = b;
+    for _ in 0..kc {
+        // SAFETY: `k < kc`, so `b[0..16]` and `a[0..6]` lie inside the packed panels.
+        unsafe {
+            let b0 = _mm256_loadu_ps(b);
+            let b1 = _mm256_loadu_ps(b.add(8));
+            for (i, acc_i) in acc.iter_mut().enumerate() {
+                let ai = _mm256_broadcast_ss(&*a.add(i));
+                acc_i[0] = _mm256_fmadd_ps(ai, b0, acc_i[0]);
+                acc_i[1] = _mm256_fmadd_ps(ai, b1, acc_i[1]);
+            }
+            a = a.add(MR);
+            b = b.add(NR);
+        }
+    }
+    for (i, acc_i) in acc.iter().enumerate() {
+        // SAFETY: row `i < 6` of the tile is valid for 16 floats (caller contract).
+        unsafe {
+            let crow = c.add(i * ldc);
+            let (mut v0, mut v1) = (acc_i[0], acc_i[1]);
+            if accumulate {
+                v0 = _mm256_add_ps(v0, _mm256_loadu_ps(crow));
+                v1 = _mm256_add_ps(v1, _mm256_loadu_ps(crow.add(8)));
+            }
+            _mm256_storeu_ps(crow, v0);
+            _mm256_storeu_ps(crow.add(8), v1);
+        }
+    }
+}
+
+/// Loads 8 consecutive stored elements at `p` as f32 (unaligned).
+///
+/// # Safety
+/// AVX2 and F16C are available and `p` is valid for 8 elements of `dtype`.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2,f16c")]
+#[inline]
+unsafe fn load8(p: *const u8, dtype: DType) -> __m256 {
+    // SAFETY: the caller guarantees 8 readable elements at `p`; unaligned loads.
+    unsafe {
+        match dtype {
+            DType::F32 => _mm256_loadu_ps(p as *const f32),
+            // bf16 is the top half of an f32: widen to 32 bits and shift into place.
+            DType::BF16 => {
+                let h = _mm_loadu_si128(p as *const __m128i);
+                _mm256_castsi256_ps(_mm256_slli_epi32(_mm256_cvtepu16_epi32(h), 16))
+            }
+            DType::F16 => _mm256_cvtph_ps(_mm_loadu_si128(p as *const __m128i)),
+        }
+    }
+}
+
+/// [`pack::pack_b_lanes`] with 8 × 8 register transposes: each group of 8 lanes reads 8
+/// consecutive depths of 8 stored rows and writes them as 8 panel rows.
+///
+/// # Safety
+/// AVX2 and F16C are available. The lanes' element ranges `[start, start + kc)` lie inside
+/// their views (as for the portable packer, which checks this with slicing).
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2,f16c")]
+pub(crate) unsafe fn pack_b_lanes(dst: &mut [f32], kc: usize, lanes: &[Option<Lane<'_>>]) {
+    let nr = lanes.len();
+    assert!(dst.len() >= kc * nr && nr.is_multiple_of(8));
+    let k8 = kc / 8 * 8;
+    for (g, group) in lanes.chunks_exact(8).enumerate() {
+        let dtype = group[0].map(|l| l.view.dtype());
+        let simd = group
+            .iter()
+            .all(|l| l.is_some_and(|l| Some(l.view.dtype()) == dtype));
+        if !simd {
+            for (jj, lane) in group.iter().enumerate() {
+                pack::pack_lane(dst, kc, nr, g * 8 + jj, lane.as_ref(), 0);
+            }
+            continue;
+        }
+        let dtype = dtype.expect("a full group has a dtype");
+        let sz = dtype.size_bytes();
+        let mut src = [std::ptr::null::<u8>(); 8];
+        for (s, lane) in src.iter_mut().zip(group) {
+            let lane = lane.expect("checked above");
+            // Bounds-checked once here; the loop below stays inside this slice.
+            *s = lane.view.bytes()[lane.start * sz..(lane.start + kc) * sz].as_ptr();
+        }
+        let out = dst.as_mut_ptr();
+        for k in (0..k8).step_by(8) {
+            // SAFETY: `k + 8 ≤ kc`, so each row read stays in its checked slice, and the
+            // 8 stores of 8 floats at `(k + i)·nr + 8g` stay below `kc · nr ≤ dst.len()`.
+            unsafe {
+                let r: [__m256; 8] = std::array::from_fn(|j| load8(src[j].add(k * sz), dtype));
+                let t0 = _mm256_unpacklo_ps(r[0], r[1]);
+                let t1 = _mm256_unpackhi_ps(r[0], r[1]);
+                let t2 = _mm256_unpacklo_ps(r[2], r[3]);
+                let t3 = _mm256_unpackhi_ps(r[2], r[3]);
+                let t4 = _mm256_unpacklo_ps(r[4], r[5]);
+                let t5 = _mm256_unpackhi_ps(r[4], r[5]);
+                let t6 = _mm256_unpacklo_ps(r[6], r[7]);
+                let t7 = _mm256_unpackhi_ps(r[6], r[7]);
+                let u0 = _mm256_shuffle_ps::<0x44>(t0, t2);
+                let u1 = _mm256_shuffle_ps::<0xEE>(t0, t2);
+                let u2 = _mm256_shuffle_ps::<0x44>(t1, t3);
+                let u3 = _mm256_shuffle_ps::<0xEE>(t1, t3);
+                let u4 = _mm256_shuffle_ps::<0x44>(t4, t6);
+                let u5 = _mm256_shuffle_ps::<0xEE>(t4, t6);
+                let u6 = _mm256_shuffle_ps::<0x44>(t5, t7);
+                let u7 = _mm256_shuffle_ps::<0xEE>(t5, t7);
+                let cols = [
+                    _mm256_permute2f128_ps::<0x20>(u0, u4),
+                    _mm256_permute2f128_ps::<0x20>(u1, u5),
+                    _mm256_permute2f128_ps::<0x20>(u2, u6),
+                    _mm256_permute2f128_ps::<0x20>(u3, u7),
+                    _mm256_permute2f128_ps::<0x31>(u0, u4),
+                    _mm256_permute2f128_ps::<0x31>(u1, u5),
+                    _mm256_permute2f128_ps::<0x31>(u2, u6),
+                    _mm256_permute2f128_ps::<0x31>(u3, u7),
+                ];
+                for (i, c) in cols.iter().enumerate() {
+                    _mm256_storeu_ps(out.add((k + i) * nr + g * 8), *c);
+                }
+            }
+        }
+        for (jj, lane) in group.iter().enumerate() {
+            pack::pack_lane(dst, kc, nr, g * 8 + jj, lane.as_ref(), k8);
+        }
+    }
+}
+
+/// [`pack::convert`] with 8-wide conversions.
+///
+/// # Safety
+/// AVX2 and F16C are available.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2,f16c")]
+pub(crate) unsafe fn convert(view: WeightView<'_>, start: usize, out: &mut [f32]) {
+    let n = out.len();
+    let dtype = view.dtype();
+    let sz = dtype.size_bytes();
+    let src = &view.bytes()[start * sz..(start + n) * sz];
+    let n8 = n / 8 * 8;
+    for i in (0..n8).step_by(8) {
+        // SAFETY: `i + 8 ≤ n`: the load stays in `src` and the store in `out`.
+        unsafe {
+            _mm256_storeu_ps(
+                out.as_mut_ptr().add(i),
+                load8(src.as_ptr().add(i * sz), dtype),
+            )
+        };
+    }
+    pack::convert(view, start + n8, &mut out[n8..]);
+}

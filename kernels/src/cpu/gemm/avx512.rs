@@ -1,0 +1,55 @@
+//! AVX-512F microkernel: a `12 × 32` tile held in 24 zmm accumulators (two 16-wide B
+//! vectors and one broadcast A value per step: 27 of the 32 zmm registers).
+
+#[cfg(target_arch = "x86_64")]
+use std::arch::x86_64::*;
+
+pub(crate) const MR: usize = 12;
+pub(crate) const NR: usize = 32;
+
+/// `C[0..12, 0..32] (+)= Σ_k A[k, 0..12]ᵀ · B[k, 0..32]` over packed panels.
+///
+/// # Safety
+/// The CPU supports AVX-512F; `a` points to `kc · 12` floats, `b` to `kc · 32` floats,
+/// `c` to a `12 × 32` tile with row stride `ldc` valid for reads and writes.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx512f")]
+pub(crate) unsafe fn kernel(
+    kc: usize,
+    a: *const f32,
+    b: *const f32,
+    c: *mut f32,
+    ldc: usize,
+    accumulate: bool,
+) {
+    let mut acc = [[_mm512_setzero_ps(); 2]; MR];
+    let mut a = a;
+    let mut b = b;
+    for _ in 0..kc {
+        // SAFETY: `k < kc`, so `b[0..32]` and `a[0..12]` lie inside the packed panels.
+        unsafe {
+            let b0 = _mm512_loadu_ps(b);
+            let b1 = _mm512_loadu_ps(b.add(16));
+            for (i, acc_i) in acc.iter_mut().enumerate() {
+                let ai = _mm512_set1_ps(*a.add(i));
+                acc_i[0] = _mm512_fmadd_ps(ai, b0, acc_i[0]);
+                acc_i[1] = _mm512_fmadd_ps(ai, b1, acc_i[1]);
+            }
+            a = a.add(MR);
+            b = b.add(NR);
+        }
+    }
+    for (i, acc_i) in acc.iter().enumerate() {
+        // SAFETY: row `i < 12` of the tile is valid for 32 floats (caller contract).
+        unsafe {
+            let crow = c.add(i * ldc);
+            let (mut v0, mut v1) = (acc_i[0], acc_i[1]);
+            if accumulate {
+                v0 = _mm512_add_ps(v0, _mm512_loadu_ps(crow));
+                v1 = _mm512_add_ps(v1, _mm512_loadu_ps(crow.add(16)));
+            }
+            _mm512_storeu_ps(crow, v0);
+            _mm512_storeu_ps(crow.add(16), v1);
+        }
+    }
+}

@@ -1,0 +1,468 @@
+//! BLIS-style blocking and threading shared by [`gemm`](super::gemm) and the fused gated
+//! MLP.
+//!
+//! Loop nest of one thread's part (rows `R`, B panels `P`):
+//! ```text
+//! for jc in P step nc/nr            // B block: nc columns, packed once per (jc, pc)
+//!   for pc in 0..K step kc          //   and reused for every A block below
+//!     pack B[pc.., jc..]  -> L3/L2
+//!     for ic in R step mc
+//!       pack A[ic.., pc..] -> L2
+//!       for jr in panels of the block      // B micro-panel (kc × nr) stays in L1
+//!         for ir in micro-panels of A      // A micro-panel streams from L2
+//!           microkernel (mr × nr tile)
+//! ```
+//! Threads split the B panels (each thread packs only its own columns of B; A is small
+//! next to B at the shapes we care about) or, when there are too few panels, the rows.
+//! Pack buffers are thread-local and reused across calls.
+
+use std::cell::RefCell;
+use std::ops::Range;
+
+use super::pack::{self, Lane};
+use super::{avx2, avx512, portable};
+use crate::cpu::gated_mlp::{gated_row, GateActivation};
+use crate::cpu::Cpu;
+use crate::{Isa, MatRef, WeightView};
+
+/// `C (+)= A_panel · B_panel` on one full `mr × nr` tile (see [`pack`] for the layouts).
+pub(crate) type KernelFn = unsafe fn(usize, *const f32, *const f32, *mut f32, usize, bool);
+
+/// A microkernel and the cache blocking it is tuned with.
+pub(crate) struct MicroKernel {
+    pub mr: usize,
+    pub nr: usize,
+    /// Rows of an A block (multiple of `mr`): `mc · kc` floats sit in L2.
+    pub mc: usize,
+    /// Depth of a block: one `kc × nr` B micro-panel plus an A micro-panel sit in L1.
+    pub kc: usize,
+    /// Columns of a B block (multiple of `nr`): `kc · nc` floats per thread sit in L3.
+    pub nc: usize,
+    pub run: KernelFn,
+    /// Pack B with the AVX2/F16C packers and run the AVX2 gated epilogue (when the CPU has
+    /// AVX2, FMA and F16C).
+    pub simd_pack: bool,
+}
+
+static PORTABLE: MicroKernel = MicroKernel {
+    mr: portable::MR,
+    nr: portable::NR,
+    mc: 64,
+    kc: 256,
+    nc: 1024,
+    run: portable::kernel::<{ portable::MR }, { portable::NR }>,
+    simd_pack: false,
+};
+
+// Zen1: L1d 32 KiB, L2 512 KiB per core, L3 8 MiB shared. kc·nr·4 = 16 KiB of B plus
+// kc·mr·4 = 6 KiB of A in L1; mc·kc·4 = 144 KiB of A in L2; kc·nc·4 = 2 MiB of B per thread.
+#[cfg(target_arch = "x86_64")]
+static AVX2: MicroKernel = MicroKernel {
+    mr: avx2::MR,
+    nr: avx2::NR,
+    mc: 144,
+    kc: 256,
+    nc: 2048,
+    run: avx2::kernel,
+    simd_pack: true,
+};
+
+#[cfg(target_arch = "x86_64")]
+static AVX512: MicroKernel = MicroKernel {
+    mr: avx512::MR,
+    nr: avx512::NR,
+    mc: 144,
+    kc: 384,
+    nc: 3072,
+    run: avx512::kernel,
+    simd_pack: true,
+};
+
+impl MicroKernel {
+    /// Whether the AVX2/F16C packers and the AVX2+FMA epilogue may run.
+    fn use_simd_pack(&self) -> bool {
+        #[cfg(target_arch = "x86_64")]
+        {
+            self.simd_pack
+                && std::arch::is_x86_feature_detected!("avx2")
+                && std::arch::is_x86_feature_detected!("fma")
+                && std::arch::is_x86_feature_detected!("f16c")
+        }
+        #[cfg(not(target_arch = "x86_64"))]
+        {
+            false
+        }
+    }
+
+    fn pack_lanes(&self, panel: &mut [f32], kc: usize, lanes: &[Option<Lane<'_>>]) {
+        #[cfg(target_arch = "x86_64")]
+        if self.use_simd_pack() {
+            // SAFETY: AVX2 and F16C were detected; lane ranges are checked inside.
+            unsafe { avx2::pack_b_lanes(panel, kc, lanes) };
+            return;
+        }
+        pack::pack_b_lanes(panel, kc, lanes);
+    }
+
+    fn convert(&self, view: WeightView<'_>, start: usize, out: &mut [f32]) {
+        #[cfg(target_arch = "x86_64")]
+        if self.use_simd_pack() {
+            // SAFETY: AVX2 and F16C were detected.
+            unsafe { avx2::convert(view, start, out) };
+            return;
+        }
+        pack::convert(view, start, out);
+    }
+
+    pub(crate) fn for_isa(isa: Isa) -> &'static MicroKernel {
+        match isa {
+            Isa::Portable => &PORTABLE,
+            #[cfg(target_arch = "x86_64")]
+            Isa::Avx2Fma => &AVX2,
+            #[cfg(target_arch = "x86_64")]
+            Isa::Avx512F => &AVX512,
+            #[cfg(not(target_arch = "x86_64"))]
+            _ => &PORTABLE,
+        }
+    }
+}
+
+/// The logical `K × N` operand B of `Y = X · B`, before packing.
+#[derive(Clone, Copy)]
+pub(crate) enum BSource<'a> {
+    /// `B[k, n] = w[sel(n), k]`, `w` row-major `N × K` (nn.Linear layout).
+    Rows {
+        w: MatRef<'a>,
+        kept: Option<&'a [u32]>,
+    },
+    /// `B[k, n] = wt[sel(k), n]`, `wt` row-major `K × N` (transposed storage).
+    KRows {
+        wt: MatRef<'a>,
+        kept: Option<&'a [u32]>,
+    },
+    /// Gate and up interleaved per micro-panel: panel `p` holds channels
+    /// `[p·h, p·h + h)` (`h = nr/2`), lanes `0..h` from gate rows, lanes `h..nr` from up rows.
+    Gated {
+        gate: MatRef<'a>,
+        up: MatRef<'a>,
+        kept: Option<&'a [u32]>,
+    },
+}
+
+#[inline]
+fn sel(kept: Option<&[u32]>, i: usize) -> usize {
+    kept.map_or(i, |k| k[i] as usize)
+}
+
+/// What happens to a finished tile.
+#[derive(Clone, Copy)]
+pub(crate) enum Epilogue<'a> {
+    /// `Y = X·B (+ bias[sel(n)])`.
+    Store {
+        bias: Option<&'a [f32]>,
+        bias_kept: Option<&'a [u32]>,
+    },
+    /// `H[:, c] = act(gate) ⊙ up`, from a per-thread scratch holding the partial sums.
+    Gated { act: GateActivation },
+}
+
+#[derive(Clone, Copy)]
+struct OutPtr(*mut f32);
+// SAFETY: threads write disjoint (rows × columns) regions of the output; see `execute`.
+unsafe impl Send for OutPtr {}
+// SAFETY: as above.
+unsafe impl Sync for OutPtr {}
+
+/// One product `out[m × ncols] = epilogue(X[m × k] · B)`; all lengths already validated.
+pub(crate) struct Problem<'a> {
+    pub x: &'a [f32],
+    pub m: usize,
+    pub k: usize,
+    pub b: BSource<'a>,
+    pub ncols: usize,
+    pub epi: Epilogue<'a>,
+}
+
+impl Problem<'_> {
+    fn cols_per_panel(&self, nr: usize) -> usize {
+        match self.b {
+            BSource::Gated { .. } => nr / 2,
+            _ => nr,
+        }
+    }
+
+    fn bias_at(&self, c: usize) -> f32 {
+        match self.epi {
+            Epilogue::Store {
+                bias: Some(b),
+                bias_kept,
+            } => b[sel(bias_kept, c)],
+            _ => 0.0,
+        }
+    }
+}
+
+/// A growable f32 buffer whose slices start 64-byte aligned.
+#[derive(Default)]
+struct AlignedBuf(Vec<f32>);
+
+impl AlignedBuf {
+    fn get(&mut self, len: usize) -> &mut [f32] {
+        if self.0.len() < len + 16 {
+            self.0.resize(len + 16, 0.0);
+        }
+        let off = self.0.as_ptr().align_offset(64).min(15);
+        &mut self.0[off..off + len]
+    }
+}
+
+#[derive(Default)]
+struct Bufs {
+    a: AlignedBuf,
+    b: AlignedBuf,
+    scratch: AlignedBuf,
+}
+
+thread_local! {
+    static BUFS: RefCell<Bufs> = RefCell::new(Bufs::default());
+}
+
+fn with_bufs<R>(f: impl FnOnce(&mut Bufs) -> R) -> R {
+    BUFS.with(|cell| match cell.try_borrow_mut() {
+        Ok(mut b) => f(&mut b),
+        Err(_) => f(&mut Bufs::default()),
+    })
+}
+
+/// Below this many multiply-adds the call runs on the calling thread.
+const PARALLEL_MIN_MACS: usize = 1 << 18;
+
+/// Runs `prob`, writing `out` (`prob.m × prob.ncols`, row-major).
+pub(crate) fn execute(cpu: &Cpu, prob: &Problem<'_>, out: &mut [f32]) {
+    execute_with(MicroKernel::for_isa(cpu.isa()), cpu, prob, out);
+}
+
+/// [`execute`] with an explicit microkernel (tests run other tile geometries with it).
+pub(crate) fn execute_with(
+    ker: &'static MicroKernel,
+    cpu: &Cpu,
+    prob: &Problem<'_>,
+    out: &mut [f32],
+) {
+    debug_assert_eq!(out.len(), prob.m * prob.ncols);
+    if prob.m == 0 || prob.ncols == 0 {
+        return;
+    }
+    if prob.k == 0 {
+        // An empty reduction: bias only (act(0)·0 = 0 for the gated form).
+        for row in out.chunks_exact_mut(prob.ncols) {
+            for (c, v) in row.iter_mut().enumerate() {
+                *v = prob.bias_at(c);
+            }
+        }
+        return;
+    }
+    let panels = prob.ncols.div_ceil(prob.cols_per_panel(ker.nr));
+    let threads = cpu.threads();
+    let ptr = OutPtr(out.as_mut_ptr());
+    if threads == 1 || prob.m * prob.k * prob.ncols < PARALLEL_MIN_MACS {
+        with_bufs(|b| run_part(ker, prob, ptr, 0..prob.m, 0..panels, b));
+        return;
+    }
+    let split_panels = panels >= 2 * threads || prob.m <= ker.mr * threads;
+    cpu.pool().scope(|s| {
+        for t in 0..threads {
+            let (rows, pans) = if split_panels {
+                (0..prob.m, panels * t / threads..panels * (t + 1) / threads)
+            } else {
+                let per = prob.m.div_ceil(threads).next_multiple_of(ker.mr);
+                (
+                    (per * t).min(prob.m)..(per * (t + 1)).min(prob.m),
+                    0..panels,
+                )
+            };
+            if rows.is_empty() || pans.is_empty() {
+                continue;
+            }
+            // Each part covers a distinct set of rows or of panels (hence output columns),
+            // so the parts write disjoint regions of `out`.
+            s.spawn(move |_| with_bufs(|b| run_part(ker, prob, ptr, rows, pans, b)));
+        }
+    });
+}
+
+/// Packs panels `[p0, p0 + jn)` of B for depths `[k0, k0 + kc)` into `dst` (panel stride
+/// `kc · nr`).
+fn pack_b_block(
+    ker: &MicroKernel,
+    prob: &Problem<'_>,
+    dst: &mut [f32],
+    p0: usize,
+    jn: usize,
+    k0: usize,
+    kc: usize,
+) {
+    let nr = ker.nr;
+    let mut lanes: [Option<Lane<'_>>; 32] = [None; 32];
+    for (jp, panel) in dst.chunks_exact_mut(kc * nr).take(jn).enumerate() {
+        let p = p0 + jp;
+        match prob.b {
+            BSource::Rows { w, kept } => {
+                for (j, lane) in lanes[..nr].iter_mut().enumerate() {
+                    let col = p * nr + j;
+                    *lane = (col < prob.ncols).then(|| Lane {
+                        view: w.data,
+                        start: sel(kept, col) * w.cols + k0,
+                    });
+                }
+                ker.pack_lanes(panel, kc, &lanes[..nr]);
+            }
+            BSource::Gated { gate, up, kept } => {
+                let h = nr / 2;
+                for (j, lane) in lanes[..nr].iter_mut().enumerate() {
+                    let (mat, ch) = if j < h {
+                        (gate, p * h + j)
+                    } else {
+                        (up, p * h + j - h)
+                    };
+                    *lane = (ch < prob.ncols).then(|| Lane {
+                        view: mat.data,
+                        start: sel(kept, ch) * mat.cols + k0,
+                    });
+                }
+                ker.pack_lanes(panel, kc, &lanes[..nr]);
+            }
+            BSource::KRows { wt, kept } => {
+                let col0 = p * nr;
+                let valid = nr.min(prob.ncols - col0);
+                let starts = (k0..k0 + kc).map(|k| sel(kept, k) * wt.cols + col0);
+                pack::pack_b_krows(panel, nr, wt.data, starts, valid, |v, s, o| {
+                    ker.convert(v, s, o)
+                });
+            }
+        }
+    }
+}
+
+/// One thread's part: output rows `rows`, B panels `pans`.
+fn run_part(
+    ker: &MicroKernel,
+    prob: &Problem<'_>,
+    out: OutPtr,
+    rows: Range<usize>,
+    pans: Range<usize>,
+    bufs: &mut Bufs,
+) {
+    let (mr, nr) = (ker.mr, ker.nr);
+    let cpp = prob.cols_per_panel(nr);
+    let ldo = prob.ncols;
+    let nc_panels = (ker.nc / nr).max(1);
+    let gated = match prob.epi {
+        Epilogue::Gated { act } => Some(act),
+        Epilogue::Store { .. } => None,
+    };
+    let has_bias = matches!(prob.epi, Epilogue::Store { bias: Some(_), .. });
+    // The AVX2 epilogue needs AVX2+FMA, which every SIMD kernel's CPU has.
+    let simd_epilogue = ker.use_simd_pack();
+
+    if has_bias {
+        let cols = pans.start * cpp..(pans.end * cpp).min(ldo);
+        for r in rows.clone() {
+            for c in cols.clone() {
+                // SAFETY: (r, c) is inside this part's region of `out` (m × ncols).
+                unsafe { *out.0.add(r * ldo + c) = prob.bias_at(c) };
+            }
+        }
+    }
+
+    let kc_max = ker.kc.min(prob.k);
+    let jn_max = nc_panels.min(pans.len());
+    let bbuf = bufs.b.get(kc_max * nr * jn_max);
+    let abuf = bufs
+        .a
+        .get(kc_max * ker.mc.min(rows.len().next_multiple_of(mr)));
+    // Gated: partial sums of this part's current B block, `rows_pad × lds`, full tiles only.
+    let lds = jn_max * nr;
+    let scratch = if gated.is_some() {
+        bufs.scratch.get(rows.len().next_multiple_of(mr) * lds)
+    } else {
+        bufs.scratch.get(0)
+    };
+    let mut tile = [0.0f32; 32 * 32];
+
+    for jc in pans.clone().step_by(nc_panels) {
+        let jn = nc_panels.min(pans.end - jc);
+        for pc in (0..prob.k).step_by(ker.kc) {
+            let kcb = ker.kc.min(prob.k - pc);
+            let last_k = pc + kcb == prob.k;
+            pack_b_block(ker, prob, bbuf, jc, jn, pc, kcb);
+            for ic in rows.clone().step_by(ker.mc) {
+                let mcb = ker.mc.min(rows.end - ic);
+                let apanels = mcb.div_ceil(mr);
+                let abuf = &mut abuf[..apanels * mr * kcb];
+                pack::pack_a(abuf, prob.x, prob.k, ic..ic + mcb, pc..pc + kcb, mr);
+                for jr in 0..jn {
+                    let bp = bbuf[jr * kcb * nr..].as_ptr();
+                    let col0 = (jc + jr) * cpp;
+                    let ncv = cpp.min(ldo - col0);
+                    for ir in 0..apanels {
+                        let ap = abuf[ir * mr * kcb..].as_ptr();
+                        let row0 = ic + ir * mr;
+                        let mrv = mr.min(rows.end - row0);
+                        if let Some(act) = gated {
+                            let srow = row0 - rows.start;
+                            let st = &mut scratch[srow * lds + jr * nr..];
+                            // SAFETY: `ap`/`bp` are full packed panels of depth `kcb`; the
+                            // scratch has `rows_pad` rows of `lds ≥ (jr+1)·nr` floats, so the
+                            // full tile at (srow, jr·nr) is inside it.
+                            unsafe { (ker.run)(kcb, ap, bp, st.as_mut_ptr(), lds, pc > 0) };
+                            if last_k {
+                                for i in 0..mrv {
+                                    // SAFETY: row row0+i < m, columns col0..col0+ncv < ncols:
+                                    // inside this part's region, which no other part writes.
+                                    let o = unsafe {
+                                        std::slice::from_raw_parts_mut(
+                                            out.0.add((row0 + i) * ldo + col0),
+                                            ncv,
+                                        )
+                                    };
+                                    let s = &st[i * lds..i * lds + nr];
+                                    gated_row(act, s, cpp, o, simd_epilogue);
+                                }
+                            }
+                            continue;
+                        }
+                        let accumulate = pc > 0 || has_bias;
+                        if mrv == mr && ncv == nr {
+                            // SAFETY: full panels as above; the mr × nr tile at (row0, col0)
+                            // lies inside `out` and inside this part's region.
+                            unsafe {
+                                (ker.run)(
+                                    kcb,
+                                    ap,
+                                    bp,
+                                    out.0.add(row0 * ldo + col0),
+                                    ldo,
+                                    accumulate,
+                                )
+                            };
+                        } else {
+                            // SAFETY: full panels; `tile` holds mr × nr ≤ 32 × 32 floats.
+                            unsafe { (ker.run)(kcb, ap, bp, tile.as_mut_ptr(), nr, false) };
+                            for i in 0..mrv {
+                                for j in 0..ncv {
+                                    // SAFETY: row0+i < m and col0+j < ncols, in this part.
+                                    unsafe {
+                                        let o = out.0.add((row0 + i) * ldo + col0 + j);
+                                        let t = tile[i * nr + j];
+                                        *o = if accumulate { *o + t } else { t };
+                                    }
+                                }
+                            }
+                        }
+                    }
+                }
+            }
+        }
+    }
+}

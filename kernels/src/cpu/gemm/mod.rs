@@ -1,0 +1,204 @@
+//! Packed GEMM `Y[M × N] = X[M × K] · Wᵀ (+ bias)` with f32 accumulation.
+//!
+//! X is f32 row-major. W is read in its stored dtype (f32, bf16, f16; any alignment) and
+//! converted to f32 while its panels are packed. Structured sparsity is applied while
+//! packing too, so a pruned layer never copies its weights:
+//! - [`WeightOperand::RowMajor`]: W as stored by `nn.Linear` (`N × K`, row-major), with an
+//!   optional list of kept output rows (gate/up/q/k/v pruning). Y has one column per kept
+//!   row, in list order; the bias is gathered with the same indices.
+//! - [`WeightOperand::Transposed`]: Wᵀ stored row-major `K × N` (down/o projections,
+//!   transposed once at load with [`transpose`]), with an optional list of kept input
+//!   channels (down/o pruning). X then holds only the kept channels, in list order.
+//!
+//! The instruction set is the one of the [`Cpu`] context: AVX-512F, AVX2+FMA or portable.
+
+mod avx2;
+mod avx512;
+pub(crate) mod driver;
+mod pack;
+mod portable;
+#[cfg(test)]
+mod tests;
+
+use crate::cpu::Cpu;
+use crate::error::{check_indices, check_len};
+use crate::{DType, KernelError, MatRef, WeightView};
+
+use driver::{BSource, Epilogue, Problem};
+
+/// The weight operand of [`gemm`], in one of its two storage forms.
+#[derive(Clone, Copy, Debug)]
+pub enum WeightOperand<'a> {
+    /// `w` is `N × K` row-major; `kept_rows` selects output rows (Y has `kept.len()`
+    /// columns, column `c` is row `kept[c]` of `w`). Indices may repeat or be unsorted.
+    RowMajor {
+        w: MatRef<'a>,
+        kept_rows: Option<&'a [u32]>,
+    },
+    /// `wt` is Wᵀ, `K × N` row-major; `kept_cols` selects input channels (X has
+    /// `kept.len()` columns, X's column `i` multiplies row `kept[i]` of `wt`).
+    Transposed {
+        wt: MatRef<'a>,
+        kept_cols: Option<&'a [u32]>,
+    },
+}
+
+impl<'a> WeightOperand<'a> {
+    /// Dense row-major `N × K` weight.
+    pub fn row_major(w: MatRef<'a>) -> Self {
+        Self::RowMajor { w, kept_rows: None }
+    }
+
+    /// Dense transposed (`K × N`) weight.
+    pub fn transposed(wt: MatRef<'a>) -> Self {
+        Self::Transposed {
+            wt,
+            kept_cols: None,
+        }
+    }
+
+    /// `(k, n)`: columns X must have and columns Y will have.
+    pub fn dims(&self) -> (usize, usize) {
+        match *self {
+            Self::RowMajor { w, kept_rows } => (w.cols, kept_rows.map_or(w.rows, <[u32]>::len)),
+            Self::Transposed { wt, kept_cols } => {
+                (kept_cols.map_or(wt.rows, <[u32]>::len), wt.cols)
+            }
+        }
+    }
+}
+
+/// Checks that a `MatRef` (whose fields are public) is self-consistent.
+pub(crate) fn check_mat(
+    op: &'static str,
+    name: &'static str,
+    w: &MatRef<'_>,
+) -> Result<(), KernelError> {
+    let need = w
+        .rows
+        .checked_mul(w.cols)
+        .ok_or_else(|| KernelError::Shape {
+            op,
+            detail: format!("`{name}` shape {}×{} overflows", w.rows, w.cols),
+        })?;
+    check_len(op, name, need, w.data.len())
+}
+
+/// `rows · cols`, or a shape error on overflow.
+pub(crate) fn checked_area(
+    op: &'static str,
+    rows: usize,
+    cols: usize,
+) -> Result<usize, KernelError> {
+    rows.checked_mul(cols).ok_or_else(|| KernelError::Shape {
+        op,
+        detail: format!("{rows}×{cols} overflows"),
+    })
+}
+
+/// `y[m × n] = x[m × k] · Wᵀ (+ bias)`, overwriting `y`.
+///
+/// `(k, n)` are [`WeightOperand::dims`]. `bias`, when given, has one entry per stored
+/// output feature (`w.rows` for `RowMajor`, gathered through `kept_rows`; `wt.cols` for
+/// `Transposed`). Every length and kept index is checked; nothing panics on bad shapes.
+pub fn gemm(
+    cpu: &Cpu,
+    x: &[f32],
+    m: usize,
+    w: WeightOperand<'_>,
+    bias: Option<&[f32]>,
+    y: &mut [f32],
+) -> Result<(), KernelError> {
+    const OP: &str = "gemm";
+    let (k, n) = w.dims();
+    let (b, full_n, bias_kept) = match w {
+        WeightOperand::RowMajor { w, kept_rows } => {
+            check_mat(OP, "w", &w)?;
+            if let Some(kept) = kept_rows {
+                check_indices(OP, kept, w.rows)?;
+            }
+            (BSource::Rows { w, kept: kept_rows }, w.rows, kept_rows)
+        }
+        WeightOperand::Transposed { wt, kept_cols } => {
+            check_mat(OP, "wt", &wt)?;
+            if let Some(kept) = kept_cols {
+                check_indices(OP, kept, wt.rows)?;
+            }
+            (
+                BSource::KRows {
+                    wt,
+                    kept: kept_cols,
+                },
+                wt.cols,
+                None,
+            )
+        }
+    };
+    check_len(OP, "x", checked_area(OP, m, k)?, x.len())?;
+    check_len(OP, "y", checked_area(OP, m, n)?, y.len())?;
+    if let Some(bias) = bias {
+        check_len(OP, "bias", full_n, bias.len())?;
+    }
+    let prob = Problem {
+        x,
+        m,
+        k,
+        b,
+        ncols: n,
+        epi: Epilogue::Store { bias, bias_kept },
+    };
+    driver::execute(cpu, &prob, y);
+    Ok(())
+}
+
+/// A row-major matrix that owns its elements, in their stored dtype.
+#[derive(Clone, Debug, PartialEq, Eq)]
+pub struct OwnedMat {
+    pub dtype: DType,
+    pub rows: usize,
+    pub cols: usize,
+    /// Little-endian elements, `rows · cols · dtype.size_bytes()` bytes.
+    pub bytes: Vec<u8>,
+}
+
+impl OwnedMat {
+    /// Borrows it as a [`MatRef`].
+    pub fn as_mat(&self) -> MatRef<'_> {
+        MatRef {
+            data: WeightView::new(&self.bytes, self.dtype)
+                .expect("OwnedMat holds whole elements by construction"),
+            rows: self.rows,
+            cols: self.cols,
+        }
+    }
+}
+
+/// Transposes `w` (`rows × cols`) into an owned `cols × rows` matrix of the same dtype,
+/// without converting elements: what loaders do once for the down/o projections so that
+/// [`WeightOperand::Transposed`] can gather kept input channels as contiguous rows.
+pub fn transpose(w: MatRef<'_>) -> Result<OwnedMat, KernelError> {
+    check_mat("transpose", "w", &w)?;
+    let sz = w.data.dtype().size_bytes();
+    let src = w.data.bytes();
+    let (r, c) = (w.rows, w.cols);
+    let mut bytes = vec![0u8; src.len()];
+    // 32 × 32 element blocks keep both the read and the write side in cache.
+    const B: usize = 32;
+    for i0 in (0..r).step_by(B) {
+        for j0 in (0..c).step_by(B) {
+            for i in i0..(i0 + B).min(r) {
+                for j in j0..(j0 + B).min(c) {
+                    let s = (i * c + j) * sz;
+                    let d = (j * r + i) * sz;
+                    bytes[d..d + sz].copy_from_slice(&src[s..s + sz]);
+                }
+            }
+        }
+    }
+    Ok(OwnedMat {
+        dtype: w.data.dtype(),
+        rows: c,
+        cols: r,
+        bytes,
+    })
+}

@@ -1,0 +1,157 @@
+//! Packing of the A (activations) and B (weights) operands into micro-panels.
+//!
+//! Layout, decided here once for every microkernel:
+//! - A block: `ceil(mc/mr)` micro-panels of `mr` rows; panel `p` holds, for `k = 0..kc`, the
+//!   `mr` values `X[row0 + p·mr + i, k0 + k]` contiguously (`i = 0..mr`). Rows past the end of
+//!   X are zero, so the microkernel always runs a full `mr × nr` tile.
+//! - B block: micro-panels of `nr` columns; panel `p` holds, for `k = 0..kc`, the `nr`
+//!   values `B[k0 + k, col0 + p·nr + j]` contiguously. Columns past the end are zero.
+//! - Buffers start 64-byte aligned (for speed only: microkernels use unaligned loads).
+//!
+//! Weights are converted from their stored dtype here, and kept-index lists are applied
+//! here: the microkernels only ever see dense f32 panels.
+
+use std::ops::Range;
+
+use crate::{DType, WeightView};
+
+/// One column of a B micro-panel whose `kc` values are consecutive elements of a stored
+/// weight row (the row-major `N × K` form): element `start + k` of `view`.
+#[derive(Clone, Copy)]
+pub(crate) struct Lane<'a> {
+    pub view: WeightView<'a>,
+    pub start: usize,
+}
+
+/// Little-endian f32 at element `i` of `b`.
+#[inline(always)]
+fn f32_at(b: &[u8], i: usize) -> f32 {
+    f32::from_le_bytes([b[4 * i], b[4 * i + 1], b[4 * i + 2], b[4 * i + 3]])
+}
+
+#[inline(always)]
+fn u16_at(b: &[u8], i: usize) -> u16 {
+    u16::from_le_bytes([b[2 * i], b[2 * i + 1]])
+}
+
+#[inline(always)]
+fn bf16_to_f32(bits: u16) -> f32 {
+    f32::from_bits((bits as u32) << 16)
+}
+
+/// Packs one B micro-panel from `lanes` (`None`: a zero column past the end).
+/// `dst` holds `kc · nr` floats, `lanes.len() == nr`.
+pub(crate) fn pack_b_lanes(dst: &mut [f32], kc: usize, lanes: &[Option<Lane<'_>>]) {
+    debug_assert_eq!(dst.len(), kc * lanes.len());
+    for (j, lane) in lanes.iter().enumerate() {
+        pack_lane(dst, kc, lanes.len(), j, lane.as_ref(), 0);
+    }
+}
+
+/// Writes `dst[k·nr + j]` for `k` in `k_from..kc` from one lane (zeros for `None`).
+pub(crate) fn pack_lane(
+    dst: &mut [f32],
+    kc: usize,
+    nr: usize,
+    j: usize,
+    lane: Option<&Lane<'_>>,
+    k_from: usize,
+) {
+    let Some(lane) = lane else {
+        for k in k_from..kc {
+            dst[k * nr + j] = 0.0;
+        }
+        return;
+    };
+    let dtype = lane.view.dtype();
+    let sz = dtype.size_bytes();
+    let src = &lane.view.bytes()[lane.start * sz..(lane.start + kc) * sz];
+    match dtype {
+        DType::F32 => {
+            for k in k_from..kc {
+                dst[k * nr + j] = f32_at(src, k);
+            }
+        }
+        DType::BF16 => {
+            for k in k_from..kc {
+                dst[k * nr + j] = bf16_to_f32(u16_at(src, k));
+            }
+        }
+        DType::F16 => {
+            for k in k_from..kc {
+                dst[k * nr + j] = half::f16::from_bits(u16_at(src, k)).to_f32();
+            }
+        }
+    }
+}
+
+/// Packs one B micro-panel whose rows are stored rows of `Wᵀ` (the transposed `K × N`
+/// form): panel row `k` is elements `[starts[k], starts[k] + valid)` of `view`, zero-padded
+/// to `nr`. `dst` holds `starts.len() · nr` floats.
+pub(crate) fn pack_b_krows(
+    dst: &mut [f32],
+    nr: usize,
+    view: WeightView<'_>,
+    starts: impl Iterator<Item = usize>,
+    valid: usize,
+    convert: impl Fn(WeightView<'_>, usize, &mut [f32]),
+) {
+    for (row, start) in dst.chunks_exact_mut(nr).zip(starts) {
+        convert(view, start, &mut row[..valid]);
+        row[valid..].fill(0.0);
+    }
+}
+
+/// Converts elements `[start, start + out.len())` of `view` to f32.
+#[inline]
+pub(crate) fn convert(view: WeightView<'_>, start: usize, out: &mut [f32]) {
+    let n = out.len();
+    let sz = view.dtype().size_bytes();
+    let src = &view.bytes()[start * sz..(start + n) * sz];
+    match view.dtype() {
+        DType::F32 => {
+            for (o, b) in out.iter_mut().zip(src.chunks_exact(4)) {
+                *o = f32::from_le_bytes([b[0], b[1], b[2], b[3]]);
+            }
+        }
+        DType::BF16 => {
+            for (o, b) in out.iter_mut().zip(src.chunks_exact(2)) {
+                *o = bf16_to_f32(u16::from_le_bytes([b[0], b[1]]));
+            }
+        }
+        DType::F16 => {
+            for (o, b) in out.iter_mut().zip(src.chunks_exact(2)) {
+                *o = half::f16::from_bits(u16::from_le_bytes([b[0], b[1]])).to_f32();
+            }
+        }
+    }
+}
+
+/// Packs an A block: rows `rows` and columns `ks` of the row-major f32 matrix `x`
+/// (leading dimension `ldx`) into `ceil(rows.len()/mr)` micro-panels.
+/// `dst` holds `ceil(rows.len()/mr) · mr · ks.len()` floats.
+pub(crate) fn pack_a(
+    dst: &mut [f32],
+    x: &[f32],
+    ldx: usize,
+    rows: Range<usize>,
+    ks: Range<usize>,
+    mr: usize,
+) {
+    let kc = ks.len();
+    for (p, panel) in dst.chunks_exact_mut(mr * kc).enumerate() {
+        for i in 0..mr {
+            let r = rows.start + p * mr + i;
+            if r < rows.end {
+                let src = &x[r * ldx + ks.start..r * ldx + ks.end];
+                for (k, &v) in src.iter().enumerate() {
+                    panel[k * mr + i] = v;
+                }
+            } else {
+                for k in 0..kc {
+                    panel[k * mr + i] = 0.0;
+                }
+            }
+        }
+    }
+}

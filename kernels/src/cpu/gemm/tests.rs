@@ -1,0 +1,712 @@
+//! GEMM and gated-MLP tests against naive scalar references accumulated in f64.
+//!
+//! Tolerance: `|y − ref| ≤ 1e-5 · Σ_k |x_k||w_k| (+ |bias|)` per element, i.e. relative to
+//! the magnitude scale of the dot product, for every stored dtype (the reference uses the
+//! exact stored values, so dtype rounding is not part of the error). Sparse results are
+//! compared with dense results on explicitly sliced weights for bitwise equality: both
+//! pack identical panels and accumulate in the same order.
+
+use super::*;
+use crate::cpu::gated_mlp::{gated_mlp, mlp_block, GateActivation, MlpWeights};
+use crate::Isa;
+
+const TOL: f64 = 1e-5;
+
+/// Deterministic pseudo-random values in [-1, 1).
+fn rand_vec(n: usize, seed: u64) -> Vec<f32> {
+    let mut s = seed.wrapping_mul(0x9E37_79B9_7F4A_7C15).wrapping_add(1);
+    (0..n)
+        .map(|_| {
+            s ^= s << 13;
+            s ^= s >> 7;
+            s ^= s << 17;
+            ((s >> 40) as f32 / (1u64 << 24) as f32) * 2.0 - 1.0
+        })
+        .collect()
+}
+
+/// Little-endian bytes of `v` in `dtype` (rounded to it).
+fn encode(v: &[f32], dtype: DType) -> Vec<u8> {
+    match dtype {
+        DType::F32 => v.iter().flat_map(|x| x.to_le_bytes()).collect(),
+        DType::BF16 => v
+            .iter()
+            .flat_map(|&x| half::bf16::from_f32(x).to_bits().to_le_bytes())
+            .collect(),
+        DType::F16 => v
+            .iter()
+            .flat_map(|&x| half::f16::from_f32(x).to_bits().to_le_bytes())
+            .collect(),
+    }
+}
+
+/// A stored weight, kept at an odd byte offset so that reads are unaligned.
+struct Stored {
+    buf: Vec<u8>,
+    dtype: DType,
+    rows: usize,
+    cols: usize,
+}
+
+impl Stored {
+    fn new(v: &[f32], rows: usize, cols: usize, dtype: DType) -> Self {
+        let mut buf = vec![0u8];
+        buf.extend(encode(v, dtype));
+        Self {
+            buf,
+            dtype,
+            rows,
+            cols,
+        }
+    }
+
+    fn mat(&self) -> MatRef<'_> {
+        MatRef::new(
+            WeightView::new(&self.buf[1..], self.dtype).unwrap(),
+            self.rows,
+            self.cols,
+        )
+        .unwrap()
+    }
+
+    /// The stored values, as f32.
+    fn values(&self) -> Vec<f32> {
+        self.mat().data.to_f32_vec()
+    }
+}
+
+fn cpus() -> Vec<Cpu> {
+    let mut v = Vec::new();
+    for isa in Isa::available() {
+        for threads in [1, 2] {
+            v.push(Cpu::with_isa(isa, Some(threads)).unwrap());
+        }
+    }
+    v
+}
+
+/// `x[m×k] · w[n×k]ᵀ + bias` in f64, with the scale `Σ|x||w| + |bias|` per element.
+fn reference(
+    x: &[f32],
+    m: usize,
+    k: usize,
+    w: &[f32],
+    n: usize,
+    bias: Option<&[f32]>,
+) -> (Vec<f64>, Vec<f64>) {
+    let mut y = vec![0.0; m * n];
+    let mut s = vec![0.0; m * n];
+    for i in 0..m {
+        for j in 0..n {
+            let (mut acc, mut sc) = bias.map_or((0.0, 0.0), |b| (b[j] as f64, b[j].abs() as f64));
+            for p in 0..k {
+                let t = x[i * k + p] as f64 * w[j * k + p] as f64;
+                acc += t;
+                sc += t.abs();
+            }
+            y[i * n + j] = acc;
+            s[i * n + j] = sc;
+        }
+    }
+    (y, s)
+}
+
+fn assert_close(what: &str, got: &[f32], want: &[f64], scale: &[f64]) {
+    assert_eq!(got.len(), want.len(), "{what}: length");
+    for (i, ((&g, &w), &s)) in got.iter().zip(want).zip(scale).enumerate() {
+        let err = (g as f64 - w).abs();
+        assert!(
+            err <= TOL * s + 1e-30,
+            "{what}: element {i}: got {g}, want {w}, err {err:e}, scale {s:e}"
+        );
+    }
+}
+
+/// Shapes (m, k, n): the awkward sizes, tile-multiple sizes, depths crossing several `kc`
+/// blocks, and products large enough to run on two threads (split by panels and by rows).
+const SHAPES: &[(usize, usize, usize)] = &[
+    (1, 1, 1),
+    (1, 7, 63),
+    (7, 63, 65),
+    (63, 65, 7),
+    (65, 257, 63),
+    (257, 65, 257),
+    (7, 257, 257),
+    (1, 257, 1),
+    (257, 7, 1),
+    (65, 800, 33),
+    (12, 32, 32),
+    (144, 256, 64),
+    (5, 20, 2100),
+];
+
+const DTYPES: [DType; 3] = [DType::F32, DType::BF16, DType::F16];
+
+#[test]
+fn dense_row_major_and_transposed_match_reference() {
+    let cpus = cpus();
+    for (si, &(m, k, n)) in SHAPES.iter().enumerate() {
+        let x = rand_vec(m * k, 10 + si as u64);
+        let wv = rand_vec(n * k, 100 + si as u64);
+        let bias = rand_vec(n, 1000 + si as u64);
+        for dtype in DTYPES {
+            let w = Stored::new(&wv, n, k, dtype);
+            let wt = transpose(w.mat()).unwrap();
+            let stored = w.values();
+            for with_bias in [false, true] {
+                let b = with_bias.then_some(&bias[..]);
+                let (want, scale) = reference(&x, m, k, &stored, n, b);
+                for cpu in &cpus {
+                    let what = format!("{m}x{k}x{n} {dtype} bias={with_bias} {cpu:?}");
+                    let mut y = vec![f32::NAN; m * n];
+                    gemm(cpu, &x, m, WeightOperand::row_major(w.mat()), b, &mut y).unwrap();
+                    assert_close(&format!("row-major {what}"), &y, &want, &scale);
+                    let mut y = vec![f32::NAN; m * n];
+                    gemm(
+                        cpu,
+                        &x,
+                        m,
+                        WeightOperand::transposed(wt.as_mat()),
+                        b,
+                        &mut y,
+                    )
+                    .unwrap();
+                    assert_close(&format!("transposed {what}"), &y, &want, &scale);
+                }
+            }
+        }
+    }
+}
+
+/// A scattered sorted subset of `0..n` with about `frac · n` entries, plus its reverse.
+fn kept_lists(n: usize, frac: f64, seed: u64) -> [Vec<u32>; 2] {
+    let r = rand_vec(n, seed);
+    let sorted: Vec<u32> = (0..n as u32)
+        .filter(|&i| (r[i as usize] as f64 + 1.0) / 2.0 < frac)
+        .collect();
+    let mut unsorted = sorted.clone();
+    unsorted.reverse();
+    if unsorted.len() > 2 {
+        unsorted.swap(0, 1);
+    }
+    [sorted, unsorted]
+}
+
+fn slice_rows(v: &[f32], cols: usize, kept: &[u32]) -> Vec<f32> {
+    kept.iter()
+        .flat_map(|&r| {
+            v[r as usize * cols..(r as usize + 1) * cols]
+                .iter()
+                .copied()
+        })
+        .collect()
+}
+
+#[test]
+fn kept_rows_equal_dense_on_sliced_weights() {
+    let cpus = cpus();
+    for (si, &(m, k, n)) in SHAPES.iter().enumerate() {
+        let x = rand_vec(m * k, 20 + si as u64);
+        let wv = rand_vec(n * k, 200 + si as u64);
+        let bias = rand_vec(n, 2000 + si as u64);
+        for dtype in DTYPES {
+            let w = Stored::new(&wv, n, k, dtype);
+            for kept in kept_lists(n, 0.6, 7 + si as u64) {
+                let sliced = Stored::new(&slice_rows(&wv, k, &kept), kept.len(), k, dtype);
+                let sliced_bias: Vec<f32> = kept.iter().map(|&i| bias[i as usize]).collect();
+                let nk = kept.len();
+                for cpu in &cpus {
+                    let mut ys = vec![f32::NAN; m * nk];
+                    let op = WeightOperand::RowMajor {
+                        w: w.mat(),
+                        kept_rows: Some(&kept),
+                    };
+                    gemm(cpu, &x, m, op, Some(&bias), &mut ys).unwrap();
+                    let mut yd = vec![f32::NAN; m * nk];
+                    let op = WeightOperand::row_major(sliced.mat());
+                    gemm(cpu, &x, m, op, Some(&sliced_bias), &mut yd).unwrap();
+                    assert_eq!(ys, yd, "kept rows {m}x{k}x{n} {dtype} {cpu:?} {kept:?}");
+                }
+            }
+        }
+    }
+}
+
+#[test]
+fn kept_cols_equal_dense_on_sliced_weights() {
+    let cpus = cpus();
+    for (si, &(m, k, n)) in SHAPES.iter().enumerate() {
+        let wv = rand_vec(n * k, 300 + si as u64);
+        let bias = rand_vec(n, 3000 + si as u64);
+        for dtype in DTYPES {
+            let wt = transpose(Stored::new(&wv, n, k, dtype).mat()).unwrap();
+            let wt_vals = wt.as_mat().data.to_f32_vec();
+            for kept in kept_lists(k, 0.6, 11 + si as u64) {
+                let kk = kept.len();
+                let xc = rand_vec(m * kk, 30 + si as u64);
+                let sliced = Stored::new(&slice_rows(&wt_vals, n, &kept), kk, n, dtype);
+                // The reference: the compact X against the kept rows of Wᵀ.
+                let w_kept: Vec<f32> = (0..n)
+                    .flat_map(|j| kept.iter().map(move |&r| (r as usize, j)))
+                    .map(|(r, j)| wt_vals[r * n + j])
+                    .collect();
+                let (want, scale) = reference(&xc, m, kk, &w_kept, n, Some(&bias));
+                for cpu in &cpus {
+                    let what = format!("kept cols {m}x{k}x{n} {dtype} {cpu:?} {kept:?}");
+                    let mut ys = vec![f32::NAN; m * n];
+                    let op = WeightOperand::Transposed {
+                        wt: wt.as_mat(),
+                        kept_cols: Some(&kept),
+                    };
+                    gemm(cpu, &xc, m, op, Some(&bias), &mut ys).unwrap();
+                    assert_close(&what, &ys, &want, &scale);
+                    let mut yd = vec![f32::NAN; m * n];
+                    let op = WeightOperand::transposed(sliced.mat());
+                    gemm(cpu, &xc, m, op, Some(&bias), &mut yd).unwrap();
+                    assert_eq!(ys, yd, "{what}");
+                }
+            }
+        }
+    }
+}
+
+#[test]
+fn empty_kept_lists() {
+    let cpu = Cpu::new(Some(2));
+    let (m, k, n) = (5, 9, 4);
+    let x = rand_vec(m * k, 1);
+    let wv = rand_vec(n * k, 2);
+    let bias = rand_vec(n, 3);
+    let w = MatRef::f32(&wv, n, k).unwrap();
+    let mut y: Vec<f32> = Vec::new();
+    let op = WeightOperand::RowMajor {
+        w,
+        kept_rows: Some(&[]),
+    };
+    gemm(&cpu, &x, m, op, Some(&bias), &mut y).unwrap();
+
+    // No kept input channel: X is m × 0 and Y is just the bias.
+    let wt = transpose(w).unwrap();
+    let mut y = vec![f32::NAN; m * n];
+    let op = WeightOperand::Transposed {
+        wt: wt.as_mat(),
+        kept_cols: Some(&[]),
+    };
+    gemm(&cpu, &[], m, op, Some(&bias), &mut y).unwrap();
+    for row in y.chunks(n) {
+        assert_eq!(row, &bias[..]);
+    }
+    let mut y = vec![f32::NAN; m * n];
+    gemm(&cpu, &[], m, op, None, &mut y).unwrap();
+    assert!(y.iter().all(|&v| v == 0.0));
+
+    let mut h: Vec<f32> = Vec::new();
+    gated_mlp(
+        &cpu,
+        &x,
+        m,
+        w,
+        w,
+        Some(&[]),
+        GateActivation::Silu,
+        &mut h,
+        Some(&mut []),
+    )
+    .unwrap();
+}
+
+#[test]
+fn shape_and_index_errors() {
+    let cpu = Cpu::new(Some(1));
+    let (m, k, n) = (3, 4, 5);
+    let x = vec![0.0; m * k];
+    let wv = vec![0.0; n * k];
+    let w = MatRef::f32(&wv, n, k).unwrap();
+    let mut y = vec![0.0; m * n];
+    let rm = WeightOperand::row_major(w);
+    assert!(matches!(
+        gemm(&cpu, &x[1..], m, rm, None, &mut y),
+        Err(KernelError::Length { operand: "x", .. })
+    ));
+    assert!(matches!(
+        gemm(&cpu, &x, m, rm, None, &mut y[1..]),
+        Err(KernelError::Length { operand: "y", .. })
+    ));
+    assert!(matches!(
+        gemm(&cpu, &x, m, rm, Some(&[0.0; 4]), &mut y),
+        Err(KernelError::Length {
+            operand: "bias",
+            ..
+        })
+    ));
+    let op = WeightOperand::RowMajor {
+        w,
+        kept_rows: Some(&[0, 5]),
+    };
+    assert_eq!(
+        gemm(&cpu, &x, m, op, None, &mut y[..m * 2]),
+        Err(KernelError::IndexOutOfRange {
+            op: "gemm",
+            index: 5,
+            dim: 5
+        })
+    );
+    let wt = transpose(w).unwrap();
+    let op = WeightOperand::Transposed {
+        wt: wt.as_mat(),
+        kept_cols: Some(&[1, 4]),
+    };
+    assert!(matches!(
+        gemm(&cpu, &x[..m * 2], m, op, None, &mut y),
+        Err(KernelError::IndexOutOfRange {
+            index: 4,
+            dim: 4,
+            ..
+        })
+    ));
+    // A hand-built MatRef whose fields disagree with its data.
+    let bad = MatRef {
+        data: WeightView::from_f32(&wv),
+        rows: n + 1,
+        cols: k,
+    };
+    assert!(gemm(&cpu, &x, m, WeightOperand::row_major(bad), None, &mut y).is_err());
+    let bad = MatRef {
+        data: WeightView::from_f32(&wv),
+        rows: usize::MAX,
+        cols: 2,
+    };
+    assert!(transpose(bad).is_err());
+
+    let mut h = vec![0.0; m * n];
+    let up = MatRef::f32(&wv[..(n - 1) * k], n - 1, k).unwrap();
+    assert!(matches!(
+        gated_mlp(&cpu, &x, m, w, up, None, GateActivation::Silu, &mut h, None),
+        Err(KernelError::Shape { .. })
+    ));
+    assert!(matches!(
+        gated_mlp(
+            &cpu,
+            &x,
+            m,
+            w,
+            w,
+            None,
+            GateActivation::Silu,
+            &mut h[1..],
+            None
+        ),
+        Err(KernelError::Length { operand: "h", .. })
+    ));
+    assert!(matches!(
+        gated_mlp(
+            &cpu,
+            &x,
+            m,
+            w,
+            w,
+            None,
+            GateActivation::Silu,
+            &mut h,
+            Some(&mut [0.0; 2])
+        ),
+        Err(KernelError::Length {
+            operand: "energies",
+            ..
+        })
+    ));
+    assert!(matches!(
+        gated_mlp(
+            &cpu,
+            &x,
+            m,
+            w,
+            w,
+            Some(&[7]),
+            GateActivation::Silu,
+            &mut h[..m],
+            None
+        ),
+        Err(KernelError::IndexOutOfRange { index: 7, .. })
+    ));
+    let mut hb = Vec::new();
+    let mw = MlpWeights {
+        gate: w,
+        up: w,
+        down_t: MatRef::f32(&wv, k, n).unwrap(),
+    };
+    assert!(matches!(
+        mlp_block(
+            &cpu,
+            &x,
+            m,
+            &mw,
+            None,
+            GateActivation::Silu,
+            &mut hb,
+            &mut y,
+            None
+        ),
+        Err(KernelError::Shape {
+            op: "mlp_block",
+            ..
+        })
+    ));
+}
+
+#[test]
+fn transpose_keeps_dtype_and_values() {
+    for dtype in DTYPES {
+        let v = rand_vec(7 * 65, 9);
+        let s = Stored::new(&v, 7, 65, dtype);
+        let t = transpose(s.mat()).unwrap();
+        assert_eq!((t.dtype, t.rows, t.cols), (dtype, 65, 7));
+        let (a, b) = (s.values(), t.as_mat().data.to_f32_vec());
+        for i in 0..7 {
+            for j in 0..65 {
+                assert_eq!(a[i * 65 + j].to_bits(), b[j * 7 + i].to_bits());
+            }
+        }
+    }
+}
+
+fn act_f64(act: GateActivation, g: f64) -> f64 {
+    match act {
+        GateActivation::Silu => g / (1.0 + (-g).exp()),
+        GateActivation::GeluTanh => {
+            let c = (2.0 / std::f64::consts::PI).sqrt();
+            0.5 * g * (1.0 + (c * (g + 0.044715 * g * g * g)).tanh())
+        }
+    }
+}
+
+/// Tolerance of `act(g)·u` given the GEMM tolerance on `g` and `u` (scales `gs`, `us`):
+/// `|act'| ≤ 1.13` for both activations, plus 1e-6 relative for the f32 activation itself.
+fn gated_tol(g: f64, gs: f64, u: f64, us: f64, want: f64) -> f64 {
+    TOL * (1.13 * gs * (u.abs() + TOL * us) + (g.abs() + TOL * gs) * us) + 1e-6 * want.abs()
+}
+
+#[test]
+fn gated_mlp_matches_reference_dense_and_sparse() {
+    let cpus = cpus();
+    let shapes: &[(usize, usize, usize)] = &[
+        (1, 7, 1),
+        (7, 63, 65),
+        (63, 65, 7),
+        (65, 257, 63),
+        (257, 65, 257),
+        (7, 800, 70),
+    ];
+    for (si, &(m, k, c)) in shapes.iter().enumerate() {
+        // Scaled so that the gate spans the interesting range of the activations.
+        let x: Vec<f32> = rand_vec(m * k, 40 + si as u64);
+        let gv: Vec<f32> = rand_vec(c * k, 400 + si as u64)
+            .iter()
+            .map(|v| v * 3.0 / (k as f32).sqrt())
+            .collect();
+        let uv = rand_vec(c * k, 4000 + si as u64);
+        for dtype in DTYPES {
+            let gate = Stored::new(&gv, c, k, dtype);
+            let up = Stored::new(&uv, c, k, dtype);
+            let (gs, us) = (gate.values(), up.values());
+            let (g_ref, g_sc) = reference(&x, m, k, &gs, c, None);
+            let (u_ref, u_sc) = reference(&x, m, k, &us, c, None);
+            for act in [GateActivation::Silu, GateActivation::GeluTanh] {
+                for cpu in &cpus {
+                    let what = format!("gated {m}x{k}x{c} {dtype} {act:?} {cpu:?}");
+                    let mut h = vec![f32::NAN; m * c];
+                    let mut e = vec![1.0f32; c];
+                    let (g, u) = (gate.mat(), up.mat());
+                    gated_mlp(cpu, &x, m, g, u, None, act, &mut h, Some(&mut e)).unwrap();
+                    for i in 0..m * c {
+                        let (gr, ur) = (g_ref[i], u_ref[i]);
+                        let want = act_f64(act, gr) * ur;
+                        let tol = gated_tol(gr, g_sc[i], ur, u_sc[i], want);
+                        let err = (h[i] as f64 - want).abs();
+                        assert!(err <= tol, "{what}: {i}: got {}, want {want}", h[i]);
+                    }
+                    for (j, &ej) in e.iter().enumerate() {
+                        let want: f64 =
+                            1.0 + (0..m).map(|i| (h[i * c + j] as f64).powi(2)).sum::<f64>();
+                        assert!(
+                            (ej as f64 - want).abs() <= 1e-5 * want,
+                            "{what}: energy {j}"
+                        );
+                    }
+                    for kept in kept_lists(c, 0.5, 50 + si as u64) {
+                        let ck = kept.len();
+                        let gk = Stored::new(&slice_rows(&gv, k, &kept), ck, k, dtype);
+                        let uk = Stored::new(&slice_rows(&uv, k, &kept), ck, k, dtype);
+                        let mut hs = vec![f32::NAN; m * ck];
+                        gated_mlp(cpu, &x, m, g, u, Some(&kept), act, &mut hs, None).unwrap();
+                        let mut hd = vec![f32::NAN; m * ck];
+                        let (g2, u2) = (gk.mat(), uk.mat());
+                        gated_mlp(cpu, &x, m, g2, u2, None, act, &mut hd, None).unwrap();
+                        assert_eq!(hs, hd, "{what} kept {kept:?}");
+                    }
+                }
+            }
+        }
+    }
+}
+
+#[test]
+fn gated_epilogue_handles_extreme_gates() {
+    use crate::cpu::gated_mlp::gated_row;
+    let gates = [
+        -1e20, -100.0, -87.5, -30.0, -5.0, -0.3, 0.0, 1e-3, 0.7, 5.0, 30.0, 89.0, 100.0, 1e20,
+        -2.5, 2.5,
+    ];
+    let h = gates.len();
+    let mut s: Vec<f32> = gates.to_vec();
+    s.extend(gates.iter().map(|g| 1.5 - g.signum()));
+    for act in [GateActivation::Silu, GateActivation::GeluTanh] {
+        for simd in [false, Isa::detect() >= Isa::Avx2Fma] {
+            for cols in [h, 13, 3] {
+                let mut out = vec![f32::NAN; cols];
+                gated_row(act, &s, h, &mut out, simd);
+                for j in 0..cols {
+                    let want = act_f64(act, s[j] as f64) * s[h + j] as f64;
+                    let err = (out[j] as f64 - want).abs();
+                    assert!(
+                        err <= 2e-6 * want.abs() + 1e-30,
+                        "{act:?} simd={simd} g={}: got {}, want {want}",
+                        s[j],
+                        out[j]
+                    );
+                }
+            }
+        }
+    }
+}
+
+#[test]
+fn mlp_block_is_gated_then_down_on_the_kept_channels() {
+    let (m, d, c) = (65, 63, 257);
+    let x = rand_vec(m * d, 61);
+    let gv = rand_vec(c * d, 62);
+    let uv = rand_vec(c * d, 63);
+    let dv = rand_vec(d * c, 64); // down: D × C (nn.Linear layout)
+    for dtype in DTYPES {
+        let (gate, up) = (Stored::new(&gv, c, d, dtype), Stored::new(&uv, c, d, dtype));
+        let down_t = transpose(Stored::new(&dv, d, c, dtype).mat()).unwrap();
+        let w = MlpWeights {
+            gate: gate.mat(),
+            up: up.mat(),
+            down_t: down_t.as_mat(),
+        };
+        for cpu in cpus() {
+            for kept in [None, Some(kept_lists(c, 0.4, 65)[0].clone())] {
+                let kept = kept.as_deref();
+                let ck = kept.map_or(c, <[u32]>::len);
+                let act = GateActivation::GeluTanh;
+                let mut hbuf = Vec::new();
+                let mut y = vec![f32::NAN; m * d];
+                let mut e = vec![0.0; ck];
+                mlp_block(&cpu, &x, m, &w, kept, act, &mut hbuf, &mut y, Some(&mut e)).unwrap();
+                let mut h = vec![0.0; m * ck];
+                let mut e2 = vec![0.0; ck];
+                gated_mlp(&cpu, &x, m, w.gate, w.up, kept, act, &mut h, Some(&mut e2)).unwrap();
+                assert_eq!(hbuf, h);
+                assert_eq!(e, e2);
+                let mut y2 = vec![0.0; m * d];
+                let op = WeightOperand::Transposed {
+                    wt: w.down_t,
+                    kept_cols: kept,
+                };
+                gemm(&cpu, &h, m, op, None, &mut y2).unwrap();
+                assert_eq!(y, y2, "{dtype} {cpu:?}");
+            }
+        }
+    }
+}
+
+/// The AVX-512 kernel cannot run on the development machine, so its tile geometry and
+/// blocking (12 × 32, kc 384, the AVX2 packers with nr = 32) are exercised through the
+/// driver with the generic portable kernel in its place.
+#[test]
+fn avx512_geometry_through_the_driver() {
+    use super::driver::{execute_with, BSource, Epilogue, MicroKernel, Problem};
+    let real = MicroKernel::for_isa(Isa::Avx512F);
+    assert_eq!((real.mr, real.nr), (12, 32));
+    let emu: &'static MicroKernel = Box::leak(Box::new(MicroKernel {
+        mr: real.mr,
+        nr: real.nr,
+        mc: real.mc,
+        kc: real.kc,
+        nc: real.nc,
+        run: super::portable::kernel::<12, 32>,
+        simd_pack: real.simd_pack,
+    }));
+    let shapes = [
+        (13, 385, 70),
+        (257, 65, 257),
+        (65, 800, 33),
+        (1, 7, 63),
+        (150, 390, 3100),
+    ];
+    for (si, &(m, k, n)) in shapes.iter().enumerate() {
+        let x = rand_vec(m * k, 70 + si as u64);
+        let wv = rand_vec(n * k, 700 + si as u64);
+        let uv = rand_vec(n * k, 7000 + si as u64);
+        let bias = rand_vec(n, 77 + si as u64);
+        for dtype in DTYPES {
+            let w = Stored::new(&wv, n, k, dtype);
+            let up = Stored::new(&uv, n, k, dtype);
+            let wt = transpose(w.mat()).unwrap();
+            let (want, scale) = reference(&x, m, k, &w.values(), n, Some(&bias));
+            let (u_ref, u_sc) = reference(&x, m, k, &up.values(), n, None);
+            let (g_ref, g_sc) = reference(&x, m, k, &w.values(), n, None);
+            for threads in [1, 2] {
+                let cpu = Cpu::new(Some(threads));
+                let what = format!("avx512 geometry {m}x{k}x{n} {dtype} threads={threads}");
+                let epi = Epilogue::Store {
+                    bias: Some(&bias),
+                    bias_kept: None,
+                };
+                for b in [
+                    BSource::Rows {
+                        w: w.mat(),
+                        kept: None,
+                    },
+                    BSource::KRows {
+                        wt: wt.as_mat(),
+                        kept: None,
+                    },
+                ] {
+                    let prob = Problem {
+                        x: &x,
+                        m,
+                        k,
+                        b,
+                        ncols: n,
+                        epi,
+                    };
+                    let mut y = vec![f32::NAN; m * n];
+                    execute_with(emu, &cpu, &prob, &mut y);
+                    assert_close(&what, &y, &want, &scale);
+                }
+                let act = GateActivation::Silu;
+                let prob = Problem {
+                    x: &x,
+                    m,
+                    k,
+                    b: BSource::Gated {
+                        gate: w.mat(),
+                        up: up.mat(),
+                        kept: None,
+                    },
+                    ncols: n,
+                    epi: Epilogue::Gated { act },
+                };
+                let mut h = vec![f32::NAN; m * n];
+                execute_with(emu, &cpu, &prob, &mut h);
+                for i in 0..m * n {
+                    let want = act_f64(act, g_ref[i]) * u_ref[i];
+                    let err = (h[i] as f64 - want).abs();
+                    assert!(err <= gated_tol(g_ref[i], g_sc[i], u_ref[i], u_sc[i], want));
+                }
+            }
+        }
+    }
+}

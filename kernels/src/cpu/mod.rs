@@ -1,0 +1,19 @@
+//! CPU kernels: runtime SIMD dispatch through [`Cpu::isa`], threads through [`Cpu`]'s pool.
+//!
+//! Every kernel takes a `&Cpu` so that the instruction set and the thread count are chosen
+//! once, by whoever builds the context (the runtime from config, a test forcing each ISA).
+
+pub mod activation;
+pub mod attention;
+mod context;
+pub mod gated_mlp;
+pub mod gemm;
+pub mod norm;
+pub mod patch_embed;
+pub mod reduce;
+pub mod rope;
+pub mod softmax;
+
+pub use context::Cpu;
+pub use gated_mlp::{gated_mlp, mlp_block, GateActivation, MlpWeights};
+pub use gemm::{gemm, transpose, OwnedMat, WeightOperand};
