@@ -1,0 +1,110 @@
+//! The MLP half of a decoder layer as a prunable block: gate/up → act ⊙ → down.
+//!
+//! Groups are intermediate channels: rows of `gate_proj` and `up_proj`, columns of
+//! `down_proj` (`vla-architectures.md` §4.1, §4.3). The EAP energy is taken at the
+//! down_proj input (the gated activations).
+
+use ecovla_kernels::cpu::{gated_mlp, Cpu, GateActivation};
+
+use super::linear::{Linear, TransposedLinear};
+use crate::checkpoint::{Checkpoint, CheckpointError};
+use crate::eap::{BlockDescriptor, BlockKind, FinalWeightStats, GroupStructure};
+use crate::model::{BlockPass, ModelError, PrunableBlock};
+
+/// SwiGLU (Llama: SiLU) or GeGLU (Gemma: GELU-tanh) MLP over checkpoint weights.
+#[derive(Clone)]
+pub struct GatedMlpBlock {
+    gate: Linear,
+    up: Linear,
+    down: TransposedLinear,
+    activation: GateActivation,
+    descriptor: BlockDescriptor,
+}
+
+impl GatedMlpBlock {
+    /// Loads `{prefix}.{gate,up,down}_proj` (HF naming, no biases).
+    pub fn load(
+        ckpt: &Checkpoint,
+        prefix: &str,
+        layer: usize,
+        hidden: usize,
+        intermediate: usize,
+        activation: GateActivation,
+    ) -> Result<Self, CheckpointError> {
+        let gate = Linear::load(
+            ckpt,
+            &format!("{prefix}.gate_proj"),
+            intermediate,
+            hidden,
+            false,
+        )?;
+        let up = Linear::load(
+            ckpt,
+            &format!("{prefix}.up_proj"),
+            intermediate,
+            hidden,
+            false,
+        )?;
+        let down = TransposedLinear::load(
+            ckpt,
+            &format!("{prefix}.down_proj"),
+            hidden,
+            intermediate,
+            false,
+        )?;
+        let stats = FinalWeightStats::from_in_out(&down.weight_t_f32(), intermediate, hidden);
+        Ok(Self {
+            gate,
+            up,
+            down,
+            activation,
+            descriptor: BlockDescriptor {
+                layer,
+                kind: BlockKind::Mlp,
+                structure: GroupStructure::Channels {
+                    channels: intermediate,
+                },
+                weight_stats: stats,
+            },
+        })
+    }
+
+    /// `y[s × hidden] = down(act(h·gateᵀ) ⊙ (h·upᵀ))` on the pass's channels; `scratch`
+    /// holds the gated activations afterwards.
+    pub fn forward(
+        &self,
+        cpu: &Cpu,
+        h: &[f32],
+        s: usize,
+        pass: BlockPass<'_>,
+        scratch: &mut Vec<f32>,
+        y: &mut [f32],
+    ) -> Result<(), ModelError> {
+        let err =
+            |what: &str| ModelError::kernel(format!("layer{}.mlp.{what}", self.descriptor.layer));
+        let (kept, energy) = pass.split();
+        let c = kept.map_or(self.gate.out_features(), <[u32]>::len);
+        scratch.resize(s * c, 0.0);
+        gated_mlp(
+            cpu,
+            h,
+            s,
+            self.gate.mat(),
+            self.up.mat(),
+            kept,
+            self.activation,
+            scratch,
+            energy,
+        )
+        .map_err(err("gate_up"))?;
+        self.down
+            .forward(cpu, scratch, s, kept, y)
+            .map_err(err("down_proj"))
+    }
+}
+
+impl PrunableBlock for GatedMlpBlock {
+    fn descriptor(&self) -> &BlockDescriptor {
+        &self.descriptor
+    }
+}

@@ -1,0 +1,336 @@
+//! The TOML configuration of DESIGN §9 as serde types.
+//!
+//! One file picks the model and everything that changes its behaviour. Unknown keys and
+//! out-of-range values are errors naming the key and the line ([`ConfigError`]). Relative
+//! paths (`model.path`, `pruning.eap.calibration`, `pruning.wanda.calibration`,
+//! `plugin.path`) are resolved against the directory of the config file, so a config works
+//! from any working directory.
+
+mod bounded;
+
+use std::path::{Path, PathBuf};
+
+use serde::{Deserialize, Serialize};
+use thiserror::Error;
+
+/// A whole config file.
+#[derive(Debug, Clone, PartialEq, Deserialize, Serialize)]
+#[serde(deny_unknown_fields)]
+pub struct Config {
+    pub model: ModelConfig,
+    #[serde(default)]
+    pub pruning: PruningConfig,
+    #[serde(default)]
+    pub orchestration: OrchestrationConfig,
+    /// Load the adapter from a shared library instead of the static registry.
+    #[serde(default)]
+    pub plugin: Option<PluginConfig>,
+}
+
+/// `[model]`: which adapter, which checkpoint, where it runs.
+#[derive(Debug, Clone, PartialEq, Deserialize, Serialize)]
+#[serde(deny_unknown_fields)]
+pub struct ModelConfig {
+    /// A registered adapter (`openvla-oft`, `pi05`, `cogact`) or a plugin's name.
+    pub adapter: String,
+    /// Checkpoint directory; absent: the adapter's built-in tiny demo model.
+    #[serde(default)]
+    pub path: Option<PathBuf>,
+    /// Dataset-statistics key used to un-normalize actions (OpenVLA-OFT, π0.5 norm stats).
+    #[serde(default)]
+    pub unnorm_key: Option<String>,
+    #[serde(default)]
+    pub device: Device,
+    /// Seeds every random number generator of the run (iterative experts, demo weights).
+    #[serde(default, deserialize_with = "bounded::seed")]
+    pub seed: u64,
+    /// Kernel worker threads; 0 (the default) is one per logical CPU.
+    #[serde(default, deserialize_with = "bounded::threads")]
+    pub threads: usize,
+    /// Sizes of the built-in random-weight model (used only without `path`); absent: the
+    /// adapter's tiny demo sizes.
+    #[serde(default)]
+    pub demo: Option<DemoConfig>,
+}
+
+/// `[model.demo]`: the sizes of a built-in random-weight model, per transformer stack.
+/// Which stacks an adapter has (and whether it reads `vision` for each of its towers) is
+/// the adapter's to document.
+#[derive(Debug, Clone, PartialEq, Eq, Deserialize, Serialize)]
+#[serde(deny_unknown_fields)]
+pub struct DemoConfig {
+    /// The LLM backbone.
+    pub llm: Option<TransformerSize>,
+    /// The vision tower(s).
+    pub vision: Option<TransformerSize>,
+    /// An iterative action expert's transformer (π0.5's Gemma expert, CogACT's DiT).
+    pub expert: Option<TransformerSize>,
+}
+
+/// The dimensions of one transformer stack.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Deserialize, Serialize)]
+#[serde(deny_unknown_fields)]
+pub struct TransformerSize {
+    #[serde(deserialize_with = "bounded::positive")]
+    pub hidden: usize,
+    #[serde(deserialize_with = "bounded::positive")]
+    pub layers: usize,
+    #[serde(deserialize_with = "bounded::positive")]
+    pub heads: usize,
+    /// Key/value heads (default: `heads`, MHA).
+    #[serde(default, deserialize_with = "bounded::positive_opt")]
+    pub kv_heads: Option<usize>,
+    /// Per-head width (default: `hidden / heads`).
+    #[serde(default, deserialize_with = "bounded::positive_opt")]
+    pub head_dim: Option<usize>,
+    /// The MLP's inner width.
+    #[serde(deserialize_with = "bounded::positive")]
+    pub intermediate: usize,
+}
+
+impl TransformerSize {
+    pub fn kv_heads(&self) -> usize {
+        self.kv_heads.unwrap_or(self.heads)
+    }
+
+    pub fn head_dim(&self) -> usize {
+        self.head_dim.unwrap_or(self.hidden / self.heads)
+    }
+}
+
+/// Where the kernels run.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Deserialize, Serialize)]
+#[serde(rename_all = "lowercase")]
+pub enum Device {
+    #[default]
+    Cpu,
+    Wgpu,
+}
+
+/// `[pruning]`: the method and the amount.
+#[derive(Debug, Clone, PartialEq, Deserialize, Serialize)]
+#[serde(deny_unknown_fields)]
+pub struct PruningConfig {
+    #[serde(default)]
+    pub method: PruningMethod,
+    /// Fraction r of MLP channels and of query heads removed in each pruned layer, [0, 1).
+    #[serde(default = "defaults::ratio", deserialize_with = "bounded::ratio")]
+    pub ratio: f64,
+    /// Layers that are never pruned (sorted, distinct).
+    #[serde(default, deserialize_with = "bounded::skip_layers")]
+    pub skip_layers: Vec<usize>,
+    /// The kept MLP channel count is rounded up to a multiple of this (≥ 1).
+    #[serde(
+        default = "defaults::channel_multiple",
+        deserialize_with = "bounded::channel_multiple"
+    )]
+    pub channel_multiple: usize,
+    #[serde(default)]
+    pub eap: EapConfig,
+    #[serde(default)]
+    pub wanda: WandaConfig,
+}
+
+impl Default for PruningConfig {
+    fn default() -> Self {
+        Self {
+            method: PruningMethod::default(),
+            ratio: defaults::ratio(),
+            skip_layers: Vec::new(),
+            channel_multiple: defaults::channel_multiple(),
+            eap: EapConfig::default(),
+            wanda: WandaConfig::default(),
+        }
+    }
+}
+
+/// Which pruning runs.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Deserialize, Serialize)]
+#[serde(rename_all = "lowercase")]
+pub enum PruningMethod {
+    /// Dense every step.
+    #[default]
+    None,
+    /// Environment-aware Adaptive Pruning (paper §4.1).
+    Eap,
+    /// Wanda-sp structured scores from calibration, one fixed pattern.
+    Wanda,
+}
+
+impl PruningMethod {
+    pub const fn name(self) -> &'static str {
+        match self {
+            PruningMethod::None => "none",
+            PruningMethod::Eap => "eap",
+            PruningMethod::Wanda => "wanda",
+        }
+    }
+}
+
+/// `[pruning.eap]`: trigger and temporal-consistency parameters (DESIGN §5).
+#[derive(Debug, Clone, PartialEq, Deserialize, Serialize)]
+#[serde(deny_unknown_fields)]
+pub struct EapConfig {
+    /// p, in percent: the trigger fires when s_t is below the p-th percentile of the window.
+    #[serde(
+        default = "defaults::sensitivity",
+        deserialize_with = "bounded::sensitivity"
+    )]
+    pub sensitivity: f64,
+    /// T: how many past similarities the window holds (≥ 2).
+    #[serde(default = "defaults::window", deserialize_with = "bounded::window")]
+    pub window: usize,
+    /// α: weight of the history in the fused feature, [0, 1).
+    #[serde(default = "defaults::inertia", deserialize_with = "bounded::inertia")]
+    pub inertia: f64,
+    /// λ: momentum of the history update, [0, 1).
+    #[serde(default = "defaults::momentum", deserialize_with = "bounded::momentum")]
+    pub momentum: f64,
+    /// E^(0) per block, written by `ecovla calibrate`; absent: the first dense step's ε.
+    #[serde(default)]
+    pub calibration: Option<PathBuf>,
+}
+
+impl Default for EapConfig {
+    fn default() -> Self {
+        Self {
+            sensitivity: defaults::sensitivity(),
+            window: defaults::window(),
+            inertia: defaults::inertia(),
+            momentum: defaults::momentum(),
+            calibration: None,
+        }
+    }
+}
+
+/// `[pruning.wanda]`: the static baseline.
+#[derive(Debug, Clone, PartialEq, Default, Deserialize, Serialize)]
+#[serde(deny_unknown_fields)]
+pub struct WandaConfig {
+    /// Calibration statistics written by `ecovla calibrate`; absent: the first (dense) step
+    /// is the calibration.
+    #[serde(default)]
+    pub calibration: Option<PathBuf>,
+}
+
+/// `[orchestration]`: how pruning work is scheduled against inference (DESIGN §6).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Deserialize, Serialize)]
+#[serde(deny_unknown_fields)]
+pub struct OrchestrationConfig {
+    #[serde(default)]
+    pub mode: OrchestrationMode,
+}
+
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Deserialize, Serialize)]
+#[serde(rename_all = "lowercase")]
+pub enum OrchestrationMode {
+    /// Pruning work overlaps the action-expert stage on its own worker (I²O).
+    #[default]
+    Interleaved,
+    /// Pruning work runs serially after the step.
+    Sync,
+}
+
+/// `[plugin]`: a shared library exporting an adapter.
+#[derive(Debug, Clone, PartialEq, Eq, Deserialize, Serialize)]
+#[serde(deny_unknown_fields)]
+pub struct PluginConfig {
+    pub path: PathBuf,
+}
+
+mod defaults {
+    pub fn ratio() -> f64 {
+        0.25
+    }
+    pub fn channel_multiple() -> usize {
+        1
+    }
+    /// The paper's setting for OpenVLA-OFT and CogACT (App. implementation details).
+    pub fn sensitivity() -> f64 {
+        5.0
+    }
+    pub fn window() -> usize {
+        32
+    }
+    /// The paper's α for most suites.
+    pub fn inertia() -> f64 {
+        0.7
+    }
+    pub fn momentum() -> f64 {
+        0.99
+    }
+}
+
+/// A config file could not be read or is not a valid config.
+#[derive(Debug, Error)]
+pub enum ConfigError {
+    #[error("cannot read config file {path}: {source}")]
+    Io {
+        path: PathBuf,
+        #[source]
+        source: std::io::Error,
+    },
+    /// Bad TOML syntax, an unknown key, a wrong type or an out-of-range value.
+    #[error("{path}:{line}:{column}: {message}")]
+    Invalid {
+        path: PathBuf,
+        line: usize,
+        column: usize,
+        message: String,
+    },
+}
+
+impl Config {
+    /// Reads and validates a config file; relative paths resolve against its directory.
+    pub fn load(path: &Path) -> Result<Self, ConfigError> {
+        let text = std::fs::read_to_string(path).map_err(|source| ConfigError::Io {
+            path: path.to_path_buf(),
+            source,
+        })?;
+        let mut cfg = Self::parse(&text, path)?;
+        let base = path.parent().unwrap_or(Path::new(""));
+        cfg.resolve_paths(base);
+        Ok(cfg)
+    }
+
+    /// Parses config text; `origin` names it in errors. Paths are left as written.
+    pub fn parse(text: &str, origin: &Path) -> Result<Self, ConfigError> {
+        toml::from_str(text).map_err(|e| {
+            let (line, column) = e
+                .span()
+                .map(|s| line_column(text, s.start))
+                .unwrap_or((1, 1));
+            ConfigError::Invalid {
+                path: origin.to_path_buf(),
+                line,
+                column,
+                message: e.message().trim().to_string(),
+            }
+        })
+    }
+
+    fn resolve_paths(&mut self, base: &Path) {
+        let paths = [
+            self.model.path.as_mut(),
+            self.pruning.eap.calibration.as_mut(),
+            self.pruning.wanda.calibration.as_mut(),
+            self.plugin.as_mut().map(|p| &mut p.path),
+        ];
+        for p in paths.into_iter().flatten() {
+            if p.is_relative() {
+                *p = base.join(&*p);
+            }
+        }
+    }
+}
+
+/// 1-based line and column (in characters) of a byte offset.
+fn line_column(text: &str, offset: usize) -> (usize, usize) {
+    let before = &text[..offset.min(text.len())];
+    let line = before.matches('\n').count() + 1;
+    let line_start = before.rfind('\n').map_or(0, |i| i + 1);
+    (line, before[line_start..].chars().count() + 1)
+}
+
+#[cfg(test)]
+mod tests;

@@ -1,0 +1,289 @@
+use super::*;
+
+fn parse(text: &str) -> Result<Config, ConfigError> {
+    Config::parse(text, Path::new("test.toml"))
+}
+
+/// The line, the column and the message of an invalid config.
+fn invalid(text: &str) -> (usize, String) {
+    match parse(text) {
+        Err(ConfigError::Invalid { line, message, .. }) => (line, message),
+        other => panic!("expected an invalid-config error, got {other:?}"),
+    }
+}
+
+const FULL: &str = r#"
+[model]
+adapter = "openvla-oft"
+path = "checkpoints/openvla-7b-oft-finetuned-libero-spatial"
+unnorm_key = "libero_spatial_no_noops"
+device = "cpu"
+seed = 7
+threads = 2
+
+[pruning]
+method = "eap"
+ratio = 0.4
+skip_layers = [31, 0]
+channel_multiple = 64
+
+[pruning.eap]
+sensitivity = 80.0
+window = 16
+inertia = 0.9
+momentum = 0.95
+calibration = "calib/oft-spatial.safetensors"
+
+[orchestration]
+mode = "sync"
+
+[plugin]
+path = "target/release/libmy_adapter.so"
+"#;
+
+#[test]
+fn full_file_parses_every_field() {
+    let c = parse(FULL).unwrap();
+    assert_eq!(c.model.adapter, "openvla-oft");
+    assert_eq!(
+        c.model.path.as_deref(),
+        Some(Path::new(
+            "checkpoints/openvla-7b-oft-finetuned-libero-spatial"
+        ))
+    );
+    assert_eq!(
+        c.model.unnorm_key.as_deref(),
+        Some("libero_spatial_no_noops")
+    );
+    assert_eq!(c.model.device, Device::Cpu);
+    assert_eq!(c.model.seed, 7);
+    assert_eq!(c.model.threads, 2);
+    assert_eq!(c.pruning.method, PruningMethod::Eap);
+    assert_eq!(c.pruning.ratio, 0.4);
+    assert_eq!(c.pruning.skip_layers, vec![0, 31]);
+    assert_eq!(c.pruning.channel_multiple, 64);
+    assert_eq!(c.pruning.eap.sensitivity, 80.0);
+    assert_eq!(c.pruning.eap.window, 16);
+    assert_eq!(c.pruning.eap.inertia, 0.9);
+    assert_eq!(c.pruning.eap.momentum, 0.95);
+    assert_eq!(c.orchestration.mode, OrchestrationMode::Sync);
+    assert_eq!(
+        c.plugin.unwrap().path,
+        PathBuf::from("target/release/libmy_adapter.so")
+    );
+}
+
+#[test]
+fn minimal_file_takes_the_documented_defaults() {
+    let c = parse("[model]\nadapter = \"pi05\"\n").unwrap();
+    assert_eq!(c.model.path, None);
+    assert_eq!(c.model.device, Device::Cpu);
+    assert_eq!(c.model.seed, 0);
+    assert_eq!(c.pruning, PruningConfig::default());
+    assert_eq!(c.pruning.method, PruningMethod::None);
+    assert_eq!(c.pruning.ratio, 0.25);
+    assert_eq!(c.pruning.channel_multiple, 1);
+    assert_eq!(c.pruning.eap.sensitivity, 5.0);
+    assert_eq!(c.pruning.eap.window, 32);
+    assert_eq!(c.pruning.eap.inertia, 0.7);
+    assert_eq!(c.pruning.eap.momentum, 0.99);
+    assert_eq!(c.orchestration.mode, OrchestrationMode::Interleaved);
+    assert!(c.plugin.is_none());
+}
+
+#[test]
+fn integers_are_accepted_where_floats_are_expected() {
+    let c = parse("[model]\nadapter = \"x\"\n[pruning.eap]\nsensitivity = 80\n").unwrap();
+    assert_eq!(c.pruning.eap.sensitivity, 80.0);
+}
+
+#[test]
+fn unknown_keys_are_named_with_their_line() {
+    let (line, msg) = invalid("[model]\nadapter = \"x\"\n\n[pruning]\nratoi = 0.3\n");
+    assert_eq!(line, 5);
+    assert!(msg.contains("ratoi"), "{msg}");
+
+    let (line, msg) = invalid("[model]\nadapter = \"x\"\n[pruning.eap]\nwindwo = 4\n");
+    assert_eq!(line, 4);
+    assert!(msg.contains("windwo"), "{msg}");
+
+    let (line, msg) = invalid("[model]\nadapter = \"x\"\n[pruning.eapp]\n");
+    assert_eq!(line, 3);
+    assert!(msg.contains("eapp"), "{msg}");
+
+    let (line, msg) = invalid("[model]\nadapter = \"x\"\n[serving]\nport = 1\n");
+    assert_eq!(line, 3);
+    assert!(msg.contains("serving"), "{msg}");
+}
+
+#[test]
+fn out_of_range_values_name_the_key_the_range_and_the_line() {
+    let cases: &[(&str, usize, &str)] = &[
+        (
+            "[pruning]\nratio = 1.0",
+            4,
+            "`pruning.ratio` must be in [0, 1)",
+        ),
+        ("[pruning]\nratio = -0.1", 4, "`pruning.ratio`"),
+        ("[pruning]\nratio = nan", 4, "`pruning.ratio`"),
+        (
+            "[pruning]\nchannel_multiple = 0",
+            4,
+            "`pruning.channel_multiple`",
+        ),
+        (
+            "[pruning]\nskip_layers = [1, -2]",
+            4,
+            "`pruning.skip_layers`",
+        ),
+        ("[pruning]\nskip_layers = [3, 3]", 4, "layer 3 twice"),
+        (
+            "[pruning.eap]\nsensitivity = 100.5",
+            4,
+            "`pruning.eap.sensitivity` must be in [0, 100]",
+        ),
+        (
+            "[pruning.eap]\nsensitivity = -1",
+            4,
+            "`pruning.eap.sensitivity`",
+        ),
+        (
+            "[pruning.eap]\ninertia = 1",
+            4,
+            "`pruning.eap.inertia` must be in [0, 1)",
+        ),
+        (
+            "[pruning.eap]\nmomentum = 1.5",
+            4,
+            "`pruning.eap.momentum` must be in [0, 1)",
+        ),
+        (
+            "[pruning.eap]\nwindow = 1",
+            4,
+            "`pruning.eap.window` must be an integer >= 2",
+        ),
+        ("[pruning.eap]\nwindow = -4", 4, "`pruning.eap.window`"),
+    ];
+    for (tail, want_line, want_msg) in cases {
+        let text = format!("[model]\nadapter = \"x\"\n{tail}\n");
+        let (line, msg) = invalid(&text);
+        assert!(msg.contains(want_msg), "{tail:?}: {msg}");
+        assert_eq!(line, *want_line, "{tail:?}: {msg}");
+    }
+    let (line, msg) = invalid("[model]\nadapter = \"x\"\nseed = -1\n");
+    assert_eq!(line, 3);
+    assert!(msg.contains("`model.seed`"), "{msg}");
+}
+
+#[test]
+fn boundary_values_are_accepted() {
+    let c = parse(
+        "[model]\nadapter = \"x\"\n[pruning]\nratio = 0.0\n[pruning.eap]\nsensitivity = 100\nwindow = 2\ninertia = 0\nmomentum = 0.0\n",
+    )
+    .unwrap();
+    assert_eq!(c.pruning.ratio, 0.0);
+    assert_eq!(c.pruning.eap.sensitivity, 100.0);
+    assert_eq!(c.pruning.eap.window, 2);
+}
+
+#[test]
+fn wrong_enum_values_and_types_are_errors() {
+    let (line, msg) = invalid("[model]\nadapter = \"x\"\n[pruning]\nmethod = \"magnitude\"\n");
+    assert_eq!(line, 4);
+    assert!(msg.contains("magnitude") && msg.contains("eap"), "{msg}");
+
+    let (line, msg) = invalid("[model]\nadapter = \"x\"\ndevice = \"cuda\"\n");
+    assert_eq!(line, 3);
+    assert!(msg.contains("cuda") && msg.contains("wgpu"), "{msg}");
+
+    let (line, msg) = invalid("[model]\nadapter = \"x\"\n[orchestration]\nmode = \"async\"\n");
+    assert_eq!(line, 4);
+    assert!(msg.contains("async"), "{msg}");
+
+    let (line, _) = invalid("[model]\nadapter = \"x\"\n[pruning]\nratio = \"a lot\"\n");
+    assert_eq!(line, 4);
+}
+
+#[test]
+fn missing_model_table_or_adapter_is_an_error() {
+    let (_, msg) = invalid("[pruning]\nratio = 0.2\n");
+    assert!(msg.contains("model"), "{msg}");
+    let (_, msg) = invalid("[model]\npath = \"x\"\n");
+    assert!(msg.contains("adapter"), "{msg}");
+}
+
+#[test]
+fn malformed_toml_reports_the_line() {
+    let (line, _) = invalid("[model]\nadapter = \"x\"\n[pruning\nratio = 0.2\n");
+    assert_eq!(line, 3);
+    let (line, _) = invalid("[model]\nadapter = \"x\nseed = 1\n");
+    assert_eq!(line, 2);
+}
+
+#[test]
+fn load_resolves_relative_paths_against_the_config_directory() {
+    let dir = tempfile::tempdir().unwrap();
+    let sub = dir.path().join("configs");
+    std::fs::create_dir(&sub).unwrap();
+    let file = sub.join("c.toml");
+    std::fs::write(&file, FULL).unwrap();
+    let c = Config::load(&file).unwrap();
+    assert_eq!(
+        c.model.path.unwrap(),
+        sub.join("checkpoints/openvla-7b-oft-finetuned-libero-spatial")
+    );
+    assert_eq!(
+        c.pruning.eap.calibration.unwrap(),
+        sub.join("calib/oft-spatial.safetensors")
+    );
+    assert_eq!(
+        c.plugin.unwrap().path,
+        sub.join("target/release/libmy_adapter.so")
+    );
+}
+
+#[test]
+fn load_names_a_missing_file() {
+    let err = Config::load(Path::new("/nonexistent/ecovla.toml")).unwrap_err();
+    assert!(matches!(err, ConfigError::Io { .. }));
+    assert!(
+        err.to_string().contains("/nonexistent/ecovla.toml"),
+        "{err}"
+    );
+}
+
+#[test]
+fn error_display_is_path_line_column_message() {
+    let err = parse("[model]\nadapter = \"x\"\n[pruning]\nratio = 2.0\n").unwrap_err();
+    let s = err.to_string();
+    assert!(s.starts_with("test.toml:4:"), "{s}");
+    assert!(
+        s.contains("`pruning.ratio` must be in [0, 1), found 2"),
+        "{s}"
+    );
+}
+
+#[test]
+fn demo_sizes_parse_and_validate() {
+    let c = parse(
+        "[model]\nadapter = \"x\"\n[model.demo]\nllm = { hidden = 256, layers = 4, heads = 4, intermediate = 688 }\nvision = { hidden = 64, layers = 2, heads = 2, intermediate = 256, head_dim = 32 }\n",
+    )
+    .unwrap();
+    let d = c.model.demo.unwrap();
+    let llm = d.llm.unwrap();
+    assert_eq!(
+        (llm.hidden, llm.layers, llm.kv_heads(), llm.head_dim()),
+        (256, 4, 4, 64)
+    );
+    assert_eq!(d.vision.unwrap().head_dim(), 32);
+    assert!(d.expert.is_none());
+    let (line, msg) = invalid(
+        "[model]\nadapter = \"x\"\n[model.demo]\nllm = { hidden = 0, layers = 4, heads = 4, intermediate = 8 }\n",
+    );
+    assert_eq!(line, 4);
+    assert!(msg.contains("positive"), "{msg}");
+    let (_, msg) = invalid(
+        "[model]\nadapter = \"x\"\n[model.demo]\nllm = { hidden = 8, layers = 4, heads = 4, intermediate = 8, width = 3 }\n",
+    );
+    assert!(msg.contains("width"), "{msg}");
+}

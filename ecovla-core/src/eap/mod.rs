@@ -1,0 +1,19 @@
+//! Environment-aware Adaptive Pruning (paper §4.1, DESIGN §5): the similarity trigger that
+//! decides *when* the pattern changes, and temporal-consistency pruning that decides *which*
+//! MLP channels and attention heads a block keeps; plus the Wanda-sp baseline behind the
+//! same pattern type.
+
+pub mod block;
+pub mod pattern;
+pub mod pruner;
+mod quantile;
+pub mod selection;
+pub mod temporal;
+pub mod trigger;
+
+pub use block::{BlockDescriptor, BlockKind, FinalWeightStats};
+pub use pattern::{EnergySet, PruningPattern};
+pub use pruner::{wanda_sp_pattern, PruningAmount, TemporalConsistencyPruner};
+pub use quantile::quantile_sorted;
+pub use temporal::{BlockPruner, ChannelCountMismatch, GroupStructure, TemporalParams};
+pub use trigger::{SimilarityTrigger, TriggerDecision};

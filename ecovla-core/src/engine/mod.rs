@@ -1,0 +1,441 @@
+//! The engine: one control step as data (DESIGN §3), for any backbone/expert pair.
+//!
+//! ```text
+//! prepare + vision ──► s_t, u_t ──► LLM pass ─────────► action expert ──► chunk
+//!                       (trigger)    u_t = 1: dense,      ║ meanwhile (u_t = 1):
+//!                                    ε into buffers ──────╫─► pruning stream: fuse,
+//!                                    u_t = 0: sparse      ║   score, select
+//!                                                          ╚═► new pattern for t+1
+//! ```
+//! Methods: `none` runs every step dense; `wanda` runs one fixed Wanda-sp pattern from
+//! calibration (without a calibration file, step 0 runs dense and is the calibration);
+//! `eap` runs the trigger and temporal-consistency pruning through the I²O orchestrator.
+
+mod dump;
+mod settings;
+
+pub use dump::{write_calibration, write_pruning_dump};
+pub use settings::{calibration_tensor_name, load_calibration, EngineSettings};
+
+use std::path::PathBuf;
+use std::sync::Arc;
+use std::time::Instant;
+
+use ecovla_kernels::cpu::{reduce::token_cosine, Cpu};
+use thiserror::Error;
+
+use crate::checkpoint::CheckpointError;
+use crate::config::PruningMethod;
+use crate::eap::{
+    wanda_sp_pattern, BlockDescriptor, ChannelCountMismatch, EnergySet, GroupStructure,
+    PruningPattern, SimilarityTrigger, TemporalConsistencyPruner, TriggerDecision,
+};
+use crate::model::{ActionExpert, Backbone, LlmPass, ModelError, ModelSummary, Policy, StepOutput};
+use crate::observation::Observation;
+use crate::orchestration::{OrchestrationError, Orchestrator, PruningJob, UpdateRecord};
+use crate::report::{PassMode, StepFlops, StepLatency, StepReport};
+use crate::tensor::Tensor;
+
+#[derive(Debug, Error)]
+pub enum EngineError {
+    #[error(transparent)]
+    Model(#[from] ModelError),
+    #[error(transparent)]
+    Orchestration(#[from] OrchestrationError),
+    #[error(transparent)]
+    Checkpoint(#[from] CheckpointError),
+    #[error("calibration {}: {detail}", path.display())]
+    Calibration { path: PathBuf, detail: String },
+    #[error("calibration does not fit the model: {0}")]
+    CalibrationShape(#[from] ChannelCountMismatch),
+    /// A policy loaded from a plugin failed, panicked or answered malformed data.
+    #[error(transparent)]
+    Plugin(#[from] crate::plugin::PluginError),
+    #[error(
+        "vision features changed shape within an episode: {before:?} then {after:?} (tokens, dim)"
+    )]
+    FeatureShape {
+        before: (usize, usize),
+        after: (usize, usize),
+    },
+}
+
+/// How patterns are produced.
+enum Strategy {
+    Dense,
+    Wanda {
+        /// Set at construction from a calibration file, or after step 0.
+        ready: bool,
+        energies: EnergySet,
+    },
+    Eap {
+        orchestrator: Orchestrator,
+        /// The buffers of the next job (moved to the pruning stream on a trigger).
+        spare: Option<PruningJob>,
+    },
+}
+
+/// A [`Policy`] from a backbone and an action expert, with the configured pruning.
+pub struct EcoPolicy<B: Backbone, E: ActionExpert<Input = B::Output>> {
+    backbone: B,
+    expert: E,
+    cpu: Arc<Cpu>,
+    settings: EngineSettings,
+    blocks: Vec<BlockDescriptor>,
+    structures: Vec<GroupStructure>,
+    strategy: Strategy,
+    trigger: SimilarityTrigger,
+    current: PruningPattern,
+    prev_features: Vec<f32>,
+    prev_shape: Option<(usize, usize)>,
+    cosines: Vec<f32>,
+    step: u64,
+    records: Vec<(u64, UpdateRecord)>,
+}
+
+impl<B: Backbone, E: ActionExpert<Input = B::Output>> EcoPolicy<B, E> {
+    pub fn new(
+        backbone: B,
+        mut expert: E,
+        cpu: Arc<Cpu>,
+        settings: EngineSettings,
+    ) -> Result<Self, EngineError> {
+        let blocks = backbone.prunable_blocks().to_vec();
+        let structures: Vec<GroupStructure> = blocks.iter().map(|b| b.structure).collect();
+        expert.reset(settings.seed);
+        let mut policy = Self {
+            backbone,
+            expert,
+            cpu,
+            trigger: SimilarityTrigger::new(settings.sensitivity, settings.window),
+            current: PruningPattern::dense(&structures),
+            strategy: Strategy::Dense,
+            blocks,
+            structures,
+            settings,
+            prev_features: Vec::new(),
+            prev_shape: None,
+            cosines: Vec::new(),
+            step: 0,
+            records: Vec::new(),
+        };
+        policy.strategy = policy.fresh_strategy()?;
+        Ok(policy)
+    }
+
+    fn fresh_strategy(&mut self) -> Result<Strategy, EngineError> {
+        let s = &self.settings;
+        Ok(match s.method {
+            PruningMethod::None => Strategy::Dense,
+            PruningMethod::Wanda => match &s.wanda_calibration {
+                Some(calib) => {
+                    self.current = wanda_sp_pattern(&self.blocks, &s.amount, calib);
+                    Strategy::Wanda {
+                        ready: true,
+                        energies: EnergySet::new(&self.structures),
+                    }
+                }
+                None => Strategy::Wanda {
+                    ready: false,
+                    energies: EnergySet::new(&self.structures),
+                },
+            },
+            PruningMethod::Eap => {
+                let pruner = TemporalConsistencyPruner::new(
+                    self.blocks.clone(),
+                    &s.amount,
+                    s.params,
+                    s.eap_calibration.as_ref(),
+                )?;
+                Strategy::Eap {
+                    orchestrator: Orchestrator::new(s.mode, pruner),
+                    spare: Some(PruningJob {
+                        energies: EnergySet::new(&self.structures),
+                        pattern: PruningPattern::dense(&self.structures),
+                        record: s
+                            .record
+                            .then(|| Box::new(UpdateRecord::new(&self.structures))),
+                    }),
+                }
+            }
+        })
+    }
+
+    pub fn backbone(&self) -> &B {
+        &self.backbone
+    }
+
+    /// The recorded updates `(step, record)`, when recording.
+    pub fn records(&self) -> &[(u64, UpdateRecord)] {
+        &self.records
+    }
+
+    /// `s_t` against the previous frame's features (`None` at the first frame), and keeps
+    /// this frame's features for the next step.
+    fn similarity(&mut self, prepared: &B::Prepared) -> Result<Option<f64>, EngineError> {
+        let f = self.backbone.vision_features(prepared);
+        let shape = (f.tokens, f.dim);
+        let s = match self.prev_shape {
+            None => None,
+            Some(prev) if prev != shape => {
+                return Err(EngineError::FeatureShape {
+                    before: prev,
+                    after: shape,
+                })
+            }
+            Some(_) => {
+                self.cosines.resize(f.tokens, 0.0);
+                let mean = token_cosine(
+                    &self.cpu,
+                    f.data,
+                    &self.prev_features,
+                    f.dim,
+                    &mut self.cosines,
+                )
+                .map_err(ModelError::kernel("similarity trigger (token cosine)"))?;
+                Some(mean as f64)
+            }
+        };
+        self.prev_features.clear();
+        self.prev_features.extend_from_slice(f.data);
+        self.prev_shape = Some(shape);
+        Ok(s)
+    }
+
+    fn kept_fraction(&self, pattern: Option<&PruningPattern>) -> f64 {
+        let Some(p) = pattern else { return 1.0 };
+        if self.structures.is_empty() {
+            return 1.0;
+        }
+        let sum: f64 = self
+            .structures
+            .iter()
+            .enumerate()
+            .map(|(b, s)| match p.kept(b) {
+                Some(k) => k.len() as f64 / s.groups().max(1) as f64,
+                None => 1.0,
+            })
+            .sum();
+        sum / self.structures.len() as f64
+    }
+}
+
+impl<B: Backbone, E: ActionExpert<Input = B::Output>> Policy for EcoPolicy<B, E> {
+    fn step(&mut self, obs: &Observation) -> Result<StepOutput, EngineError> {
+        let t_start = Instant::now();
+        let step = self.step;
+        let prepared = self.backbone.prepare(obs)?;
+        let similarity = self.similarity(&prepared)?;
+        let t_vision = Instant::now();
+
+        // Decide the pass.
+        let (decision, dense) = match &self.strategy {
+            Strategy::Dense => (None, true),
+            Strategy::Wanda { ready, .. } => (None, !*ready),
+            Strategy::Eap { .. } => {
+                let d = self.trigger.decide(similarity);
+                (Some(d), d.triggered())
+            }
+        };
+
+        // LLM pass.
+        let mut job = None;
+        let output = match &mut self.strategy {
+            Strategy::Dense => self.backbone.forward(&prepared, LlmPass::Dense)?,
+            Strategy::Wanda {
+                ready: false,
+                energies,
+            } => {
+                energies.clear();
+                self.backbone
+                    .forward(&prepared, LlmPass::Collect(energies))?
+            }
+            Strategy::Wanda { ready: true, .. } => self
+                .backbone
+                .forward(&prepared, LlmPass::Sparse(&self.current))?,
+            Strategy::Eap { spare, .. } if dense => {
+                let mut j = spare.take().expect("a spare job between updates");
+                j.energies.clear();
+                let out = self
+                    .backbone
+                    .forward(&prepared, LlmPass::Collect(&mut j.energies))?;
+                job = Some(j);
+                out
+            }
+            Strategy::Eap { .. } => self
+                .backbone
+                .forward(&prepared, LlmPass::Sparse(&self.current))?,
+        };
+        let sparse_pattern = (!dense).then_some(&self.current);
+        let backbone_flops = self.backbone.flops(&prepared, sparse_pattern);
+        let dense_backbone_flops = if dense {
+            backbone_flops
+        } else {
+            self.backbone.flops(&prepared, None)
+        };
+        let kept_fraction = self.kept_fraction(sparse_pattern);
+        let pattern_generation = if dense { 0 } else { self.current.generation() };
+        let t_backbone = Instant::now();
+
+        // Pruning stream starts; the expert runs meanwhile (interleaved).
+        if let (Some(j), Strategy::Eap { orchestrator, .. }) = (job, &mut self.strategy) {
+            orchestrator.start(j)?;
+        }
+        let actions = self.expert.predict(&output)?;
+        let expert_flops = self.expert.flops(&output);
+        let t_expert = Instant::now();
+
+        // The new pattern becomes current for step t+1.
+        let mut prune_ms = 0.0;
+        match &mut self.strategy {
+            Strategy::Eap {
+                orchestrator,
+                spare,
+            } if dense => {
+                let done = orchestrator.finish()?;
+                prune_ms = ms(done.prune_time);
+                let mut j = done.job;
+                std::mem::swap(&mut self.current, &mut j.pattern);
+                if let Some(rec) = &j.record {
+                    self.records.push((step, (**rec).clone()));
+                }
+                *spare = Some(j);
+            }
+            Strategy::Wanda { ready, energies } if !*ready => {
+                let t0 = Instant::now();
+                self.current = wanda_sp_pattern(&self.blocks, &self.settings.amount, energies);
+                prune_ms = ms(t0.elapsed());
+                *ready = true;
+            }
+            _ => {}
+        }
+        let t_end = Instant::now();
+        self.step += 1;
+
+        let (threshold, triggered) = match decision {
+            Some(TriggerDecision::Evaluated {
+                threshold,
+                triggered,
+                ..
+            }) => (threshold, triggered),
+            Some(TriggerDecision::Initial) => (None, true),
+            None => (None, dense && self.settings.method == PruningMethod::Wanda),
+        };
+        let flops_detail = StepFlops {
+            vision: backbone_flops.vision,
+            llm: backbone_flops.llm,
+            expert: expert_flops,
+            dense_total: dense_backbone_flops.vision + dense_backbone_flops.llm + expert_flops,
+        };
+        let report = StepReport {
+            step,
+            similarity,
+            threshold,
+            triggered,
+            mode: if dense {
+                PassMode::Dense
+            } else {
+                PassMode::Sparse
+            },
+            latency_ms: StepLatency {
+                vision: ms(t_vision - t_start),
+                backbone: ms(t_backbone - t_vision),
+                expert: ms(t_expert - t_backbone),
+                prune: prune_ms,
+                total: ms(t_end - t_start),
+            },
+            flops: flops_detail.vision + flops_detail.llm + flops_detail.expert,
+            flops_detail,
+            kept_fraction,
+            pattern_generation,
+        };
+        Ok(StepOutput { actions, report })
+    }
+
+    fn reset(&mut self) {
+        self.trigger = SimilarityTrigger::new(self.settings.sensitivity, self.settings.window);
+        self.prev_shape = None;
+        self.prev_features.clear();
+        self.step = 0;
+        self.records.clear();
+        self.expert.reset(self.settings.seed);
+        if !matches!(self.strategy, Strategy::Wanda { ready: true, .. }) {
+            self.current = PruningPattern::dense(&self.structures);
+            // Rebuilding cannot fail: the same blocks and calibration were accepted at
+            // construction.
+            if let Ok(s) = self.fresh_strategy() {
+                self.strategy = s;
+            }
+        }
+    }
+
+    fn summary(&self) -> ModelSummary {
+        self.backbone.summary()
+    }
+
+    fn blocks(&self) -> &[BlockDescriptor] {
+        &self.blocks
+    }
+
+    fn pattern(&self) -> &PruningPattern {
+        &self.current
+    }
+
+    fn set_recording(&mut self, on: bool) {
+        self.settings.record = on;
+        if let Strategy::Eap {
+            spare: Some(job), ..
+        } = &mut self.strategy
+        {
+            job.record = on.then(|| Box::new(UpdateRecord::new(&self.structures)));
+        }
+    }
+
+    fn write_pruning_dump(&self, path: &std::path::Path) -> Result<(), EngineError> {
+        write_pruning_dump(path, &self.blocks, &self.records)
+    }
+
+    fn calibrate(
+        &mut self,
+        observations: &mut dyn Iterator<Item = Observation>,
+    ) -> Result<(EnergySet, usize), EngineError> {
+        let mut sum = EnergySet::new(&self.structures);
+        let mut frame = EnergySet::new(&self.structures);
+        let mut n = 0usize;
+        for obs in observations {
+            let prepared = self.backbone.prepare(&obs)?;
+            frame.clear();
+            self.backbone
+                .forward(&prepared, LlmPass::Collect(&mut frame))?;
+            sum.accumulate(&frame);
+            n += 1;
+        }
+        if n > 0 {
+            sum.scale(1.0 / n as f32);
+        }
+        Ok((sum, n))
+    }
+
+    fn inspect(&mut self, obs: &Observation) -> Result<Vec<(String, Tensor)>, EngineError> {
+        let prepared = self.backbone.prepare(obs)?;
+        let output = self.backbone.forward(&prepared, LlmPass::Dense)?;
+        let chunk = self.expert.predict(&output)?;
+        let mut out = self.backbone.intermediates(&prepared, &output);
+        out.extend(self.expert.intermediates(&output));
+        let shape = vec![chunk.horizon, chunk.dim];
+        let tensor = |v: &[f32]| {
+            Tensor::from_f32(shape.clone(), v).map_err(|e| ModelError::Input {
+                what: "action chunk".into(),
+                expected: format!("{} values", chunk.horizon * chunk.dim),
+                found: e.to_string(),
+            })
+        };
+        out.push(("actions.normalized".into(), tensor(&chunk.normalized)?));
+        out.push(("actions".into(), tensor(&chunk.actions)?));
+        Ok(out)
+    }
+}
+
+fn ms(d: std::time::Duration) -> f64 {
+    d.as_secs_f64() * 1e3
+}

@@ -1,0 +1,8 @@
+//! Episode sources: where a run's observations come from — a deterministic synthetic scene
+//! stream, or a recorded folder of frames.
+
+pub mod folder;
+pub mod synthetic;
+
+pub use folder::{read_rgb, write_png, EpisodeError, FolderEpisode};
+pub use synthetic::{Phase, PhaseAt, PhaseKind, SyntheticConfig, SyntheticEpisode};

@@ -1,0 +1,239 @@
+//! The traits every architecture implements (DESIGN §4), and why they have this shape.
+//!
+//! One control step is `Observation → preprocessing → vision features → LLM pass → action
+//! expert → action chunk`. The three seed architectures differ in what crosses from the
+//! LLM to the expert (`vla-architectures.md` §1.4, §2.5, §3.1):
+//!
+//! - OpenVLA-OFT: the last-layer hidden states of the 56 positions *before* each action
+//!   token, fed once through an MLP-ResNet L1 head;
+//! - π0.5: a per-layer post-RoPE K/V cache of the prefix, read by a 300M Gemma expert at
+//!   each of 10 flow-matching steps (the expert's own q/k/v attend to `[prefix K; suffix k]`);
+//! - CogACT: one cognition vector (last position, last layer), conditioning a DiT that is
+//!   sampled with DDIM-10 and classifier-free guidance.
+//!
+//! So the hand-off is an associated type — [`Backbone::Output`] is whatever that
+//! architecture's expert reads ([`ActionExpert::Input`]) — rather than a fixed tensor. The
+//! engine never looks inside it; it only orders the calls and times them.
+//!
+//! What the engine *does* need from the backbone is the same for all three:
+//! - the visual tokens the similarity trigger compares between steps
+//!   ([`Backbone::vision_features`]; all cameras' tokens, concatenated);
+//! - the list of prunable blocks ([`Backbone::prunable_blocks`]: for each decoder layer its
+//!   attention half and its MLP half, with group structure and final-weight statistics);
+//! - one LLM pass in one of three modes ([`LlmPass`]): dense, dense while accumulating every
+//!   block's channel energies into buffers the engine owns, or sparse with a pattern.
+//!
+//! Pruning touches the LLM backbone only. π0.5's expert has its own decoder layers, but its
+//! K/V must stay consistent with the prefix cache (§7.32), so its expert runs dense; the
+//! trait does not forbid an expert from exposing blocks later.
+//!
+//! [`ActionExpert`]s that sample (flow matching, diffusion) own their RNG, seeded from the
+//! config, and re-seed on [`ActionExpert::reset`] so an episode is reproducible.
+//!
+//! [`Policy`] is the object-safe, user-facing whole — `step(observation)` returns the action
+//! chunk and a [`StepReport`](crate::report::StepReport) — and the unit a plugin exports.
+//! The engine's generic `EcoPolicy<B, E>` implements it for any backbone/expert pair.
+
+mod block;
+mod error;
+
+pub use block::{BlockPass, PrunableBlock};
+pub use error::ModelError;
+
+use crate::eap::{BlockDescriptor, EnergySet, PruningPattern};
+use crate::observation::Observation;
+
+/// Visual tokens as the trigger sees them: `tokens × dim`, row-major f32.
+#[derive(Debug, Clone, Copy)]
+pub struct FeatureView<'a> {
+    pub data: &'a [f32],
+    pub tokens: usize,
+    pub dim: usize,
+}
+
+/// How the LLM pass of one step runs.
+pub enum LlmPass<'a> {
+    /// Every block dense, no energies (method `none`).
+    Dense,
+    /// Every block dense; block `b` accumulates `ε_k = Σ_j X_int[j,k]²` into
+    /// `energies.block_mut(b)` (a trigger step, or calibration).
+    Collect(&'a mut EnergySet),
+    /// Every block runs with `pattern.kept(b)` (dense where `None`).
+    Sparse(&'a PruningPattern),
+}
+
+impl LlmPass<'_> {
+    /// The pass of block `b`.
+    pub fn block(&mut self, b: usize) -> BlockPass<'_> {
+        match self {
+            LlmPass::Dense => BlockPass::Dense,
+            LlmPass::Collect(e) => BlockPass::Collect(e.block_mut(b)),
+            LlmPass::Sparse(p) => match p.kept(b) {
+                Some(kept) => BlockPass::Sparse(kept),
+                None => BlockPass::Dense,
+            },
+        }
+    }
+
+    pub fn is_sparse(&self) -> bool {
+        matches!(self, LlmPass::Sparse(p) if p.is_sparse())
+    }
+
+    /// The passes of blocks `b` and `b + 1` at once — the attention and MLP halves of one
+    /// decoder layer when a backbone lists its blocks as `[attn₀, mlp₀, attn₁, mlp₁, …]`.
+    pub fn layer(&mut self, b: usize) -> (BlockPass<'_>, BlockPass<'_>) {
+        match self {
+            LlmPass::Dense => (BlockPass::Dense, BlockPass::Dense),
+            LlmPass::Sparse(p) => {
+                let f = |i| p.kept(i).map_or(BlockPass::Dense, BlockPass::Sparse);
+                (f(b), f(b + 1))
+            }
+            LlmPass::Collect(e) => {
+                let (lo, hi) = e.blocks_mut_pair(b);
+                (BlockPass::Collect(lo), BlockPass::Collect(hi))
+            }
+        }
+    }
+}
+
+/// Analytic FLOPs of a backbone step, split by stage.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq)]
+pub struct BackboneFlops {
+    pub vision: u64,
+    pub llm: u64,
+}
+
+/// Vision encoder + LLM: from an observation to what the action expert reads.
+pub trait Backbone: Send {
+    /// A preprocessed observation with its vision features computed.
+    type Prepared: Send;
+    /// What the expert reads: hidden states, a K/V cache, a cognition vector.
+    type Output: Send;
+
+    /// Preprocesses the observation exactly as the original implementation does (resize,
+    /// normalize, tokenize) and runs the vision encoder.
+    fn prepare(&mut self, obs: &Observation) -> Result<Self::Prepared, ModelError>;
+
+    /// The visual tokens of a prepared observation, for the similarity trigger.
+    fn vision_features<'a>(&self, prepared: &'a Self::Prepared) -> FeatureView<'a>;
+
+    /// The prunable blocks, in the order [`LlmPass`] indexes them.
+    fn prunable_blocks(&self) -> &[BlockDescriptor];
+
+    /// The LLM pass.
+    fn forward(
+        &mut self,
+        prepared: &Self::Prepared,
+        pass: LlmPass<'_>,
+    ) -> Result<Self::Output, ModelError>;
+
+    /// Analytic FLOPs of this prepared step with `pattern` (`None`: dense).
+    fn flops(&self, prepared: &Self::Prepared, pattern: Option<&PruningPattern>) -> BackboneFlops;
+
+    /// Static facts about the model.
+    fn summary(&self) -> ModelSummary;
+
+    /// Named intermediate tensors of one step, for `ecovla forward --dump` and parity tests
+    /// (e.g. `tokens.ids`, `vision.features`, `projector.out`, `llm.hidden_last`).
+    fn intermediates(
+        &self,
+        prepared: &Self::Prepared,
+        output: &Self::Output,
+    ) -> Vec<(String, crate::tensor::Tensor)> {
+        let _ = (prepared, output);
+        Vec::new()
+    }
+}
+
+/// An action chunk: `horizon × dim` actions, row-major, in robot units (un-normalized),
+/// and the model-space actions they came from.
+#[derive(Debug, Clone, PartialEq)]
+pub struct ActionChunk {
+    pub horizon: usize,
+    pub dim: usize,
+    pub actions: Vec<f32>,
+    pub normalized: Vec<f32>,
+}
+
+impl ActionChunk {
+    /// Action `i` of the chunk.
+    pub fn action(&self, i: usize) -> &[f32] {
+        &self.actions[i * self.dim..(i + 1) * self.dim]
+    }
+}
+
+/// From the backbone's output to an action chunk.
+pub trait ActionExpert: Send {
+    type Input;
+
+    fn predict(&mut self, input: &Self::Input) -> Result<ActionChunk, ModelError>;
+
+    /// Analytic FLOPs of one prediction.
+    fn flops(&self, input: &Self::Input) -> u64;
+
+    /// Starts a new episode: iterative experts re-seed their RNG with `seed`.
+    fn reset(&mut self, seed: u64);
+
+    /// Named intermediate tensors of the last [`ActionExpert::predict`] (e.g. `head.input`).
+    fn intermediates(&self, input: &Self::Input) -> Vec<(String, crate::tensor::Tensor)> {
+        let _ = input;
+        Vec::new()
+    }
+}
+
+/// Static facts about a loaded model, for `ecovla models`/`run` summaries and snapshots.
+#[derive(Debug, Clone, PartialEq, serde::Serialize)]
+pub struct ModelSummary {
+    pub adapter: String,
+    pub description: String,
+    /// Named dimensions (`hidden`, `layers`, `heads`, …) in a stable order.
+    pub dims: Vec<(String, usize)>,
+    pub prunable_blocks: usize,
+    pub prunable_groups: usize,
+}
+
+/// A whole policy: `step(observation)` → action chunk + report.
+pub trait Policy: Send {
+    fn step(&mut self, obs: &Observation) -> Result<StepOutput, crate::engine::EngineError>;
+
+    /// Forgets the episode: the trigger window, the previous frame, the pattern and the
+    /// history return to their initial state, and samplers re-seed.
+    fn reset(&mut self);
+
+    fn summary(&self) -> ModelSummary;
+
+    /// Runs one dense step on `obs` outside the episode (trigger, pattern and history are
+    /// untouched) and returns every named intermediate tensor plus `actions.normalized`
+    /// and `actions` — what `ecovla forward --dump` writes.
+    fn inspect(
+        &mut self,
+        obs: &Observation,
+    ) -> Result<Vec<(String, crate::tensor::Tensor)>, crate::engine::EngineError>;
+
+    /// The prunable blocks, in pattern order.
+    fn blocks(&self) -> &[BlockDescriptor];
+
+    /// The pattern the next sparse step would use.
+    fn pattern(&self) -> &PruningPattern;
+
+    /// Keeps every sparsity update's intermediate quantities for
+    /// [`Policy::write_pruning_dump`] (costs a copy per trigger step while on).
+    fn set_recording(&mut self, on: bool);
+
+    /// Writes the `--dump-pruning` safetensors file of the updates recorded so far.
+    fn write_pruning_dump(&self, path: &std::path::Path) -> Result<(), crate::engine::EngineError>;
+
+    /// `E^(0)`: the mean channel energies per block over `observations` (dense passes
+    /// outside the episode), and how many frames were used.
+    fn calibrate(
+        &mut self,
+        observations: &mut dyn Iterator<Item = Observation>,
+    ) -> Result<(EnergySet, usize), crate::engine::EngineError>;
+}
+
+/// What one policy step returns.
+#[derive(Debug, Clone, PartialEq)]
+pub struct StepOutput {
+    pub actions: ActionChunk,
+    pub report: crate::report::StepReport,
+}
