@@ -1,0 +1,66 @@
+//! Shared helpers of the integration tests: fixture paths, observation files, configs.
+
+#![allow(dead_code)]
+
+use std::path::{Path, PathBuf};
+use std::sync::Arc;
+
+use ecovla_core::config::Config;
+use ecovla_core::episode::read_rgb;
+use ecovla_core::observation::Observation;
+use ecovla_kernels::cpu::Cpu;
+
+pub fn fixtures() -> PathBuf {
+    Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/fixtures")
+}
+
+pub fn cpu() -> Arc<Cpu> {
+    Arc::new(Cpu::new(Some(2)))
+}
+
+/// `{"images": [...], "state": [...], "prompt": "..."}`, image paths relative to the JSON.
+pub fn read_observation(path: &Path) -> Observation {
+    let text = std::fs::read_to_string(path).unwrap_or_else(|e| panic!("{}: {e}", path.display()));
+    let v: serde_json::Value = serde_json::from_str(&text).unwrap();
+    let dir = path.parent().unwrap();
+    let images = v["images"]
+        .as_array()
+        .expect("images")
+        .iter()
+        .map(|p| read_rgb(&dir.join(p.as_str().unwrap())).unwrap())
+        .collect();
+    let state = v["state"]
+        .as_array()
+        .expect("state")
+        .iter()
+        .map(|x| x.as_f64().unwrap() as f32)
+        .collect();
+    Observation {
+        images,
+        state,
+        prompt: v["prompt"].as_str().expect("prompt").to_string(),
+    }
+}
+
+/// The `obs*.json` files of a fixture directory, sorted.
+pub fn observations(dir: &Path) -> Vec<PathBuf> {
+    let mut v: Vec<PathBuf> = std::fs::read_dir(dir)
+        .unwrap()
+        .map(|e| e.unwrap().path())
+        .filter(|p| {
+            let n = p.file_name().unwrap().to_string_lossy();
+            n.starts_with("obs") && n.ends_with(".json")
+        })
+        .collect();
+    v.sort();
+    v
+}
+
+/// A config for the checkpoint at `path` (`None`: the demo) with `[pruning]` text.
+pub fn config(path: Option<&Path>, pruning: &str) -> Config {
+    let path_line = path
+        .map(|p| format!("path = {:?}\n", p.display().to_string()))
+        .unwrap_or_default();
+    let text = format!("[model]\nadapter = \"openvla-oft\"\n{path_line}seed = 7\n{pruning}\n");
+    Config::parse(&text, Path::new("/test.toml")).unwrap()
+}

@@ -1,0 +1,154 @@
+//! Parity against the PyTorch reference (`tools/make_oft_fixture.py`: timm ViT blocks,
+//! transformers' Llama with non-causal attention, the OFT MLPResNet head and projectors) on
+//! tiny checkpoints in the exact OFT layout.
+//!
+//! Stated tolerances (max |Δ| over the tensor; `scale` = max(1, max |reference|)):
+//!
+//! | tensor | limit |
+//! |---|---|
+//! | `tokens.ids` | equal |
+//! | `pixel_values` | 1e-5 |
+//! | `vision.features`, `projector.out` | 2e-5 · scale |
+//! | `llm.hidden_last`, `head.input` | 2e-5 · scale |
+//! | `actions.normalized`, `actions` | 1e-4 |
+//!
+//! The reference runs in float32 for both fixtures (the bf16 fixture stores its
+//! safetensors weights as bf16 and the reference computes in f32 on those same rounded
+//! values), and this port keeps bf16 weights bf16 while computing in f32 — so both fixtures
+//! differ from the reference only by summation order (≈1e-6 relative) and share one set of
+//! limits, an order of magnitude above that, not more. (Upstream OFT runs pure bf16,
+//! §7.5; matching that rounding op by op is not attempted here.)
+
+mod common;
+
+use std::path::Path;
+
+use ecovla_core::checkpoint::Checkpoint;
+use ecovla_core::model::Policy;
+use ecovla_core::tensor::{DType, Tensor};
+
+use common::*;
+
+#[derive(Clone, Copy)]
+struct Tol {
+    pixels: f32,
+    vision: f32,
+    hidden: f32,
+    actions_abs: Option<f32>,
+    actions_rel: f32,
+}
+
+const FP32: Tol = Tol {
+    pixels: 1e-5,
+    vision: 2e-5,
+    hidden: 2e-5,
+    actions_abs: Some(1e-4),
+    actions_rel: 0.0,
+};
+
+const BF16: Tol = FP32;
+
+fn max_abs(a: &[f32]) -> f32 {
+    a.iter().fold(0.0f32, |m, x| m.max(x.abs()))
+}
+
+fn max_err(a: &[f32], b: &[f32]) -> f32 {
+    a.iter()
+        .zip(b)
+        .fold(0.0f32, |m, (x, y)| m.max((x - y).abs()))
+}
+
+/// Runs every observation of `fixture` and checks each tensor; returns the report lines.
+fn check_fixture(fixture: &str, tol: Tol) -> Vec<String> {
+    let dir = fixtures().join(fixture);
+    if !dir.is_dir() {
+        panic!("fixture {} is missing", dir.display());
+    }
+    let cfg = config(Some(&dir), "[pruning]\nmethod = \"none\"");
+    let mut policy = ecovla_openvla_oft::build_oft_policy(&cfg, cpu()).unwrap();
+    let mut report = Vec::new();
+    let mut failures = Vec::new();
+    let obs_files = observations(&fixtures().join("obs"));
+    assert!(!obs_files.is_empty(), "no obs*.json in tests/fixtures/obs");
+    for obs_path in obs_files {
+        let stem = obs_path.file_stem().unwrap().to_string_lossy().to_string();
+        let obs = read_observation(&obs_path);
+        let got: Vec<(String, Tensor)> = policy.inspect(&obs).unwrap();
+        let expected_path = fixtures()
+            .join("expected")
+            .join(fixture)
+            .join(format!("{stem}.safetensors"));
+        let expected = Checkpoint::open(&expected_path).unwrap();
+        let find = |name: &str| -> &Tensor {
+            &got.iter()
+                .find(|(n, _)| n == name)
+                .unwrap_or_else(|| panic!("the port does not export `{name}`"))
+                .1
+        };
+        for name in expected.names() {
+            let want = expected.get(name).unwrap();
+            let have = find(name);
+            if name == "tokens.ids" {
+                let (w, h) = (want.to_i64_vec().unwrap(), have.to_i64_vec().unwrap());
+                report.push(format!(
+                    "{fixture}/{stem} {name}: {} ids, equal = {}",
+                    w.len(),
+                    w == h
+                ));
+                if w != h {
+                    failures.push(format!("{stem} {name}: expected {w:?}, got {h:?}"));
+                }
+                continue;
+            }
+            let (w, h) = (want.to_f32_vec(), have.to_f32_vec());
+            assert_eq!(
+                w.len(),
+                h.len(),
+                "{stem} {name}: reference shape {:?}, port shape {:?}",
+                want.shape(),
+                have.shape()
+            );
+            let scale = max_abs(&w).max(1.0);
+            let err = max_err(&w, &h);
+            let limit = match name {
+                "pixel_values" => tol.pixels,
+                "vision.features" | "projector.out" => tol.vision * scale,
+                "llm.hidden_last" | "head.input" => tol.hidden * scale,
+                "actions.normalized" | "actions" => {
+                    tol.actions_abs.unwrap_or(tol.actions_rel * scale)
+                }
+                _ => continue,
+            };
+            report.push(format!(
+                "{fixture}/{stem} {name}: max|Δ| = {err:.3e} (max|ref| = {:.3}, limit {limit:.1e})",
+                max_abs(&w)
+            ));
+            if err > limit || err.is_nan() {
+                failures.push(format!("{stem} {name}: max|Δ| {err:.3e} > {limit:.1e}"));
+            }
+        }
+        let _ = DType::F32;
+    }
+    for line in &report {
+        eprintln!("{line}");
+    }
+    assert!(
+        failures.is_empty(),
+        "parity failures:\n{}",
+        failures.join("\n")
+    );
+    report
+}
+
+#[test]
+fn fp32_fixture_matches_the_pytorch_reference() {
+    check_fixture("tiny-oft", FP32);
+}
+
+#[test]
+fn bf16_fixture_matches_the_pytorch_reference() {
+    if !Path::new(&fixtures().join("tiny-oft-bf16")).is_dir() {
+        panic!("fixture tiny-oft-bf16 is missing");
+    }
+    check_fixture("tiny-oft-bf16", BF16);
+}

@@ -1,0 +1,112 @@
+//! insta snapshots: the model summary, prompt token ids, the pruning pattern after a fixed
+//! synthetic episode, and actions rounded to 1e-4 — a numeric drift shows up as a diff.
+
+mod common;
+
+use std::path::Path;
+
+use ecovla_core::episode::{Phase, PhaseKind, SyntheticConfig, SyntheticEpisode};
+use ecovla_core::model::Policy;
+use ecovla_openvla_oft::prompt::PromptBuilder;
+
+use common::*;
+
+fn round4(v: &[f32]) -> Vec<f64> {
+    v.iter()
+        .map(|&x| ((x as f64) * 1e4).round() / 1e4)
+        .collect()
+}
+
+#[test]
+fn fixture_model_summary() {
+    let cfg = config(Some(&fixtures().join("tiny-oft")), "");
+    let p = ecovla_openvla_oft::build_oft_policy(&cfg, cpu()).unwrap();
+    let mut s = p.summary();
+    s.description = s
+        .description
+        .replace(&fixtures().display().to_string(), "<fixtures>");
+    insta::assert_yaml_snapshot!(s);
+}
+
+#[test]
+fn demo_model_summary() {
+    let p = ecovla_openvla_oft::build_oft_policy(&config(None, ""), cpu()).unwrap();
+    insta::assert_yaml_snapshot!(p.summary());
+}
+
+#[test]
+fn prompt_token_ids() {
+    let dir = fixtures().join("tiny-oft");
+    let tok = tokenizers::Tokenizer::from_file(dir.join("tokenizer.json")).unwrap();
+    let b = PromptBuilder::new(tok, &dir.join("tokenizer.json"), 56).unwrap();
+    let mut out = Vec::new();
+    for obs in observations(&fixtures().join("obs")) {
+        let o = read_observation(&obs);
+        let t = b.tokens(&o.prompt).unwrap();
+        assert_eq!(t.ids[0], 1, "BOS from the post-processor");
+        assert_eq!(t.ids[t.prompt_len], b.space_id(), "▁ closes the prompt");
+        assert!(t.ids[t.action_range()].iter().all(|&i| i == 1));
+        assert_eq!(*t.ids.last().unwrap(), 2, "STOP");
+        out.push((
+            o.prompt.clone(),
+            t.prompt_len,
+            t.ids[..=t.prompt_len].to_vec(),
+        ));
+    }
+    insta::assert_yaml_snapshot!(out);
+
+    // The demo tokenizer (built in Rust) follows the same rules.
+    let (json, _) = ecovla_openvla_oft::demo::demo_tokenizer_json();
+    let tok: tokenizers::Tokenizer = json.to_string().parse().unwrap();
+    let b = PromptBuilder::new(tok, Path::new("demo/tokenizer.json"), 56).unwrap();
+    let t = b.tokens("Put the Red block in the bowl").unwrap();
+    insta::assert_yaml_snapshot!("demo_prompt_token_ids", t.ids[..=t.prompt_len].to_vec());
+}
+
+fn small_episode() -> SyntheticEpisode {
+    let mut c = SyntheticConfig::standard(3);
+    c.width = 96;
+    c.height = 96;
+    c.phases = vec![
+        Phase {
+            kind: PhaseKind::Still,
+            steps: 5,
+        },
+        Phase {
+            kind: PhaseKind::Cut,
+            steps: 4,
+        },
+        Phase {
+            kind: PhaseKind::SlowDrift,
+            steps: 5,
+        },
+    ];
+    SyntheticEpisode::new(c)
+}
+
+const EAP: &str = "[pruning]\nmethod = \"eap\"\nratio = 0.25\nchannel_multiple = 1\n[pruning.eap]\nsensitivity = 30\nwindow = 4\n[orchestration]\nmode = \"interleaved\"";
+
+#[test]
+fn pruning_pattern_and_actions_after_a_synthetic_episode() {
+    let cfg = config(Some(&fixtures().join("tiny-oft")), EAP);
+    let mut p = ecovla_openvla_oft::build_oft_policy(&cfg, cpu()).unwrap();
+    let e = small_episode();
+    let mut triggers = Vec::new();
+    let mut last = None;
+    for t in 0..e.len() {
+        let out = p.step(&e.frame(t)).unwrap();
+        if out.report.triggered {
+            triggers.push(t);
+        }
+        last = Some(out.actions);
+    }
+    let pattern: Vec<(String, Option<Vec<u32>>)> = p
+        .blocks()
+        .iter()
+        .enumerate()
+        .map(|(b, d)| (d.key(), p.pattern().kept(b).map(<[u32]>::to_vec)))
+        .collect();
+    let a = last.unwrap();
+    insta::assert_yaml_snapshot!("pattern_after_episode", (triggers, pattern));
+    insta::assert_yaml_snapshot!("last_actions", (round4(&a.actions), round4(&a.normalized)));
+}
