@@ -1,0 +1,557 @@
+//! `ecovla bench kernels`: GEMM and fused gated-MLP kernels on the shapes of a Llama-2
+//! block at 605 tokens (and of a smaller block), dense and with kept channels, with f32 and
+//! bf16 weights.
+//!
+//! Cases are timed in groups (all the cases of one op and shape: dense and sparse, f32 and
+//! bf16), round-robin: one run of each case in turn, `--runs` times, after a warm-up, so
+//! that the ratios between a case and its baseline are measured under the same load. The
+//! median is reported (and the minimum in the JSON). GFLOPS
+//! count only the FLOPs the kept channels need (`2·m·k·n` over the kept dimension).
+//! `gated_mlp` is the fused gate+up+activation+product (`k` = hidden, `n` = intermediate,
+//! `2·(2·m·k·n')` FLOPs); it does **not** include the down projection, which is the
+//! `k = intermediate → n = hidden` GEMM case.
+//!
+//! Weight layouts: `rows` sparsity uses the nn.Linear `N × K` layout with kept output rows;
+//! `cols` sparsity uses the transposed `K × N` storage with kept input channels (X holds
+//! only those channels). A dense case is measured for each layout so that every sparse
+//! case has its dense baseline in the same run.
+
+use std::collections::HashMap;
+use std::io::IsTerminal;
+use std::path::PathBuf;
+use std::rc::Rc;
+use std::time::Instant;
+
+use anyhow::{Context, Result};
+use ecovla_kernels::cpu::{
+    gated_mlp, gemm, transpose, Cpu, GateActivation, OwnedMat, WeightOperand,
+};
+use ecovla_kernels::{DType, MatRef, WeightView};
+use serde::Serialize;
+
+#[derive(clap::Args, Debug)]
+pub struct BenchKernelsArgs {
+    /// write results as JSON
+    #[arg(long)]
+    pub json: Option<PathBuf>,
+    /// timed runs per case (the median is reported)
+    #[arg(long, default_value_t = 7)]
+    pub runs: usize,
+    /// worker threads (default: ECOVLA_THREADS, else one per logical CPU)
+    #[arg(long)]
+    pub threads: Option<usize>,
+    /// small shapes only (a smoke test)
+    #[arg(long)]
+    pub quick: bool,
+    /// only cases whose name contains this substring (e.g. `gated_mlp`, `bf16`, `k4096`)
+    #[arg(long)]
+    pub filter: Option<String>,
+}
+
+#[derive(Serialize, Debug, Clone)]
+struct Case {
+    op: &'static str,
+    /// `row_major` (N × K) or `transposed` (K × N).
+    layout: &'static str,
+    m: usize,
+    k: usize,
+    n: usize,
+    weight_dtype: &'static str,
+    sparsity: &'static str,
+    ratio: f64,
+    /// Size of the kept dimension (`n` for rows, `k` for cols).
+    kept: usize,
+    median_s: f64,
+    min_s: f64,
+    gflops: f64,
+    runs: usize,
+}
+
+impl Case {
+    fn name(&self) -> String {
+        format!(
+            "{} {} m{} k{} n{} {} {}{}",
+            self.op,
+            self.layout,
+            self.m,
+            self.k,
+            self.n,
+            self.weight_dtype,
+            self.sparsity,
+            if self.ratio > 0.0 {
+                format!(" r{}", self.ratio)
+            } else {
+                String::new()
+            }
+        )
+    }
+}
+
+#[derive(Serialize, Debug)]
+struct Report {
+    threads: usize,
+    isa: String,
+    cases: Vec<Case>,
+}
+
+/// The shapes: `m` tokens and `(hidden, intermediate)` blocks.
+struct Shapes {
+    m: usize,
+    blocks: Vec<(usize, usize)>,
+}
+
+fn shapes(quick: bool) -> Shapes {
+    if quick {
+        Shapes {
+            m: 37,
+            blocks: vec![(64, 96)],
+        }
+    } else {
+        Shapes {
+            m: 605,
+            blocks: vec![(4096, 11008), (1024, 2816)],
+        }
+    }
+}
+
+const RATIOS: [f64; 2] = [0.25, 0.4];
+const DTYPES: [DType; 2] = [DType::F32, DType::BF16];
+
+fn dtype_name(d: DType) -> &'static str {
+    match d {
+        DType::F32 => "f32",
+        DType::BF16 => "bf16",
+        DType::F16 => "f16",
+    }
+}
+
+/// Deterministic values in [-1, 1) (xorshift), fast enough for 45 M weights.
+fn fill_random(n: usize, seed: u64) -> Vec<f32> {
+    let mut s = seed.wrapping_mul(0x9E37_79B9_7F4A_7C15) | 1;
+    (0..n)
+        .map(|_| {
+            s ^= s << 13;
+            s ^= s >> 7;
+            s ^= s << 17;
+            (s >> 40) as f32 / (1u64 << 23) as f32 - 1.0
+        })
+        .collect()
+}
+
+/// A realistic pruning pattern: a sorted, scattered random subset of `0..n` keeping
+/// `round((1 − ratio)·n)` indices (a partial Fisher–Yates shuffle, then sorted).
+fn kept_indices(n: usize, ratio: f64, seed: u64) -> Vec<u32> {
+    let keep = ((1.0 - ratio) * n as f64).round() as usize;
+    let mut all: Vec<u32> = (0..n as u32).collect();
+    let mut s = seed.wrapping_mul(0xD1B5_4A32_D192_ED03) | 1;
+    for i in 0..keep {
+        s ^= s << 13;
+        s ^= s >> 7;
+        s ^= s << 17;
+        let j = i + (s % (n - i) as u64) as usize;
+        all.swap(i, j);
+    }
+    let mut kept = all[..keep].to_vec();
+    kept.sort_unstable();
+    kept
+}
+
+/// Weight bytes in `dtype` (bf16 rounded from f32).
+fn encode(v: &[f32], dtype: DType) -> Vec<u8> {
+    match dtype {
+        DType::F32 => v.iter().flat_map(|x| x.to_le_bytes()).collect(),
+        DType::BF16 => v
+            .iter()
+            .flat_map(|&x| f32_to_bf16_bits(x).to_le_bytes())
+            .collect(),
+        DType::F16 => unreachable!("the benchmark measures f32 and bf16 weights"),
+    }
+}
+
+/// f32 → bf16 bits, round to nearest even (NaN-free inputs).
+fn f32_to_bf16_bits(x: f32) -> u16 {
+    let b = x.to_bits();
+    ((b + 0x7FFF + ((b >> 16) & 1)) >> 16) as u16
+}
+
+fn mat(bytes: &[u8], dtype: DType, rows: usize, cols: usize) -> Result<MatRef<'_>> {
+    Ok(MatRef::new(WeightView::new(bytes, dtype)?, rows, cols)?)
+}
+
+/// Median of sorted timings.
+fn median(t: &[f64]) -> f64 {
+    let n = t.len();
+    if n % 2 == 1 {
+        t[n / 2]
+    } else {
+        0.5 * (t[n / 2 - 1] + t[n / 2])
+    }
+}
+
+/// One planned case before it is timed.
+struct Plan {
+    case: Case,
+    block: usize,
+}
+
+fn plan(args: &BenchKernelsArgs, sh: &Shapes) -> Vec<Plan> {
+    let mut out = Vec::new();
+    let mut push = |block: usize, case: Case| {
+        if args
+            .filter
+            .as_deref()
+            .is_none_or(|f| case.name().contains(f))
+        {
+            out.push(Plan { case, block });
+        }
+    };
+    let base = |op, layout, k, n, dtype, sparsity, ratio, kept| Case {
+        op,
+        layout,
+        m: sh.m,
+        k,
+        n,
+        weight_dtype: dtype_name(dtype),
+        sparsity,
+        ratio,
+        kept,
+        median_s: 0.0,
+        min_s: 0.0,
+        gflops: 0.0,
+        runs: args.runs.max(1),
+    };
+    for (bi, &(h, i)) in sh.blocks.iter().enumerate() {
+        for (k, n) in [(h, h), (h, i), (i, h)] {
+            for dtype in DTYPES {
+                push(bi, base("gemm", "row_major", k, n, dtype, "none", 0.0, n));
+                for r in RATIOS {
+                    let kept = kept_indices(n, r, 0).len();
+                    push(bi, base("gemm", "row_major", k, n, dtype, "rows", r, kept));
+                }
+                push(bi, base("gemm", "transposed", k, n, dtype, "none", 0.0, k));
+                for r in RATIOS {
+                    let kept = kept_indices(k, r, 0).len();
+                    push(bi, base("gemm", "transposed", k, n, dtype, "cols", r, kept));
+                }
+            }
+        }
+        for dtype in DTYPES {
+            push(
+                bi,
+                base("gated_mlp", "row_major", h, i, dtype, "none", 0.0, i),
+            );
+            for r in RATIOS {
+                let kept = kept_indices(i, r, 0).len();
+                push(
+                    bi,
+                    base("gated_mlp", "row_major", h, i, dtype, "rows", r, kept),
+                );
+            }
+        }
+    }
+    out
+}
+
+/// A prepared case: one call of the kernel on its own buffers.
+type Runner<'a> = Box<dyn FnMut() -> Result<()> + 'a>;
+
+/// Weights shared by the cases of one group (dense and sparse cases read the same ones).
+#[derive(Default)]
+struct WeightCache {
+    row_major: HashMap<(&'static str, u64), Rc<Vec<u8>>>,
+    transposed: HashMap<&'static str, Rc<OwnedMat>>,
+}
+
+impl WeightCache {
+    fn row_major(&mut self, dtype: DType, rows: usize, cols: usize, seed: u64) -> Rc<Vec<u8>> {
+        self.row_major
+            .entry((dtype_name(dtype), seed))
+            .or_insert_with(|| Rc::new(encode(&fill_random(rows * cols, seed), dtype)))
+            .clone()
+    }
+
+    fn transposed(&mut self, dtype: DType, n: usize, k: usize, seed: u64) -> Result<Rc<OwnedMat>> {
+        if let Some(t) = self.transposed.get(dtype_name(dtype)) {
+            return Ok(t.clone());
+        }
+        let w = self.row_major(dtype, n, k, seed);
+        let t = Rc::new(transpose(mat(&w, dtype, n, k)?)?);
+        self.transposed.insert(dtype_name(dtype), t.clone());
+        Ok(t)
+    }
+}
+
+/// Builds the buffers of one case and returns a closure that runs it once.
+fn prepare<'a>(cpu: &'a Cpu, case: &Case, cache: &mut WeightCache) -> Result<Runner<'a>> {
+    let (m, k, n) = (case.m, case.k, case.n);
+    let dtype = if case.weight_dtype == "bf16" {
+        DType::BF16
+    } else {
+        DType::F32
+    };
+    let seed = (k * 31 + n) as u64;
+    let sparse = case.sparsity != "none";
+    Ok(match (case.op, case.layout) {
+        ("gemm", "row_major") => {
+            let w = cache.row_major(dtype, n, k, seed);
+            let idx = kept_indices(n, case.ratio, 0);
+            let x = fill_random(m * k, 1);
+            let mut y = vec![0.0; m * idx.len()];
+            Box::new(move || {
+                let op = WeightOperand::RowMajor {
+                    w: mat(&w, dtype, n, k)?,
+                    kept_rows: sparse.then_some(&idx[..]),
+                };
+                Ok(gemm(cpu, &x, m, op, None, &mut y)?)
+            })
+        }
+        ("gemm", _) => {
+            let wt = cache.transposed(dtype, n, k, seed)?;
+            let idx = kept_indices(k, case.ratio, 0);
+            let x = fill_random(m * idx.len(), 1);
+            let mut y = vec![0.0; m * n];
+            Box::new(move || {
+                let op = WeightOperand::Transposed {
+                    wt: wt.as_mat(),
+                    kept_cols: sparse.then_some(&idx[..]),
+                };
+                Ok(gemm(cpu, &x, m, op, None, &mut y)?)
+            })
+        }
+        _ => {
+            let g = cache.row_major(dtype, n, k, seed);
+            let u = cache.row_major(dtype, n, k, seed + 1);
+            let idx = kept_indices(n, case.ratio, 0);
+            let x = fill_random(m * k, 1);
+            let mut h = vec![0.0; m * idx.len()];
+            Box::new(move || {
+                let (g, u) = (mat(&g, dtype, n, k)?, mat(&u, dtype, n, k)?);
+                let kept = sparse.then_some(&idx[..]);
+                let act = GateActivation::Silu;
+                Ok(gated_mlp(cpu, &x, m, g, u, kept, act, &mut h, None)?)
+            })
+        }
+    })
+}
+
+/// Times a group of cases round-robin (one run of each, `runs` times, after a warm-up),
+/// so that a sparse case and its dense baseline see the same machine load.
+fn run_group(cpu: &Cpu, cases: &mut [Case], runs: usize) -> Result<()> {
+    let mut cache = WeightCache::default();
+    let mut runners = Vec::with_capacity(cases.len());
+    for c in cases.iter() {
+        runners.push(prepare(cpu, c, &mut cache).with_context(|| format!("case {}", c.name()))?);
+    }
+    drop(cache);
+    for r in runners.iter_mut() {
+        r()?;
+    }
+    let mut times = vec![Vec::with_capacity(runs); cases.len()];
+    for _ in 0..runs.max(1) {
+        for (r, t) in runners.iter_mut().zip(&mut times) {
+            let start = Instant::now();
+            r()?;
+            t.push(start.elapsed().as_secs_f64());
+        }
+    }
+    for (case, t) in cases.iter_mut().zip(&mut times) {
+        t.sort_by(f64::total_cmp);
+        let (m, k, n) = (case.m, case.k, case.n);
+        // Only the kept dimension counts: rows shrink n, cols shrink k.
+        let (k_eff, n_eff) = match case.sparsity {
+            "rows" => (k, case.kept),
+            "cols" => (case.kept, n),
+            _ => (k, n),
+        };
+        let products = if case.op == "gated_mlp" { 2.0 } else { 1.0 };
+        let flops = products * 2.0 * (m * k_eff * n_eff) as f64;
+        case.median_s = median(t);
+        case.min_s = t[0];
+        case.gflops = flops / case.median_s / 1e9;
+    }
+    Ok(())
+}
+
+/// The time of `c` relative to its baseline in `done`: the dense case of the same op,
+/// layout, shape and dtype for sparse cases; the f32 case for dense bf16 cases. Shown as
+/// the ratio of medians and, after `/`, of minima (the less load-sensitive estimate on a
+/// shared machine), next to the target.
+fn relative(c: &Case, done: &[Case]) -> String {
+    let same = |o: &&Case| o.op == c.op && o.layout == c.layout && o.k == c.k && o.n == c.n;
+    let (base, what, target) = if c.sparsity != "none" {
+        let b = done
+            .iter()
+            .filter(same)
+            .find(|o| o.sparsity == "none" && o.weight_dtype == c.weight_dtype);
+        (b, "dense", 1.08 * (1.0 - c.ratio))
+    } else if c.weight_dtype == "bf16" {
+        let b = done
+            .iter()
+            .filter(same)
+            .find(|o| o.sparsity == "none" && o.weight_dtype == "f32");
+        (b, "f32", 1.15)
+    } else {
+        (None, "", 0.0)
+    };
+    match base {
+        Some(b) => format!(
+            "{:.3}/{:.3}× {what} (≤{target:.3})",
+            c.median_s / b.median_s,
+            c.min_s / b.min_s
+        ),
+        None => String::new(),
+    }
+}
+
+fn row(c: &Case, rel: &str) -> String {
+    format!(
+        "{:<9} {:<10} {:>4} {:>6} {:>6} {:<5} {:<5} {:>4} {:>10.2} {:>8.1}  {}",
+        c.op,
+        c.layout,
+        c.m,
+        c.k,
+        c.n,
+        c.weight_dtype,
+        c.sparsity,
+        c.ratio,
+        c.median_s * 1e3,
+        c.gflops,
+        rel
+    )
+}
+
+pub fn run(args: &BenchKernelsArgs) -> Result<()> {
+    let cpu = Cpu::new(args.threads);
+    let sh = shapes(args.quick);
+    let mut plans = plan(args, &sh);
+    println!(
+        "ecovla bench kernels: {} threads, isa {}, {} cases, median of {} runs",
+        cpu.threads(),
+        cpu.isa(),
+        plans.len(),
+        args.runs.max(1)
+    );
+    let header = format!(
+        "{:<9} {:<10} {:>4} {:>6} {:>6} {:<5} {:<5} {:>4} {:>10} {:>8}  relative: median/min",
+        "op", "layout", "m", "k", "n", "dtype", "kept", "r", "median ms", "GFLOPS"
+    );
+    let bar = std::io::stdout().is_terminal().then(|| {
+        let pb = indicatif::ProgressBar::new(plans.len() as u64);
+        pb.set_style(
+            indicatif::ProgressStyle::with_template("{bar:40} {pos}/{len} {msg}")
+                .expect("a valid progress template"),
+        );
+        pb
+    });
+    let say = |s: &str| match &bar {
+        Some(pb) => pb.println(s),
+        None => println!("{s}"),
+    };
+    say(&header);
+    let mut done: Vec<Case> = Vec::with_capacity(plans.len());
+    let mut last_block = usize::MAX;
+    let mut rest = &mut plans[..];
+    while !rest.is_empty() {
+        let key = |p: &Plan| (p.block, p.case.op, p.case.k, p.case.n);
+        let len = rest.iter().take_while(|p| key(p) == key(&rest[0])).count();
+        let (group, tail) = rest.split_at_mut(len);
+        rest = tail;
+        if let Some(pb) = &bar {
+            pb.set_message(group[0].case.name());
+        }
+        if group[0].block != last_block && last_block != usize::MAX {
+            say("");
+        }
+        last_block = group[0].block;
+        let mut cases: Vec<Case> = group.iter().map(|p| p.case.clone()).collect();
+        run_group(&cpu, &mut cases, args.runs)?;
+        for c in cases {
+            say(&row(&c, &relative(&c, &done)));
+            done.push(c);
+        }
+        if let Some(pb) = &bar {
+            pb.inc(len as u64);
+        }
+    }
+    if let Some(pb) = bar {
+        pb.finish_and_clear();
+    }
+    let report = Report {
+        threads: cpu.threads(),
+        isa: cpu.isa().to_string(),
+        cases: done,
+    };
+    if let Some(path) = &args.json {
+        let text = serde_json::to_string_pretty(&report)?;
+        std::fs::write(path, text + "\n").with_context(|| format!("writing {}", path.display()))?;
+        println!("wrote {}", path.display());
+    }
+    Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use clap::Parser;
+
+    #[derive(Parser)]
+    struct Wrap {
+        #[command(flatten)]
+        args: BenchKernelsArgs,
+    }
+
+    #[test]
+    fn kept_indices_are_sorted_scattered_and_sized() {
+        let k = kept_indices(1000, 0.4, 0);
+        assert_eq!(k.len(), 600);
+        assert!(k.windows(2).all(|w| w[0] < w[1]));
+        assert!(*k.last().unwrap() > 900, "not a prefix");
+        assert!(k.iter().zip(0..).any(|(&a, b)| a != b), "not a prefix");
+    }
+
+    #[test]
+    fn quick_run_writes_the_json_fields() {
+        let path = std::env::temp_dir().join(format!("ecovla-bench-{}.json", std::process::id()));
+        let w = Wrap::parse_from([
+            "x",
+            "--quick",
+            "--runs",
+            "2",
+            "--threads",
+            "2",
+            "--json",
+            path.to_str().unwrap(),
+        ]);
+        run(&w.args).unwrap();
+        let v: serde_json::Value =
+            serde_json::from_str(&std::fs::read_to_string(&path).unwrap()).unwrap();
+        std::fs::remove_file(&path).ok();
+        assert_eq!(v["threads"], 2);
+        assert!(v["isa"].is_string());
+        let cases = v["cases"].as_array().unwrap();
+        // 3 GEMM shapes × 2 dtypes × (2 dense + 4 sparse) + 2 dtypes × 3 gated cases.
+        assert_eq!(cases.len(), 3 * 2 * 6 + 2 * 3);
+        for c in cases {
+            for key in ["m", "k", "n", "ratio", "median_s", "gflops", "runs"] {
+                assert!(c[key].is_number(), "{key} in {c}");
+            }
+            assert!(["gemm", "gated_mlp"].contains(&c["op"].as_str().unwrap()));
+            assert!(["none", "rows", "cols"].contains(&c["sparsity"].as_str().unwrap()));
+            assert!(["f32", "bf16"].contains(&c["weight_dtype"].as_str().unwrap()));
+            assert!(c["median_s"].as_f64().unwrap() > 0.0);
+            assert!(c["gflops"].as_f64().unwrap() > 0.0);
+            assert_eq!(c["runs"], 2);
+        }
+        assert!(cases
+            .iter()
+            .any(|c| c["op"] == "gated_mlp" && c["sparsity"] == "rows" && c["ratio"] == 0.4));
+    }
+
+    #[test]
+    fn filter_selects_cases() {
+        let w = Wrap::parse_from(["x", "--quick", "--filter", "gated_mlp"]);
+        let p = plan(&w.args, &shapes(true));
+        assert_eq!(p.len(), 6);
+        assert!(p.iter().all(|p| p.case.op == "gated_mlp"));
+    }
+}

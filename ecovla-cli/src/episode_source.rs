@@ -1,0 +1,64 @@
+//! Where `run`, `calibrate` and `bench` take observations from.
+
+use std::path::Path;
+
+use anyhow::Context;
+use ecovla_core::episode::{FolderEpisode, SyntheticConfig, SyntheticEpisode};
+use ecovla_core::observation::Observation;
+
+/// A synthetic scene stream or a recorded folder.
+pub enum EpisodeSource {
+    Synthetic(SyntheticEpisode),
+    Folder(FolderEpisode),
+}
+
+impl EpisodeSource {
+    /// The folder at `dir`, or else the standard synthetic episode seeded by `seed`.
+    pub fn open(dir: Option<&Path>, seed: u64) -> anyhow::Result<Self> {
+        Ok(match dir {
+            Some(d) => Self::Folder(
+                FolderEpisode::open(d)
+                    .with_context(|| format!("opening episode {}", d.display()))?,
+            ),
+            None => Self::Synthetic(SyntheticEpisode::new(SyntheticConfig::standard(seed))),
+        })
+    }
+
+    /// A synthetic episode of at least `steps` frames (the standard phases, repeated).
+    pub fn synthetic_with_steps(seed: u64, steps: usize) -> Self {
+        let mut c = SyntheticConfig::standard(seed);
+        let base = c.phases.clone();
+        while c.steps() < steps {
+            c.phases.extend(base.iter().copied());
+        }
+        Self::Synthetic(SyntheticEpisode::new(c))
+    }
+
+    pub fn len(&self) -> usize {
+        match self {
+            Self::Synthetic(e) => e.len(),
+            Self::Folder(e) => e.len(),
+        }
+    }
+
+    pub fn frame(&self, t: usize) -> anyhow::Result<Observation> {
+        Ok(match self {
+            Self::Synthetic(e) => e.frame(t),
+            Self::Folder(e) => e.frame(t)?,
+        })
+    }
+
+    pub fn describe(&self) -> String {
+        match self {
+            Self::Synthetic(e) => format!(
+                "synthetic (seed {}, {} frames, {} cameras {}×{})",
+                e.config().seed,
+                e.len(),
+                e.config().cameras,
+                e.config().width,
+                e.config().height
+            ),
+            Self::Folder(e) => format!("folder {} ({} frames)", e.root().display(), e.len()),
+        }
+    }
+}

@@ -1,0 +1,165 @@
+//! `ecovla run`: a policy over an episode, step by step, with the per-step reports and the
+//! run summary (the engine's report contract).
+
+use std::path::PathBuf;
+
+use anyhow::Context;
+use ecovla_core::report::{RunSummary, StepReport};
+use serde::Serialize;
+
+use crate::episode_source::EpisodeSource;
+use crate::policy_loader::load_policy;
+use crate::progress;
+
+#[derive(clap::Args, Debug)]
+pub struct RunArgs {
+    /// The config file (TOML).
+    #[arg(long)]
+    pub config: PathBuf,
+    /// A folder episode (episode.json + frames per camera); default: the synthetic episode.
+    #[arg(long)]
+    pub episode: Option<PathBuf>,
+    /// Run at most this many steps.
+    #[arg(long)]
+    pub steps: Option<usize>,
+    /// Write the per-step reports and the summary as JSON.
+    #[arg(long)]
+    pub json: Option<PathBuf>,
+    /// Write every sparsity update's energies, history, fused features, scores and kept
+    /// groups as safetensors.
+    #[arg(long)]
+    pub dump_pruning: Option<PathBuf>,
+}
+
+#[derive(Serialize)]
+struct RunJson<'a> {
+    adapter: &'a str,
+    method: &'a str,
+    orchestration: &'a str,
+    threads: usize,
+    episode: String,
+    model: &'a ecovla_core::model::ModelSummary,
+    steps: &'a [StepReport],
+    summary: &'a RunSummary,
+}
+
+pub fn run(args: &RunArgs) -> anyhow::Result<()> {
+    let mut loaded = load_policy(&args.config)?;
+    let episode = match (&args.episode, args.steps) {
+        (None, Some(n)) => EpisodeSource::synthetic_with_steps(loaded.config.model.seed, n),
+        (dir, _) => EpisodeSource::open(dir.as_deref(), loaded.config.model.seed)?,
+    };
+    let steps = args.steps.unwrap_or(episode.len()).min(episode.len());
+    let summary_model = loaded.policy.summary();
+    let cfg = &loaded.config;
+    println!(
+        "ecovla run: {} ({}), method {}, ratio {}, {} orchestration, {} threads",
+        cfg.model.adapter,
+        cfg.model
+            .path
+            .as_ref()
+            .map_or("built-in demo".into(), |p| p.display().to_string()),
+        cfg.pruning.method.name(),
+        cfg.pruning.ratio,
+        orchestration_name(cfg),
+        loaded.cpu.threads()
+    );
+    println!("episode: {}", episode.describe());
+    if args.dump_pruning.is_some() {
+        loaded.policy.set_recording(true);
+    }
+    let bar = progress::bar(steps, "steps");
+    let mut reports = Vec::with_capacity(steps);
+    for t in 0..steps {
+        let obs = episode.frame(t)?;
+        let out = loaded
+            .policy
+            .step(&obs)
+            .with_context(|| format!("step {t}"))?;
+        reports.push(out.report);
+        bar.inc(1);
+    }
+    bar.finish_and_clear();
+    let summary = RunSummary::from_steps(&reports);
+    print!("{}", render_summary(&summary));
+    if let Some(path) = &args.dump_pruning {
+        loaded.policy.write_pruning_dump(path)?;
+        println!("pruning dump: {}", path.display());
+    }
+    if let Some(path) = &args.json {
+        let json = RunJson {
+            adapter: &cfg.model.adapter,
+            method: cfg.pruning.method.name(),
+            orchestration: orchestration_name(cfg),
+            threads: loaded.cpu.threads(),
+            episode: episode.describe(),
+            model: &summary_model,
+            steps: &reports,
+            summary: &summary,
+        };
+        write_json(path, &json)?;
+    }
+    Ok(())
+}
+
+pub fn orchestration_name(cfg: &ecovla_core::config::Config) -> &'static str {
+    match cfg.orchestration.mode {
+        ecovla_core::config::OrchestrationMode::Interleaved => "interleaved",
+        ecovla_core::config::OrchestrationMode::Sync => "sync",
+    }
+}
+
+/// Writes `value` as pretty JSON.
+pub fn write_json(path: &std::path::Path, value: &impl Serialize) -> anyhow::Result<()> {
+    let text = serde_json::to_string_pretty(value)?;
+    std::fs::write(path, text + "\n").with_context(|| format!("writing {}", path.display()))
+}
+
+fn ms(v: Option<f64>) -> String {
+    v.map_or("-".into(), |v| format!("{v:.2}"))
+}
+
+/// The human summary table.
+pub fn render_summary(s: &RunSummary) -> String {
+    let gflops = |f: u64| format!("{:.3}", f as f64 / 1e9);
+    let mut out = String::new();
+    out += &format!("{:<28} {}\n", "steps", s.steps);
+    out += &format!(
+        "{:<28} {} ({:.1}%)\n",
+        "triggers (dense steps)",
+        s.triggers,
+        100.0 * s.trigger_rate
+    );
+    out += &format!(
+        "{:<28} {}\n",
+        "dense step, median ms",
+        ms(s.latency_ms.dense_median)
+    );
+    out += &format!(
+        "{:<28} {}\n",
+        "sparse step, median ms",
+        ms(s.latency_ms.sparse_median)
+    );
+    out += &format!(
+        "{:<28} {}\n",
+        "all steps, median ms",
+        ms(s.latency_ms.all_median)
+    );
+    out += &format!(
+        "{:<28} {}\n",
+        "prune (T_prune), median ms",
+        ms(s.latency_ms.prune_median)
+    );
+    out += &format!(
+        "{:<28} {}\n",
+        "trigger overhead, median ms",
+        ms(s.latency_ms.trigger_overhead_median)
+    );
+    out += &format!("{:<28} {}\n", "GFLOPs, dense step", gflops(s.flops.dense));
+    out += &format!(
+        "{:<28} {}\n",
+        "GFLOPs, sparse step median",
+        s.flops.sparse_median.map_or("-".into(), gflops)
+    );
+    out
+}

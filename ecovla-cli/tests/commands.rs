@@ -1,0 +1,251 @@
+//! The `ecovla` binary end to end: `forward` on the tiny OpenVLA-OFT fixture against the
+//! PyTorch reference, `run` / `calibrate` / `bench` on the built-in demo with their JSON and
+//! safetensors outputs, and the errors a user sees for bad input.
+
+use std::path::{Path, PathBuf};
+use std::process::Command;
+
+use ecovla_core::checkpoint::Checkpoint;
+
+fn ecovla() -> Command {
+    Command::new(env!("CARGO_BIN_EXE_ecovla"))
+}
+
+fn repo() -> PathBuf {
+    Path::new(env!("CARGO_MANIFEST_DIR")).join("..")
+}
+
+fn fixtures() -> PathBuf {
+    repo().join("adapters/openvla-oft/tests/fixtures")
+}
+
+/// Runs `cmd`, asserting success; returns stdout.
+fn ok(cmd: &mut Command) -> String {
+    let out = cmd.output().expect("running ecovla");
+    assert!(
+        out.status.success(),
+        "{cmd:?} failed:\nstdout: {}\nstderr: {}",
+        String::from_utf8_lossy(&out.stdout),
+        String::from_utf8_lossy(&out.stderr)
+    );
+    String::from_utf8_lossy(&out.stdout).into_owned()
+}
+
+/// Runs `cmd`, asserting failure; returns stderr.
+fn fails(cmd: &mut Command) -> String {
+    let out = cmd.output().expect("running ecovla");
+    assert!(!out.status.success(), "{cmd:?} unexpectedly succeeded");
+    let err = String::from_utf8_lossy(&out.stderr).into_owned();
+    assert!(
+        !err.contains("panicked"),
+        "a panic is not an error message: {err}"
+    );
+    err
+}
+
+fn write_config(dir: &Path, text: &str) -> PathBuf {
+    let path = dir.join("config.toml");
+    std::fs::write(&path, text).unwrap();
+    path
+}
+
+#[test]
+fn forward_on_the_fixture_matches_the_pytorch_reference() {
+    let dir = tempfile::tempdir().unwrap();
+    let config = write_config(
+        dir.path(),
+        &format!(
+            "[model]\nadapter = \"openvla-oft\"\npath = \"{}\"\nunnorm_key = \"libero_spatial_no_noops\"\n",
+            fixtures().join("tiny-oft").display()
+        ),
+    );
+    let dump = dir.path().join("obs0.safetensors");
+    let stdout = ok(ecovla()
+        .args(["forward", "--config"])
+        .arg(&config)
+        .arg("--obs")
+        .arg(fixtures().join("obs/obs0.json"))
+        .arg("--dump")
+        .arg(&dump));
+    assert!(stdout.contains("actions"), "{stdout}");
+    let got = Checkpoint::open(&dump).unwrap();
+    let want = Checkpoint::open(fixtures().join("expected/tiny-oft/obs0.safetensors")).unwrap();
+    assert_eq!(
+        got.get("tokens.ids").unwrap().to_i64_vec().unwrap(),
+        want.get("tokens.ids").unwrap().to_i64_vec().unwrap()
+    );
+    // The adapter's parity test states the tolerances; here the dump names and the action
+    // tolerance of the issue (max abs error ≤ 1e-4) are checked through the CLI.
+    for name in [
+        "vision.features",
+        "projector.out",
+        "llm.hidden_last",
+        "head.input",
+        "actions.normalized",
+        "actions",
+    ] {
+        let (g, w) = (got.get(name).unwrap(), want.get(name).unwrap());
+        assert_eq!(g.shape(), w.shape(), "{name}");
+        let scale = w.to_f32_vec().iter().fold(1.0f32, |m, v| m.max(v.abs()));
+        let err = g
+            .to_f32_vec()
+            .iter()
+            .zip(w.to_f32_vec())
+            .fold(0.0f32, |m, (a, b)| m.max((a - b).abs()));
+        let tol = if name.starts_with("actions") {
+            1e-4
+        } else {
+            2e-5 * scale
+        };
+        assert!(err <= tol, "{name}: max abs error {err} > {tol}");
+    }
+}
+
+#[test]
+fn run_calibrate_and_bench_on_the_demo_write_their_reports() {
+    let dir = tempfile::tempdir().unwrap();
+    let demo = repo().join("configs/openvla-oft-demo.toml");
+
+    // calibrate → a file the run can load.
+    let calib = dir.path().join("calib.safetensors");
+    ok(ecovla()
+        .args(["calibrate", "--config"])
+        .arg(&demo)
+        .args(["--synthetic", "3", "--out"])
+        .arg(&calib));
+    let c = Checkpoint::open(&calib).unwrap();
+    assert!(c.contains("layer0.mlp.energy") && c.contains("layer0.attn.energy"));
+
+    let config = write_config(
+        dir.path(),
+        &format!(
+            "[model]\nadapter = \"openvla-oft\"\n[pruning]\nmethod = \"eap\"\nratio = 0.4\n[pruning.eap]\nsensitivity = 20\ncalibration = \"{}\"\n",
+            calib.display()
+        ),
+    );
+    let json = dir.path().join("run.json");
+    let dump = dir.path().join("dump.safetensors");
+    let stdout = ok(ecovla()
+        .args(["run", "--config"])
+        .arg(&config)
+        .args(["--steps", "8", "--json"])
+        .arg(&json)
+        .arg("--dump-pruning")
+        .arg(&dump));
+    assert!(stdout.contains("triggers"), "{stdout}");
+    let report: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(&json).unwrap()).unwrap();
+    assert_eq!(report["steps"].as_array().unwrap().len(), 8);
+    let step0 = &report["steps"][0];
+    for key in [
+        "step",
+        "similarity",
+        "threshold",
+        "triggered",
+        "mode",
+        "latency_ms",
+        "flops",
+        "kept_fraction",
+    ] {
+        assert!(step0.get(key).is_some(), "step report lacks {key}");
+    }
+    assert_eq!(step0["mode"], "dense");
+    for key in ["steps", "triggers", "trigger_rate", "latency_ms", "flops"] {
+        assert!(report["summary"].get(key).is_some(), "summary lacks {key}");
+    }
+    let d = Checkpoint::open(&dump).unwrap();
+    assert!(d.contains("layer0.mlp.weight_norm"));
+    assert!(d.contains("step0.layer0.mlp.kept") && d.contains("step0.layer0.attn.history_prev"));
+    // With calibration, step 0's history_prev is the calibration mean.
+    assert_eq!(
+        d.get("step0.layer0.mlp.history_prev").unwrap().to_f32_vec(),
+        c.get("layer0.mlp.energy").unwrap().to_f32_vec()
+    );
+
+    let bench = dir.path().join("bench.json");
+    ok(ecovla()
+        .args(["bench", "--config"])
+        .arg(&demo)
+        .args([
+            "--methods",
+            "none,eap",
+            "--ratios",
+            "0.25",
+            "--orchestrations",
+            "interleaved",
+            "--steps",
+            "3",
+            "--json",
+        ])
+        .arg(&bench));
+    let b: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(&bench).unwrap()).unwrap();
+    assert_eq!(b["adapter"], "openvla-oft");
+    let rows = b["results"].as_array().unwrap();
+    assert_eq!(rows.len(), 2);
+    assert_eq!(rows[0]["method"], "none");
+    for key in [
+        "method",
+        "ratio",
+        "orchestration",
+        "dense_step_ms",
+        "sparse_step_ms",
+        "all_steps_ms",
+        "dense_flops",
+        "sparse_flops",
+        "speedup_sparse",
+        "speedup_all",
+        "trigger_rate",
+        "i2o_delta_ms",
+    ] {
+        assert!(rows[1].get(key).is_some(), "bench row lacks {key}");
+    }
+}
+
+#[test]
+fn bad_input_gets_an_error_naming_it() {
+    let dir = tempfile::tempdir().unwrap();
+    let err = fails(ecovla().args(["run", "--config", "/nonexistent/c.toml"]));
+    assert!(err.contains("/nonexistent/c.toml"), "{err}");
+
+    let config = write_config(dir.path(), "[model]\nadapter = \"openvla\"\n");
+    let err = fails(ecovla().args(["run", "--config"]).arg(&config));
+    assert!(
+        err.contains("unknown adapter `openvla`") && err.contains("openvla-oft"),
+        "{err}"
+    );
+
+    let config = write_config(
+        dir.path(),
+        "[model]\nadapter = \"openvla-oft\"\n[pruning]\nratio = 1.5\n",
+    );
+    let err = fails(ecovla().args(["run", "--config"]).arg(&config));
+    assert!(
+        err.contains(":4:") && err.contains("pruning.ratio"),
+        "{err}"
+    );
+
+    let config = write_config(
+        dir.path(),
+        &format!(
+            "[model]\nadapter = \"openvla-oft\"\npath = \"{}\"\n",
+            dir.path().join("missing").display()
+        ),
+    );
+    let err = fails(ecovla().args(["run", "--config"]).arg(&config));
+    assert!(err.contains("missing"), "{err}");
+
+    let demo = repo().join("configs/openvla-oft-demo.toml");
+    let obs = dir.path().join("obs.json");
+    std::fs::write(&obs, r#"{"images": ["nope.png"], "prompt": "x"}"#).unwrap();
+    let err = fails(
+        ecovla()
+            .args(["forward", "--config"])
+            .arg(&demo)
+            .arg("--obs")
+            .arg(&obs)
+            .arg("--dump")
+            .arg(dir.path().join("o.safetensors")),
+    );
+    assert!(err.contains("nope.png"), "{err}");
+}
