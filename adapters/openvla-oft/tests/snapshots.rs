@@ -89,7 +89,7 @@ const EAP: &str = "[pruning]\nmethod = \"eap\"\nratio = 0.25\nchannel_multiple =
 #[test]
 fn pruning_pattern_and_actions_after_a_synthetic_episode() {
     let cfg = config(Some(&fixtures().join("tiny-oft")), EAP);
-    let mut p = ecovla_openvla_oft::build_oft_policy(&cfg, cpu()).unwrap();
+    let mut p = ecovla_openvla_oft::build_oft_policy(&cfg, portable_cpu()).unwrap();
     let e = small_episode();
     let mut triggers = Vec::new();
     let mut last = None;

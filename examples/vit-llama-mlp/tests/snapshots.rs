@@ -21,12 +21,18 @@ fn config(method: &str) -> Config {
     Config::parse(&text, Path::new("snapshot.toml")).unwrap()
 }
 
-/// Builds through the registry, as the `ecovla` binary does for a static adapter.
+/// Builds through the registry, as the `ecovla` binary does for a static adapter — on the
+/// portable kernels, so the rounded actions do not depend on the machine's SIMD path (AVX2 and
+/// AVX-512 sum in different orders).
 fn policy(cfg: &Config) -> Box<dyn Policy> {
     let mut registry = AdapterRegistry::new();
     registry.register(example::entry()).unwrap();
     let build = registry.get(&cfg.model.adapter).unwrap().build.unwrap();
-    build(cfg, Arc::new(Cpu::new(Some(2)))).unwrap()
+    build(
+        cfg,
+        Arc::new(Cpu::with_isa(ecovla_kernels::Isa::Portable, Some(2)).unwrap()),
+    )
+    .unwrap()
 }
 
 fn round(v: &[f32]) -> Vec<f64> {

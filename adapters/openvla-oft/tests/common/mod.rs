@@ -18,6 +18,16 @@ pub fn cpu() -> Arc<Cpu> {
     Arc::new(Cpu::new(Some(2)))
 }
 
+/// The portable kernels at 2 threads: for snapshots of rounded numbers, which must not depend
+/// on the SIMD path of the machine (AVX2 and AVX-512 sum in different orders, so a value near
+/// a rounding boundary can flip its last digit).
+pub fn portable_cpu() -> Arc<Cpu> {
+    Arc::new(
+        Cpu::with_isa(ecovla_kernels::Isa::Portable, Some(2))
+            .expect("portable is always supported"),
+    )
+}
+
 /// `{"images": [...], "state": [...], "prompt": "..."}`, image paths relative to the JSON.
 pub fn read_observation(path: &Path) -> Observation {
     let text = std::fs::read_to_string(path).unwrap_or_else(|e| panic!("{}: {e}", path.display()));
