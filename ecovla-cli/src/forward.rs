@@ -5,9 +5,10 @@ use std::collections::HashMap;
 use std::path::{Path, PathBuf};
 
 use anyhow::{anyhow, Context};
-use ecovla_core::checkpoint::write_safetensors;
+use ecovla_core::checkpoint::{write_safetensors, Checkpoint};
 use ecovla_core::episode::read_rgb;
-use ecovla_core::observation::Observation;
+use ecovla_core::observation::{Observation, RgbImage};
+use ecovla_core::tensor::Tensor;
 use serde::Deserialize;
 
 use crate::policy_loader::load_policy;
@@ -18,18 +19,47 @@ pub struct ForwardArgs {
     #[arg(long)]
     pub config: PathBuf,
     /// The observation: `{"images": ["third_person.png", "wrist.png"], "state": [...],
-    /// "prompt": "..."}`, image paths relative to the JSON file.
+    /// "prompt": "..."}`, image paths relative to the JSON file, `null` for an absent camera.
     #[arg(long)]
     pub obs: PathBuf,
     /// Where to write the tensors (safetensors).
     #[arg(long)]
     pub dump: PathBuf,
+    /// The initial noise of a sampling expert (π0.5's flow matching), so the run is
+    /// comparable with a reference run: a safetensors file holding one float tensor (or one
+    /// named `noise`) of shape `[horizon, action_dim]` or `[1, horizon, action_dim]`.
+    #[arg(long, value_name = "PATH")]
+    pub noise: Option<PathBuf>,
+}
+
+/// The noise tensor of `path`: the one named `noise`, or the file's only tensor.
+fn read_noise(path: &Path) -> anyhow::Result<Tensor> {
+    let ckpt = Checkpoint::open(path)?;
+    let names: Vec<&str> = ckpt.names().collect();
+    let name = if ckpt.contains("noise") {
+        "noise".to_string()
+    } else {
+        match names.as_slice() {
+            [only] => only.to_string(),
+            _ => {
+                return Err(anyhow!(
+                    "{}: expected one tensor or one named `noise`, found {} ({})",
+                    path.display(),
+                    names.len(),
+                    names.join(", ")
+                ))
+            }
+        }
+    };
+    Ok(ckpt.get(&name)?.clone())
 }
 
 #[derive(Deserialize)]
 #[serde(deny_unknown_fields)]
 struct ObservationFile {
-    images: Vec<PathBuf>,
+    /// One per camera slot; `null`: that camera is absent (adapters with camera masks, such
+    /// as π0.5, mask it out; others refuse it).
+    images: Vec<Option<PathBuf>>,
     #[serde(default)]
     state: Vec<f32>,
     prompt: String,
@@ -45,14 +75,17 @@ pub fn read_observation(path: &Path) -> anyhow::Result<Observation> {
             path.display()
         )
     })?;
-    if file.images.is_empty() {
+    if file.images.iter().all(Option::is_none) {
         return Err(anyhow!("{}: `images` lists no image", path.display()));
     }
     let base = path.parent().unwrap_or(Path::new(""));
     let images = file
         .images
         .iter()
-        .map(|p| read_rgb(&base.join(p)))
+        .map(|p| match p {
+            Some(p) => read_rgb(&base.join(p)),
+            None => Ok(RgbImage::black(0, 0)),
+        })
         .collect::<Result<Vec<_>, _>>()?;
     Ok(Observation {
         images,
@@ -64,6 +97,13 @@ pub fn read_observation(path: &Path) -> anyhow::Result<Observation> {
 pub fn run(args: &ForwardArgs) -> anyhow::Result<()> {
     let mut loaded = load_policy(&args.config)?;
     let obs = read_observation(&args.obs)?;
+    if let Some(path) = &args.noise {
+        let noise = read_noise(path)?;
+        loaded
+            .policy
+            .set_initial_noise(&noise)
+            .with_context(|| format!("--noise {}", path.display()))?;
+    }
     let tensors = loaded.policy.inspect(&obs)?;
     let metadata = HashMap::from([
         ("format".to_string(), "ecovla-forward".to_string()),

@@ -102,6 +102,86 @@ fn forward_on_the_fixture_matches_the_pytorch_reference() {
 }
 
 #[test]
+fn forward_with_noise_on_the_pi05_fixture_matches_lerobot() {
+    let pi05 = repo().join("adapters/pi05/tests/fixtures");
+    let dir = tempfile::tempdir().unwrap();
+    let config = write_config(
+        dir.path(),
+        &format!(
+            "[model]\nadapter = \"pi05\"\npath = \"{}\"\n",
+            pi05.join("tiny-pi05").display()
+        ),
+    );
+    let forward = |noise: &Path, dump: &Path| {
+        let mut c = ecovla();
+        c.args(["forward", "--config"])
+            .arg(&config)
+            .arg("--obs")
+            .arg(pi05.join("obs/obs0.json"))
+            .arg("--noise")
+            .arg(noise)
+            .arg("--dump")
+            .arg(dump);
+        c
+    };
+    let dump = dir.path().join("obs0.safetensors");
+    let stdout = ok(&mut forward(&pi05.join("obs/noise0.safetensors"), &dump));
+    let got = Checkpoint::open(&dump).unwrap();
+    let want = Checkpoint::open(pi05.join("expected/obs0.safetensors")).unwrap();
+    // The dump names; the adapter's parity test checks every tensor's tolerance.
+    for name in [
+        "tokens.ids",
+        "vision.features",
+        "projector.out",
+        "prefix.kv.layer0.k",
+        "expert.velocity.step0",
+        "actions.normalized",
+        "actions",
+    ] {
+        assert!(stdout.contains(name), "{name} not listed: {stdout}");
+    }
+    for name in ["actions.normalized", "actions"] {
+        let (g, w) = (got.get(name).unwrap(), want.get(name).unwrap());
+        assert_eq!(g.shape(), w.shape(), "{name}");
+        let err = g
+            .to_f32_vec()
+            .iter()
+            .zip(w.to_f32_vec())
+            .fold(0.0f32, |m, (a, b)| m.max((a - b).abs()));
+        assert!(err <= 1e-4, "{name}: max abs error {err} > 1e-4");
+    }
+
+    // A noise file of the wrong shape is an error naming the file and the expected shape.
+    let bad = dir.path().join("bad-noise.safetensors");
+    let t = ecovla_core::tensor::Tensor::from_f32(vec![1, 10, 32], &[0.0; 320]).unwrap();
+    ecovla_core::checkpoint::write_safetensors(
+        &bad,
+        &[("noise".to_string(), t)],
+        Default::default(),
+    )
+    .unwrap();
+    let err = fails(&mut forward(&bad, &dir.path().join("x.safetensors")));
+    assert!(
+        err.contains("bad-noise.safetensors") && err.contains("[50, 32]"),
+        "{err}"
+    );
+    // The OpenVLA-OFT head draws no noise: an explicit noise is refused, not ignored.
+    let oft = write_config(dir.path(), "[model]\nadapter = \"openvla-oft\"\n");
+    let err = fails(
+        ecovla()
+            .args(["forward", "--config"])
+            .arg(&oft)
+            .arg("--obs")
+            .arg(fixtures().join("obs/obs0.json"))
+            .arg("--noise")
+            .arg(pi05.join("obs/noise0.safetensors"))
+            .arg("--dump")
+            .arg(dir.path().join("y.safetensors")),
+    );
+    assert!(err.contains("initial noise"), "{err}");
+}
+
+#[test]
 fn run_calibrate_and_bench_on_the_demo_write_their_reports() {
     let dir = tempfile::tempdir().unwrap();
     let demo = repo().join("configs/openvla-oft-demo.toml");

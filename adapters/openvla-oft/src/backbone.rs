@@ -264,6 +264,7 @@ impl Backbone for OftBackbone {
                 found: n.to_string(),
             });
         }
+        obs.check_images(false)?;
         let tokens = self.tokens(&obs.prompt)?;
         let mut pixel_values = Vec::new();
         self.transform.apply_all(&obs.images, &mut pixel_values);

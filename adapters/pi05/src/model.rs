@@ -304,6 +304,7 @@ impl Backbone for Pi05Backbone {
                 found: obs.images.len().to_string(),
             });
         }
+        obs.check_images(true)?;
         // An empty (0×0) image or a missing trailing one: the camera is absent.
         let camera_valid: Vec<bool> = (0..slots)
             .map(|s| {
@@ -866,6 +867,26 @@ impl ActionExpert for Pi05Expert {
     fn reset(&mut self, seed: u64) {
         self.rng = seed ^ 0x5049_3035;
         self.next_noise = None;
+    }
+
+    /// `noise`: `[H, D]` or `[1, H, D]` (LeRobot's `noise` argument), `D` the model's action
+    /// dimension (32 for the real model), any float dtype.
+    fn set_initial_noise(&mut self, noise: &Tensor) -> Result<(), ModelError> {
+        let (h, d) = (self.horizon, self.model_dim);
+        let shape = noise.shape();
+        let fits = match shape {
+            [a, b] => (*a, *b) == (h, d),
+            [1, a, b] => (*a, *b) == (h, d),
+            _ => false,
+        };
+        if !fits || !noise.dtype().is_float() {
+            return Err(ModelError::Input {
+                what: "initial noise".into(),
+                expected: format!("a float tensor of shape [{h}, {d}] or [1, {h}, {d}]"),
+                found: format!("{} {shape:?}", noise.dtype().name()),
+            });
+        }
+        self.set_next_noise(noise.to_f32_vec())
     }
 
     fn intermediates(&self, _: &PrefixCache) -> Vec<(String, Tensor)> {

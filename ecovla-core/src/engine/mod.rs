@@ -416,6 +416,10 @@ impl<B: Backbone, E: ActionExpert<Input = B::Output>> Policy for EcoPolicy<B, E>
         Ok((sum, n))
     }
 
+    fn set_initial_noise(&mut self, noise: &Tensor) -> Result<(), EngineError> {
+        Ok(self.expert.set_initial_noise(noise)?)
+    }
+
     fn inspect(&mut self, obs: &Observation) -> Result<Vec<(String, Tensor)>, EngineError> {
         let prepared = self.backbone.prepare(obs)?;
         let output = self.backbone.forward(&prepared, LlmPass::Dense)?;

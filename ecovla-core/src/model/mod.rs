@@ -179,6 +179,17 @@ pub trait ActionExpert: Send {
         let _ = input;
         Vec::new()
     }
+
+    /// Uses `noise` as the initial sample of the next [`ActionExpert::predict`] instead of
+    /// drawing it — what makes a sampling expert comparable with its reference run. Experts
+    /// that draw no noise (a regression head) refuse it.
+    fn set_initial_noise(&mut self, noise: &crate::tensor::Tensor) -> Result<(), ModelError> {
+        let _ = noise;
+        Err(ModelError::Unsupported {
+            what: "initial noise".into(),
+            detail: "this action expert is deterministic and draws no noise".into(),
+        })
+    }
 }
 
 /// Static facts about a loaded model, for `ecovla models`/`run` summaries and snapshots.
@@ -201,6 +212,20 @@ pub trait Policy: Send {
     fn reset(&mut self);
 
     fn summary(&self) -> ModelSummary;
+
+    /// Uses `noise` as the initial sample of the next prediction (`step` or `inspect`), for
+    /// sampling experts such as flow matching; others answer an `Unsupported` error.
+    fn set_initial_noise(
+        &mut self,
+        noise: &crate::tensor::Tensor,
+    ) -> Result<(), crate::engine::EngineError> {
+        let _ = noise;
+        Err(ModelError::Unsupported {
+            what: "initial noise".into(),
+            detail: "this policy does not take an explicit initial noise".into(),
+        }
+        .into())
+    }
 
     /// Runs one dense step on `obs` outside the episode (trigger, pattern and history are
     /// untouched) and returns every named intermediate tensor plus `actions.normalized`

@@ -280,6 +280,7 @@ impl Backbone for ExampleBackbone {
                 obs.images.len(),
             ));
         }
+        obs.check_images(false)?;
         if obs.state.len() != cfg.state_dim {
             return Err(input_error(
                 "observation.state",

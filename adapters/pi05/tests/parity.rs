@@ -1,0 +1,162 @@
+//! Parity with LeRobot's π0.5 (`tools/make_pi05_fixture.py`): the tiny checkpoint in the real
+//! LeRobot layout, two observations (one with a masked camera and a truncated prompt) and the
+//! initial noise; every named intermediate of `Policy::inspect` against the reference.
+//!
+//! Tolerances (fp32 on both sides; the reference runs PyTorch's eager kernels on one
+//! thread, we run our own GEMMs and attention, so the sums differ in order): token ids
+//! exact; vision features, projector output and prefix K/V 1e-5 relative to the tensor's
+//! max magnitude (or absolute below 1); the first velocity and the actions 1e-5 absolute —
+//! ten times tighter than the 1e-4 target for actions, and about five times what
+//! was measured (≤ 3e-6 on K/V, ≤ 8e-7 on velocity and actions, AVX2 and AVX-512).
+
+use std::path::{Path, PathBuf};
+use std::sync::Arc;
+
+use ecovla_core::checkpoint::Checkpoint;
+use ecovla_core::config::Config;
+use ecovla_core::episode::read_rgb;
+use ecovla_core::observation::{Observation, RgbImage};
+use ecovla_core::tensor::Tensor;
+use ecovla_kernels::cpu::Cpu;
+
+fn fixtures() -> PathBuf {
+    Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/fixtures")
+}
+
+fn config() -> Config {
+    let text = format!(
+        "[model]\nadapter = \"pi05\"\npath = \"{}\"\n",
+        fixtures().join("tiny-pi05").display()
+    );
+    Config::parse(&text, Path::new("parity.toml")).unwrap()
+}
+
+/// `{"images": [...], "state": [...], "prompt": "..."}`; a `null` image is an absent camera.
+fn read_observation(path: &Path) -> Observation {
+    let v: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(path).unwrap()).unwrap();
+    let dir = path.parent().unwrap();
+    let images = v["images"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|p| match p.as_str() {
+            None => RgbImage::black(0, 0),
+            Some(name) => read_rgb(&dir.join(name)).unwrap(),
+        })
+        .collect();
+    let state = v["state"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|x| x.as_f64().unwrap() as f32)
+        .collect();
+    Observation {
+        images,
+        state,
+        prompt: v["prompt"].as_str().unwrap().to_string(),
+    }
+}
+
+fn max_abs(t: &[f32]) -> f32 {
+    t.iter().fold(0.0f32, |m, x| m.max(x.abs()))
+}
+
+fn max_err(got: &[f32], want: &[f32]) -> f32 {
+    got.iter()
+        .zip(want)
+        .fold(0.0f32, |m, (a, b)| m.max((a - b).abs()))
+}
+
+fn check(name: &str, got: &Tensor, want: &Tensor, tol: f32, relative: bool) -> f32 {
+    let (g, w) = (got.to_f32_vec(), want.to_f32_vec());
+    assert_eq!(
+        got.shape(),
+        want.shape(),
+        "{name}: shape {:?} vs reference {:?}",
+        got.shape(),
+        want.shape()
+    );
+    let err = max_err(&g, &w);
+    let scale = if relative { max_abs(&w).max(1.0) } else { 1.0 };
+    assert!(
+        err <= tol * scale,
+        "{name}: max abs error {err:e} > {:e} (reference max |x| {})",
+        tol * scale,
+        max_abs(&w)
+    );
+    err
+}
+
+#[test]
+fn inspect_matches_lerobot_on_the_tiny_checkpoint() {
+    let cpu = Arc::new(Cpu::new(Some(2)));
+    let mut policy = ecovla_pi05::build_policy(&config(), cpu).unwrap();
+    for n in 0..2 {
+        let obs = read_observation(&fixtures().join(format!("obs/obs{n}.json")));
+        let noise = Checkpoint::open(fixtures().join(format!("obs/noise{n}.safetensors")))
+            .unwrap()
+            .get("noise")
+            .unwrap()
+            .clone();
+        let want =
+            Checkpoint::open(fixtures().join(format!("expected/obs{n}.safetensors"))).unwrap();
+        policy.set_initial_noise(&noise).unwrap();
+        let got: std::collections::HashMap<String, Tensor> =
+            policy.inspect(&obs).unwrap().into_iter().collect();
+        let get = |name: &str| {
+            got.get(name)
+                .unwrap_or_else(|| panic!("obs{n}: no `{name}` in the dump"))
+        };
+
+        // The valid prompt tokens, exactly.
+        let mask = want.get("tokens.mask").unwrap().to_i64_vec().unwrap();
+        let ids = want.get("tokens.ids").unwrap().to_i64_vec().unwrap();
+        let valid: Vec<i64> = ids
+            .iter()
+            .zip(&mask)
+            .filter(|(_, m)| **m != 0)
+            .map(|(i, _)| *i)
+            .collect();
+        assert_eq!(
+            get("tokens.ids").to_i64_vec().unwrap(),
+            valid,
+            "obs{n}: tokens"
+        );
+
+        let mut report = Vec::new();
+        for (name, tol, relative) in [
+            ("vision.features", 1e-5, true),
+            ("projector.out", 1e-5, true),
+            ("prefix.kv.layer0.k", 1e-5, true),
+            ("prefix.kv.layer0.v", 1e-5, true),
+            ("prefix.kv.layer2.k", 1e-5, true),
+            ("prefix.kv.layer2.v", 1e-5, true),
+            ("expert.velocity.step0", 1e-5, false),
+            ("actions.normalized", 1e-5, false),
+            ("actions", 1e-5, false),
+        ] {
+            let err = check(
+                &format!("obs{n} {name}"),
+                get(name),
+                want.get(name).unwrap(),
+                tol,
+                relative,
+            );
+            report.push(format!("{name} {err:.2e}"));
+        }
+        println!("obs{n}: {}", report.join(", "));
+    }
+}
+
+#[test]
+fn the_noise_must_fit_the_chunk() {
+    let cpu = Arc::new(Cpu::new(Some(1)));
+    let mut policy = ecovla_pi05::build_policy(&config(), cpu).unwrap();
+    let wrong = Tensor::from_f32(vec![1, 10, 32], &[0.0; 320]).unwrap();
+    let e = policy.set_initial_noise(&wrong).unwrap_err().to_string();
+    assert!(e.contains("[50, 32]") && e.contains("[1, 10, 32]"), "{e}");
+    let ints = Tensor::from_i64(vec![50, 32], &[0; 1600]).unwrap();
+    let e = policy.set_initial_noise(&ints).unwrap_err().to_string();
+    assert!(e.contains("float"), "{e}");
+}
