@@ -423,32 +423,15 @@ impl Backbone for Pi05Backbone {
     }
 
     fn flops(&self, p: &Pi05Prepared, pattern: Option<&PruningPattern>) -> BackboneFlops {
-        let g = &self.cfg.prefix;
-        let shape = gemma_shape(g);
-        let slots = p.computed_slots.len();
-        let n = self.patches();
         let text = match self.layout {
             PrefixLayout::Compact => p.tokens.n_valid(),
             PrefixLayout::Padded => p.tokens.ids.len(),
         };
-        let seq = slots * n + text;
-        let kept = |b: usize, all: usize| pattern.and_then(|p| p.kept(b)).map_or(all, |k| k.len());
-        let llm: u64 = (0..g.depth)
-            .map(|l| {
-                layer_flops(
-                    &shape,
-                    seq,
-                    seq,
-                    kept(2 * l, g.heads),
-                    kept(2 * l + 1, g.mlp),
-                ) + 2 * (seq * g.width) as u64
-            })
-            .sum::<u64>()
-            + (text * g.width) as u64;
+        let kept = |b: usize| pattern.and_then(|p| p.kept(b)).map(<[u32]>::len);
+        let slots = p.computed_slots.len();
         BackboneFlops {
-            vision: slots as u64 * self.vision.flops()
-                + linear_flops(slots * n, self.cfg.vision.hidden, g.width),
-            llm,
+            vision: vision_flops(&self.cfg, slots),
+            llm: prefix_flops(&self.cfg.prefix, slots * self.patches(), text, kept),
         }
     }
 
@@ -518,6 +501,65 @@ impl Backbone for Pi05Backbone {
         }
         v
     }
+}
+
+/// SigLIP over `slots` images and the `multi_modal_projector`.
+pub fn vision_flops(cfg: &Pi05Config, slots: usize) -> u64 {
+    let siglip = cfg.siglip();
+    slots as u64 * siglip.flops()
+        + linear_flops(
+            slots * siglip.num_patches(),
+            cfg.vision.hidden,
+            cfg.prefix.width,
+        )
+}
+
+/// The Gemma prefix over `image_tokens + text` tokens: the embedding scale, each layer (its
+/// attention with `kept(2l)` query heads, its MLP with `kept(2l+1)` channels; `None`: all)
+/// and its two norms.
+pub fn prefix_flops(
+    g: &GemmaSize,
+    image_tokens: usize,
+    text: usize,
+    kept: impl Fn(usize) -> Option<usize>,
+) -> u64 {
+    let shape = gemma_shape(g);
+    let seq = image_tokens + text;
+    (0..g.depth)
+        .map(|l| {
+            layer_flops(
+                &shape,
+                seq,
+                seq,
+                kept(2 * l).unwrap_or(g.heads),
+                kept(2 * l + 1).unwrap_or(g.mlp),
+            ) + 2 * (seq * g.width) as u64
+        })
+        .sum::<u64>()
+        + (text * g.width) as u64
+}
+
+/// `steps` Euler steps of the expert over `horizon` action tokens attending to
+/// `prefix_tokens` cached keys plus their own: `action_in_proj`, the layers with their
+/// adaRMSNorms and gated residuals, the final norm, `action_out_proj` and the update.
+pub fn expert_flops(
+    g: &GemmaSize,
+    horizon: usize,
+    prefix_tokens: usize,
+    model_dim: usize,
+    steps: usize,
+) -> u64 {
+    let shape = gemma_shape(g);
+    let h = horizon;
+    let layer = attention_flops(&shape, h, prefix_tokens + h, g.heads)
+        + mlp_flops(&shape, h, g.mlp)
+        + 2 * 6 * (h * g.width) as u64;
+    let step = linear_flops(h, model_dim, g.width)
+        + layer * g.depth as u64
+        + 4 * (h * g.width) as u64
+        + linear_flops(h, g.width, model_dim)
+        + 2 * (h * model_dim) as u64;
+    step * steps as u64
 }
 
 /// One expert layer.
@@ -849,19 +891,13 @@ impl ActionExpert for Pi05Expert {
     }
 
     fn flops(&self, cache: &PrefixCache) -> u64 {
-        let g = &self.size;
-        let shape = gemma_shape(g);
-        let h = self.horizon;
-        let keys = cache.tokens + h;
-        let layer = attention_flops(&shape, h, keys, g.heads)
-            + mlp_flops(&shape, h, g.mlp)
-            + 2 * 6 * (h * g.width) as u64;
-        let step = linear_flops(h, self.model_dim, g.width)
-            + layer * self.layers.len() as u64
-            + 4 * (h * g.width) as u64
-            + linear_flops(h, g.width, self.model_dim)
-            + 2 * (h * self.model_dim) as u64;
-        step * self.steps.len() as u64
+        expert_flops(
+            &self.size,
+            self.horizon,
+            cache.tokens,
+            self.model_dim,
+            self.steps.len(),
+        )
     }
 
     fn reset(&mut self, seed: u64) {

@@ -59,6 +59,16 @@ impl SiglipVisionConfig {
         self.hidden / self.heads
     }
 
+    /// Analytic FLOPs of one image through the tower (patch embedding, the layers, their
+    /// norms and the post-LayerNorm).
+    pub fn flops(&self) -> u64 {
+        let (n, d) = (self.num_patches(), self.hidden);
+        let patch = linear_flops(n, 3 * self.patch_size * self.patch_size, d);
+        let layer = layer_flops(&self.layer_shape(), n, n, self.heads, self.intermediate)
+            + (2 * n * d) as u64;
+        patch + layer * self.layers as u64 + (4 * n * d) as u64
+    }
+
     pub fn num_patches(&self) -> usize {
         let g = self.image_size / self.patch_size;
         g * g
@@ -276,12 +286,7 @@ impl SiglipVision {
 
     /// FLOPs of one image: patch embedding, the layers, residual adds, post-LN.
     pub fn flops(&self) -> u64 {
-        let cfg = &self.cfg;
-        let (n, d) = (cfg.num_patches(), cfg.hidden);
-        let patch = linear_flops(n, 3 * cfg.patch_size * cfg.patch_size, d);
-        let layer =
-            layer_flops(&cfg.layer_shape(), n, n, cfg.heads, cfg.intermediate) + (2 * n * d) as u64;
-        patch + layer * cfg.layers as u64 + (4 * n * d) as u64
+        self.cfg.flops()
     }
 }
 
