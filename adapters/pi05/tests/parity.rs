@@ -160,3 +160,83 @@ fn the_noise_must_fit_the_chunk() {
     let e = policy.set_initial_noise(&ints).unwrap_err().to_string();
     assert!(e.contains("float"), "{e}");
 }
+
+/// The fixture with every float tensor of `model.safetensors` rounded to bf16, stored as
+/// `bf16` (`as_bf16`) or as the same values in f32; the other files copied.
+fn rounded_fixture(dir: &Path, as_bf16: bool) {
+    let src = fixtures().join("tiny-pi05");
+    std::fs::create_dir_all(dir).unwrap();
+    for entry in std::fs::read_dir(&src).unwrap() {
+        let p = entry.unwrap().path();
+        if p.file_name().unwrap() != "model.safetensors" {
+            std::fs::copy(&p, dir.join(p.file_name().unwrap())).unwrap();
+        }
+    }
+    let ckpt = Checkpoint::open(src.join("model.safetensors")).unwrap();
+    let tensors: Vec<(String, Tensor)> = ckpt
+        .names()
+        .map(|n| {
+            let t = ckpt.get(n).unwrap();
+            let rounded: Vec<half::bf16> = t
+                .to_f32_vec()
+                .into_iter()
+                .map(half::bf16::from_f32)
+                .collect();
+            let shape = t.shape().to_vec();
+            let out = if as_bf16 {
+                Tensor::from_bf16(shape, &rounded)
+            } else {
+                let f: Vec<f32> = rounded.iter().map(|v| v.to_f32()).collect();
+                Tensor::from_f32(shape, &f)
+            };
+            (n.to_string(), out.unwrap())
+        })
+        .collect();
+    ecovla_core::checkpoint::write_safetensors(
+        &dir.join("model.safetensors"),
+        &tensors,
+        Default::default(),
+    )
+    .unwrap();
+}
+
+/// A bf16 checkpoint is read as bf16 (converted while the kernels pack, f32 accumulation):
+/// it gives exactly what the same values stored in f32 give.
+#[test]
+fn bf16_weights_give_the_same_actions_as_their_f32_values() {
+    let tmp = tempfile::tempdir().unwrap();
+    let obs = read_observation(&fixtures().join("obs/obs0.json"));
+    let noise = Checkpoint::open(fixtures().join("obs/noise0.safetensors"))
+        .unwrap()
+        .get("noise")
+        .unwrap()
+        .clone();
+    let mut actions = Vec::new();
+    for as_bf16 in [true, false] {
+        let dir = tmp.path().join(if as_bf16 { "bf16" } else { "f32" });
+        rounded_fixture(&dir, as_bf16);
+        let text = format!(
+            "[model]\nadapter = \"pi05\"\npath = \"{}\"\n",
+            dir.display()
+        );
+        let cfg = Config::parse(&text, Path::new("bf16.toml")).unwrap();
+        let mut policy = ecovla_pi05::build_policy(&cfg, Arc::new(Cpu::new(Some(2)))).unwrap();
+        policy.set_initial_noise(&noise).unwrap();
+        let out = policy.inspect(&obs).unwrap();
+        let a = out
+            .iter()
+            .find(|(n, _)| n == "actions")
+            .unwrap()
+            .1
+            .to_f32_vec();
+        actions.push(a);
+    }
+    assert_eq!(actions[0], actions[1]);
+    // …and the rounding itself is visible against the f32 reference (the test can fail).
+    let want = Checkpoint::open(fixtures().join("expected/obs0.safetensors")).unwrap();
+    let err = max_err(&actions[0], &want.get("actions").unwrap().to_f32_vec());
+    assert!(
+        err > 1e-6 && err < 0.1,
+        "bf16 rounding moved the actions by {err}"
+    );
+}
