@@ -435,40 +435,50 @@ fn score_tile<const F: bool>(qs: &[f32], ktile: &[f32], s: &mut [f32; BK]) {
     *s = a;
 }
 
-/// `acc[c] += Σ_jj p[jj] · v[base + jj·stride + c]`, channels in register blocks of 32.
+/// `acc[c] += Σ_jj p[jj] · v[base + jj·stride + c]`, channels in register blocks of 32,
+/// then one of 16 and one of 8 (head dims such as 48 or 72 stay vectorized), then singles.
 #[inline(always)]
 fn pv_accumulate<const F: bool>(p: &[f32], v: &[f32], stride: usize, base: usize, acc: &mut [f32]) {
-    const CB: usize = 32;
     let d = acc.len();
     let mut c0 = 0;
-    while c0 + CB <= d {
-        let mut a: [f32; CB] = acc[c0..c0 + CB].try_into().expect("CB channels");
-        for (jj, &pj) in p.iter().enumerate() {
-            if pj == 0.0 {
-                continue;
-            }
-            let o = base + jj * stride + c0;
-            let vr: &[f32; CB] = v[o..o + CB].try_into().expect("CB channels");
-            for l in 0..CB {
-                a[l] = fmadd::<F>(pj, vr[l], a[l]);
-            }
-        }
-        acc[c0..c0 + CB].copy_from_slice(&a);
-        c0 += CB;
+    while c0 + 32 <= d {
+        pv_block::<F, 32>(p, v, stride, base + c0, &mut acc[c0..c0 + 32]);
+        c0 += 32;
     }
-    if c0 < d {
-        let tail = &mut acc[c0..];
-        let n = tail.len();
-        for (jj, &pj) in p.iter().enumerate() {
-            if pj == 0.0 {
-                continue;
-            }
-            let o = base + jj * stride + c0;
-            tail.iter_mut()
-                .zip(&v[o..o + n])
-                .for_each(|(a, &x)| *a = fmadd::<F>(pj, x, *a));
+    if c0 + 16 <= d {
+        pv_block::<F, 16>(p, v, stride, base + c0, &mut acc[c0..c0 + 16]);
+        c0 += 16;
+    }
+    if c0 + 8 <= d {
+        pv_block::<F, 8>(p, v, stride, base + c0, &mut acc[c0..c0 + 8]);
+        c0 += 8;
+    }
+    for c in c0..d {
+        pv_block::<F, 1>(p, v, stride, base + c, &mut acc[c..c + 1]);
+    }
+}
+
+/// One register block of [`pv_accumulate`]: `CB` channels read from `v[vbase + jj·stride ..]`.
+/// Masked keys have `p = 0` and add `0 · v` (V rows are finite activations); a branch to skip
+/// them costs more than the FMAs (it kept the block out of registers: ~25% of π0.5's expert
+/// stage).
+#[inline(always)]
+fn pv_block<const F: bool, const CB: usize>(
+    p: &[f32],
+    v: &[f32],
+    stride: usize,
+    vbase: usize,
+    acc: &mut [f32],
+) {
+    let mut a: [f32; CB] = acc.try_into().expect("CB channels");
+    for (jj, &pj) in p.iter().enumerate() {
+        let o = vbase + jj * stride;
+        let vr: &[f32; CB] = v[o..o + CB].try_into().expect("CB channels");
+        for l in 0..CB {
+            a[l] = fmadd::<F>(pj, vr[l], a[l]);
         }
     }
+    acc.copy_from_slice(&a);
 }
 
 #[cfg(test)]
