@@ -30,6 +30,11 @@ pub struct BenchPolicyArgs {
     /// Steps per row (of the synthetic episode).
     #[arg(long, default_value_t = 40)]
     pub steps: usize,
+    /// Rounds: every row (the baseline included) runs the episode once per round, all rows
+    /// in lockstep frame by frame, so drifts of a shared machine hit all rows alike; reported
+    /// values are medians over the rounds, speedups taken against the same round's baseline.
+    #[arg(long, default_value_t = 3, value_parser = clap::value_parser!(u32).range(1..))]
+    pub rounds: u32,
     /// Write the results as JSON.
     #[arg(long)]
     pub json: Option<PathBuf>,
@@ -52,6 +57,8 @@ pub struct BenchRow {
     pub speedup_all: Option<f64>,
     /// dense FLOPs / sparse FLOPs.
     pub flops_ratio: Option<f64>,
+    /// `speedup_sparse` of each round.
+    pub speedup_sparse_rounds: Vec<f64>,
     pub trigger_rate: f64,
     /// Median over trigger steps of total − (vision + backbone + expert): the pruning cost
     /// the control loop paid (δ for `interleaved`, ≈ T_prune for `sync`).
@@ -64,6 +71,7 @@ struct BenchJson<'a> {
     adapter: &'a str,
     threads: usize,
     steps: usize,
+    rounds: u32,
     results: &'a [BenchRow],
 }
 
@@ -118,55 +126,85 @@ pub fn run(args: &BenchPolicyArgs) -> anyhow::Result<()> {
     let frames: Vec<_> = (0..args.steps)
         .map(|t| episode.frame(t))
         .collect::<anyhow::Result<_>>()?;
-    let mut results: Vec<BenchRow> = Vec::new();
-    let mut threads = 0;
-    let mut baseline_all = None;
-    let bar = progress::bar(rows.len() * args.steps, "steps");
-    for (method, ratio, mode) in rows {
+    let mut policies = Vec::with_capacity(rows.len());
+    for &(method, ratio, mode) in &rows {
         let mut cfg = base.clone();
         cfg.pruning.method = method;
         cfg.pruning.ratio = ratio;
         cfg.orchestration.mode = mode;
-        let mut loaded = build_policy(cfg)?;
-        threads = loaded.cpu.threads();
-        let mut reports: Vec<StepReport> = Vec::with_capacity(frames.len());
+        policies.push(build_policy(cfg)?);
+    }
+    let threads = policies.first().map_or(0, |p| p.cpu.threads());
+    // Each round resets every policy and steps them in lockstep over the same frames (frame
+    // t through every row, then frame t + 1): the rows' latencies are measured seconds
+    // apart, so a shared machine's drifts hit them alike. Each policy keeps its own state.
+    let bar = progress::bar(args.rounds as usize * rows.len() * args.steps, "steps");
+    let mut runs: Vec<Vec<Vec<StepReport>>> = vec![Vec::new(); rows.len()];
+    for _ in 0..args.rounds {
+        for (loaded, row_runs) in policies.iter_mut().zip(&mut runs) {
+            loaded.policy.reset();
+            row_runs.push(Vec::with_capacity(frames.len()));
+        }
         for obs in &frames {
-            reports.push(loaded.policy.step(obs)?.report);
-            bar.inc(1);
+            for (loaded, row_runs) in policies.iter_mut().zip(&mut runs) {
+                let report = loaded.policy.step(obs)?.report;
+                row_runs.last_mut().expect("pushed above").push(report);
+                bar.inc(1);
+            }
         }
-        let s = RunSummary::from_steps(&reports);
-        let all = s.latency_ms.all_median;
-        if method == PruningMethod::None {
-            baseline_all = all;
-        }
-        let speed = |v: Option<f64>| match (baseline_all, v) {
-            (Some(b), Some(v)) if v > 0.0 => Some(b / v),
-            _ => None,
+    }
+    let summaries: Vec<Vec<RunSummary>> = runs
+        .iter()
+        .map(|r| r.iter().map(|rep| RunSummary::from_steps(rep)).collect())
+        .collect();
+    let baseline: Vec<Option<f64>> = summaries[0]
+        .iter()
+        .map(|s| s.latency_ms.all_median)
+        .collect();
+    let med = |v: Vec<Option<f64>>| median_f64(v.into_iter().flatten().collect());
+    let mut results: Vec<BenchRow> = Vec::new();
+    for (((method, ratio, _), loaded), (sums, reps)) in
+        rows.iter().zip(&policies).zip(summaries.iter().zip(&runs))
+    {
+        let per_round = |f: &dyn Fn(&RunSummary) -> Option<f64>| -> Vec<Option<f64>> {
+            sums.iter()
+                .zip(&baseline)
+                .map(|(s, b)| match (b, f(s)) {
+                    (Some(b), Some(v)) if v > 0.0 => Some(b / v),
+                    _ => None,
+                })
+                .collect()
         };
+        let sparse_rounds = per_round(&|s| s.latency_ms.sparse_median);
+        let s = &sums[0];
         results.push(BenchRow {
             method: method.name().into(),
-            ratio,
+            ratio: *ratio,
             orchestration: crate::run::orchestration_name(&loaded.config).into(),
-            dense_step_ms: s.latency_ms.dense_median,
-            sparse_step_ms: s.latency_ms.sparse_median,
-            all_steps_ms: all,
+            dense_step_ms: med(sums.iter().map(|s| s.latency_ms.dense_median).collect()),
+            sparse_step_ms: med(sums.iter().map(|s| s.latency_ms.sparse_median).collect()),
+            all_steps_ms: med(sums.iter().map(|s| s.latency_ms.all_median).collect()),
             dense_flops: s.flops.dense,
             sparse_flops: s.flops.sparse_median,
-            speedup_sparse: speed(s.latency_ms.sparse_median),
-            speedup_all: speed(all),
+            speedup_sparse: med(sparse_rounds.clone()),
+            speedup_all: med(per_round(&|s| s.latency_ms.all_median)),
             flops_ratio: s
                 .flops
                 .sparse_median
                 .map(|f| s.flops.dense as f64 / f as f64),
+            speedup_sparse_rounds: sparse_rounds.into_iter().flatten().collect(),
             trigger_rate: s.trigger_rate,
-            i2o_delta_ms: if method == PruningMethod::Eap {
-                s.latency_ms.trigger_overhead_median
+            i2o_delta_ms: if *method == PruningMethod::Eap {
+                med(sums
+                    .iter()
+                    .map(|s| s.latency_ms.trigger_overhead_median)
+                    .collect())
             } else {
                 None
             },
             prune_ms: median_f64(
-                reports
-                    .iter()
+                reps.iter()
+                    .flatten()
                     .filter(|r| r.triggered)
                     .map(|r| r.latency_ms.prune)
                     .collect(),
@@ -175,8 +213,8 @@ pub fn run(args: &BenchPolicyArgs) -> anyhow::Result<()> {
     }
     bar.finish_and_clear();
     println!(
-        "ecovla bench: {} ({} threads, {} steps per row, medians)",
-        base.model.adapter, threads, args.steps
+        "ecovla bench: {} ({} threads, {} steps per row, {} rounds; medians)",
+        base.model.adapter, threads, args.steps, args.rounds
     );
     print!("{}", render(&results));
     if let Some(path) = &args.json {
@@ -186,6 +224,7 @@ pub fn run(args: &BenchPolicyArgs) -> anyhow::Result<()> {
                 adapter: &base.model.adapter,
                 threads,
                 steps: args.steps,
+                rounds: args.rounds,
                 results: &results,
             },
         )?;
@@ -239,6 +278,7 @@ mod tests {
             ratios: ratios.split(',').map(|r| r.parse().unwrap()).collect(),
             orchestrations: orch.split(',').map(String::from).collect(),
             steps: 4,
+            rounds: 1,
             json: None,
         }
     }

@@ -255,12 +255,15 @@ fn run_calibrate_and_bench_on_the_demo_write_their_reports() {
             "interleaved",
             "--steps",
             "3",
+            "--rounds",
+            "2",
             "--json",
         ])
         .arg(&bench));
     let b: serde_json::Value =
         serde_json::from_str(&std::fs::read_to_string(&bench).unwrap()).unwrap();
     assert_eq!(b["adapter"], "openvla-oft");
+    assert_eq!(b["rounds"], 2);
     let rows = b["results"].as_array().unwrap();
     assert_eq!(rows.len(), 2);
     assert_eq!(rows[0]["method"], "none");
@@ -280,6 +283,9 @@ fn run_calibrate_and_bench_on_the_demo_write_their_reports() {
     ] {
         assert!(rows[1].get(key).is_some(), "bench row lacks {key}");
     }
+    // One speedup per round (steps 1 and 2 are sparse after the step-0 trigger).
+    let per_round = rows[1]["speedup_sparse_rounds"].as_array().unwrap();
+    assert_eq!(per_round.len(), 2, "{per_round:?}");
 }
 
 #[test]
