@@ -105,7 +105,10 @@ pub struct Pi05Backbone {
     pub layout: PrefixLayout,
     description: String,
     ws: LayerWorkspace,
-    vws: SiglipWorkspace,
+    /// One SigLIP workspace per image run in parallel.
+    vws: Vec<SiglipWorkspace>,
+    /// A one-thread context on the same ISA, for the per-image vision passes.
+    solo: Cpu,
     _keep: Option<tempfile::TempDir>,
 }
 
@@ -199,6 +202,8 @@ pub fn build_model(
         expert.robot_dim,
         cfg.num_steps
     );
+    let solo = Cpu::with_isa(cpu.isa(), Some(1))
+        .map_err(ModelError::kernel("the one-thread vision context"))?;
     let backbone = Pi05Backbone {
         cpu,
         vision,
@@ -211,7 +216,8 @@ pub fn build_model(
         layout: PrefixLayout::Compact,
         description,
         ws: LayerWorkspace::default(),
-        vws: SiglipWorkspace::default(),
+        vws: Vec::new(),
+        solo,
         _keep: ckpt._keep,
         cfg,
     };
@@ -350,12 +356,29 @@ impl Backbone for Pi05Backbone {
             if camera_valid[s] {
                 resize_with_pad_signed(&obs.images[s], size, &mut pixels[i * px..(i + 1) * px]);
             }
-            self.vision.forward(
-                &self.cpu,
-                &pixels[i * px..(i + 1) * px],
-                &mut self.vws,
-                &mut features[i * n * dv..(i + 1) * n * dv],
-            )?;
+        }
+        // Several cameras on several threads: one image per thread, each on a one-thread
+        // context (SigLIP's GEMMs at M = 256 scale poorly across threads; whole images
+        // scale well). The kernels' results do not depend on the thread count.
+        let images = computed_slots.len();
+        if images > 1 && self.cpu.threads() > 1 {
+            self.vws.resize_with(images, SiglipWorkspace::default);
+            let (vision, solo) = (&self.vision, &self.solo);
+            let results: Vec<Result<(), ModelError>> = self.cpu.pool().install(|| {
+                use rayon::prelude::*;
+                pixels
+                    .par_chunks(px)
+                    .zip(features.par_chunks_mut(n * dv))
+                    .zip(self.vws.par_iter_mut())
+                    .map(|((img, out), ws)| vision.forward(solo, img, ws, out))
+                    .collect()
+            });
+            results.into_iter().collect::<Result<(), _>>()?;
+        } else {
+            self.vws.resize_with(1, SiglipWorkspace::default);
+            for (img, out) in pixels.chunks(px).zip(features.chunks_mut(n * dv)) {
+                self.vision.forward(&self.cpu, img, &mut self.vws[0], out)?;
+            }
         }
         let rows = computed_slots.len() * n;
         let mut projected = vec![0.0f32; rows * w];
