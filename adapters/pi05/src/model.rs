@@ -597,6 +597,17 @@ struct StepModulation {
     norms: Vec<Vec<f32>>,
 }
 
+/// The per-prediction state of the expert's Euler steps (see [`Pi05Expert::suffix_pass`]).
+struct SuffixPass {
+    rope: RopeTable,
+    key_valid: Option<Vec<bool>>,
+    hs: Vec<f32>,
+    normed: Vec<f32>,
+    branch: Vec<f32>,
+    attn: AttentionWorkspace,
+    scratch: Vec<f32>,
+}
+
 /// What one sampling run produced.
 #[derive(Debug, Clone, PartialEq)]
 pub struct Sample {
@@ -789,71 +800,83 @@ impl Pi05Expert {
             .collect()
     }
 
-    /// The velocity `v(x_t, t)` of step `k`.
-    pub fn velocity(
-        &self,
-        cache: &PrefixCache,
-        k: usize,
-        x: &[f32],
-    ) -> Result<Vec<f32>, ModelError> {
+    /// What every Euler step of one prediction shares: the suffix positions' RoPE table
+    /// (`n_valid_prefix + 0..H`, the same at every step), the key mask, and the buffers.
+    fn suffix_pass(&self, cache: &PrefixCache) -> Result<SuffixPass, ModelError> {
         let (h, w) = (self.horizon, self.size.width);
-        let cpu = &self.cpu;
-        let step = &self.steps[k];
-        let mut hs = vec![0.0f32; h * w];
-        self.action_in
-            .forward(cpu, x, h, None, &mut hs)
-            .map_err(ModelError::kernel("action_in_proj"))?;
         let positions: Vec<i64> = (0..h as i64).map(|i| cache.n_valid as i64 + i).collect();
         let rope = RopeTable::new(&positions, self.size.head_dim, ROPE_THETA)
             .map_err(ModelError::kernel("expert.rope"))?;
-        let key_valid: Option<Vec<bool>> = cache.key_valid.as_ref().map(|kv| {
+        let key_valid = cache.key_valid.as_ref().map(|kv| {
             let mut v = kv.clone();
             v.extend(std::iter::repeat_n(true, h));
             v
         });
-        let mut normed = vec![0.0f32; h * w];
-        let mut branch = vec![0.0f32; h * w];
-        let mut ws = AttentionWorkspace::default();
-        let mut scratch = Vec::new();
+        Ok(SuffixPass {
+            rope,
+            key_valid,
+            hs: vec![0.0; h * w],
+            normed: vec![0.0; h * w],
+            branch: vec![0.0; h * w],
+            attn: AttentionWorkspace::default(),
+            scratch: Vec::new(),
+        })
+    }
+
+    /// The velocity `v(x_t, t)` of step `k`, written to `v` (`H × model_dim`).
+    fn velocity(
+        &self,
+        cache: &PrefixCache,
+        k: usize,
+        x: &[f32],
+        pass: &mut SuffixPass,
+        v: &mut [f32],
+    ) -> Result<(), ModelError> {
+        let (h, w) = (self.horizon, self.size.width);
+        let cpu = &self.cpu;
+        let step = &self.steps[k];
+        let SuffixPass {
+            rope,
+            key_valid,
+            hs,
+            normed,
+            branch,
+            attn,
+            scratch,
+        } = pass;
+        self.action_in
+            .forward(cpu, x, h, None, hs)
+            .map_err(ModelError::kernel("action_in_proj"))?;
         let err = |what: &'static str| ModelError::kernel(format!("expert.{what}"));
         for (l, layer) in self.layers.iter().enumerate() {
             let (pk, pv) = &cache.layers[l];
             let ctx = AttentionContext {
-                rope: Some(&rope),
+                rope: Some(rope),
                 mask: Mask::Full,
                 key_valid: key_valid.as_deref(),
                 prefix_kv: Some((pk, pv, cache.tokens)),
                 scale: None,
             };
             let m = &step.norms[2 * l];
-            ada_rms_norm(cpu, &hs, w, &m[..w], &m[w..2 * w], RMS_EPS, &mut normed)
+            ada_rms_norm(cpu, hs, w, &m[..w], &m[w..2 * w], RMS_EPS, normed)
                 .map_err(err("input_layernorm"))?;
-            layer.attn.forward(
-                cpu,
-                &normed,
-                h,
-                &ctx,
-                BlockPass::Dense,
-                &mut ws,
-                &mut branch,
-            )?;
-            gated_residual_add(cpu, &mut hs, &branch, &m[2 * w..], w).map_err(err("attn.gate"))?;
+            layer
+                .attn
+                .forward(cpu, normed, h, &ctx, BlockPass::Dense, attn, branch)?;
+            gated_residual_add(cpu, hs, branch, &m[2 * w..], w).map_err(err("attn.gate"))?;
             let m = &step.norms[2 * l + 1];
-            ada_rms_norm(cpu, &hs, w, &m[..w], &m[w..2 * w], RMS_EPS, &mut normed)
+            ada_rms_norm(cpu, hs, w, &m[..w], &m[w..2 * w], RMS_EPS, normed)
                 .map_err(err("post_attention_layernorm"))?;
             layer
                 .mlp
-                .forward(cpu, &normed, h, BlockPass::Dense, &mut scratch, &mut branch)?;
-            gated_residual_add(cpu, &mut hs, &branch, &m[2 * w..], w).map_err(err("mlp.gate"))?;
+                .forward(cpu, normed, h, BlockPass::Dense, scratch, branch)?;
+            gated_residual_add(cpu, hs, branch, &m[2 * w..], w).map_err(err("mlp.gate"))?;
         }
         let m = step.norms.last().expect("final norm");
-        ada_rms_norm(cpu, &hs, w, &m[..w], &m[w..2 * w], RMS_EPS, &mut normed)
-            .map_err(err("norm"))?;
-        let mut v = vec![0.0f32; h * self.model_dim];
+        ada_rms_norm(cpu, hs, w, &m[..w], &m[w..2 * w], RMS_EPS, normed).map_err(err("norm"))?;
         self.action_out
-            .forward(cpu, &normed, h, None, &mut v)
-            .map_err(ModelError::kernel("action_out_proj"))?;
-        Ok(v)
+            .forward(cpu, normed, h, None, v)
+            .map_err(ModelError::kernel("action_out_proj"))
     }
 
     /// Integrates from `noise` (t = 1) to t = 0: `x ← x + dt·v`, dt = −1/steps (f32).
@@ -863,13 +886,15 @@ impl Pi05Expert {
         noise: Vec<f32>,
     ) -> Result<Sample, ModelError> {
         let dt = (-1.0 / self.steps.len() as f64) as f32;
+        let mut pass = self.suffix_pass(cache)?;
         let mut x = noise.clone();
+        let mut v = vec![0.0f32; x.len()];
         let mut velocity0 = Vec::new();
         for k in 0..self.steps.len() {
-            let v = self.velocity(cache, k, &x)?;
+            self.velocity(cache, k, &x, &mut pass, &mut v)?;
             x.iter_mut().zip(&v).for_each(|(a, b)| *a += dt * b);
             if k == 0 {
-                velocity0 = v;
+                velocity0 = v.clone();
             }
         }
         Ok(Sample {
