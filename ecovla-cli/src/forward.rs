@@ -6,10 +6,8 @@ use std::path::{Path, PathBuf};
 
 use anyhow::{anyhow, Context};
 use ecovla_core::checkpoint::{write_safetensors, Checkpoint};
-use ecovla_core::episode::read_rgb;
-use ecovla_core::observation::{Observation, RgbImage};
+use ecovla_core::episode::read_observation;
 use ecovla_core::tensor::Tensor;
-use serde::Deserialize;
 
 use crate::policy_loader::load_policy;
 
@@ -52,46 +50,6 @@ fn read_noise(path: &Path) -> anyhow::Result<Tensor> {
         }
     };
     Ok(ckpt.get(&name)?.clone())
-}
-
-#[derive(Deserialize)]
-#[serde(deny_unknown_fields)]
-struct ObservationFile {
-    /// One per camera slot; `null`: that camera is absent (adapters with camera masks, such
-    /// as π0.5, mask it out; others refuse it).
-    images: Vec<Option<PathBuf>>,
-    #[serde(default)]
-    state: Vec<f32>,
-    prompt: String,
-}
-
-/// Reads an observation file; image paths resolve against its directory.
-pub fn read_observation(path: &Path) -> anyhow::Result<Observation> {
-    let text =
-        std::fs::read_to_string(path).with_context(|| format!("reading {}", path.display()))?;
-    let file: ObservationFile = serde_json::from_str(&text).map_err(|e| {
-        anyhow!(
-            "{}: not an observation file ({e}); expected {{\"images\": [...], \"state\": [...], \"prompt\": \"...\"}}",
-            path.display()
-        )
-    })?;
-    if file.images.iter().all(Option::is_none) {
-        return Err(anyhow!("{}: `images` lists no image", path.display()));
-    }
-    let base = path.parent().unwrap_or(Path::new(""));
-    let images = file
-        .images
-        .iter()
-        .map(|p| match p {
-            Some(p) => read_rgb(&base.join(p)),
-            None => Ok(RgbImage::black(0, 0)),
-        })
-        .collect::<Result<Vec<_>, _>>()?;
-    Ok(Observation {
-        images,
-        state: file.state,
-        prompt: file.prompt,
-    })
 }
 
 pub fn run(args: &ForwardArgs) -> anyhow::Result<()> {

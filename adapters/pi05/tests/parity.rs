@@ -14,8 +14,7 @@ use std::sync::Arc;
 
 use ecovla_core::checkpoint::Checkpoint;
 use ecovla_core::config::Config;
-use ecovla_core::episode::read_rgb;
-use ecovla_core::observation::{Observation, RgbImage};
+use ecovla_core::episode::read_observation;
 use ecovla_core::tensor::Tensor;
 use ecovla_kernels::cpu::Cpu;
 
@@ -29,33 +28,6 @@ fn config() -> Config {
         fixtures().join("tiny-pi05").display()
     );
     Config::parse(&text, Path::new("parity.toml")).unwrap()
-}
-
-/// `{"images": [...], "state": [...], "prompt": "..."}`; a `null` image is an absent camera.
-fn read_observation(path: &Path) -> Observation {
-    let v: serde_json::Value =
-        serde_json::from_str(&std::fs::read_to_string(path).unwrap()).unwrap();
-    let dir = path.parent().unwrap();
-    let images = v["images"]
-        .as_array()
-        .unwrap()
-        .iter()
-        .map(|p| match p.as_str() {
-            None => RgbImage::black(0, 0),
-            Some(name) => read_rgb(&dir.join(name)).unwrap(),
-        })
-        .collect();
-    let state = v["state"]
-        .as_array()
-        .unwrap()
-        .iter()
-        .map(|x| x.as_f64().unwrap() as f32)
-        .collect();
-    Observation {
-        images,
-        state,
-        prompt: v["prompt"].as_str().unwrap().to_string(),
-    }
 }
 
 fn max_abs(t: &[f32]) -> f32 {
@@ -93,7 +65,7 @@ fn inspect_matches_lerobot_on_the_tiny_checkpoint() {
     let cpu = Arc::new(Cpu::new(Some(2)));
     let mut policy = ecovla_pi05::build_policy(&config(), cpu).unwrap();
     for n in 0..2 {
-        let obs = read_observation(&fixtures().join(format!("obs/obs{n}.json")));
+        let obs = read_observation(&fixtures().join(format!("obs/obs{n}.json"))).unwrap();
         let noise = Checkpoint::open(fixtures().join(format!("obs/noise{n}.safetensors")))
             .unwrap()
             .get("noise")
@@ -205,7 +177,7 @@ fn rounded_fixture(dir: &Path, as_bf16: bool) {
 #[test]
 fn bf16_weights_give_the_same_actions_as_their_f32_values() {
     let tmp = tempfile::tempdir().unwrap();
-    let obs = read_observation(&fixtures().join("obs/obs0.json"));
+    let obs = read_observation(&fixtures().join("obs/obs0.json")).unwrap();
     let noise = Checkpoint::open(fixtures().join("obs/noise0.safetensors"))
         .unwrap()
         .get("noise")

@@ -2,7 +2,9 @@
 //! stream, or a recorded folder of frames.
 
 pub mod folder;
+pub mod observation_file;
 pub mod synthetic;
 
 pub use folder::{read_rgb, write_png, EpisodeError, FolderEpisode};
+pub use observation_file::read_observation;
 pub use synthetic::{Phase, PhaseAt, PhaseKind, SyntheticConfig, SyntheticEpisode};

@@ -6,7 +6,6 @@ use std::path::{Path, PathBuf};
 use std::sync::Arc;
 
 use ecovla_core::config::Config;
-use ecovla_core::episode::read_rgb;
 use ecovla_core::observation::Observation;
 use ecovla_kernels::cpu::Cpu;
 
@@ -28,28 +27,9 @@ pub fn portable_cpu() -> Arc<Cpu> {
     )
 }
 
-/// `{"images": [...], "state": [...], "prompt": "..."}`, image paths relative to the JSON.
+/// An observation file of the fixtures (the format `ecovla forward --obs` reads).
 pub fn read_observation(path: &Path) -> Observation {
-    let text = std::fs::read_to_string(path).unwrap_or_else(|e| panic!("{}: {e}", path.display()));
-    let v: serde_json::Value = serde_json::from_str(&text).unwrap();
-    let dir = path.parent().unwrap();
-    let images = v["images"]
-        .as_array()
-        .expect("images")
-        .iter()
-        .map(|p| read_rgb(&dir.join(p.as_str().unwrap())).unwrap())
-        .collect();
-    let state = v["state"]
-        .as_array()
-        .expect("state")
-        .iter()
-        .map(|x| x.as_f64().unwrap() as f32)
-        .collect();
-    Observation {
-        images,
-        state,
-        prompt: v["prompt"].as_str().expect("prompt").to_string(),
-    }
+    ecovla_core::episode::read_observation(path).unwrap_or_else(|e| panic!("{e}"))
 }
 
 /// The `obs*.json` files of a fixture directory, sorted.
