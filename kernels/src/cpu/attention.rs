@@ -18,12 +18,13 @@
 //! Optional energy output: `energy[c] += Σ_i out[i, c]²` over all query rows, for every output
 //! channel `c` (present heads × d), the EAP statistic of the o_proj input.
 
+use std::ops::Range;
+
 use rayon::prelude::*;
 
 use crate::cpu::activation::{exp1, Simd};
-use crate::cpu::norm::fmadd;
+use crate::cpu::gemm::driver::MicroKernel;
 use crate::cpu::reduce::channel_energy;
-use crate::cpu::softmax::{exp_shift_sum, row_max};
 use crate::cpu::Cpu;
 use crate::error::{check_indices, check_len};
 use crate::KernelError;
@@ -161,10 +162,8 @@ impl<'a> AttentionParams<'a> {
     }
 }
 
-/// Key tile width of the online softmax.
-const BK: usize = 64;
-/// Largest query tile.
-const BQ_MAX: usize = 32;
+/// Keys per tile of the online softmax: a multiple of every microkernel's `mr` (4, 6, 12).
+const BK: usize = 96;
 
 /// `out = softmax(scale · q kᵀ + mask) v` per present head; see the module docs for layouts.
 /// With `energy`, also `energy[c] += Σ_i out[i,c]²` (`Hq_present · d` entries).
@@ -216,55 +215,37 @@ pub fn attention(
         return Ok(());
     }
 
-    // Kᵀ per kv head in contiguous key tiles, zero-padded: kt[slot][tile][c][jj] with key
-    // j = tile·BK + jj, so one tile's scores read one d × BK block.
-    let n_tiles = sk.div_ceil(BK);
-    let n_kv = layout.n_kv_present();
-    let mut kt = vec![0.0f32; n_kv * n_tiles * d * BK];
-    let transpose = |(slot, dst): (usize, &mut [f32])| {
-        for (j, row) in k.chunks_exact(kv_stride).enumerate() {
-            let block = &mut dst[(j / BK) * d * BK..];
-            for (c, &x) in row[slot * d..(slot + 1) * d].iter().enumerate() {
-                block[c * BK + j % BK] = x;
-            }
-        }
-    };
-    if cpu.threads() > 1 && n_kv > 1 && k.len() >= 65_536 {
-        cpu.pool().install(|| {
-            kt.par_chunks_mut(n_tiles * d * BK)
-                .enumerate()
-                .for_each(transpose)
-        });
-    } else {
-        kt.chunks_mut(n_tiles * d * BK)
-            .enumerate()
-            .for_each(transpose);
+    let ker = MicroKernel::for_isa(cpu.isa());
+    let plan = Plan::new(cpu, ker, params, q, k, v, sk, scale);
+    // Rows of one kv slot: (query i, present head p) for every present head reading it,
+    // query-major, so under MQA/GQA the heads sharing K/V are the columns of one product.
+    let mut slot_heads = vec![Vec::new(); plan.n_kv];
+    for p in 0..layout.n_q_present() {
+        slot_heads[layout.kv_slot(p)].push(p);
     }
-
-    let plan = Plan {
-        layout,
-        q,
-        v,
-        kt: &kt,
-        sq,
-        sk,
-        n_tiles,
-        d,
-        q_stride,
-        kv_stride,
-        mask: params.mask,
-        key_valid: params.key_valid,
-        scale,
-        simd: Simd::for_isa(cpu.isa()),
-    };
-    // Query tiles small enough that every thread gets a few.
-    let bq = sq.div_ceil(4 * cpu.threads()).clamp(1, BQ_MAX);
-    let run = |(t, tile): (usize, &mut [f32])| plan.tile(t * bq, tile);
-    if cpu.threads() > 1 && sq > bq {
+    let panels: Vec<RowPanel<'_>> = slot_heads
+        .iter()
+        .enumerate()
+        .flat_map(|(slot, heads)| {
+            let rows = sq * heads.len();
+            (0..rows).step_by(ker.nr).map(move |r0| RowPanel {
+                slot,
+                heads,
+                rows: r0..(r0 + ker.nr).min(rows),
+            })
+        })
+        .collect();
+    let results: Vec<Vec<f32>> = if cpu.threads() > 1 && panels.len() > 1 {
         cpu.pool()
-            .install(|| out.par_chunks_mut(bq * q_stride).enumerate().for_each(run));
+            .install(|| panels.par_iter().map(|b| plan.panel(b)).collect())
     } else {
-        out.chunks_mut(bq * q_stride).enumerate().for_each(run);
+        panels.iter().map(|b| plan.panel(b)).collect()
+    };
+    for (b, rows) in panels.iter().zip(&results) {
+        for (r, row) in b.rows.clone().zip(rows.chunks_exact(d)) {
+            let (i, p) = b.row(r);
+            out[i * q_stride + p * d..][..d].copy_from_slice(row);
+        }
     }
     if let Some(e) = energy {
         channel_energy(cpu, out, e)?;
@@ -272,41 +253,112 @@ pub fn attention(
     Ok(())
 }
 
-/// Validated operands of one call.
+/// At most `nr` rows of kv slot `slot`; row `r` is query `r / heads.len()` of present
+/// head `heads[r % heads.len()]`.
+struct RowPanel<'a> {
+    slot: usize,
+    heads: &'a [usize],
+    rows: Range<usize>,
+}
+
+impl RowPanel<'_> {
+    /// `(query, present head)` of slot row `r`.
+    fn row(&self, r: usize) -> (usize, usize) {
+        (r / self.heads.len(), self.heads[r % self.heads.len()])
+    }
+}
+
+/// Validated operands of one call, with K and V packed once as GEMM A micro-panels.
+///
+/// Everything runs transposed, on the GEMM microkernel (`mr × nr` tiles), one panel of
+/// `nr` query rows at a time (the columns below):
+/// - `Sᵀ = K · (scale·Q)ᵀ` for one tile of `BK` keys (depth `d`): `BK × nr`, key-major;
+/// - the online softmax down each column (a query row), `nr` lanes at a time, turns `Sᵀ`
+///   into `Pᵀ` in place: `Pᵀ` is then already a packed B panel of depth `nk` keys;
+/// - `accᵀ += Vᵀ · Pᵀ`: `d × nr` (channels padded to whole `mr` panels).
+///
+/// Layouts, decided here, per slot and key tile `t` (keys `t·BK ..`, past `sk` zero):
+/// `kp[slot][t][kr][c][kk]` is channel `c` of the tile's key `kr·mr + kk` (`BK / mr`
+/// panels of `d × mr`); `vp[slot][t][cr][jj][cc]` is channel `cr·mr + cc` of the tile's
+/// key `jj` (`dpad / mr` panels of `BK × mr`, channels past `d` zero).
 struct Plan<'a> {
-    layout: &'a HeadLayout<'a>,
+    ker: &'static MicroKernel,
     q: &'a [f32],
-    v: &'a [f32],
-    kt: &'a [f32],
-    sq: usize,
-    sk: usize,
+    kp: Vec<f32>,
+    vp: Vec<f32>,
+    n_kv: usize,
     n_tiles: usize,
+    sk: usize,
     d: usize,
+    /// `d` rounded up to whole `mr` panels: the rows of `accᵀ`.
+    dpad: usize,
     q_stride: usize,
-    kv_stride: usize,
     mask: Mask<'a>,
     key_valid: Option<&'a [bool]>,
     scale: f32,
     simd: Simd,
 }
 
-impl Plan<'_> {
-    /// Output rows `i0 .. i0 + tile.len() / q_stride`, all present heads.
-    fn tile(&self, i0: usize, tile: &mut [f32]) {
-        match self.simd {
-            Simd::Scalar => self.tile_g::<false>(i0, tile),
-            #[cfg(target_arch = "x86_64")]
-            // SAFETY: `Simd::Avx2` is only constructed after detecting AVX2 and FMA.
-            Simd::Avx2 => unsafe { self.tile_avx2(i0, tile) },
-            #[cfg(not(target_arch = "x86_64"))]
-            Simd::Avx2 => unreachable!("Simd::Avx2 is never selected off x86-64"),
+impl<'a> Plan<'a> {
+    #[allow(clippy::too_many_arguments)]
+    fn new(
+        cpu: &Cpu,
+        ker: &'static MicroKernel,
+        params: &AttentionParams<'a>,
+        q: &'a [f32],
+        k: &[f32],
+        v: &[f32],
+        sk: usize,
+        scale: f32,
+    ) -> Self {
+        debug_assert!(BK.is_multiple_of(ker.mr));
+        let layout = &params.layout;
+        let d = layout.head_dim;
+        let mr = ker.mr;
+        let n_kv = layout.n_kv_present();
+        let kv_stride = n_kv * d;
+        let dpad = d.next_multiple_of(mr);
+        let n_tiles = sk.div_ceil(BK);
+        let mut kp = vec![0.0f32; n_kv * n_tiles * BK * d];
+        let mut vp = vec![0.0f32; n_kv * n_tiles * BK * dpad];
+        // One key tile of one slot: its K panels and its V panels.
+        let pack = |(idx, (kdst, vdst)): (usize, (&mut [f32], &mut [f32]))| {
+            let (slot, j0) = (idx / n_tiles, (idx % n_tiles) * BK);
+            for jj in 0..(sk - j0).min(BK) {
+                let at = (j0 + jj) * kv_stride + slot * d;
+                let kpanel = &mut kdst[(jj / mr) * d * mr..];
+                for (c, &x) in k[at..at + d].iter().enumerate() {
+                    kpanel[c * mr + jj % mr] = x;
+                }
+                for (c, &x) in v[at..at + d].iter().enumerate() {
+                    vdst[((c / mr) * BK + jj) * mr + c % mr] = x;
+                }
+            }
+        };
+        let kchunks = kp.chunks_mut(BK * d);
+        let vchunks = vp.chunks_mut(BK * dpad);
+        if cpu.threads() > 1 && n_kv * n_tiles > 1 && k.len() >= 16_384 {
+            let tiles: Vec<_> = kchunks.zip(vchunks).enumerate().collect();
+            cpu.pool().install(|| tiles.into_par_iter().for_each(pack));
+        } else {
+            kchunks.zip(vchunks).enumerate().for_each(pack);
         }
-    }
-
-    #[cfg(target_arch = "x86_64")]
-    #[target_feature(enable = "avx2,fma")]
-    unsafe fn tile_avx2(&self, i0: usize, tile: &mut [f32]) {
-        self.tile_g::<true>(i0, tile)
+        Self {
+            ker,
+            q,
+            kp,
+            vp,
+            n_kv,
+            sk,
+            d,
+            dpad,
+            n_tiles,
+            q_stride: layout.n_q_present() * d,
+            mask: params.mask,
+            key_valid: params.key_valid,
+            scale,
+            simd: Simd::for_isa(cpu.isa()),
+        }
     }
 
     /// Whether query `i` may attend key `j < sk`.
@@ -320,7 +372,7 @@ impl Plan<'_> {
         by_mask && self.key_valid.is_none_or(|kv| kv[j])
     }
 
-    /// Keys `j ≥` the returned bound are masked for every query of rows `i0..i1`.
+    /// Keys `j ≥` the returned bound are masked for every query `< i1`.
     fn key_end(&self, i1: usize) -> usize {
         match self.mask {
             Mask::Causal { offset } => (offset + i1).min(self.sk),
@@ -328,157 +380,216 @@ impl Plan<'_> {
         }
     }
 
-    /// Whether the whole key tile `j0 .. j0 + BK` is admissible for query `i` without checks.
+    /// Whether keys `j0 .. j0 + nk` are all admissible for every query `≥ i`.
     #[inline(always)]
-    fn tile_unmasked(&self, i: usize, j0: usize) -> bool {
-        j0 + BK <= self.sk
-            && self.key_valid.is_none()
+    fn tile_unmasked(&self, i: usize, j0: usize, nk: usize) -> bool {
+        self.key_valid.is_none()
             && match self.mask {
                 Mask::Full => true,
-                Mask::Causal { offset } => j0 + BK - 1 <= offset + i,
+                Mask::Causal { offset } => j0 + nk <= offset + i + 1,
                 Mask::Block { .. } => false,
             }
     }
 
-    #[inline(always)]
-    fn tile_g<const F: bool>(&self, i0: usize, tile: &mut [f32]) {
-        let d = self.d;
-        let nq = tile.len() / self.q_stride;
-        debug_assert!(i0 + nq <= self.sq);
-        let kend = self.key_end(i0 + nq);
-        // Per query row: running max `m`, normaliser `l`, unnormalised output `acc`; the
-        // scaled query rows of the current head in `qs`; one row of scores in `s`.
-        let mut m = vec![f32::NEG_INFINITY; nq];
-        let mut l = vec![0.0f32; nq];
-        let mut acc = vec![0.0f32; nq * d];
-        let mut qs = vec![0.0f32; nq * d];
-        let mut s = [0.0f32; BK];
-        let tile_len = d * BK;
-        for p in 0..self.layout.n_q_present() {
-            let slot = self.layout.kv_slot(p);
-            let kt = &self.kt[slot * self.n_tiles * tile_len..][..self.n_tiles * tile_len];
-            m.fill(f32::NEG_INFINITY);
-            l.fill(0.0);
-            acc.fill(0.0);
-            for (r, qr) in qs.chunks_exact_mut(d).enumerate() {
-                let src = &self.q[(i0 + r) * self.q_stride + p * d..][..d];
-                qr.iter_mut()
-                    .zip(src)
-                    .for_each(|(a, &b)| *a = b * self.scale);
+    /// The normalized output rows of one panel, `rows.len() × d`.
+    fn panel(&self, b: &RowPanel<'_>) -> Vec<f32> {
+        let (ker, d, dpad) = (self.ker, self.d, self.dpad);
+        let (mr, nr) = (ker.mr, ker.nr);
+        let rows = b.rows.len();
+        let query = |n: usize| b.row(b.rows.start + n).0;
+        // (scale·Q)ᵀ as a B micro-panel of depth d (columns past the panel's rows are zero).
+        let mut qb = vec![0.0f32; d * nr];
+        for n in 0..rows {
+            let (i, p) = b.row(b.rows.start + n);
+            let src = &self.q[i * self.q_stride + p * d..][..d];
+            for (c, &x) in src.iter().enumerate() {
+                qb[c * nr + n] = x * self.scale;
             }
-            // Key tiles outside, query rows inside: a K/V tile stays in cache for all rows.
-            for j0 in (0..kend).step_by(BK) {
-                let ktile = &kt[(j0 / BK) * tile_len..][..tile_len];
-                let nk = (kend - j0).min(BK);
-                for r in 0..nq {
-                    let i = i0 + r;
-                    score_tile::<F>(&qs[r * d..(r + 1) * d], ktile, &mut s);
-                    if !self.tile_unmasked(i, j0) {
-                        for (jj, sv) in s.iter_mut().enumerate() {
-                            let j = j0 + jj;
-                            if j >= kend || !self.allowed(i, j) {
-                                *sv = f32::NEG_INFINITY;
-                            }
+        }
+        let kp = &self.kp[b.slot * self.n_tiles * BK * d..];
+        let vp = &self.vp[b.slot * self.n_tiles * BK * dpad..];
+        // Per column: running max `m`, normaliser `l`; unnormalised output `accᵀ`.
+        let mut st = ColumnSoftmax::new(nr);
+        let mut acc = vec![0.0f32; dpad * nr];
+        let mut s = vec![0.0f32; BK * nr];
+        let (i_first, i_last) = (query(0), query(rows - 1));
+        let kend = self.key_end(i_last + 1);
+        for j0 in (0..kend).step_by(BK) {
+            let nk = (kend - j0).min(BK);
+            let (kt, vt) = (&kp[j0 * d..][..BK * d], &vp[j0 * dpad..][..BK * dpad]);
+            for kr in 0..nk.div_ceil(mr) {
+                // SAFETY: key panel `kr` of the tile holds d × mr floats; `qb` is a full B
+                // panel of depth d; the mr × nr tile at row kr·mr of `s` (BK × nr, BK a
+                // multiple of mr) lies inside it.
+                unsafe {
+                    (ker.run)(
+                        d,
+                        kt[kr * d * mr..].as_ptr(),
+                        qb.as_ptr(),
+                        s.as_mut_ptr().add(kr * mr * nr),
+                        nr,
+                        false,
+                    )
+                };
+            }
+            let s = &mut s[..nk * nr];
+            if !self.tile_unmasked(i_first, j0, nk) {
+                for (jj, srow) in s.chunks_exact_mut(nr).enumerate() {
+                    for (n, sv) in srow[..rows].iter_mut().enumerate() {
+                        if !self.allowed(query(n), j0 + jj) {
+                            *sv = f32::NEG_INFINITY;
                         }
                     }
-                    let tmax = row_max(self.simd, &s);
-                    if tmax == f32::NEG_INFINITY {
-                        continue; // nothing admissible in this tile
-                    }
-                    let m_new = m[r].max(tmax);
-                    let corr = if m[r] == f32::NEG_INFINITY {
-                        0.0
-                    } else {
-                        exp1(m[r] - m_new)
-                    };
-                    let sum = exp_shift_sum(self.simd, &mut s, m_new);
-                    l[r] = l[r] * corr + sum;
-                    let accr = &mut acc[r * d..(r + 1) * d];
-                    if corr != 1.0 {
-                        accr.iter_mut().for_each(|a| *a *= corr);
-                    }
-                    pv_accumulate::<F>(
-                        &s[..nk],
-                        self.v,
-                        self.kv_stride,
-                        j0 * self.kv_stride + slot * d,
-                        accr,
-                    );
-                    m[r] = m_new;
                 }
             }
-            for r in 0..nq {
-                let orow = &mut tile[r * self.q_stride + p * d..][..d];
-                if l[r] > 0.0 {
-                    let inv = 1.0 / l[r];
-                    orow.iter_mut()
-                        .zip(&acc[r * d..(r + 1) * d])
-                        .for_each(|(o, &a)| *o = a * inv);
-                } else {
-                    orow.fill(0.0); // no admissible key
+            st.update(self.simd, s, &mut acc);
+            for cr in 0..dpad / mr {
+                // SAFETY: channel panel `cr` of the tile holds BK ≥ nk rows of mr floats;
+                // `s` is a full B panel of depth nk; the mr × nr tile at row cr·mr of
+                // `acc` (dpad × nr) lies inside it.
+                unsafe {
+                    (ker.run)(
+                        nk,
+                        vt[cr * BK * mr..].as_ptr(),
+                        s.as_ptr(),
+                        acc.as_mut_ptr().add(cr * mr * nr),
+                        nr,
+                        true,
+                    )
+                };
+            }
+        }
+        let mut out = vec![0.0f32; rows * d];
+        for (n, o) in out.chunks_exact_mut(d).enumerate() {
+            let l = st.l[n];
+            if l > 0.0 {
+                let inv = 1.0 / l;
+                for (c, o) in o.iter_mut().enumerate() {
+                    *o = acc[c * nr + n] * inv;
+                }
+            } // else no admissible key: the row stays zero
+        }
+        out
+    }
+}
+
+/// Online-softmax state of `nr` columns (query rows): running max `m`, normaliser `l`.
+struct ColumnSoftmax {
+    m: Vec<f32>,
+    l: Vec<f32>,
+    corr: Vec<f32>,
+}
+
+impl ColumnSoftmax {
+    fn new(nr: usize) -> Self {
+        Self {
+            m: vec![f32::NEG_INFINITY; nr],
+            l: vec![0.0; nr],
+            corr: vec![0.0; nr],
+        }
+    }
+
+    /// One key tile: `s` holds `nk` rows of scores for the `nr` columns (`−inf`: masked).
+    /// Per column, `m' = max(m, max_j s)`, `s ← exp(s − m')` (0 where masked, and for a
+    /// column with nothing admissible yet), `l ← l·e^{m−m'} + Σ_j s`, and the column of
+    /// `acc` (`rows × nr`) is rescaled by `e^{m−m'}`.
+    fn update(&mut self, simd: Simd, s: &mut [f32], acc: &mut [f32]) {
+        match simd {
+            Simd::Scalar => self.update_scalar(s, acc),
+            #[cfg(target_arch = "x86_64")]
+            // SAFETY: `Simd::Avx2` is only constructed after detecting AVX2 and FMA.
+            Simd::Avx2 => unsafe { self.update_avx2(s, acc) },
+            #[cfg(not(target_arch = "x86_64"))]
+            Simd::Avx2 => unreachable!("Simd::Avx2 is never selected off x86-64"),
+        }
+    }
+
+    fn update_scalar(&mut self, s: &mut [f32], acc: &mut [f32]) {
+        let nr = self.m.len();
+        for n in 0..nr {
+            let tmax = s[n..]
+                .iter()
+                .step_by(nr)
+                .fold(f32::NEG_INFINITY, |a, &b| a.max(b));
+            let m_new = self.m[n].max(tmax);
+            // A column with nothing admissible so far keeps m = −inf and adds exp(−inf) = 0.
+            let shift = if m_new == f32::NEG_INFINITY {
+                0.0
+            } else {
+                m_new
+            };
+            let corr = exp1(self.m[n] - shift);
+            let mut sum = 0.0f32;
+            for v in s[n..].iter_mut().step_by(nr) {
+                *v = exp1(*v - shift);
+                sum += *v;
+            }
+            self.l[n] = self.l[n] * corr + sum;
+            self.m[n] = m_new;
+            self.corr[n] = corr;
+        }
+        if self.corr.iter().any(|&c| c != 1.0) {
+            for row in acc.chunks_exact_mut(nr) {
+                row.iter_mut().zip(&self.corr).for_each(|(a, &c)| *a *= c);
+            }
+        }
+    }
+
+    /// [`Self::update_scalar`] 8 columns at a time (`nr` is a multiple of 8 on this path).
+    ///
+    /// # Safety
+    /// AVX2 and FMA are available.
+    #[cfg(target_arch = "x86_64")]
+    #[target_feature(enable = "avx2,fma")]
+    unsafe fn update_avx2(&mut self, s: &mut [f32], acc: &mut [f32]) {
+        use crate::cpu::activation::avx2::exp8;
+        use std::arch::x86_64::*;
+        let nr = self.m.len();
+        debug_assert!(nr.is_multiple_of(8));
+        let nk = s.len() / nr;
+        let neg_inf = _mm256_set1_ps(f32::NEG_INFINITY);
+        let mut all_one = true;
+        for g in (0..nr).step_by(8) {
+            // SAFETY (all loads/stores below): `g + 8 ≤ nr`, `s` holds nk rows of nr floats,
+            // `m`, `l`, `corr` hold nr floats.
+            unsafe {
+                let mut tmax = neg_inf;
+                for jj in 0..nk {
+                    tmax = _mm256_max_ps(tmax, _mm256_loadu_ps(s.as_ptr().add(jj * nr + g)));
+                }
+                let m_old = _mm256_loadu_ps(self.m.as_ptr().add(g));
+                let m_new = _mm256_max_ps(m_old, tmax);
+                let none = _mm256_cmp_ps::<_CMP_EQ_OQ>(m_new, neg_inf);
+                let shift = _mm256_blendv_ps(m_new, _mm256_setzero_ps(), none);
+                let corr = exp8(_mm256_sub_ps(m_old, shift));
+                let mut sum = _mm256_setzero_ps();
+                for jj in 0..nk {
+                    let p = s.as_mut_ptr().add(jj * nr + g);
+                    let e = exp8(_mm256_sub_ps(_mm256_loadu_ps(p), shift));
+                    _mm256_storeu_ps(p, e);
+                    sum = _mm256_add_ps(sum, e);
+                }
+                let l = _mm256_loadu_ps(self.l.as_ptr().add(g));
+                _mm256_storeu_ps(self.l.as_mut_ptr().add(g), _mm256_fmadd_ps(l, corr, sum));
+                _mm256_storeu_ps(self.m.as_mut_ptr().add(g), m_new);
+                _mm256_storeu_ps(self.corr.as_mut_ptr().add(g), corr);
+                let ones = _mm256_cmp_ps::<_CMP_EQ_OQ>(corr, _mm256_set1_ps(1.0));
+                all_one &= _mm256_movemask_ps(ones) == 0xff;
+            }
+        }
+        if !all_one {
+            for row in acc.chunks_exact_mut(nr) {
+                for g in (0..nr).step_by(8) {
+                    // SAFETY: `g + 8 ≤ nr = row.len()`.
+                    unsafe {
+                        let p = row.as_mut_ptr().add(g);
+                        let c = _mm256_loadu_ps(self.corr.as_ptr().add(g));
+                        _mm256_storeu_ps(p, _mm256_mul_ps(_mm256_loadu_ps(p), c));
+                    }
                 }
             }
         }
     }
-}
-
-/// `s[jj] = Σ_c qs[c] · ktile[c·BK + jj]` for the `BK` keys of one tile (accumulators stay in
-/// registers: `BK` lanes, one broadcast query value per step).
-#[inline(always)]
-fn score_tile<const F: bool>(qs: &[f32], ktile: &[f32], s: &mut [f32; BK]) {
-    let mut a = [0.0f32; BK];
-    for (krow, &qv) in ktile.chunks_exact(BK).zip(qs) {
-        for l in 0..BK {
-            a[l] = fmadd::<F>(qv, krow[l], a[l]);
-        }
-    }
-    *s = a;
-}
-
-/// `acc[c] += Σ_jj p[jj] · v[base + jj·stride + c]`, channels in register blocks of 32,
-/// then one of 16 and one of 8 (head dims such as 48 or 72 stay vectorized), then singles.
-#[inline(always)]
-fn pv_accumulate<const F: bool>(p: &[f32], v: &[f32], stride: usize, base: usize, acc: &mut [f32]) {
-    let d = acc.len();
-    let mut c0 = 0;
-    while c0 + 32 <= d {
-        pv_block::<F, 32>(p, v, stride, base + c0, &mut acc[c0..c0 + 32]);
-        c0 += 32;
-    }
-    if c0 + 16 <= d {
-        pv_block::<F, 16>(p, v, stride, base + c0, &mut acc[c0..c0 + 16]);
-        c0 += 16;
-    }
-    if c0 + 8 <= d {
-        pv_block::<F, 8>(p, v, stride, base + c0, &mut acc[c0..c0 + 8]);
-        c0 += 8;
-    }
-    for c in c0..d {
-        pv_block::<F, 1>(p, v, stride, base + c, &mut acc[c..c + 1]);
-    }
-}
-
-/// One register block of [`pv_accumulate`]: `CB` channels read from `v[vbase + jj·stride ..]`.
-/// Masked keys have `p = 0` and add `0 · v` (V rows are finite activations); a branch to skip
-/// them costs more than the FMAs (it kept the block out of registers: ~25% of π0.5's expert
-/// stage).
-#[inline(always)]
-fn pv_block<const F: bool, const CB: usize>(
-    p: &[f32],
-    v: &[f32],
-    stride: usize,
-    vbase: usize,
-    acc: &mut [f32],
-) {
-    let mut a: [f32; CB] = acc.try_into().expect("CB channels");
-    for (jj, &pj) in p.iter().enumerate() {
-        let o = vbase + jj * stride;
-        let vr: &[f32; CB] = v[o..o + CB].try_into().expect("CB channels");
-        for l in 0..CB {
-            a[l] = fmadd::<F>(pj, vr[l], a[l]);
-        }
-    }
-    acc.copy_from_slice(&a);
 }
 
 #[cfg(test)]
