@@ -294,11 +294,9 @@ impl Pi05Backbone {
     }
 }
 
-impl Backbone for Pi05Backbone {
-    type Prepared = Pi05Prepared;
-    type Output = PrefixCache;
-
-    fn prepare(&mut self, obs: &Observation) -> Result<Pi05Prepared, ModelError> {
+impl Pi05Backbone {
+    /// Prompt tokens, SigLIP features and their projection for one observation.
+    fn encode(&mut self, obs: &Observation) -> Result<Pi05Prepared, ModelError> {
         let slots = self.cfg.cameras.len();
         if obs.images.len() > slots {
             return Err(ModelError::Input {
@@ -403,20 +401,8 @@ impl Backbone for Pi05Backbone {
         })
     }
 
-    fn vision_features<'a>(&self, p: &'a Pi05Prepared) -> FeatureView<'a> {
-        let dim = self.cfg.vision.hidden;
-        FeatureView {
-            data: &p.valid_features,
-            tokens: p.valid_features.len() / dim,
-            dim,
-        }
-    }
-
-    fn prunable_blocks(&self) -> &[BlockDescriptor] {
-        &self.blocks
-    }
-
-    fn forward(
+    /// The prefix pass: its K/V cache, layer by layer.
+    fn prefix(
         &mut self,
         p: &Pi05Prepared,
         mut pass: LlmPass<'_>,
@@ -443,6 +429,35 @@ impl Backbone for Pi05Backbone {
             n_valid: valid.iter().filter(|v| **v).count(),
             key_valid: padded.then_some(valid),
         })
+    }
+}
+
+impl Backbone for Pi05Backbone {
+    type Prepared = Pi05Prepared;
+    type Output = PrefixCache;
+
+    fn prepare(&mut self, obs: &Observation) -> Result<Pi05Prepared, ModelError> {
+        let cpu = self.cpu.clone();
+        cpu.pool().install(|| self.encode(obs))
+    }
+
+    fn vision_features<'a>(&self, p: &'a Pi05Prepared) -> FeatureView<'a> {
+        let dim = self.cfg.vision.hidden;
+        FeatureView {
+            data: &p.valid_features,
+            tokens: p.valid_features.len() / dim,
+            dim,
+        }
+    }
+
+    fn prunable_blocks(&self) -> &[BlockDescriptor] {
+        &self.blocks
+    }
+
+    fn forward(&mut self, p: &Pi05Prepared, pass: LlmPass<'_>) -> Result<PrefixCache, ModelError> {
+        // On the pool, so the kernels' parallel loops do not cross threads (`Cpu::pool`).
+        let cpu = self.cpu.clone();
+        cpu.pool().install(|| self.prefix(p, pass))
     }
 
     fn flops(&self, p: &Pi05Prepared, pattern: Option<&PruningPattern>) -> BackboneFlops {
@@ -932,7 +947,10 @@ impl ActionExpert for Pi05Expert {
             Some(n) => n,
             None => self.draw_noise(),
         };
-        let sample = self.sample_with_noise(cache, noise)?;
+        let cpu = self.cpu.clone();
+        let sample = cpu
+            .pool()
+            .install(|| self.sample_with_noise(cache, noise))?;
         let chunk = self.finish(&sample.normalized);
         self.last = Some(sample);
         Ok(chunk)
