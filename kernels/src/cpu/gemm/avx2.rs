@@ -22,7 +22,6 @@ pub(crate) const NR: usize = 16;
 /// The CPU supports AVX2 and FMA; `a` points to `kc · 6` floats, `b` to `kc · 16` floats,
 /// `c` to a `6 × 16` tile with row stride `ldc` valid for reads and writes.
 #[cfg(target_arch = "x86_64")]
-#[target_feature(enable = "avx2,fma")]
 pub(crate) unsafe fn kernel(
     kc: usize,
     a: *const f32,
@@ -31,7 +30,37 @@ pub(crate) unsafe fn kernel(
     ldc: usize,
     accumulate: bool,
 ) {
-    let mut acc = [[_mm256_setzero_ps(); 2]; MR];
+    // SAFETY: forwarded caller contract.
+    unsafe { kernel_rows::<MR>(kc, a, b, c, ldc, accumulate) }
+}
+
+/// The kernels of the first `R = 1 ..= 6` rows of a panel, by `R − 1`: an edge panel
+/// (`m mod 6` rows) computes and writes only its rows.
+#[cfg(target_arch = "x86_64")]
+pub(crate) static EDGE: [super::driver::KernelFn; MR] = [
+    kernel_rows::<1>,
+    kernel_rows::<2>,
+    kernel_rows::<3>,
+    kernel_rows::<4>,
+    kernel_rows::<5>,
+    kernel_rows::<6>,
+];
+
+/// Rows `0..R` of [`kernel`] (the A panel keeps its stride of 6).
+///
+/// # Safety
+/// As [`kernel`], with `c` valid for `R` rows.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2,fma")]
+unsafe fn kernel_rows<const R: usize>(
+    kc: usize,
+    a: *const f32,
+    b: *const f32,
+    c: *mut f32,
+    ldc: usize,
+    accumulate: bool,
+) {
+    let mut acc = [[_mm256_setzero_ps(); 2]; R];
     let mut a = a;
     let mut b = b;
     for _ in 0..kc {
@@ -49,7 +78,7 @@ pub(crate) unsafe fn kernel(
         }
     }
     for (i, acc_i) in acc.iter().enumerate() {
-        // SAFETY: row `i < 6` of the tile is valid for 16 floats (caller contract).
+        // SAFETY: row `i < R` of the tile is valid for 16 floats (caller contract).
         unsafe {
             let crow = c.add(i * ldc);
             let (mut v0, mut v1) = (acc_i[0], acc_i[1]);

@@ -13,7 +13,6 @@ pub(crate) const NR: usize = 32;
 /// The CPU supports AVX-512F; `a` points to `kc · 12` floats, `b` to `kc · 32` floats,
 /// `c` to a `12 × 32` tile with row stride `ldc` valid for reads and writes.
 #[cfg(target_arch = "x86_64")]
-#[target_feature(enable = "avx512f")]
 pub(crate) unsafe fn kernel(
     kc: usize,
     a: *const f32,
@@ -22,7 +21,43 @@ pub(crate) unsafe fn kernel(
     ldc: usize,
     accumulate: bool,
 ) {
-    let mut acc = [[_mm512_setzero_ps(); 2]; MR];
+    // SAFETY: forwarded caller contract.
+    unsafe { kernel_rows::<MR>(kc, a, b, c, ldc, accumulate) }
+}
+
+/// The kernels of the first `R = 1 ..= 12` rows of a panel, by `R − 1`: an edge panel
+/// (`m mod 12` rows) computes and writes only its rows.
+#[cfg(target_arch = "x86_64")]
+pub(crate) static EDGE: [super::driver::KernelFn; MR] = [
+    kernel_rows::<1>,
+    kernel_rows::<2>,
+    kernel_rows::<3>,
+    kernel_rows::<4>,
+    kernel_rows::<5>,
+    kernel_rows::<6>,
+    kernel_rows::<7>,
+    kernel_rows::<8>,
+    kernel_rows::<9>,
+    kernel_rows::<10>,
+    kernel_rows::<11>,
+    kernel_rows::<12>,
+];
+
+/// Rows `0..R` of [`kernel`] (the A panel keeps its stride of 12).
+///
+/// # Safety
+/// As [`kernel`], with `c` valid for `R` rows.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx512f")]
+unsafe fn kernel_rows<const R: usize>(
+    kc: usize,
+    a: *const f32,
+    b: *const f32,
+    c: *mut f32,
+    ldc: usize,
+    accumulate: bool,
+) {
+    let mut acc = [[_mm512_setzero_ps(); 2]; R];
     let mut a = a;
     let mut b = b;
     for _ in 0..kc {
@@ -40,7 +75,7 @@ pub(crate) unsafe fn kernel(
         }
     }
     for (i, acc_i) in acc.iter().enumerate() {
-        // SAFETY: row `i < 12` of the tile is valid for 32 floats (caller contract).
+        // SAFETY: row `i < R` of the tile is valid for 32 floats (caller contract).
         unsafe {
             let crow = c.add(i * ldc);
             let (mut v0, mut v1) = (acc_i[0], acc_i[1]);

@@ -39,6 +39,9 @@ pub(crate) struct MicroKernel {
     /// Columns of a B block (multiple of `nr`): `kc · nc` floats per thread sit in L3.
     pub nc: usize,
     pub run: KernelFn,
+    /// Kernels of the first `r` rows of a panel, by `r − 1` (for the `m mod mr` edge);
+    /// `None`: the edge runs a full tile into a scratch tile.
+    pub edge: Option<&'static [KernelFn]>,
     /// Pack B with the AVX2/F16C packers and run the AVX2 gated epilogue (when the CPU has
     /// AVX2, FMA and F16C).
     pub simd_pack: bool,
@@ -51,6 +54,7 @@ static PORTABLE: MicroKernel = MicroKernel {
     kc: 256,
     nc: 1024,
     run: portable::kernel::<{ portable::MR }, { portable::NR }>,
+    edge: None,
     simd_pack: false,
 };
 
@@ -64,6 +68,7 @@ static AVX2: MicroKernel = MicroKernel {
     kc: 256,
     nc: 2048,
     run: avx2::kernel,
+    edge: Some(&avx2::EDGE),
     simd_pack: true,
 };
 
@@ -75,6 +80,7 @@ static AVX512: MicroKernel = MicroKernel {
     kc: 384,
     nc: 3072,
     run: avx512::kernel,
+    edge: Some(&avx512::EDGE),
     simd_pack: true,
 };
 
@@ -412,10 +418,15 @@ fn run_part(
                         if let Some(act) = gated {
                             let srow = row0 - rows.start;
                             let st = &mut scratch[srow * lds + jr * nr..];
+                            // Only the panel's mrv rows are computed (and read below).
+                            let run = match ker.edge {
+                                Some(edge) if mrv < mr => edge[mrv - 1],
+                                _ => ker.run,
+                            };
                             // SAFETY: `ap`/`bp` are full packed panels of depth `kcb`; the
                             // scratch has `rows_pad` rows of `lds ≥ (jr+1)·nr` floats, so the
                             // full tile at (srow, jr·nr) is inside it.
-                            unsafe { (ker.run)(kcb, ap, bp, st.as_mut_ptr(), lds, pc > 0) };
+                            unsafe { run(kcb, ap, bp, st.as_mut_ptr(), lds, pc > 0) };
                             if last_k {
                                 for i in 0..mrv {
                                     // SAFETY: row row0+i < m, columns col0..col0+ncv < ncols:
@@ -446,9 +457,24 @@ fn run_part(
                                     accumulate,
                                 )
                             };
+                        } else if let (Some(edge), true) = (ker.edge, ncv == nr) {
+                            // SAFETY: full panels; the edge kernel writes rows 0..mrv of the
+                            // tile at (row0, col0), inside `out` and this part's region.
+                            unsafe {
+                                (edge[mrv - 1])(
+                                    kcb,
+                                    ap,
+                                    bp,
+                                    out.0.add(row0 * ldo + col0),
+                                    ldo,
+                                    accumulate,
+                                )
+                            };
                         } else {
-                            // SAFETY: full panels; `tile` holds mr × nr ≤ 32 × 32 floats.
-                            unsafe { (ker.run)(kcb, ap, bp, tile.as_mut_ptr(), nr, false) };
+                            let run = ker.edge.map_or(ker.run, |e| e[mrv - 1]);
+                            // SAFETY: full panels; `tile` holds mr × nr ≤ 32 × 32 floats, and
+                            // the kernel writes at most mr rows of it.
+                            unsafe { run(kcb, ap, bp, tile.as_mut_ptr(), nr, false) };
                             for i in 0..mrv {
                                 for j in 0..ncv {
                                     // SAFETY: row0+i < m and col0+j < ncols, in this part.

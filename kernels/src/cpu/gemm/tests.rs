@@ -178,6 +178,45 @@ fn dense_row_major_and_transposed_match_reference() {
     }
 }
 
+/// Every row count of an edge panel (`m mod mr` = 1 ..= 11 for AVX-512's 12 rows, 1 ..= 5
+/// for AVX2's 6) with whole and partial column panels, one and two depth blocks (the
+/// second accumulates onto the first), plain and gated.
+#[test]
+fn edge_panels_of_every_row_count() {
+    let cpus = cpus();
+    for m in 1..=25 {
+        for &(k, n) in &[(40usize, 64usize), (400, 40)] {
+            let seed = (m * 1000 + k) as u64;
+            let x = rand_vec(m * k, seed);
+            let wv = rand_vec(n * k, seed + 1);
+            let uv = rand_vec(n * k, seed + 2);
+            let bias = rand_vec(n, seed + 3);
+            let (want, scale) = reference(&x, m, k, &wv, n, Some(&bias));
+            let (g_ref, g_sc) = reference(&x, m, k, &wv, n, None);
+            let (u_ref, u_sc) = reference(&x, m, k, &uv, n, None);
+            let w = MatRef::new(WeightView::from_f32(&wv), n, k).unwrap();
+            let u = MatRef::new(WeightView::from_f32(&uv), n, k).unwrap();
+            for cpu in &cpus {
+                let what = format!("{m}x{k}x{n} {cpu:?}");
+                let mut y = vec![f32::NAN; m * n];
+                gemm(cpu, &x, m, WeightOperand::row_major(w), Some(&bias), &mut y).unwrap();
+                assert_close(&what, &y, &want, &scale);
+                let mut h = vec![f32::NAN; m * n];
+                gated_mlp(cpu, &x, m, w, u, None, GateActivation::Silu, &mut h, None).unwrap();
+                for (i, &got) in h.iter().enumerate() {
+                    let g = g_ref[i];
+                    let want = g / (1.0 + (-g).exp()) * u_ref[i];
+                    let tol = gated_tol(g, g_sc[i], u_ref[i], u_sc[i], want);
+                    assert!(
+                        (got as f64 - want).abs() <= tol,
+                        "gated {what}: element {i}: got {got}, want {want}"
+                    );
+                }
+            }
+        }
+    }
+}
+
 /// A scattered sorted subset of `0..n` with about `frac · n` entries, plus its reverse.
 fn kept_lists(n: usize, frac: f64, seed: u64) -> [Vec<u32>; 2] {
     let r = rand_vec(n, seed);
@@ -636,6 +675,7 @@ fn avx512_geometry_through_the_driver() {
         kc: real.kc,
         nc: real.nc,
         run: super::portable::kernel::<12, 32>,
+        edge: None,
         simd_pack: real.simd_pack,
     }));
     let shapes = [
