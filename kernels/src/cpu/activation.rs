@@ -353,6 +353,93 @@ pub(crate) mod avx2 {
     }
 }
 
+#[cfg(target_arch = "x86_64")]
+pub(crate) mod avx512 {
+    //! AVX-512F versions, 16 lanes, lane for lane the arithmetic of the AVX2 path.
+    use std::arch::x86_64::*;
+
+    use super::*;
+
+    /// `e^x` lane-wise: [`super::avx2::exp8`] on 16 lanes (the same operations, so the
+    /// same results).
+    #[inline]
+    #[target_feature(enable = "avx512f")]
+    pub(crate) unsafe fn exp16(x: __m512) -> __m512 {
+        // min/max return their second operand when either is NaN: NaN propagates.
+        let x = _mm512_min_ps(_mm512_set1_ps(EXP_HI), x);
+        let x = _mm512_max_ps(_mm512_set1_ps(EXP_LO), x);
+        let n = _mm512_roundscale_ps::<{ _MM_FROUND_TO_NEAREST_INT | _MM_FROUND_NO_EXC }>(
+            _mm512_mul_ps(x, _mm512_set1_ps(LOG2E)),
+        );
+        let r = _mm512_fnmadd_ps(n, _mm512_set1_ps(LN2_HI), x);
+        let r = _mm512_fnmadd_ps(n, _mm512_set1_ps(LN2_LO), r);
+        let mut p = _mm512_set1_ps(EXP_C[0]);
+        for &c in &EXP_C[1..] {
+            p = _mm512_fmadd_ps(p, r, _mm512_set1_ps(c));
+        }
+        let one = _mm512_set1_ps(1.0);
+        let p = _mm512_fmadd_ps(_mm512_fmadd_ps(p, r, one), r, one);
+        let ni = _mm512_cvtps_epi32(n);
+        let n1 = _mm512_srai_epi32::<1>(ni);
+        let n2 = _mm512_sub_epi32(ni, n1);
+        let bias = _mm512_set1_epi32(127);
+        let s1 = _mm512_castsi512_ps(_mm512_slli_epi32::<23>(_mm512_add_epi32(n1, bias)));
+        let s2 = _mm512_castsi512_ps(_mm512_slli_epi32::<23>(_mm512_add_epi32(n2, bias)));
+        _mm512_mul_ps(_mm512_mul_ps(p, s1), s2)
+    }
+
+    #[cfg(test)]
+    mod tests {
+        use super::*;
+
+        #[test]
+        fn exp16_equals_exp8_lane_for_lane() {
+            if !(std::arch::is_x86_feature_detected!("avx512f")
+                && std::arch::is_x86_feature_detected!("avx2")
+                && std::arch::is_x86_feature_detected!("fma"))
+            {
+                return; // nothing to compare on this CPU
+            }
+            let mut xs: Vec<f32> = (0..4096).map(|i| -120.0 + i as f32 * 0.0521).collect();
+            xs.extend([
+                f32::NEG_INFINITY,
+                f32::INFINITY,
+                f32::NAN,
+                0.0,
+                -0.0,
+                1e-30,
+                88.9,
+                -87.5,
+                -103.0,
+                -109.9,
+                0.5,
+                -0.5,
+                3.0,
+                -3.0,
+                7.0,
+                11.0,
+            ]);
+            for chunk in xs.chunks_exact(16) {
+                let (mut a, mut b) = ([0.0f32; 16], [0.0f32; 16]);
+                // SAFETY: AVX-512F, AVX2 and FMA were detected; 16-float buffers.
+                unsafe {
+                    _mm512_storeu_ps(a.as_mut_ptr(), exp16(_mm512_loadu_ps(chunk.as_ptr())));
+                    for h in 0..2 {
+                        let v = super::super::avx2::exp8(_mm256_loadu_ps(chunk[8 * h..].as_ptr()));
+                        _mm256_storeu_ps(b[8 * h..].as_mut_ptr(), v);
+                    }
+                }
+                for ((x, a), b) in chunk.iter().zip(a).zip(b) {
+                    assert!(
+                        a.to_bits() == b.to_bits() || (a.is_nan() && b.is_nan()),
+                        "exp({x}): avx512 {a}, avx2 {b}"
+                    );
+                }
+            }
+        }
+    }
+}
+
 #[cfg(test)]
 pub(crate) mod tests {
     use super::*;

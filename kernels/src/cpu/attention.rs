@@ -27,7 +27,7 @@ use crate::cpu::gemm::driver::MicroKernel;
 use crate::cpu::reduce::channel_energy;
 use crate::cpu::Cpu;
 use crate::error::{check_indices, check_len};
-use crate::KernelError;
+use crate::{Isa, KernelError};
 
 /// Which key/value heads the `k`, `v` buffers hold.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
@@ -297,6 +297,8 @@ struct Plan<'a> {
     key_valid: Option<&'a [bool]>,
     scale: f32,
     simd: Simd,
+    /// The context's ISA is AVX-512F: the softmax runs 16 lanes wide.
+    avx512: bool,
 }
 
 impl<'a> Plan<'a> {
@@ -358,6 +360,7 @@ impl<'a> Plan<'a> {
             key_valid: params.key_valid,
             scale,
             simd: Simd::for_isa(cpu.isa()),
+            avx512: cpu.isa() == Isa::Avx512F,
         }
     }
 
@@ -442,7 +445,7 @@ impl<'a> Plan<'a> {
                     }
                 }
             }
-            st.update(self.simd, s, &mut acc);
+            st.update(self.simd, self.avx512, s, &mut acc);
             for cr in 0..dpad / mr {
                 // SAFETY: channel panel `cr` of the tile holds BK ≥ nk rows of mr floats;
                 // `s` is a full B panel of depth nk; the mr × nr tile at row cr·mr of
@@ -493,7 +496,15 @@ impl ColumnSoftmax {
     /// Per column, `m' = max(m, max_j s)`, `s ← exp(s − m')` (0 where masked, and for a
     /// column with nothing admissible yet), `l ← l·e^{m−m'} + Σ_j s`, and the column of
     /// `acc` (`rows × nr`) is rescaled by `e^{m−m'}`.
-    fn update(&mut self, simd: Simd, s: &mut [f32], acc: &mut [f32]) {
+    fn update(&mut self, simd: Simd, avx512: bool, s: &mut [f32], acc: &mut [f32]) {
+        #[cfg(target_arch = "x86_64")]
+        if avx512 && self.m.len().is_multiple_of(16) {
+            // SAFETY: `avx512` is set only for a context whose ISA is AVX-512F (checked
+            // against the CPU when the context was built).
+            unsafe { self.update_avx512(s, acc) };
+            return;
+        }
+        let _ = avx512;
         match simd {
             Simd::Scalar => self.update_scalar(s, acc),
             #[cfg(target_arch = "x86_64")]
@@ -531,6 +542,61 @@ impl ColumnSoftmax {
         if self.corr.iter().any(|&c| c != 1.0) {
             for row in acc.chunks_exact_mut(nr) {
                 row.iter_mut().zip(&self.corr).for_each(|(a, &c)| *a *= c);
+            }
+        }
+    }
+
+    /// [`Self::update_scalar`] 16 columns at a time (`nr` is a multiple of 16 on this
+    /// path), lane for lane the arithmetic of [`Self::update_avx2`].
+    ///
+    /// # Safety
+    /// AVX-512F is available.
+    #[cfg(target_arch = "x86_64")]
+    #[target_feature(enable = "avx512f")]
+    unsafe fn update_avx512(&mut self, s: &mut [f32], acc: &mut [f32]) {
+        use crate::cpu::activation::avx512::exp16;
+        use std::arch::x86_64::*;
+        let nr = self.m.len();
+        let nk = s.len() / nr;
+        let neg_inf = _mm512_set1_ps(f32::NEG_INFINITY);
+        let mut all_one = true;
+        for g in (0..nr).step_by(16) {
+            // SAFETY (all loads/stores below): `g + 16 ≤ nr`, `s` holds nk rows of nr
+            // floats, `m`, `l`, `corr` hold nr floats.
+            unsafe {
+                let mut tmax = neg_inf;
+                for jj in 0..nk {
+                    tmax = _mm512_max_ps(tmax, _mm512_loadu_ps(s.as_ptr().add(jj * nr + g)));
+                }
+                let m_old = _mm512_loadu_ps(self.m.as_ptr().add(g));
+                let m_new = _mm512_max_ps(m_old, tmax);
+                let none = _mm512_cmp_ps_mask::<_CMP_EQ_OQ>(m_new, neg_inf);
+                let shift = _mm512_mask_blend_ps(none, m_new, _mm512_setzero_ps());
+                let corr = exp16(_mm512_sub_ps(m_old, shift));
+                let mut sum = _mm512_setzero_ps();
+                for jj in 0..nk {
+                    let p = s.as_mut_ptr().add(jj * nr + g);
+                    let e = exp16(_mm512_sub_ps(_mm512_loadu_ps(p), shift));
+                    _mm512_storeu_ps(p, e);
+                    sum = _mm512_add_ps(sum, e);
+                }
+                let l = _mm512_loadu_ps(self.l.as_ptr().add(g));
+                _mm512_storeu_ps(self.l.as_mut_ptr().add(g), _mm512_fmadd_ps(l, corr, sum));
+                _mm512_storeu_ps(self.m.as_mut_ptr().add(g), m_new);
+                _mm512_storeu_ps(self.corr.as_mut_ptr().add(g), corr);
+                all_one &= _mm512_cmp_ps_mask::<_CMP_EQ_OQ>(corr, _mm512_set1_ps(1.0)) == 0xffff;
+            }
+        }
+        if !all_one {
+            for row in acc.chunks_exact_mut(nr) {
+                for g in (0..nr).step_by(16) {
+                    // SAFETY: `g + 16 ≤ nr = row.len()`.
+                    unsafe {
+                        let p = row.as_mut_ptr().add(g);
+                        let c = _mm512_loadu_ps(self.corr.as_ptr().add(g));
+                        _mm512_storeu_ps(p, _mm512_mul_ps(_mm512_loadu_ps(p), c));
+                    }
+                }
             }
         }
     }
