@@ -7,6 +7,7 @@
 //! soon as its last depth block is done, while it is still in L1.
 
 use crate::cpu::gemm::driver::{self, BSource, Epilogue, Problem};
+use crate::cpu::gemm::packed::{gated_problem, PackedWeight};
 use crate::cpu::gemm::{check_mat, checked_area, gemm, WeightOperand};
 use crate::cpu::Cpu;
 use crate::error::{check_indices, check_len};
@@ -132,7 +133,7 @@ fn exp_avx2(x: std::arch::x86_64::__m256) -> std::arch::x86_64::__m256 {
 }
 
 /// Validated shapes of a gated MLP: `(k, c)` = (hidden size, output channels).
-fn check_gated(
+pub(crate) fn check_gated(
     op: &'static str,
     x: &[f32],
     m: usize,
@@ -192,6 +193,35 @@ pub fn gated_mlp(
         epi: Epilogue::Gated { act },
     };
     driver::execute(cpu, &prob, h);
+    add_channel_energies(h, c, energies);
+    Ok(())
+}
+
+/// [`gated_mlp`] on gate/up packed at load ([`PackedWeight::pack_gated`]): `h` is
+/// `m × C'` for the `C'` channels it was packed with; same results as [`gated_mlp`].
+pub fn gated_mlp_packed(
+    cpu: &Cpu,
+    x: &[f32],
+    m: usize,
+    w: &PackedWeight,
+    act: GateActivation,
+    h: &mut [f32],
+    energies: Option<&mut [f32]>,
+) -> Result<(), KernelError> {
+    const OP: &str = "gated_mlp_packed";
+    let prob = gated_problem(OP, cpu, x, m, w, act)?;
+    let c = w.n();
+    check_len(OP, "h", checked_area(OP, m, c)?, h.len())?;
+    if let Some(e) = energies.as_deref() {
+        check_len(OP, "energies", c, e.len())?;
+    }
+    driver::execute(cpu, &prob, h);
+    add_channel_energies(h, c, energies);
+    Ok(())
+}
+
+/// `energies[c] += Σ_j h[j, c]²` over the rows of `h` (`c` columns).
+fn add_channel_energies(h: &[f32], c: usize, energies: Option<&mut [f32]>) {
     if let Some(e) = energies {
         if c > 0 {
             for row in h.chunks_exact(c) {
@@ -201,7 +231,6 @@ pub fn gated_mlp(
             }
         }
     }
-    Ok(())
 }
 
 /// The three projections of a gated MLP block.

@@ -15,5 +15,5 @@ pub mod rope;
 pub mod softmax;
 
 pub use context::Cpu;
-pub use gated_mlp::{gated_mlp, mlp_block, GateActivation, MlpWeights};
-pub use gemm::{gemm, transpose, OwnedMat, WeightOperand};
+pub use gated_mlp::{gated_mlp, gated_mlp_packed, mlp_block, GateActivation, MlpWeights};
+pub use gemm::{gemm, gemm_packed, transpose, OwnedMat, PackedWeight, WeightOperand};

@@ -153,6 +153,14 @@ pub(crate) enum BSource<'a> {
         up: MatRef<'a>,
         kept: Option<&'a [u32]>,
     },
+    /// Already packed for this microkernel (see [`pack_all`]): depth block `pc` (depths
+    /// `pc .. pc + kcb`) holds all `panels` micro-panels of `kcb × nr`, one after another, at
+    /// offset `pc · panels · nr`. `gated`: the panels interleave gate and up as above.
+    Packed {
+        data: &'a [f32],
+        panels: usize,
+        gated: bool,
+    },
 }
 
 #[inline]
@@ -192,7 +200,7 @@ pub(crate) struct Problem<'a> {
 impl Problem<'_> {
     fn cols_per_panel(&self, nr: usize) -> usize {
         match self.b {
-            BSource::Gated { .. } => nr / 2,
+            BSource::Gated { .. } | BSource::Packed { gated: true, .. } => nr / 2,
             _ => nr,
         }
     }
@@ -299,9 +307,11 @@ pub(crate) fn execute_with(
 
 /// Packs panels `[p0, p0 + jn)` of B for depths `[k0, k0 + kc)` into `dst` (panel stride
 /// `kc · nr`).
+#[allow(clippy::too_many_arguments)]
 fn pack_b_block(
     ker: &MicroKernel,
-    prob: &Problem<'_>,
+    b: BSource<'_>,
+    ncols: usize,
     dst: &mut [f32],
     p0: usize,
     jn: usize,
@@ -312,11 +322,11 @@ fn pack_b_block(
     let mut lanes: [Option<Lane<'_>>; 32] = [None; 32];
     for (jp, panel) in dst.chunks_exact_mut(kc * nr).take(jn).enumerate() {
         let p = p0 + jp;
-        match prob.b {
+        match b {
             BSource::Rows { w, kept } => {
                 for (j, lane) in lanes[..nr].iter_mut().enumerate() {
                     let col = p * nr + j;
-                    *lane = (col < prob.ncols).then(|| Lane {
+                    *lane = (col < ncols).then(|| Lane {
                         view: w.data,
                         start: sel(kept, col) * w.cols + k0,
                     });
@@ -331,7 +341,7 @@ fn pack_b_block(
                     } else {
                         (up, p * h + j - h)
                     };
-                    *lane = (ch < prob.ncols).then(|| Lane {
+                    *lane = (ch < ncols).then(|| Lane {
                         view: mat.data,
                         start: sel(kept, ch) * mat.cols + k0,
                     });
@@ -340,14 +350,39 @@ fn pack_b_block(
             }
             BSource::KRows { wt, kept } => {
                 let col0 = p * nr;
-                let valid = nr.min(prob.ncols - col0);
+                let valid = nr.min(ncols - col0);
                 let starts = (k0..k0 + kc).map(|k| sel(kept, k) * wt.cols + col0);
                 pack::pack_b_krows(panel, nr, wt.data, starts, valid, |v, s, o| {
                     ker.convert(v, s, o)
                 });
             }
+            BSource::Packed { data, panels, .. } => {
+                // Copying out of a packed operand (only `pack_all` of one does this).
+                let src = &data[k0 * panels * nr + p * kc * nr..][..kc * nr];
+                panel.copy_from_slice(src);
+            }
         }
     }
+}
+
+/// Packs all of `b` (`k` depths, `ncols` output columns) for `ker`, in the layout of
+/// [`BSource::Packed`]; returns the data and the number of panels.
+pub(crate) fn pack_all(
+    ker: &MicroKernel,
+    b: BSource<'_>,
+    k: usize,
+    ncols: usize,
+    gated: bool,
+) -> (Vec<f32>, usize) {
+    let cpp = if gated { ker.nr / 2 } else { ker.nr };
+    let panels = ncols.div_ceil(cpp);
+    let mut data = vec![0.0f32; k * panels * ker.nr];
+    for pc in (0..k).step_by(ker.kc) {
+        let kcb = ker.kc.min(k - pc);
+        let dst = &mut data[pc * panels * ker.nr..][..kcb * panels * ker.nr];
+        pack_b_block(ker, b, ncols, dst, 0, panels, pc, kcb);
+    }
+    (data, panels)
 }
 
 /// One thread's part: output rows `rows`, B panels `pans`.
@@ -383,7 +418,8 @@ fn run_part(
 
     let kc_max = ker.kc.min(prob.k);
     let jn_max = nc_panels.min(pans.len());
-    let bbuf = bufs.b.get(kc_max * nr * jn_max);
+    let packed = matches!(prob.b, BSource::Packed { .. });
+    let bbuf = bufs.b.get(if packed { 0 } else { kc_max * nr * jn_max });
     let abuf = bufs
         .a
         .get(kc_max * ker.mc.min(rows.len().next_multiple_of(mr)));
@@ -401,14 +437,22 @@ fn run_part(
         for pc in (0..prob.k).step_by(ker.kc) {
             let kcb = ker.kc.min(prob.k - pc);
             let last_k = pc + kcb == prob.k;
-            pack_b_block(ker, prob, bbuf, jc, jn, pc, kcb);
+            let bblock: &[f32] = match prob.b {
+                BSource::Packed { data, panels, .. } => {
+                    &data[pc * panels * nr + jc * kcb * nr..][..jn * kcb * nr]
+                }
+                b => {
+                    pack_b_block(ker, b, prob.ncols, bbuf, jc, jn, pc, kcb);
+                    bbuf
+                }
+            };
             for ic in rows.clone().step_by(ker.mc) {
                 let mcb = ker.mc.min(rows.end - ic);
                 let apanels = mcb.div_ceil(mr);
                 let abuf = &mut abuf[..apanels * mr * kcb];
                 pack::pack_a(abuf, prob.x, prob.k, ic..ic + mcb, pc..pc + kcb, mr);
                 for jr in 0..jn {
-                    let bp = bbuf[jr * kcb * nr..].as_ptr();
+                    let bp = bblock[jr * kcb * nr..].as_ptr();
                     let col0 = (jc + jr) * cpp;
                     let ncv = cpp.min(ldo - col0);
                     for ir in 0..apanels {

@@ -16,6 +16,7 @@ mod avx2;
 mod avx512;
 pub(crate) mod driver;
 mod pack;
+pub(crate) mod packed;
 mod portable;
 #[cfg(test)]
 mod tests;
@@ -25,6 +26,7 @@ use crate::error::{check_indices, check_len};
 use crate::{DType, KernelError, MatRef, WeightView};
 
 use driver::{BSource, Epilogue, Problem};
+pub use packed::{gemm_packed, PackedWeight};
 
 /// The weight operand of [`gemm`], in one of its two storage forms.
 #[derive(Clone, Copy, Debug)]

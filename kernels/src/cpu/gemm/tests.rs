@@ -750,3 +750,124 @@ fn avx512_geometry_through_the_driver() {
         }
     }
 }
+
+/// Packed once, the weights give bit-for-bit the products of packing on every call: same
+/// microkernel, same blocking, same order of additions.
+#[test]
+fn packed_weights_give_the_same_bits() {
+    use crate::cpu::{gated_mlp_packed, gemm_packed, PackedWeight};
+    let cpus = cpus();
+    for (si, &(m, k, n)) in SHAPES.iter().enumerate() {
+        let x = rand_vec(m * k, 20 + si as u64);
+        let wv = rand_vec(n * k, 200 + si as u64);
+        let uv = rand_vec(n * k, 300 + si as u64);
+        let bias = rand_vec(n, 2000 + si as u64);
+        let kept: Vec<u32> = (0..n as u32).rev().step_by(2).collect();
+        for dtype in DTYPES {
+            let w = Stored::new(&wv, n, k, dtype);
+            let u = Stored::new(&uv, n, k, dtype);
+            let wt = transpose(w.mat()).unwrap();
+            for cpu in &cpus {
+                let what = format!("{m}x{k}x{n} {dtype} {cpu:?}");
+                let ops = [
+                    WeightOperand::row_major(w.mat()),
+                    WeightOperand::transposed(wt.as_mat()),
+                    WeightOperand::RowMajor {
+                        w: w.mat(),
+                        kept_rows: Some(&kept),
+                    },
+                ];
+                for op in ops {
+                    let n_out = op.dims().1;
+                    let packed = PackedWeight::pack(cpu, op).unwrap();
+                    assert_eq!((packed.k(), packed.n()), op.dims());
+                    let b = matches!(op, WeightOperand::Transposed { .. }).then_some(&bias[..]);
+                    let (mut y0, mut y1) = (vec![0.0; m * n_out], vec![f32::NAN; m * n_out]);
+                    gemm(cpu, &x, m, op, b, &mut y0).unwrap();
+                    gemm_packed(cpu, &x, m, &packed, b, &mut y1).unwrap();
+                    assert!(
+                        y0.iter().zip(&y1).all(|(a, b)| a.to_bits() == b.to_bits()),
+                        "{what} {op:?}"
+                    );
+                }
+                for kept in [None, Some(&kept[..])] {
+                    let c = kept.map_or(n, <[u32]>::len);
+                    let packed = PackedWeight::pack_gated(cpu, w.mat(), u.mat(), kept).unwrap();
+                    let (mut h0, mut h1) = (vec![0.0; m * c], vec![f32::NAN; m * c]);
+                    let (mut e0, mut e1) = (vec![0.25; c], vec![0.25; c]);
+                    let act = GateActivation::GeluTanh;
+                    gated_mlp(
+                        cpu,
+                        &x,
+                        m,
+                        w.mat(),
+                        u.mat(),
+                        kept,
+                        act,
+                        &mut h0,
+                        Some(&mut e0),
+                    )
+                    .unwrap();
+                    gated_mlp_packed(cpu, &x, m, &packed, act, &mut h1, Some(&mut e1)).unwrap();
+                    assert!(
+                        h0.iter().zip(&h1).all(|(a, b)| a.to_bits() == b.to_bits())
+                            && e0.iter().zip(&e1).all(|(a, b)| a.to_bits() == b.to_bits()),
+                        "gated {what} kept={}",
+                        kept.is_some()
+                    );
+                }
+            }
+        }
+    }
+}
+
+#[test]
+fn packed_weights_refuse_another_isa_the_wrong_kind_and_bad_shapes() {
+    use crate::cpu::{gated_mlp_packed, gemm_packed, PackedWeight};
+    let wv = rand_vec(8 * 5, 1);
+    let w = MatRef::new(WeightView::from_f32(&wv), 8, 5).unwrap();
+    let portable = Cpu::with_isa(Isa::Portable, Some(1)).unwrap();
+    let packed = PackedWeight::pack(&portable, WeightOperand::row_major(w)).unwrap();
+    let gated = PackedWeight::pack_gated(&portable, w, w, None).unwrap();
+    let x = vec![0.5f32; 3 * 5];
+    let mut y = vec![0.0f32; 3 * 8];
+    for isa in Isa::available().into_iter().filter(|&i| i != Isa::Portable) {
+        let cpu = Cpu::with_isa(isa, Some(1)).unwrap();
+        let err = gemm_packed(&cpu, &x, 3, &packed, None, &mut y).unwrap_err();
+        assert!(err.to_string().contains("packed for portable"), "{err}");
+    }
+    let err = gated_mlp_packed(
+        &portable,
+        &x,
+        3,
+        &packed,
+        GateActivation::Silu,
+        &mut y,
+        None,
+    )
+    .unwrap_err();
+    assert!(err.to_string().contains("plain packed weight"), "{err}");
+    let err = gemm_packed(&portable, &x, 3, &gated, None, &mut y).unwrap_err();
+    assert!(err.to_string().contains("gated"), "{err}");
+    assert!(matches!(
+        gemm_packed(&portable, &x[..14], 3, &packed, None, &mut y),
+        Err(KernelError::Length { operand: "x", .. })
+    ));
+    assert!(matches!(
+        gemm_packed(&portable, &x, 3, &packed, Some(&[0.0; 7]), &mut y),
+        Err(KernelError::Length {
+            operand: "bias",
+            ..
+        })
+    ));
+    assert!(matches!(
+        PackedWeight::pack(
+            &portable,
+            WeightOperand::RowMajor {
+                w,
+                kept_rows: Some(&[8])
+            }
+        ),
+        Err(KernelError::IndexOutOfRange { .. })
+    ));
+}

@@ -1,0 +1,196 @@
+//! Weights packed once, at load, into the micro-panels of one microkernel.
+//!
+//! [`gemm`](super::gemm) packs the B operand on every call: it converts the stored dtype
+//! and gathers kept rows or channels, which is what lets a pruned layer run without a copy
+//! of its weights. A layer that always runs dense (π0.5's action expert, 10 Euler steps ×
+//! its layers per action chunk at M = 50 rows) pays that packing on every call for few rows.
+//! A [`PackedWeight`] holds the panels of [`BSource::Packed`](super::driver::BSource) in
+//! f32 — for bf16/f16 checkpoints twice their stored size — for the microkernel of the
+//! context it was packed with, and refuses any other.
+
+use super::driver::{self, BSource, Epilogue, MicroKernel, Problem};
+use super::{check_mat, checked_area, WeightOperand};
+use crate::cpu::gated_mlp::{check_gated, GateActivation};
+use crate::cpu::Cpu;
+use crate::error::{check_indices, check_len};
+use crate::{Isa, KernelError, MatRef};
+
+/// A dense or gated B operand packed for one ISA's microkernel.
+#[derive(Clone, Debug)]
+pub struct PackedWeight {
+    isa: Isa,
+    k: usize,
+    n: usize,
+    panels: usize,
+    gated: bool,
+    data: Vec<f32>,
+}
+
+impl PackedWeight {
+    /// Packs `w` (either storage form, with or without a kept list) for `cpu`'s ISA.
+    pub fn pack(cpu: &Cpu, w: WeightOperand<'_>) -> Result<Self, KernelError> {
+        const OP: &str = "PackedWeight::pack";
+        let b = match w {
+            WeightOperand::RowMajor { w, kept_rows } => {
+                check_mat(OP, "w", &w)?;
+                if let Some(kept) = kept_rows {
+                    check_indices(OP, kept, w.rows)?;
+                }
+                BSource::Rows { w, kept: kept_rows }
+            }
+            WeightOperand::Transposed { wt, kept_cols } => {
+                check_mat(OP, "wt", &wt)?;
+                if let Some(kept) = kept_cols {
+                    check_indices(OP, kept, wt.rows)?;
+                }
+                BSource::KRows {
+                    wt,
+                    kept: kept_cols,
+                }
+            }
+        };
+        let (k, n) = w.dims();
+        Ok(Self::build(cpu.isa(), b, k, n, false))
+    }
+
+    /// Packs a gated MLP's `gate` and `up` (`C × K`, nn.Linear layout) for
+    /// [`gated_mlp_packed`](crate::cpu::gated_mlp::gated_mlp_packed), on the channels in
+    /// `kept` (all when `None`).
+    pub fn pack_gated(
+        cpu: &Cpu,
+        gate: MatRef<'_>,
+        up: MatRef<'_>,
+        kept: Option<&[u32]>,
+    ) -> Result<Self, KernelError> {
+        const OP: &str = "PackedWeight::pack_gated";
+        let (k, c) = check_gated(OP, &[], 0, &gate, &up, kept)?;
+        Ok(Self::build(
+            cpu.isa(),
+            BSource::Gated { gate, up, kept },
+            k,
+            c,
+            true,
+        ))
+    }
+
+    fn build(isa: Isa, b: BSource<'_>, k: usize, n: usize, gated: bool) -> Self {
+        let (data, panels) = driver::pack_all(MicroKernel::for_isa(isa), b, k, n, gated);
+        Self {
+            isa,
+            k,
+            n,
+            panels,
+            gated,
+            data,
+        }
+    }
+
+    /// Columns X must have.
+    pub fn k(&self) -> usize {
+        self.k
+    }
+
+    /// Columns Y will have (channels for a gated operand).
+    pub fn n(&self) -> usize {
+        self.n
+    }
+
+    /// The ISA whose microkernel it is packed for.
+    pub fn isa(&self) -> Isa {
+        self.isa
+    }
+
+    /// Bytes held.
+    pub fn size_bytes(&self) -> usize {
+        self.data.len() * std::mem::size_of::<f32>()
+    }
+
+    /// The driver's view, after checking that `cpu` runs the microkernel it was packed for
+    /// and that it is (or is not) a gated operand.
+    pub(crate) fn source(
+        &self,
+        op: &'static str,
+        cpu: &Cpu,
+        gated: bool,
+    ) -> Result<BSource<'_>, KernelError> {
+        if cpu.isa() != self.isa {
+            return Err(KernelError::Shape {
+                op,
+                detail: format!(
+                    "weight packed for {}, but the context runs {}",
+                    self.isa.name(),
+                    cpu.isa().name()
+                ),
+            });
+        }
+        if gated != self.gated {
+            return Err(KernelError::Shape {
+                op,
+                detail: if self.gated {
+                    "a gated (gate/up) packed weight used as a plain one".into()
+                } else {
+                    "a plain packed weight used as a gated (gate/up) one".into()
+                },
+            });
+        }
+        Ok(BSource::Packed {
+            data: &self.data,
+            panels: self.panels,
+            gated,
+        })
+    }
+}
+
+/// `y[m × n] = x[m × k] · Wᵀ (+ bias)` with `W` packed at load; `bias` has `n` entries
+/// (already in the packed column order). Same results as [`gemm`](super::gemm) on the
+/// weight it was packed from.
+pub fn gemm_packed(
+    cpu: &Cpu,
+    x: &[f32],
+    m: usize,
+    w: &PackedWeight,
+    bias: Option<&[f32]>,
+    y: &mut [f32],
+) -> Result<(), KernelError> {
+    const OP: &str = "gemm_packed";
+    let b = w.source(OP, cpu, false)?;
+    check_len(OP, "x", checked_area(OP, m, w.k)?, x.len())?;
+    check_len(OP, "y", checked_area(OP, m, w.n)?, y.len())?;
+    if let Some(bias) = bias {
+        check_len(OP, "bias", w.n, bias.len())?;
+    }
+    let prob = Problem {
+        x,
+        m,
+        k: w.k,
+        b,
+        ncols: w.n,
+        epi: Epilogue::Store {
+            bias,
+            bias_kept: None,
+        },
+    };
+    driver::execute(cpu, &prob, y);
+    Ok(())
+}
+
+/// The gated product on a packed gate/up operand (see `gated_mlp_packed`).
+pub(crate) fn gated_problem<'a>(
+    op: &'static str,
+    cpu: &Cpu,
+    x: &'a [f32],
+    m: usize,
+    w: &'a PackedWeight,
+    act: GateActivation,
+) -> Result<Problem<'a>, KernelError> {
+    let b = w.source(op, cpu, true)?;
+    check_len(op, "x", checked_area(op, m, w.k)?, x.len())?;
+    Ok(Problem {
+        x,
+        m,
+        k: w.k,
+        b,
+        ncols: w.n,
+        epi: Epilogue::Gated { act },
+    })
+}
