@@ -735,8 +735,17 @@ impl Pi05Expert {
                 }))
             }
         };
-        let action_in = Linear::load(m, "action_in_proj", w, model_dim, true)?;
-        let action_out = Linear::load(m, "action_out_proj", model_dim, w, true)?;
+        let mut action_in = Linear::load(m, "action_in_proj", w, model_dim, true)?;
+        let mut action_out = Linear::load(m, "action_out_proj", model_dim, w, true)?;
+        // The expert is never pruned and runs 10 × its layers per chunk at M = horizon
+        // rows: its weights are packed once here instead of on every call.
+        let prepack = || ModelError::kernel("expert.prepack");
+        for layer in &mut layers {
+            layer.attn.prepack(&cpu).map_err(prepack())?;
+            layer.mlp.prepack(&cpu).map_err(prepack())?;
+        }
+        action_in.prepack(&cpu).map_err(prepack())?;
+        action_out.prepack(&cpu).map_err(prepack())?;
         let time_in = Linear::load(m, "time_mlp_in", w, w, true)?;
         let time_out = Linear::load(m, "time_mlp_out", w, w, true)?;
         let robot_dim = cfg

@@ -8,6 +8,7 @@
 use ecovla_kernels::cpu::attention::{attention, AttentionParams, HeadLayout, KvHeads, Mask};
 use ecovla_kernels::cpu::rope::{apply_rope, RopeTable};
 use ecovla_kernels::cpu::Cpu;
+use ecovla_kernels::KernelError;
 
 use super::linear::{Linear, TransposedLinear};
 use crate::checkpoint::{Checkpoint, CheckpointError};
@@ -130,6 +131,15 @@ impl AttentionBlock {
 
     pub fn config(&self) -> &AttentionConfig {
         &self.cfg
+    }
+
+    /// Packs q/k/v/o once for `cpu`'s microkernel (see [`Linear::prepack`]): dense passes
+    /// on a context of that ISA skip packing; pruned passes are unchanged.
+    pub fn prepack(&mut self, cpu: &Cpu) -> Result<(), KernelError> {
+        self.q.prepack(cpu)?;
+        self.k.prepack(cpu)?;
+        self.v.prepack(cpu)?;
+        self.o.prepack(cpu)
     }
 
     /// `y[s × hidden] = o(attention(q(h), k(h), v(h)))` for the block's own `s` tokens `h`

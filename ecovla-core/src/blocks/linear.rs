@@ -2,7 +2,11 @@
 //! (kernels/src/cpu/gemm): `[out, in]` as stored (rows can be kept), and `[in, out]`
 //! transposed once at load (input channels can be kept).
 
-use ecovla_kernels::cpu::{gemm, transpose, Cpu, OwnedMat, WeightOperand};
+use std::sync::Arc;
+
+use ecovla_kernels::cpu::{
+    gemm, gemm_packed, transpose, Cpu, OwnedMat, PackedWeight, WeightOperand,
+};
 use ecovla_kernels::{KernelError, MatRef};
 
 use crate::checkpoint::{Checkpoint, CheckpointError};
@@ -21,6 +25,8 @@ pub struct Linear {
     out_features: usize,
     in_features: usize,
     bias: Option<Vec<f32>>,
+    /// The weight packed once for dense calls ([`Linear::prepack`]).
+    packed: Option<Arc<PackedWeight>>,
 }
 
 impl Linear {
@@ -43,7 +49,17 @@ impl Linear {
             } else {
                 None
             },
+            packed: None,
         })
+    }
+
+    /// Packs the weight once for `cpu`'s microkernel (f32: twice a bf16 weight's size), so
+    /// that dense calls on a context of that ISA skip packing; calls with kept rows still
+    /// pack their rows. For layers that are never pruned (an action expert).
+    pub fn prepack(&mut self, cpu: &Cpu) -> Result<(), KernelError> {
+        let packed = PackedWeight::pack(cpu, WeightOperand::row_major(self.mat()))?;
+        self.packed = Some(Arc::new(packed));
+        Ok(())
     }
 
     pub fn out_features(&self) -> usize {
@@ -81,6 +97,11 @@ impl Linear {
         kept_rows: Option<&[u32]>,
         y: &mut [f32],
     ) -> Result<(), KernelError> {
+        if let (Some(p), None) = (&self.packed, kept_rows) {
+            if p.isa() == cpu.isa() {
+                return gemm_packed(cpu, x, m, p, self.bias.as_deref(), y);
+            }
+        }
         let op = WeightOperand::RowMajor {
             w: self.mat(),
             kept_rows,
@@ -95,10 +116,12 @@ impl Linear {
 /// prunable block (down_proj, o_proj).
 #[derive(Clone)]
 pub struct TransposedLinear {
-    weight_t: std::sync::Arc<OwnedMat>,
+    weight_t: Arc<OwnedMat>,
     out_features: usize,
     in_features: usize,
     bias: Option<Vec<f32>>,
+    /// `Wᵀ` packed once for dense calls ([`TransposedLinear::prepack`]).
+    packed: Option<Arc<PackedWeight>>,
 }
 
 impl TransposedLinear {
@@ -119,7 +142,7 @@ impl TransposedLinear {
         };
         let weight_t = transpose(mat).expect("shape checked against the checkpoint");
         Ok(Self {
-            weight_t: std::sync::Arc::new(weight_t),
+            weight_t: Arc::new(weight_t),
             out_features,
             in_features,
             bias: if bias {
@@ -127,7 +150,15 @@ impl TransposedLinear {
             } else {
                 None
             },
+            packed: None,
         })
+    }
+
+    /// As [`Linear::prepack`]: dense calls (no kept channels) skip packing.
+    pub fn prepack(&mut self, cpu: &Cpu) -> Result<(), KernelError> {
+        let packed = PackedWeight::pack(cpu, WeightOperand::transposed(self.mat_t()))?;
+        self.packed = Some(Arc::new(packed));
+        Ok(())
     }
 
     pub fn out_features(&self) -> usize {
@@ -158,6 +189,11 @@ impl TransposedLinear {
         kept_cols: Option<&[u32]>,
         y: &mut [f32],
     ) -> Result<(), KernelError> {
+        if let (Some(p), None) = (&self.packed, kept_cols) {
+            if p.isa() == cpu.isa() {
+                return gemm_packed(cpu, x, m, p, self.bias.as_deref(), y);
+            }
+        }
         let op = WeightOperand::Transposed {
             wt: self.mat_t(),
             kept_cols,

@@ -4,7 +4,10 @@
 //! `down_proj` (`vla-architectures.md` §4.1, §4.3). The EAP energy is taken at the
 //! down_proj input (the gated activations).
 
-use ecovla_kernels::cpu::{gated_mlp, Cpu, GateActivation};
+use std::sync::Arc;
+
+use ecovla_kernels::cpu::{gated_mlp, gated_mlp_packed, Cpu, GateActivation, PackedWeight};
+use ecovla_kernels::KernelError;
 
 use super::linear::{Linear, TransposedLinear};
 use crate::checkpoint::{Checkpoint, CheckpointError};
@@ -16,6 +19,8 @@ use crate::model::{BlockPass, ModelError, PrunableBlock};
 pub struct GatedMlpBlock {
     gate: Linear,
     up: Linear,
+    /// Gate and up packed once for dense passes ([`GatedMlpBlock::prepack`]).
+    gate_up_packed: Option<Arc<PackedWeight>>,
     down: TransposedLinear,
     activation: GateActivation,
     descriptor: BlockDescriptor,
@@ -56,6 +61,7 @@ impl GatedMlpBlock {
         Ok(Self {
             gate,
             up,
+            gate_up_packed: None,
             down,
             activation,
             descriptor: BlockDescriptor {
@@ -67,6 +73,14 @@ impl GatedMlpBlock {
                 weight_stats: stats,
             },
         })
+    }
+
+    /// Packs gate/up and down once for `cpu`'s microkernel (see [`Linear::prepack`]):
+    /// dense passes on a context of that ISA skip packing; pruned passes are unchanged.
+    pub fn prepack(&mut self, cpu: &Cpu) -> Result<(), KernelError> {
+        let packed = PackedWeight::pack_gated(cpu, self.gate.mat(), self.up.mat(), None)?;
+        self.gate_up_packed = Some(Arc::new(packed));
+        self.down.prepack(cpu)
     }
 
     /// `y[s × hidden] = down(act(h·gateᵀ) ⊙ (h·upᵀ))` on the pass's channels; `scratch`
@@ -85,17 +99,22 @@ impl GatedMlpBlock {
         let (kept, energy) = pass.split();
         let c = kept.map_or(self.gate.out_features(), <[u32]>::len);
         scratch.resize(s * c, 0.0);
-        gated_mlp(
-            cpu,
-            h,
-            s,
-            self.gate.mat(),
-            self.up.mat(),
-            kept,
-            self.activation,
-            scratch,
-            energy,
-        )
+        match (&self.gate_up_packed, kept) {
+            (Some(p), None) if p.isa() == cpu.isa() => {
+                gated_mlp_packed(cpu, h, s, p, self.activation, scratch, energy)
+            }
+            _ => gated_mlp(
+                cpu,
+                h,
+                s,
+                self.gate.mat(),
+                self.up.mat(),
+                kept,
+                self.activation,
+                scratch,
+                energy,
+            ),
+        }
         .map_err(err("gate_up"))?;
         self.down
             .forward(cpu, scratch, s, kept, y)
