@@ -37,7 +37,7 @@ use ecovla_core::observation::Observation;
 use ecovla_core::preprocess::resize_with_pad_signed;
 use ecovla_core::tensor::Tensor;
 use ecovla_kernels::cpu::activation::{activate, Activation};
-use ecovla_kernels::cpu::attention::Mask;
+use ecovla_kernels::cpu::attention::{Mask, PackedKv};
 use ecovla_kernels::cpu::norm::{ada_rms_norm, gated_residual_add};
 use ecovla_kernels::cpu::rope::RopeTable;
 use ecovla_kernels::cpu::{Cpu, GateActivation};
@@ -615,6 +615,8 @@ struct StepModulation {
 /// The per-prediction state of the expert's Euler steps (see [`Pi05Expert::suffix_pass`]).
 struct SuffixPass {
     rope: RopeTable,
+    /// Per layer, the prefix K/V cache packed for the attention kernel.
+    prefix_kv: Vec<PackedKv>,
     key_valid: Option<Vec<bool>>,
     hs: Vec<f32>,
     normed: Vec<f32>,
@@ -825,7 +827,8 @@ impl Pi05Expert {
     }
 
     /// What every Euler step of one prediction shares: the suffix positions' RoPE table
-    /// (`n_valid_prefix + 0..H`, the same at every step), the key mask, and the buffers.
+    /// (`n_valid_prefix + 0..H`, the same at every step), the prefix K/V cache packed for
+    /// the attention kernel (once, not at each of the steps), the key mask, the buffers.
     fn suffix_pass(&self, cache: &PrefixCache) -> Result<SuffixPass, ModelError> {
         let (h, w) = (self.horizon, self.size.width);
         let positions: Vec<i64> = (0..h as i64).map(|i| cache.n_valid as i64 + i).collect();
@@ -836,8 +839,15 @@ impl Pi05Expert {
             v.extend(std::iter::repeat_n(true, h));
             v
         });
+        let prefix_kv = cache
+            .layers
+            .iter()
+            .map(|(k, v)| PackedKv::pack(&self.cpu, 1, self.size.head_dim, k, v, cache.tokens))
+            .collect::<Result<_, _>>()
+            .map_err(ModelError::kernel("expert.prefix_kv"))?;
         Ok(SuffixPass {
             rope,
+            prefix_kv,
             key_valid,
             hs: vec![0.0; h * w],
             normed: vec![0.0; h * w],
@@ -850,7 +860,6 @@ impl Pi05Expert {
     /// The velocity `v(x_t, t)` of step `k`, written to `v` (`H × model_dim`).
     fn velocity(
         &self,
-        cache: &PrefixCache,
         k: usize,
         x: &[f32],
         pass: &mut SuffixPass,
@@ -861,6 +870,7 @@ impl Pi05Expert {
         let step = &self.steps[k];
         let SuffixPass {
             rope,
+            prefix_kv,
             key_valid,
             hs,
             normed,
@@ -873,12 +883,11 @@ impl Pi05Expert {
             .map_err(ModelError::kernel("action_in_proj"))?;
         let err = |what: &'static str| ModelError::kernel(format!("expert.{what}"));
         for (l, layer) in self.layers.iter().enumerate() {
-            let (pk, pv) = &cache.layers[l];
             let ctx = AttentionContext {
                 rope: Some(rope),
                 mask: Mask::Full,
                 key_valid: key_valid.as_deref(),
-                prefix_kv: Some((pk, pv, cache.tokens)),
+                prefix_kv: Some(&prefix_kv[l]),
                 scale: None,
             };
             let m = &step.norms[2 * l];
@@ -915,7 +924,7 @@ impl Pi05Expert {
         let mut v = vec![0.0f32; x.len()];
         let mut velocity0 = Vec::new();
         for k in 0..self.steps.len() {
-            self.velocity(cache, k, &x, &mut pass, &mut v)?;
+            self.velocity(k, &x, &mut pass, &mut v)?;
             x.iter_mut().zip(&v).for_each(|(a, b)| *a += dt * b);
             if k == 0 {
                 velocity0 = v.clone();

@@ -5,7 +5,9 @@
 //! head go with it; with GQA/MQA every k/v head stays (only query heads are pruned).
 //! The EAP energy is taken at the o_proj input (attention output, heads × head_dim).
 
-use ecovla_kernels::cpu::attention::{attention, AttentionParams, HeadLayout, KvHeads, Mask};
+use ecovla_kernels::cpu::attention::{
+    attention, attention_with_prefix, AttentionParams, HeadLayout, KvHeads, Mask, PackedKv,
+};
 use ecovla_kernels::cpu::rope::{apply_rope, RopeTable};
 use ecovla_kernels::cpu::Cpu;
 use ecovla_kernels::KernelError;
@@ -41,9 +43,9 @@ pub struct AttentionContext<'a> {
     pub mask: Mask<'a>,
     /// Per-key validity over all keys (prefix keys first).
     pub key_valid: Option<&'a [bool]>,
-    /// Keys/values in front of the block's own (π0.5's expert reads the prefix cache):
-    /// `(k, v, tokens)`, post-RoPE, `tokens × (kv_heads · head_dim)` each.
-    pub prefix_kv: Option<(&'a [f32], &'a [f32], usize)>,
+    /// Keys/values in front of the block's own (π0.5's expert reads the prefix cache),
+    /// post-RoPE, packed once ([`PackedKv::pack`]) for all the calls that read them.
+    pub prefix_kv: Option<&'a PackedKv>,
     /// Softmax scale; `None`: `1/sqrt(head_dim)`.
     pub scale: Option<f32>,
 }
@@ -70,8 +72,6 @@ pub struct AttentionWorkspace {
     pub k: Vec<f32>,
     /// Values of the block's own tokens after a call.
     pub v: Vec<f32>,
-    keys: Vec<f32>,
-    values: Vec<f32>,
     out: Vec<f32>,
 }
 
@@ -215,29 +215,21 @@ impl AttentionBlock {
             scale: ctx.scale,
         };
         ws.out.resize(s * n_q * hd, 0.0);
-        let (keys, values, sk) = match ctx.prefix_kv {
-            None => (&ws.k[..], &ws.v[..], s),
-            Some((pk, pv, n)) => {
-                ws.keys.clear();
-                ws.keys.extend_from_slice(pk);
-                ws.keys.extend_from_slice(&ws.k);
-                ws.values.clear();
-                ws.values.extend_from_slice(pv);
-                ws.values.extend_from_slice(&ws.v);
-                (&ws.keys[..], &ws.values[..], n + s)
-            }
-        };
-        attention(
-            cpu,
-            &params,
-            &ws.q,
-            keys,
-            values,
-            s,
-            sk,
-            &mut ws.out,
-            energy,
-        )
+        match ctx.prefix_kv {
+            None => attention(cpu, &params, &ws.q, &ws.k, &ws.v, s, s, &mut ws.out, energy),
+            Some(prefix) => attention_with_prefix(
+                cpu,
+                &params,
+                &ws.q,
+                prefix,
+                &ws.k,
+                &ws.v,
+                s,
+                s,
+                &mut ws.out,
+                energy,
+            ),
+        }
         .map_err(err("attention"))?;
         self.o
             .forward(cpu, &ws.out, s, rows, y)

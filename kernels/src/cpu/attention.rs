@@ -180,29 +180,181 @@ pub fn attention(
     energy: Option<&mut [f32]>,
 ) -> Result<(), KernelError> {
     const OP: &str = "attention";
+    params.layout.validate()?;
+    let own = PackedKv::pack_for(OP, cpu, &params.layout, k, v, sk)?;
+    attend(OP, cpu, params, q, sq, &[&own], out, energy)
+}
+
+/// [`attention`] over the keys of `prefix` (packed once, e.g. a prefix K/V cache that every
+/// step of a flow-matching expert reads) followed by the block's own `sk` keys `k`, `v`.
+/// Masks, `key_valid` and causal offsets index the `prefix.tokens() + sk` keys in that order.
+#[allow(clippy::too_many_arguments)]
+pub fn attention_with_prefix(
+    cpu: &Cpu,
+    params: &AttentionParams<'_>,
+    q: &[f32],
+    prefix: &PackedKv,
+    k: &[f32],
+    v: &[f32],
+    sq: usize,
+    sk: usize,
+    out: &mut [f32],
+    energy: Option<&mut [f32]>,
+) -> Result<(), KernelError> {
+    const OP: &str = "attention_with_prefix";
+    params.layout.validate()?;
+    prefix.check(OP, cpu, &params.layout)?;
+    let own = PackedKv::pack_for(OP, cpu, &params.layout, k, v, sk)?;
+    attend(OP, cpu, params, q, sq, &[prefix, &own], out, energy)
+}
+
+/// Keys and values packed for the attention microkernel of one ISA (the layouts of
+/// [`Plan`]), reusable by every call that attends the same keys.
+#[derive(Clone, Debug)]
+pub struct PackedKv {
+    isa: Isa,
+    n_kv: usize,
+    d: usize,
+    sk: usize,
+    n_tiles: usize,
+    kp: Vec<f32>,
+    vp: Vec<f32>,
+}
+
+impl PackedKv {
+    /// Packs `sk` keys and values (`[sk × (n_kv_heads · head_dim)]` each, token-major) for
+    /// `cpu`'s ISA.
+    pub fn pack(
+        cpu: &Cpu,
+        n_kv_heads: usize,
+        head_dim: usize,
+        k: &[f32],
+        v: &[f32],
+        sk: usize,
+    ) -> Result<Self, KernelError> {
+        let layout = HeadLayout::dense(n_kv_heads, n_kv_heads, head_dim);
+        layout.validate()?;
+        Self::pack_for("PackedKv::pack", cpu, &layout, k, v, sk)
+    }
+
+    /// Keys held.
+    pub fn tokens(&self) -> usize {
+        self.sk
+    }
+
+    fn pack_for(
+        op: &'static str,
+        cpu: &Cpu,
+        layout: &HeadLayout<'_>,
+        k: &[f32],
+        v: &[f32],
+        sk: usize,
+    ) -> Result<Self, KernelError> {
+        let d = layout.head_dim;
+        let n_kv = layout.n_kv_present();
+        let kv_stride = n_kv * d;
+        check_len(op, "k", sk * kv_stride, k.len())?;
+        check_len(op, "v", sk * kv_stride, v.len())?;
+        let mr = MicroKernel::for_isa(cpu.isa()).mr;
+        debug_assert!(BK.is_multiple_of(mr));
+        let dpad = d.next_multiple_of(mr);
+        let n_tiles = sk.div_ceil(BK);
+        let mut kp = vec![0.0f32; n_kv * n_tiles * BK * d];
+        let mut vp = vec![0.0f32; n_kv * n_tiles * BK * dpad];
+        // One key tile of one slot: its K panels and its V panels.
+        let pack = |(idx, (kdst, vdst)): (usize, (&mut [f32], &mut [f32]))| {
+            let (slot, j0) = (idx / n_tiles, (idx % n_tiles) * BK);
+            for jj in 0..(sk - j0).min(BK) {
+                let at = (j0 + jj) * kv_stride + slot * d;
+                let kpanel = &mut kdst[(jj / mr) * d * mr..];
+                for (c, &x) in k[at..at + d].iter().enumerate() {
+                    kpanel[c * mr + jj % mr] = x;
+                }
+                for (c, &x) in v[at..at + d].iter().enumerate() {
+                    vdst[((c / mr) * BK + jj) * mr + c % mr] = x;
+                }
+            }
+        };
+        let kchunks = kp.chunks_mut(BK * d);
+        let vchunks = vp.chunks_mut(BK * dpad);
+        if cpu.threads() > 1 && n_kv * n_tiles > 1 && k.len() >= 16_384 {
+            let tiles: Vec<_> = kchunks.zip(vchunks).enumerate().collect();
+            cpu.pool().install(|| tiles.into_par_iter().for_each(pack));
+        } else {
+            kchunks.zip(vchunks).enumerate().for_each(pack);
+        }
+        Ok(Self {
+            isa: cpu.isa(),
+            n_kv,
+            d,
+            sk,
+            n_tiles,
+            kp,
+            vp,
+        })
+    }
+
+    /// That a call on `cpu` with `layout` can read it.
+    fn check(
+        &self,
+        op: &'static str,
+        cpu: &Cpu,
+        layout: &HeadLayout<'_>,
+    ) -> Result<(), KernelError> {
+        let detail = if self.isa != cpu.isa() {
+            format!(
+                "keys packed for {}, but the context runs {}",
+                self.isa.name(),
+                cpu.isa().name()
+            )
+        } else if (self.n_kv, self.d) != (layout.n_kv_present(), layout.head_dim) {
+            format!(
+                "keys packed with {} kv heads of {}, the call has {} of {}",
+                self.n_kv,
+                self.d,
+                layout.n_kv_present(),
+                layout.head_dim
+            )
+        } else {
+            return Ok(());
+        };
+        Err(KernelError::Shape { op, detail })
+    }
+}
+
+/// The common part of [`attention`] and [`attention_with_prefix`]: `segments` hold the keys
+/// in order, all packed for `cpu` and `params.layout` (checked by the callers).
+#[allow(clippy::too_many_arguments)]
+fn attend(
+    op: &'static str,
+    cpu: &Cpu,
+    params: &AttentionParams<'_>,
+    q: &[f32],
+    sq: usize,
+    segments: &[&PackedKv],
+    out: &mut [f32],
+    energy: Option<&mut [f32]>,
+) -> Result<(), KernelError> {
     let layout = &params.layout;
-    layout.validate()?;
     let d = layout.head_dim;
+    let sk: usize = segments.iter().map(|s| s.sk).sum();
     let q_stride = layout.n_q_present() * d;
-    let kv_stride = layout.n_kv_present() * d;
-    check_len(OP, "q", sq * q_stride, q.len())?;
-    check_len(OP, "k", sk * kv_stride, k.len())?;
-    check_len(OP, "v", sk * kv_stride, v.len())?;
-    check_len(OP, "out", sq * q_stride, out.len())?;
+    check_len(op, "q", sq * q_stride, q.len())?;
+    check_len(op, "out", sq * q_stride, out.len())?;
     if let Mask::Block { q_groups, k_groups } = params.mask {
-        check_len(OP, "q_groups", sq, q_groups.len())?;
-        check_len(OP, "k_groups", sk, k_groups.len())?;
+        check_len(op, "q_groups", sq, q_groups.len())?;
+        check_len(op, "k_groups", sk, k_groups.len())?;
     }
     if let Some(kv) = params.key_valid {
-        check_len(OP, "key_valid", sk, kv.len())?;
+        check_len(op, "key_valid", sk, kv.len())?;
     }
     if let Some(e) = &energy {
-        check_len(OP, "energy", q_stride, e.len())?;
+        check_len(op, "energy", q_stride, e.len())?;
     }
     let scale = params.scale.unwrap_or(1.0 / (d as f32).sqrt());
     if !scale.is_finite() {
         return Err(KernelError::Shape {
-            op: OP,
+            op,
             detail: format!("scale must be finite, got {scale}"),
         });
     }
@@ -216,10 +368,31 @@ pub fn attention(
     }
 
     let ker = MicroKernel::for_isa(cpu.isa());
-    let plan = Plan::new(cpu, ker, params, q, k, v, sk, scale);
+    let mut offset = 0;
+    let segments = segments
+        .iter()
+        .map(|&seg| {
+            offset += seg.sk;
+            (seg, offset - seg.sk)
+        })
+        .collect();
+    let plan = Plan {
+        ker,
+        q,
+        segments,
+        sk,
+        d,
+        dpad: d.next_multiple_of(ker.mr),
+        q_stride,
+        mask: params.mask,
+        key_valid: params.key_valid,
+        scale,
+        simd: Simd::for_isa(cpu.isa()),
+        avx512: cpu.isa() == Isa::Avx512F,
+    };
     // Rows of one kv slot: (query i, present head p) for every present head reading it,
     // query-major, so under MQA/GQA the heads sharing K/V are the columns of one product.
-    let mut slot_heads = vec![Vec::new(); plan.n_kv];
+    let mut slot_heads = vec![Vec::new(); layout.n_kv_present()];
     for p in 0..layout.n_q_present() {
         slot_heads[layout.kv_slot(p)].push(p);
     }
@@ -268,7 +441,7 @@ impl RowPanel<'_> {
     }
 }
 
-/// Validated operands of one call, with K and V packed once as GEMM A micro-panels.
+/// Validated operands of one call, the keys as [`PackedKv`] segments (GEMM A micro-panels).
 ///
 /// Everything runs transposed, on the GEMM microkernel (`mr × nr` tiles), one panel of
 /// `nr` query rows at a time (the columns below):
@@ -277,17 +450,17 @@ impl RowPanel<'_> {
 ///   into `Pᵀ` in place: `Pᵀ` is then already a packed B panel of depth `nk` keys;
 /// - `accᵀ += Vᵀ · Pᵀ`: `d × nr` (channels padded to whole `mr` panels).
 ///
-/// Layouts, decided here, per slot and key tile `t` (keys `t·BK ..`, past `sk` zero):
+/// Layouts of a [`PackedKv`], decided here, per slot and key tile `t` (keys `t·BK ..` of the
+/// segment, past its end zero):
 /// `kp[slot][t][kr][c][kk]` is channel `c` of the tile's key `kr·mr + kk` (`BK / mr`
 /// panels of `d × mr`); `vp[slot][t][cr][jj][cc]` is channel `cr·mr + cc` of the tile's
 /// key `jj` (`dpad / mr` panels of `BK × mr`, channels past `d` zero).
 struct Plan<'a> {
     ker: &'static MicroKernel,
     q: &'a [f32],
-    kp: Vec<f32>,
-    vp: Vec<f32>,
-    n_kv: usize,
-    n_tiles: usize,
+    /// The keys in order, each segment with the index of its first key.
+    segments: Vec<(&'a PackedKv, usize)>,
+    /// Keys in all segments.
     sk: usize,
     d: usize,
     /// `d` rounded up to whole `mr` panels: the rows of `accᵀ`.
@@ -301,69 +474,7 @@ struct Plan<'a> {
     avx512: bool,
 }
 
-impl<'a> Plan<'a> {
-    #[allow(clippy::too_many_arguments)]
-    fn new(
-        cpu: &Cpu,
-        ker: &'static MicroKernel,
-        params: &AttentionParams<'a>,
-        q: &'a [f32],
-        k: &[f32],
-        v: &[f32],
-        sk: usize,
-        scale: f32,
-    ) -> Self {
-        debug_assert!(BK.is_multiple_of(ker.mr));
-        let layout = &params.layout;
-        let d = layout.head_dim;
-        let mr = ker.mr;
-        let n_kv = layout.n_kv_present();
-        let kv_stride = n_kv * d;
-        let dpad = d.next_multiple_of(mr);
-        let n_tiles = sk.div_ceil(BK);
-        let mut kp = vec![0.0f32; n_kv * n_tiles * BK * d];
-        let mut vp = vec![0.0f32; n_kv * n_tiles * BK * dpad];
-        // One key tile of one slot: its K panels and its V panels.
-        let pack = |(idx, (kdst, vdst)): (usize, (&mut [f32], &mut [f32]))| {
-            let (slot, j0) = (idx / n_tiles, (idx % n_tiles) * BK);
-            for jj in 0..(sk - j0).min(BK) {
-                let at = (j0 + jj) * kv_stride + slot * d;
-                let kpanel = &mut kdst[(jj / mr) * d * mr..];
-                for (c, &x) in k[at..at + d].iter().enumerate() {
-                    kpanel[c * mr + jj % mr] = x;
-                }
-                for (c, &x) in v[at..at + d].iter().enumerate() {
-                    vdst[((c / mr) * BK + jj) * mr + c % mr] = x;
-                }
-            }
-        };
-        let kchunks = kp.chunks_mut(BK * d);
-        let vchunks = vp.chunks_mut(BK * dpad);
-        if cpu.threads() > 1 && n_kv * n_tiles > 1 && k.len() >= 16_384 {
-            let tiles: Vec<_> = kchunks.zip(vchunks).enumerate().collect();
-            cpu.pool().install(|| tiles.into_par_iter().for_each(pack));
-        } else {
-            kchunks.zip(vchunks).enumerate().for_each(pack);
-        }
-        Self {
-            ker,
-            q,
-            kp,
-            vp,
-            n_kv,
-            sk,
-            d,
-            dpad,
-            n_tiles,
-            q_stride: layout.n_q_present() * d,
-            mask: params.mask,
-            key_valid: params.key_valid,
-            scale,
-            simd: Simd::for_isa(cpu.isa()),
-            avx512: cpu.isa() == Isa::Avx512F,
-        }
-    }
-
+impl Plan<'_> {
     /// Whether query `i` may attend key `j < sk`.
     #[inline(always)]
     fn allowed(&self, i: usize, j: usize) -> bool {
@@ -396,10 +507,8 @@ impl<'a> Plan<'a> {
 
     /// The normalized output rows of one panel, `rows.len() × d`.
     fn panel(&self, b: &RowPanel<'_>) -> Vec<f32> {
-        let (ker, d, dpad) = (self.ker, self.d, self.dpad);
-        let (mr, nr) = (ker.mr, ker.nr);
+        let (d, dpad, nr) = (self.d, self.dpad, self.ker.nr);
         let rows = b.rows.len();
-        let query = |n: usize| b.row(b.rows.start + n).0;
         // (scale·Q)ᵀ as a B micro-panel of depth d (columns past the panel's rows are zero).
         let mut qb = vec![0.0f32; d * nr];
         for n in 0..rows {
@@ -409,71 +518,97 @@ impl<'a> Plan<'a> {
                 qb[c * nr + n] = x * self.scale;
             }
         }
-        let kp = &self.kp[b.slot * self.n_tiles * BK * d..];
-        let vp = &self.vp[b.slot * self.n_tiles * BK * dpad..];
-        // Per column: running max `m`, normaliser `l`; unnormalised output `accᵀ`.
-        let mut st = ColumnSoftmax::new(nr);
-        let mut acc = vec![0.0f32; dpad * nr];
-        let mut s = vec![0.0f32; BK * nr];
-        let (i_first, i_last) = (query(0), query(rows - 1));
-        let kend = self.key_end(i_last + 1);
-        for j0 in (0..kend).step_by(BK) {
-            let nk = (kend - j0).min(BK);
-            let (kt, vt) = (&kp[j0 * d..][..BK * d], &vp[j0 * dpad..][..BK * dpad]);
-            for kr in 0..nk.div_ceil(mr) {
-                // SAFETY: key panel `kr` of the tile holds d × mr floats; `qb` is a full B
-                // panel of depth d; the mr × nr tile at row kr·mr of `s` (BK × nr, BK a
-                // multiple of mr) lies inside it.
-                unsafe {
-                    (ker.run)(
-                        d,
-                        kt[kr * d * mr..].as_ptr(),
-                        qb.as_ptr(),
-                        s.as_mut_ptr().add(kr * mr * nr),
-                        nr,
-                        false,
-                    )
-                };
-            }
-            let s = &mut s[..nk * nr];
-            if !self.tile_unmasked(i_first, j0, nk) {
-                for (jj, srow) in s.chunks_exact_mut(nr).enumerate() {
-                    for (n, sv) in srow[..rows].iter_mut().enumerate() {
-                        if !self.allowed(query(n), j0 + jj) {
-                            *sv = f32::NEG_INFINITY;
-                        }
-                    }
-                }
-            }
-            st.update(self.simd, self.avx512, s, &mut acc);
-            for cr in 0..dpad / mr {
-                // SAFETY: channel panel `cr` of the tile holds BK ≥ nk rows of mr floats;
-                // `s` is a full B panel of depth nk; the mr × nr tile at row cr·mr of
-                // `acc` (dpad × nr) lies inside it.
-                unsafe {
-                    (ker.run)(
-                        nk,
-                        vt[cr * BK * mr..].as_ptr(),
-                        s.as_ptr(),
-                        acc.as_mut_ptr().add(cr * mr * nr),
-                        nr,
-                        true,
-                    )
-                };
+        let mut ps = PanelState {
+            queries: (0..rows).map(|n| b.row(b.rows.start + n).0).collect(),
+            qb,
+            st: ColumnSoftmax::new(nr),
+            acc: vec![0.0f32; dpad * nr],
+            s: vec![0.0f32; BK * nr],
+        };
+        let kend = self.key_end(ps.queries[rows - 1] + 1);
+        for &(seg, first) in &self.segments {
+            let kp = &seg.kp[b.slot * seg.n_tiles * BK * d..];
+            let vp = &seg.vp[b.slot * seg.n_tiles * BK * dpad..];
+            let seg_end = kend.saturating_sub(first).min(seg.sk);
+            for t0 in (0..seg_end).step_by(BK) {
+                let nk = (seg_end - t0).min(BK);
+                let (kt, vt) = (&kp[t0 * d..][..BK * d], &vp[t0 * dpad..][..BK * dpad]);
+                self.tile(&mut ps, first + t0, nk, kt, vt);
             }
         }
         let mut out = vec![0.0f32; rows * d];
         for (n, o) in out.chunks_exact_mut(d).enumerate() {
-            let l = st.l[n];
+            let l = ps.st.l[n];
             if l > 0.0 {
                 let inv = 1.0 / l;
                 for (c, o) in o.iter_mut().enumerate() {
-                    *o = acc[c * nr + n] * inv;
+                    *o = ps.acc[c * nr + n] * inv;
                 }
             } // else no admissible key: the row stays zero
         }
         out
     }
+
+    /// One tile of `nk` keys starting at key `j0`, packed as `kt` and `vt` (one tile of
+    /// [`PackedKv`]'s layouts): `Sᵀ`, the softmax update, `accᵀ += Vᵀ · Pᵀ`.
+    fn tile(&self, ps: &mut PanelState, j0: usize, nk: usize, kt: &[f32], vt: &[f32]) {
+        let (ker, d, dpad) = (self.ker, self.d, self.dpad);
+        let (mr, nr) = (ker.mr, ker.nr);
+        for kr in 0..nk.div_ceil(mr) {
+            // SAFETY: key panel `kr` of the tile holds d × mr floats; `qb` is a full B
+            // panel of depth d; the mr × nr tile at row kr·mr of `s` (BK × nr, BK a
+            // multiple of mr) lies inside it.
+            unsafe {
+                (ker.run)(
+                    d,
+                    kt[kr * d * mr..].as_ptr(),
+                    ps.qb.as_ptr(),
+                    ps.s.as_mut_ptr().add(kr * mr * nr),
+                    nr,
+                    false,
+                )
+            };
+        }
+        let s = &mut ps.s[..nk * nr];
+        if !self.tile_unmasked(ps.queries[0], j0, nk) {
+            for (jj, srow) in s.chunks_exact_mut(nr).enumerate() {
+                for (sv, &i) in srow.iter_mut().zip(&ps.queries) {
+                    if !self.allowed(i, j0 + jj) {
+                        *sv = f32::NEG_INFINITY;
+                    }
+                }
+            }
+        }
+        ps.st.update(self.simd, self.avx512, s, &mut ps.acc);
+        for cr in 0..dpad / mr {
+            // SAFETY: channel panel `cr` of the tile holds BK ≥ nk rows of mr floats; `s`
+            // is a full B panel of depth nk; the mr × nr tile at row cr·mr of `acc`
+            // (dpad × nr) lies inside it.
+            unsafe {
+                (ker.run)(
+                    nk,
+                    vt[cr * BK * mr..].as_ptr(),
+                    s.as_ptr(),
+                    ps.acc.as_mut_ptr().add(cr * mr * nr),
+                    nr,
+                    true,
+                )
+            };
+        }
+    }
+}
+
+/// What one row panel carries across key tiles.
+struct PanelState {
+    /// The query index of each of the panel's rows.
+    queries: Vec<usize>,
+    /// `(scale·Q)ᵀ`: a B micro-panel of depth d.
+    qb: Vec<f32>,
+    st: ColumnSoftmax,
+    /// `accᵀ`: `dpad × nr`.
+    acc: Vec<f32>,
+    /// One tile of scores `Sᵀ` (then `Pᵀ`): `BK × nr`.
+    s: Vec<f32>,
 }
 
 /// Online-softmax state of `nr` columns (query rows): running max `m`, normaliser `l`.
@@ -979,6 +1114,109 @@ mod tests {
             key_valid: Some(&valid[..5]),
             scale: None,
         });
+    }
+
+    /// Keys split into a packed prefix and the call's own keys give the attention over
+    /// all of them, for every mask, padding and head layout, on every ISA.
+    #[test]
+    fn packed_prefix_plus_own_keys_match_f64() {
+        let layouts = [
+            ("mha", HeadLayout::dense(3, 3, 24)),
+            ("gqa", HeadLayout::dense(4, 2, 8)),
+            ("mqa", HeadLayout::dense(8, 1, 48)),
+        ];
+        for (lname, layout) in layouts {
+            let d = layout.head_dim;
+            let kvs = layout.n_kv_present() * d;
+            let qs = layout.n_q_present() * d;
+            for &(np, sq) in &[(0usize, 3usize), (1, 5), (95, 50), (97, 7), (200, 50)] {
+                let sk = np + sq;
+                let seed = (np * 100 + sq + d) as u64;
+                let q = data(sq * qs, seed, 2.0);
+                let k = data(sk * kvs, seed + 1, 1.0);
+                let v = data(sk * kvs, seed + 2, 1.0);
+                let valid: Vec<bool> = (0..sk).map(|j| j % 11 != 4).collect();
+                let q_groups = vec![1u32; sq];
+                let k_groups: Vec<u32> = (0..sk).map(|j| u32::from(j >= np)).collect();
+                let masks = [
+                    ("full", Mask::Full, None),
+                    ("full pad", Mask::Full, Some(&valid[..])),
+                    ("causal", Mask::Causal { offset: np }, None),
+                    (
+                        "block pad",
+                        Mask::Block {
+                            q_groups: &q_groups,
+                            k_groups: &k_groups,
+                        },
+                        Some(&valid[..]),
+                    ),
+                ];
+                for (mname, mask, key_valid) in masks {
+                    let p = AttentionParams {
+                        layout,
+                        mask,
+                        key_valid,
+                        scale: None,
+                    };
+                    let want = reference(&p, &q, &k, &v, sq, sk);
+                    for cpu in cpus() {
+                        let (pk, own_k) = k.split_at(np * kvs);
+                        let (pv, own_v) = v.split_at(np * kvs);
+                        let n_kv = layout.n_kv_present();
+                        let prefix = PackedKv::pack(&cpu, n_kv, d, pk, pv, np).unwrap();
+                        assert_eq!(prefix.tokens(), np);
+                        let mut out = vec![f32::NAN; sq * qs];
+                        attention_with_prefix(
+                            &cpu, &p, &q, &prefix, own_k, own_v, sq, sq, &mut out, None,
+                        )
+                        .unwrap();
+                        for (idx, (&g, &w)) in out.iter().zip(&want).enumerate() {
+                            assert!(
+                                (g as f64 - w).abs() <= TOL,
+                                "{lname} {mname} prefix {np} + {sq} {cpu:?}: out[{idx}] {g} vs {w}"
+                            );
+                        }
+                    }
+                }
+            }
+        }
+    }
+
+    #[test]
+    fn a_packed_prefix_from_another_isa_or_head_layout_is_refused() {
+        let portable = Cpu::with_isa(Isa::Portable, Some(1)).unwrap();
+        let (k, v) = (data(10 * 16, 1, 1.0), data(10 * 16, 2, 1.0));
+        let prefix = PackedKv::pack(&portable, 1, 16, &k, &v, 10).unwrap();
+        let q = data(2 * 4 * 16, 3, 1.0);
+        let mut out = vec![0.0f32; 2 * 4 * 16];
+        let own = (&k[..2 * 16], &v[..2 * 16]);
+        let p = AttentionParams::new(HeadLayout::dense(4, 1, 16), Mask::Full);
+        for isa in Isa::available().into_iter().filter(|&i| i != Isa::Portable) {
+            let cpu = Cpu::with_isa(isa, Some(1)).unwrap();
+            let err =
+                attention_with_prefix(&cpu, &p, &q, &prefix, own.0, own.1, 2, 2, &mut out, None)
+                    .unwrap_err();
+            assert!(err.to_string().contains("packed for portable"), "{err}");
+        }
+        let p2 = AttentionParams::new(HeadLayout::dense(4, 2, 8), Mask::Full);
+        let err = attention_with_prefix(
+            &portable,
+            &p2,
+            &q[..2 * 4 * 8],
+            &prefix,
+            own.0,
+            own.1,
+            2,
+            2,
+            &mut out[..64],
+            None,
+        )
+        .unwrap_err();
+        assert!(err.to_string().contains("1 kv heads of 16"), "{err}");
+        assert!(matches!(
+            PackedKv::pack(&portable, 1, 16, &k[..150], &v, 10),
+            Err(KernelError::Length { operand: "k", .. })
+        ));
     }
 
     #[test]
