@@ -270,8 +270,10 @@ impl Backbone for OftBackbone {
         self.transform.apply_all(&obs.images, &mut pixel_values);
         let mut features = Vec::new();
         let mut projected = Vec::new();
-        self.vision
-            .forward(&self.cpu, &pixel_values, n, &mut features, &mut projected)?;
+        // On the pool, so the kernels' parallel loops do not cross threads.
+        let (vision, cpu) = (&self.vision, &self.cpu);
+        cpu.pool()
+            .install(|| vision.forward(cpu, &pixel_values, n, &mut features, &mut projected))?;
         let tokens_per_image = self.vision.patches_per_image();
         let feature_dim = features.len() / (n * tokens_per_image);
         let proprio = match &self.proprio {
@@ -313,7 +315,8 @@ impl Backbone for OftBackbone {
             patches: &p.projected,
             proprio: p.proprio.as_ref().map(|(_, t)| t.as_slice()),
         };
-        self.llm.forward(&input, pass)
+        let (llm, cpu) = (&mut self.llm, &self.cpu);
+        cpu.pool().install(|| llm.forward(&input, pass))
     }
 
     fn flops(&self, p: &OftPrepared, pattern: Option<&PruningPattern>) -> BackboneFlops {
