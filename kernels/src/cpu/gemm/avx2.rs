@@ -211,3 +211,91 @@ pub(crate) unsafe fn convert(view: WeightView<'_>, start: usize, out: &mut [f32]
     }
     pack::convert(view, start + n8, &mut out[n8..]);
 }
+
+/// [`pack::pack_a`] for `mr` a multiple of 2 (AVX2's 6, AVX-512's 12): each full panel is
+/// read 8 depths at a time from groups of 4 rows (then 2), transposed in registers, and
+/// written as contiguous depth rows of the panel. Panels with rows past the end of X and
+/// depth tails go through the portable packer.
+///
+/// # Safety
+/// AVX2 is available; `mr` is even; `dst`, `x`, `rows` and `ks` satisfy the contract of
+/// [`pack::pack_a`] (rows and columns inside `x`, `dst` of the panels' size).
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2")]
+pub(crate) unsafe fn pack_a(
+    dst: &mut [f32],
+    x: &[f32],
+    ldx: usize,
+    rows: std::ops::Range<usize>,
+    ks: std::ops::Range<usize>,
+    mr: usize,
+) {
+    debug_assert!(mr.is_multiple_of(2));
+    let kc = ks.len();
+    for (p, panel) in dst.chunks_exact_mut(mr * kc).enumerate() {
+        let r0 = rows.start + p * mr;
+        if r0 + mr > rows.end {
+            // The edge panel: zero rows past the end.
+            pack::pack_a(panel, x, ldx, r0..rows.end, ks.clone(), mr);
+            continue;
+        }
+        let k8 = kc - kc % 8;
+        for k in (0..k8).step_by(8) {
+            let col = ks.start + k;
+            let mut i = 0;
+            while i + 4 <= mr {
+                // SAFETY: rows r0+i .. r0+i+4 < rows.end and columns col .. col+8 ≤ ks.end
+                // lie inside `x`; the panel holds kc·mr floats and (k+7)·mr + i + 4 ≤ kc·mr.
+                unsafe {
+                    let row = |d: usize| _mm256_loadu_ps(x.as_ptr().add((r0 + i + d) * ldx + col));
+                    let (a, b, c, d) = (row(0), row(1), row(2), row(3));
+                    let (ab_lo, ab_hi) = (_mm256_unpacklo_ps(a, b), _mm256_unpackhi_ps(a, b));
+                    let (cd_lo, cd_hi) = (_mm256_unpacklo_ps(c, d), _mm256_unpackhi_ps(c, d));
+                    let pd = _mm256_castps_pd;
+                    // Depths (j, j + 4) in the (low, high) halves.
+                    let t = [
+                        _mm256_castpd_ps(_mm256_unpacklo_pd(pd(ab_lo), pd(cd_lo))),
+                        _mm256_castpd_ps(_mm256_unpackhi_pd(pd(ab_lo), pd(cd_lo))),
+                        _mm256_castpd_ps(_mm256_unpacklo_pd(pd(ab_hi), pd(cd_hi))),
+                        _mm256_castpd_ps(_mm256_unpackhi_pd(pd(ab_hi), pd(cd_hi))),
+                    ];
+                    let out = panel.as_mut_ptr().add(k * mr + i);
+                    for (j, tj) in t.iter().enumerate() {
+                        _mm_storeu_ps(out.add(j * mr), _mm256_castps256_ps128(*tj));
+                        _mm_storeu_ps(out.add((j + 4) * mr), _mm256_extractf128_ps::<1>(*tj));
+                    }
+                }
+                i += 4;
+            }
+            if i < mr {
+                // SAFETY: as above, for the last 2 rows (mr is even).
+                unsafe {
+                    let row = |d: usize| _mm256_loadu_ps(x.as_ptr().add((r0 + i + d) * ldx + col));
+                    let (a, b) = (row(0), row(1));
+                    // (a_j, b_j) pairs: depths 0,1,4,5 in lo, 2,3,6,7 in hi.
+                    let (lo, hi) = (
+                        _mm256_castps_pd(_mm256_unpacklo_ps(a, b)),
+                        _mm256_castps_pd(_mm256_unpackhi_ps(a, b)),
+                    );
+                    let out = panel.as_mut_ptr().add(k * mr + i) as *mut f64;
+                    let at = |j: usize| out.byte_add(j * mr * 4);
+                    let (lo0, lo1) = (_mm256_castpd256_pd128(lo), _mm256_extractf128_pd::<1>(lo));
+                    let (hi0, hi1) = (_mm256_castpd256_pd128(hi), _mm256_extractf128_pd::<1>(hi));
+                    _mm_storel_pd(at(0), lo0);
+                    _mm_storeh_pd(at(1), lo0);
+                    _mm_storel_pd(at(2), hi0);
+                    _mm_storeh_pd(at(3), hi0);
+                    _mm_storel_pd(at(4), lo1);
+                    _mm_storeh_pd(at(5), lo1);
+                    _mm_storel_pd(at(6), hi1);
+                    _mm_storeh_pd(at(7), hi1);
+                }
+            }
+        }
+        for k in k8..kc {
+            for i in 0..mr {
+                panel[k * mr + i] = x[(r0 + i) * ldx + ks.start + k];
+            }
+        }
+    }
+}

@@ -110,6 +110,24 @@ impl MicroKernel {
         pack::pack_b_lanes(panel, kc, lanes);
     }
 
+    /// Packs an A block (see [`pack::pack_a`]) with this kernel's `mr`.
+    pub(crate) fn pack_a(
+        &self,
+        dst: &mut [f32],
+        x: &[f32],
+        ldx: usize,
+        rows: Range<usize>,
+        ks: Range<usize>,
+    ) {
+        #[cfg(target_arch = "x86_64")]
+        if self.use_simd_pack() && self.mr.is_multiple_of(2) {
+            // SAFETY: AVX2 was detected; the ranges are those the portable packer takes.
+            unsafe { avx2::pack_a(dst, x, ldx, rows, ks, self.mr) };
+            return;
+        }
+        pack::pack_a(dst, x, ldx, rows, ks, self.mr);
+    }
+
     fn convert(&self, view: WeightView<'_>, start: usize, out: &mut [f32]) {
         #[cfg(target_arch = "x86_64")]
         if self.use_simd_pack() {
@@ -450,7 +468,7 @@ fn run_part(
                 let mcb = ker.mc.min(rows.end - ic);
                 let apanels = mcb.div_ceil(mr);
                 let abuf = &mut abuf[..apanels * mr * kcb];
-                pack::pack_a(abuf, prob.x, prob.k, ic..ic + mcb, pc..pc + kcb, mr);
+                ker.pack_a(abuf, prob.x, prob.k, ic..ic + mcb, pc..pc + kcb);
                 for jr in 0..jn {
                     let bp = bblock[jr * kcb * nr..].as_ptr();
                     let col0 = (jc + jr) * cpp;

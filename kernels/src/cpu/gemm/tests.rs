@@ -871,3 +871,33 @@ fn packed_weights_refuse_another_isa_the_wrong_kind_and_bad_shapes() {
         Err(KernelError::IndexOutOfRange { .. })
     ));
 }
+
+/// The AVX2 A packer writes exactly the portable packer's panels (edge panels, depth
+/// tails, offsets into X), for both SIMD tile heights.
+#[cfg(target_arch = "x86_64")]
+#[test]
+fn avx2_pack_a_equals_the_portable_packer() {
+    if !std::arch::is_x86_feature_detected!("avx2") {
+        return;
+    }
+    let (m, ldx) = (31usize, 53usize);
+    let x = rand_vec(m * ldx, 77);
+    for mr in [6usize, 12] {
+        for rows in [0..m, 3..m, 5..17, 0..mr, 7..8] {
+            for ks in [0..ldx, 5..13, 2..42, 0..8, 9..10] {
+                let panels = rows.len().div_ceil(mr);
+                let mut want = vec![f32::NAN; panels * mr * ks.len()];
+                let mut got = vec![f32::NAN; panels * mr * ks.len()];
+                super::pack::pack_a(&mut want, &x, ldx, rows.clone(), ks.clone(), mr);
+                // SAFETY: AVX2 was detected; mr is even; the ranges lie inside x.
+                unsafe { super::avx2::pack_a(&mut got, &x, ldx, rows.clone(), ks.clone(), mr) };
+                assert!(
+                    want.iter()
+                        .zip(&got)
+                        .all(|(a, b)| a.to_bits() == b.to_bits()),
+                    "mr {mr} rows {rows:?} ks {ks:?}"
+                );
+            }
+        }
+    }
+}
