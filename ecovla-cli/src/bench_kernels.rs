@@ -1,6 +1,8 @@
 //! `ecovla bench kernels`: GEMM and fused gated-MLP kernels on the shapes of a Llama-2
 //! block at 605 tokens (and of a smaller block), dense and with kept channels, with f32 and
-//! bf16 weights.
+//! bf16 weights, and with weights packed once (`packed`, what never-pruned layers use);
+//! attention on the shapes of π0.5's prefix and expert (MQA, head_dim 256) and of
+//! Llama-2 (MHA, 32 × 128), dense and with pruned query heads.
 //!
 //! Cases are timed in groups (all the cases of one op and shape: dense and sparse, f32 and
 //! bf16), round-robin: one run of each case in turn, `--runs` times, after a warm-up, so
@@ -10,6 +12,9 @@
 //! `gated_mlp` is the fused gate+up+activation+product (`k` = hidden, `n` = intermediate,
 //! `2·(2·m·k·n')` FLOPs); it does **not** include the down projection, which is the
 //! `k = intermediate → n = hidden` GEMM case.
+//!
+//! Attention cases: `m` queries, `k` = head_dim, `n` keys, `layout` names the shape
+//! (heads : kv heads), `kept` the query heads kept; GFLOPS count `4·m·n·k` per kept head.
 //!
 //! Weight layouts: `rows` sparsity uses the nn.Linear `N × K` layout with kept output rows;
 //! `cols` sparsity uses the transposed `K × N` storage with kept input channels (X holds
@@ -23,8 +28,10 @@ use std::rc::Rc;
 use std::time::Instant;
 
 use anyhow::{Context, Result};
+use ecovla_kernels::cpu::attention::{attention, AttentionParams, HeadLayout, KvHeads, Mask};
 use ecovla_kernels::cpu::{
-    gated_mlp, gemm, transpose, Cpu, GateActivation, OwnedMat, WeightOperand,
+    gated_mlp, gemm, gemm_packed, transpose, Cpu, GateActivation, OwnedMat, PackedWeight,
+    WeightOperand,
 };
 use ecovla_kernels::{DType, MatRef, WeightView};
 use serde::Serialize;
@@ -94,22 +101,51 @@ struct Report {
     cases: Vec<Case>,
 }
 
-/// The shapes: `m` tokens and `(hidden, intermediate)` blocks.
+/// The shapes: `m` tokens and `(hidden, intermediate)` blocks; attention shapes.
 struct Shapes {
     m: usize,
     blocks: Vec<(usize, usize)>,
+    attention: Vec<AttentionShape>,
+}
+
+/// One attention call: `sq` queries over `sk` keys, `heads : kv_heads` of `head_dim`.
+struct AttentionShape {
+    name: &'static str,
+    sq: usize,
+    sk: usize,
+    heads: usize,
+    kv_heads: usize,
+    head_dim: usize,
 }
 
 fn shapes(quick: bool) -> Shapes {
+    let attn = |name, sq, sk, heads, kv_heads, head_dim| AttentionShape {
+        name,
+        sq,
+        sk,
+        heads,
+        kv_heads,
+        head_dim,
+    };
     if quick {
         Shapes {
             m: 37,
             blocks: vec![(64, 96)],
+            attention: vec![
+                attn("mqa4:1", 37, 45, 4, 1, 16),
+                attn("mha2", 21, 21, 2, 2, 8),
+            ],
         }
     } else {
         Shapes {
             m: 605,
             blocks: vec![(4096, 11008), (1024, 2816)],
+            // π0.5: 3 cameras × 256 + a 48-token prompt; the expert's 50 actions after it.
+            attention: vec![
+                attn("pi05-prefix8:1", 816, 816, 8, 1, 256),
+                attn("pi05-expert8:1", 50, 866, 8, 1, 256),
+                attn("llama2-32", 605, 605, 32, 32, 128),
+            ],
         }
     }
 }
@@ -228,6 +264,7 @@ fn plan(args: &BenchKernelsArgs, sh: &Shapes) -> Vec<Plan> {
                     let kept = kept_indices(n, r, 0).len();
                     push(bi, base("gemm", "row_major", k, n, dtype, "rows", r, kept));
                 }
+                push(bi, base("gemm", "packed", k, n, dtype, "none", 0.0, n));
                 push(bi, base("gemm", "transposed", k, n, dtype, "none", 0.0, k));
                 for r in RATIOS {
                     let kept = kept_indices(k, r, 0).len();
@@ -247,6 +284,26 @@ fn plan(args: &BenchKernelsArgs, sh: &Shapes) -> Vec<Plan> {
                     base("gated_mlp", "row_major", h, i, dtype, "rows", r, kept),
                 );
             }
+        }
+    }
+    for (ai, a) in sh.attention.iter().enumerate() {
+        let bi = sh.blocks.len() + ai;
+        let case = |sparsity, ratio, kept| Case {
+            m: a.sq,
+            ..base(
+                "attention",
+                a.name,
+                a.head_dim,
+                a.sk,
+                DType::F32,
+                sparsity,
+                ratio,
+                kept,
+            )
+        };
+        push(bi, case("none", 0.0, a.heads));
+        for r in RATIOS {
+            push(bi, case("heads", r, kept_indices(a.heads, r, 0).len()));
         }
     }
     out
@@ -282,7 +339,12 @@ impl WeightCache {
 }
 
 /// Builds the buffers of one case and returns a closure that runs it once.
-fn prepare<'a>(cpu: &'a Cpu, case: &Case, cache: &mut WeightCache) -> Result<Runner<'a>> {
+fn prepare<'a>(
+    cpu: &'a Cpu,
+    case: &Case,
+    sh: &Shapes,
+    cache: &mut WeightCache,
+) -> Result<Runner<'a>> {
     let (m, k, n) = (case.m, case.k, case.n);
     let dtype = if case.weight_dtype == "bf16" {
         DType::BF16
@@ -303,6 +365,46 @@ fn prepare<'a>(cpu: &'a Cpu, case: &Case, cache: &mut WeightCache) -> Result<Run
                     kept_rows: sparse.then_some(&idx[..]),
                 };
                 Ok(gemm(cpu, &x, m, op, None, &mut y)?)
+            })
+        }
+        ("gemm", "packed") => {
+            let w = cache.row_major(dtype, n, k, seed);
+            let packed = PackedWeight::pack(cpu, WeightOperand::row_major(mat(&w, dtype, n, k)?))?;
+            let x = fill_random(m * k, 1);
+            let mut y = vec![0.0; m * n];
+            Box::new(move || Ok(gemm_packed(cpu, &x, m, &packed, None, &mut y)?))
+        }
+        ("attention", name) => {
+            let a = sh
+                .attention
+                .iter()
+                .find(|a| a.name == name)
+                .context("an attention shape of this run")?;
+            let kept = kept_indices(a.heads, case.ratio, 0);
+            let q_heads = if sparse { kept.len() } else { a.heads };
+            // Pruned MHA drops the heads' k/v rows too; GQA/MQA keep every kv head.
+            let mha_pruned = sparse && a.heads == a.kv_heads;
+            let kv_heads = if mha_pruned { q_heads } else { a.kv_heads };
+            let d = a.head_dim;
+            let q = fill_random(a.sq * q_heads * d, 1);
+            let kk = fill_random(a.sk * kv_heads * d, 2);
+            let v = fill_random(a.sk * kv_heads * d, 3);
+            let mut out = vec![0.0; a.sq * q_heads * d];
+            let (heads, n_kv, sq, sk) = (a.heads, a.kv_heads, a.sq, a.sk);
+            Box::new(move || {
+                let layout = HeadLayout {
+                    n_q_heads: heads,
+                    n_kv_heads: n_kv,
+                    head_dim: d,
+                    q_heads: sparse.then_some(&kept[..]),
+                    kv: if mha_pruned {
+                        KvHeads::SameAsQuery
+                    } else {
+                        KvHeads::All
+                    },
+                };
+                let p = AttentionParams::new(layout, Mask::Full);
+                Ok(attention(cpu, &p, &q, &kk, &v, sq, sk, &mut out, None)?)
             })
         }
         ("gemm", _) => {
@@ -336,11 +438,12 @@ fn prepare<'a>(cpu: &'a Cpu, case: &Case, cache: &mut WeightCache) -> Result<Run
 
 /// Times a group of cases round-robin (one run of each, `runs` times, after a warm-up),
 /// so that a sparse case and its dense baseline see the same machine load.
-fn run_group(cpu: &Cpu, cases: &mut [Case], runs: usize) -> Result<()> {
+fn run_group(cpu: &Cpu, cases: &mut [Case], sh: &Shapes, runs: usize) -> Result<()> {
     let mut cache = WeightCache::default();
     let mut runners = Vec::with_capacity(cases.len());
     for c in cases.iter() {
-        runners.push(prepare(cpu, c, &mut cache).with_context(|| format!("case {}", c.name()))?);
+        let r = prepare(cpu, c, sh, &mut cache).with_context(|| format!("case {}", c.name()))?;
+        runners.push(r);
     }
     drop(cache);
     for r in runners.iter_mut() {
@@ -363,8 +466,12 @@ fn run_group(cpu: &Cpu, cases: &mut [Case], runs: usize) -> Result<()> {
             "cols" => (case.kept, n),
             _ => (k, n),
         };
-        let products = if case.op == "gated_mlp" { 2.0 } else { 1.0 };
-        let flops = products * 2.0 * (m * k_eff * n_eff) as f64;
+        let flops = match case.op {
+            // q·kᵀ and p·v for every kept head.
+            "attention" => 4.0 * (m * k * n * case.kept) as f64,
+            "gated_mlp" => 2.0 * 2.0 * (m * k_eff * n_eff) as f64,
+            _ => 2.0 * (m * k_eff * n_eff) as f64,
+        };
         case.median_s = median(t);
         case.min_s = t[0];
         case.gflops = flops / case.median_s / 1e9;
@@ -378,7 +485,16 @@ fn run_group(cpu: &Cpu, cases: &mut [Case], runs: usize) -> Result<()> {
 /// shared machine), next to the target.
 fn relative(c: &Case, done: &[Case]) -> String {
     let same = |o: &&Case| o.op == c.op && o.layout == c.layout && o.k == c.k && o.n == c.n;
-    let (base, what, target) = if c.sparsity != "none" {
+    let (base, what, target) = if c.layout == "packed" {
+        let b = done.iter().find(|o| {
+            o.op == c.op
+                && o.layout == "row_major"
+                && (o.k, o.n) == (c.k, c.n)
+                && o.sparsity == "none"
+                && o.weight_dtype == c.weight_dtype
+        });
+        (b, "per-call packing", 1.0)
+    } else if c.sparsity != "none" {
         let b = done
             .iter()
             .filter(same)
@@ -464,7 +580,7 @@ pub fn run(args: &BenchKernelsArgs) -> Result<()> {
         }
         last_block = group[0].block;
         let mut cases: Vec<Case> = group.iter().map(|p| p.case.clone()).collect();
-        run_group(&cpu, &mut cases, args.runs)?;
+        run_group(&cpu, &mut cases, &sh, args.runs)?;
         for c in cases {
             say(&row(&c, &relative(&c, &done)));
             done.push(c);
@@ -529,14 +645,21 @@ mod tests {
         assert_eq!(v["threads"], 2);
         assert!(v["isa"].is_string());
         let cases = v["cases"].as_array().unwrap();
-        // 3 GEMM shapes × 2 dtypes × (2 dense + 4 sparse) + 2 dtypes × 3 gated cases.
-        assert_eq!(cases.len(), 3 * 2 * 6 + 2 * 3);
+        // 3 GEMM shapes × 2 dtypes × (3 dense + 4 sparse) + 2 dtypes × 3 gated cases
+        // + 2 attention shapes × 3 cases.
+        assert_eq!(cases.len(), 3 * 2 * 7 + 2 * 3 + 2 * 3);
         for c in cases {
             for key in ["m", "k", "n", "ratio", "median_s", "gflops", "runs"] {
                 assert!(c[key].is_number(), "{key} in {c}");
             }
-            assert!(["gemm", "gated_mlp"].contains(&c["op"].as_str().unwrap()));
-            assert!(["none", "rows", "cols"].contains(&c["sparsity"].as_str().unwrap()));
+            let op = c["op"].as_str().unwrap();
+            assert!(["gemm", "gated_mlp", "attention"].contains(&op));
+            let sparsity = c["sparsity"].as_str().unwrap();
+            assert!(["none", "rows", "cols", "heads"].contains(&sparsity));
+            assert_eq!(
+                op == "attention",
+                ["mqa4:1", "mha2"].contains(&c["layout"].as_str().unwrap())
+            );
             assert!(["f32", "bf16"].contains(&c["weight_dtype"].as_str().unwrap()));
             assert!(c["median_s"].as_f64().unwrap() > 0.0);
             assert!(c["gflops"].as_f64().unwrap() > 0.0);
@@ -545,6 +668,14 @@ mod tests {
         assert!(cases
             .iter()
             .any(|c| c["op"] == "gated_mlp" && c["sparsity"] == "rows" && c["ratio"] == 0.4));
+        assert!(cases.iter().any(|c| c["layout"] == "packed"));
+        // MQA 4:1 at ratio 0.25 keeps 3 of 4 heads; MHA 2 at 0.4 keeps 1.
+        assert!(cases
+            .iter()
+            .any(|c| c["layout"] == "mqa4:1" && c["ratio"] == 0.25 && c["kept"] == 3));
+        assert!(cases
+            .iter()
+            .any(|c| c["layout"] == "mha2" && c["ratio"] == 0.4 && c["kept"] == 1));
     }
 
     #[test]
