@@ -1,5 +1,8 @@
 //! Scaled dot-product attention, tiled with an online (flash-style) softmax: fp32 scores,
-//! fp32 softmax statistics, fp32 accumulation.
+//! fp32 softmax statistics, fp32 accumulation. Both products run on the GEMM
+//! microkernel, transposed, over panels of query rows (the layouts are stated at `Plan`);
+//! keys that many calls read (a prefix K/V cache) can be packed once as a [`PackedKv`]
+//! and read with [`attention_with_prefix`].
 //!
 //! Layouts (row-major, token-major: the natural output of the q/k/v projections):
 //! - `q`, `out`: `[Sq × (Hq_present · d)]`, present query head `p` at columns `p·d .. p·d+d`;
