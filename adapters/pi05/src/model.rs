@@ -292,9 +292,7 @@ impl Pi05Backbone {
         }
         Ok((x, valid))
     }
-}
 
-impl Pi05Backbone {
     /// Prompt tokens, SigLIP features and their projection for one observation.
     fn encode(&mut self, obs: &Observation) -> Result<Pi05Prepared, ModelError> {
         let slots = self.cfg.cameras.len();
@@ -437,6 +435,7 @@ impl Backbone for Pi05Backbone {
     type Output = PrefixCache;
 
     fn prepare(&mut self, obs: &Observation) -> Result<Pi05Prepared, ModelError> {
+        // On the pool, so the kernels' parallel loops do not cross threads (`Cpu::pool`).
         let cpu = self.cpu.clone();
         cpu.pool().install(|| self.encode(obs))
     }

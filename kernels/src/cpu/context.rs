@@ -48,7 +48,10 @@ impl Cpu {
         self.pool.current_num_threads()
     }
 
-    /// The pool the kernels run their parallel loops on.
+    /// The pool the kernels run their parallel loops on. Run a whole stage inside
+    /// `pool().install(..)`: a kernel called from outside the pool hands its work over and
+    /// sleeps until it comes back (≈ 400 such calls per π0.5 action chunk), while nested
+    /// calls from one of its workers split the work between the workers directly.
     pub fn pool(&self) -> &rayon::ThreadPool {
         &self.pool
     }
