@@ -59,6 +59,29 @@ impl<'a> WeightOperand<'a> {
         }
     }
 
+    /// The driver's view of it, after checking the matrix and the kept indices.
+    pub(crate) fn source(self, op: &'static str) -> Result<BSource<'a>, KernelError> {
+        Ok(match self {
+            Self::RowMajor { w, kept_rows } => {
+                check_mat(op, "w", &w)?;
+                if let Some(kept) = kept_rows {
+                    check_indices(op, kept, w.rows)?;
+                }
+                BSource::Rows { w, kept: kept_rows }
+            }
+            Self::Transposed { wt, kept_cols } => {
+                check_mat(op, "wt", &wt)?;
+                if let Some(kept) = kept_cols {
+                    check_indices(op, kept, wt.rows)?;
+                }
+                BSource::KRows {
+                    wt,
+                    kept: kept_cols,
+                }
+            }
+        })
+    }
+
     /// `(k, n)`: columns X must have and columns Y will have.
     pub fn dims(&self) -> (usize, usize) {
         match *self {
@@ -113,28 +136,10 @@ pub fn gemm(
 ) -> Result<(), KernelError> {
     const OP: &str = "gemm";
     let (k, n) = w.dims();
-    let (b, full_n, bias_kept) = match w {
-        WeightOperand::RowMajor { w, kept_rows } => {
-            check_mat(OP, "w", &w)?;
-            if let Some(kept) = kept_rows {
-                check_indices(OP, kept, w.rows)?;
-            }
-            (BSource::Rows { w, kept: kept_rows }, w.rows, kept_rows)
-        }
-        WeightOperand::Transposed { wt, kept_cols } => {
-            check_mat(OP, "wt", &wt)?;
-            if let Some(kept) = kept_cols {
-                check_indices(OP, kept, wt.rows)?;
-            }
-            (
-                BSource::KRows {
-                    wt,
-                    kept: kept_cols,
-                },
-                wt.cols,
-                None,
-            )
-        }
+    let b = w.source(OP)?;
+    let (full_n, bias_kept) = match w {
+        WeightOperand::RowMajor { w, kept_rows } => (w.rows, kept_rows),
+        WeightOperand::Transposed { wt, .. } => (wt.cols, None),
     };
     check_len(OP, "x", checked_area(OP, m, k)?, x.len())?;
     check_len(OP, "y", checked_area(OP, m, n)?, y.len())?;

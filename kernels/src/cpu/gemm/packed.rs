@@ -9,10 +9,10 @@
 //! context it was packed with, and refuses any other.
 
 use super::driver::{self, BSource, Epilogue, MicroKernel, Problem};
-use super::{check_mat, checked_area, WeightOperand};
+use super::{checked_area, WeightOperand};
 use crate::cpu::gated_mlp::{check_gated, GateActivation};
 use crate::cpu::Cpu;
-use crate::error::{check_indices, check_len};
+use crate::error::check_len;
 use crate::{Isa, KernelError, MatRef};
 
 /// A dense or gated B operand packed for one ISA's microkernel.
@@ -30,25 +30,7 @@ impl PackedWeight {
     /// Packs `w` (either storage form, with or without a kept list) for `cpu`'s ISA.
     pub fn pack(cpu: &Cpu, w: WeightOperand<'_>) -> Result<Self, KernelError> {
         const OP: &str = "PackedWeight::pack";
-        let b = match w {
-            WeightOperand::RowMajor { w, kept_rows } => {
-                check_mat(OP, "w", &w)?;
-                if let Some(kept) = kept_rows {
-                    check_indices(OP, kept, w.rows)?;
-                }
-                BSource::Rows { w, kept: kept_rows }
-            }
-            WeightOperand::Transposed { wt, kept_cols } => {
-                check_mat(OP, "wt", &wt)?;
-                if let Some(kept) = kept_cols {
-                    check_indices(OP, kept, wt.rows)?;
-                }
-                BSource::KRows {
-                    wt,
-                    kept: kept_cols,
-                }
-            }
-        };
+        let b = w.source(OP)?;
         let (k, n) = w.dims();
         Ok(Self::build(cpu.isa(), b, k, n, false))
     }
