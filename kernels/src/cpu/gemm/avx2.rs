@@ -16,43 +16,28 @@ use crate::{DType, WeightView};
 pub(crate) const MR: usize = 6;
 pub(crate) const NR: usize = 16;
 
-/// `C[0..6, 0..16] (+)= Σ_k A[k, 0..6]ᵀ · B[k, 0..16]` over packed panels.
-///
-/// # Safety
-/// The CPU supports AVX2 and FMA; `a` points to `kc · 6` floats, `b` to `kc · 16` floats,
-/// `c` to a `6 × 16` tile with row stride `ldc` valid for reads and writes.
-#[cfg(target_arch = "x86_64")]
-pub(crate) unsafe fn kernel(
-    kc: usize,
-    a: *const f32,
-    b: *const f32,
-    c: *mut f32,
-    ldc: usize,
-    accumulate: bool,
-) {
-    // SAFETY: forwarded caller contract.
-    unsafe { kernel_rows::<MR>(kc, a, b, c, ldc, accumulate) }
-}
-
 /// The kernels of the first `R = 1 ..= 6` rows of a panel, by `R − 1`: an edge panel
 /// (`m mod 6` rows) computes and writes only its rows.
 #[cfg(target_arch = "x86_64")]
 pub(crate) static EDGE: [super::driver::KernelFn; MR] = [
-    kernel_rows::<1>,
-    kernel_rows::<2>,
-    kernel_rows::<3>,
-    kernel_rows::<4>,
-    kernel_rows::<5>,
-    kernel_rows::<6>,
+    kernel::<1>,
+    kernel::<2>,
+    kernel::<3>,
+    kernel::<4>,
+    kernel::<5>,
+    kernel::<6>,
 ];
 
-/// Rows `0..R` of [`kernel`] (the A panel keeps its stride of 6).
+/// `C[0..R, 0..16] (+)= Σ_k A[k, 0..R]ᵀ · B[k, 0..16]` over packed panels: the full
+/// tile with `R = 6`, an edge panel's first rows with less (the A panel keeps its stride
+/// of 6).
 ///
 /// # Safety
-/// As [`kernel`], with `c` valid for `R` rows.
+/// The CPU supports AVX2 and FMA; `a` points to `kc · 6` floats, `b` to `kc · 16` floats,
+/// `c` to an `R × 16` tile with row stride `ldc` valid for reads and writes; `R ≤ 6`.
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx2,fma")]
-unsafe fn kernel_rows<const R: usize>(
+pub(crate) unsafe fn kernel<const R: usize>(
     kc: usize,
     a: *const f32,
     b: *const f32,

@@ -7,49 +7,34 @@ use std::arch::x86_64::*;
 pub(crate) const MR: usize = 12;
 pub(crate) const NR: usize = 32;
 
-/// `C[0..12, 0..32] (+)= Σ_k A[k, 0..12]ᵀ · B[k, 0..32]` over packed panels.
-///
-/// # Safety
-/// The CPU supports AVX-512F; `a` points to `kc · 12` floats, `b` to `kc · 32` floats,
-/// `c` to a `12 × 32` tile with row stride `ldc` valid for reads and writes.
-#[cfg(target_arch = "x86_64")]
-pub(crate) unsafe fn kernel(
-    kc: usize,
-    a: *const f32,
-    b: *const f32,
-    c: *mut f32,
-    ldc: usize,
-    accumulate: bool,
-) {
-    // SAFETY: forwarded caller contract.
-    unsafe { kernel_rows::<MR>(kc, a, b, c, ldc, accumulate) }
-}
-
 /// The kernels of the first `R = 1 ..= 12` rows of a panel, by `R − 1`: an edge panel
 /// (`m mod 12` rows) computes and writes only its rows.
 #[cfg(target_arch = "x86_64")]
 pub(crate) static EDGE: [super::driver::KernelFn; MR] = [
-    kernel_rows::<1>,
-    kernel_rows::<2>,
-    kernel_rows::<3>,
-    kernel_rows::<4>,
-    kernel_rows::<5>,
-    kernel_rows::<6>,
-    kernel_rows::<7>,
-    kernel_rows::<8>,
-    kernel_rows::<9>,
-    kernel_rows::<10>,
-    kernel_rows::<11>,
-    kernel_rows::<12>,
+    kernel::<1>,
+    kernel::<2>,
+    kernel::<3>,
+    kernel::<4>,
+    kernel::<5>,
+    kernel::<6>,
+    kernel::<7>,
+    kernel::<8>,
+    kernel::<9>,
+    kernel::<10>,
+    kernel::<11>,
+    kernel::<12>,
 ];
 
-/// Rows `0..R` of [`kernel`] (the A panel keeps its stride of 12).
+/// `C[0..R, 0..32] (+)= Σ_k A[k, 0..R]ᵀ · B[k, 0..32]` over packed panels: the full
+/// tile with `R = 12`, an edge panel's first rows with less (the A panel keeps its stride
+/// of 12).
 ///
 /// # Safety
-/// As [`kernel`], with `c` valid for `R` rows.
+/// The CPU supports AVX-512F; `a` points to `kc · 12` floats, `b` to `kc · 32` floats,
+/// `c` to an `R × 32` tile with row stride `ldc` valid for reads and writes; `R ≤ 12`.
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx512f")]
-unsafe fn kernel_rows<const R: usize>(
+pub(crate) unsafe fn kernel<const R: usize>(
     kc: usize,
     a: *const f32,
     b: *const f32,

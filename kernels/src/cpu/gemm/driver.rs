@@ -67,7 +67,7 @@ static AVX2: MicroKernel = MicroKernel {
     mc: 144,
     kc: 256,
     nc: 2048,
-    run: avx2::kernel,
+    run: avx2::kernel::<{ avx2::MR }>,
     edge: Some(&avx2::EDGE),
     simd_pack: true,
 };
@@ -79,7 +79,7 @@ static AVX512: MicroKernel = MicroKernel {
     mc: 144,
     kc: 384,
     nc: 3072,
-    run: avx512::kernel,
+    run: avx512::kernel::<{ avx512::MR }>,
     edge: Some(&avx512::EDGE),
     simd_pack: true,
 };
@@ -374,10 +374,8 @@ fn pack_b_block(
                     ker.convert(v, s, o)
                 });
             }
-            BSource::Packed { data, panels, .. } => {
-                // Copying out of a packed operand (only `pack_all` of one does this).
-                let src = &data[k0 * panels * nr + p * kc * nr..][..kc * nr];
-                panel.copy_from_slice(src);
+            BSource::Packed { .. } => {
+                unreachable!("a packed operand is read in place (run_part), never repacked")
             }
         }
     }
