@@ -390,8 +390,7 @@ fn attend(
         mask: params.mask,
         key_valid: params.key_valid,
         scale,
-        simd: Simd::for_isa(cpu.isa()),
-        avx512: cpu.isa() == Isa::Avx512F,
+        lanes: SoftmaxLanes::for_isa(cpu.isa()),
     };
     // Rows of one kv slot: (query i, present head p) for every present head reading it,
     // query-major, so under MQA/GQA the heads sharing K/V are the columns of one product.
@@ -472,9 +471,7 @@ struct Plan<'a> {
     mask: Mask<'a>,
     key_valid: Option<&'a [bool]>,
     scale: f32,
-    simd: Simd,
-    /// The context's ISA is AVX-512F: the softmax runs 16 lanes wide.
-    avx512: bool,
+    lanes: SoftmaxLanes,
 }
 
 impl Plan<'_> {
@@ -582,7 +579,7 @@ impl Plan<'_> {
                 }
             }
         }
-        ps.st.update(self.simd, self.avx512, s, &mut ps.acc);
+        ps.st.update(self.lanes, s, &mut ps.acc);
         for cr in 0..dpad / mr {
             // SAFETY: channel panel `cr` of the tile holds BK ≥ nk rows of mr floats; `s`
             // is a full B panel of depth nk; the mr × nr tile at row cr·mr of `acc`
@@ -614,6 +611,26 @@ struct PanelState {
     s: Vec<f32>,
 }
 
+/// The vector width of the online softmax, chosen once per call from the context's ISA.
+#[derive(Clone, Copy, Debug)]
+enum SoftmaxLanes {
+    Scalar,
+    Avx2,
+    Avx512,
+}
+
+impl SoftmaxLanes {
+    fn for_isa(isa: Isa) -> Self {
+        if isa == Isa::Avx512F {
+            return Self::Avx512;
+        }
+        match Simd::for_isa(isa) {
+            Simd::Scalar => Self::Scalar,
+            Simd::Avx2 => Self::Avx2,
+        }
+    }
+}
+
 /// Online-softmax state of `nr` columns (query rows): running max `m`, normaliser `l`.
 struct ColumnSoftmax {
     m: Vec<f32>,
@@ -634,22 +651,20 @@ impl ColumnSoftmax {
     /// Per column, `m' = max(m, max_j s)`, `s ← exp(s − m')` (0 where masked, and for a
     /// column with nothing admissible yet), `l ← l·e^{m−m'} + Σ_j s`, and the column of
     /// `acc` (`rows × nr`) is rescaled by `e^{m−m'}`.
-    fn update(&mut self, simd: Simd, avx512: bool, s: &mut [f32], acc: &mut [f32]) {
-        #[cfg(target_arch = "x86_64")]
-        if avx512 && self.m.len().is_multiple_of(16) {
-            // SAFETY: `avx512` is set only for a context whose ISA is AVX-512F (checked
-            // against the CPU when the context was built).
-            unsafe { self.update_avx512(s, acc) };
-            return;
-        }
-        let _ = avx512;
-        match simd {
-            Simd::Scalar => self.update_scalar(s, acc),
+    fn update(&mut self, lanes: SoftmaxLanes, s: &mut [f32], acc: &mut [f32]) {
+        match lanes {
+            SoftmaxLanes::Scalar => self.update_scalar(s, acc),
             #[cfg(target_arch = "x86_64")]
-            // SAFETY: `Simd::Avx2` is only constructed after detecting AVX2 and FMA.
-            Simd::Avx2 => unsafe { self.update_avx2(s, acc) },
+            // SAFETY: `Avx2` is only chosen after detecting AVX2 and FMA.
+            SoftmaxLanes::Avx2 => unsafe { self.update_avx2(s, acc) },
+            #[cfg(target_arch = "x86_64")]
+            // SAFETY: `Avx512` is only chosen for a context whose ISA is AVX-512F, which
+            // the context checked against the CPU when it was built.
+            SoftmaxLanes::Avx512 => unsafe { self.update_avx512(s, acc) },
             #[cfg(not(target_arch = "x86_64"))]
-            Simd::Avx2 => unreachable!("Simd::Avx2 is never selected off x86-64"),
+            SoftmaxLanes::Avx2 | SoftmaxLanes::Avx512 => {
+                unreachable!("SIMD lanes are never chosen off x86-64")
+            }
         }
     }
 
@@ -684,8 +699,8 @@ impl ColumnSoftmax {
         }
     }
 
-    /// [`Self::update_scalar`] 16 columns at a time (`nr` is a multiple of 16 on this
-    /// path), lane for lane the arithmetic of [`Self::update_avx2`].
+    /// [`Self::update_scalar`] 16 columns at a time (AVX-512's `nr` = 32), lane for lane the
+    /// arithmetic of [`Self::update_avx2`].
     ///
     /// # Safety
     /// AVX-512F is available.
@@ -695,6 +710,7 @@ impl ColumnSoftmax {
         use crate::cpu::activation::avx512::exp16;
         use std::arch::x86_64::*;
         let nr = self.m.len();
+        debug_assert!(nr.is_multiple_of(16));
         let nk = s.len() / nr;
         let neg_inf = _mm512_set1_ps(f32::NEG_INFINITY);
         let mut all_one = true;
