@@ -33,7 +33,7 @@ use ecovla_kernels::cpu::{
     gated_mlp, gemm, gemm_packed, transpose, Cpu, GateActivation, OwnedMat, PackedWeight,
     WeightOperand,
 };
-use ecovla_kernels::{DType, MatRef, WeightView};
+use ecovla_kernels::{FloatDType as DType, MatRef, WeightView};
 use serde::Serialize;
 
 #[derive(clap::Args, Debug)]

@@ -3,8 +3,8 @@
 use std::path::Path;
 
 use anyhow::Context;
-use ecovla_core::episode::{FolderEpisode, SyntheticConfig, SyntheticEpisode};
 use ecovla_core::observation::Observation;
+use ecovla_episode::{FolderEpisode, SyntheticConfig, SyntheticEpisode};
 
 /// A synthetic scene stream or a recorded folder.
 pub enum EpisodeSource {

@@ -5,9 +5,9 @@ use std::collections::HashMap;
 use std::path::{Path, PathBuf};
 
 use anyhow::{anyhow, Context};
-use ecovla_core::checkpoint::{write_safetensors, Checkpoint};
-use ecovla_core::episode::read_observation;
-use ecovla_core::tensor::Tensor;
+use ecovla_checkpoint::{write_safetensors, Checkpoint};
+use ecovla_episode::read_observation;
+use ecovla_kernels::tensor::Tensor;
 
 use crate::policy_loader::load_policy;
 

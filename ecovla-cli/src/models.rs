@@ -4,7 +4,7 @@ use std::path::PathBuf;
 
 use anyhow::Context;
 use ecovla_core::config::Config;
-use ecovla_core::registry::{AdapterEntry, AdapterRegistry};
+use ecovla_core::registry::AdapterRegistry;
 use serde::Serialize;
 
 use crate::policy_loader::adapters;
@@ -28,18 +28,6 @@ struct ModelEntry<'a> {
     description: &'a str,
     config_defaults: &'a str,
     loads: &'a [String],
-}
-
-/// The adapters compiled into this binary.
-pub fn static_registry() -> AdapterRegistry {
-    let mut registry = AdapterRegistry::new();
-    let statics: Vec<AdapterEntry> = vec![ecovla_openvla_oft::entry(), ecovla_pi05::entry()];
-    for adapter in statics {
-        registry
-            .register(adapter)
-            .expect("static adapter names are distinct");
-    }
-    registry
 }
 
 /// Lists the static adapters and the plugins of `--plugin` and of the config's
@@ -111,9 +99,11 @@ fn render_table(registry: &AdapterRegistry) -> String {
 
 #[cfg(test)]
 mod tests {
+    use crate::policy_loader::static_registry;
+
     #[test]
     fn static_adapters_publish_config_defaults_that_parse() {
-        let registry = super::static_registry();
+        let registry = static_registry();
         for name in ["openvla-oft", "pi05"] {
             let entry = registry.entry(name).unwrap();
             assert!(!entry.info.loads.is_empty(), "{name}");

@@ -12,11 +12,21 @@ use std::sync::{Arc, OnceLock};
 use anyhow::{anyhow, Context};
 use ecovla_core::config::{Config, Device};
 use ecovla_core::model::Policy;
-use ecovla_core::plugin::PluginLibrary;
-use ecovla_core::registry::{AdapterOrigin, AdapterRegistry};
+use ecovla_core::registry::{AdapterEntry, AdapterOrigin, AdapterRegistry};
 use ecovla_kernels::cpu::Cpu;
+use ecovla_plugin::PluginLibrary;
 
-use crate::models::static_registry;
+/// The adapters compiled into this binary.
+pub fn static_registry() -> AdapterRegistry {
+    let mut registry = AdapterRegistry::new();
+    let statics: Vec<AdapterEntry> = vec![ecovla_openvla_oft::entry(), ecovla_pi05::entry()];
+    for adapter in statics {
+        registry
+            .register(adapter)
+            .expect("static adapter names are distinct");
+    }
+    registry
+}
 
 /// The `--plugin` paths of this invocation (set once by `main`).
 static CLI_PLUGINS: OnceLock<Vec<PathBuf>> = OnceLock::new();

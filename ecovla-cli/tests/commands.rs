@@ -5,7 +5,7 @@
 use std::path::{Path, PathBuf};
 use std::process::Command;
 
-use ecovla_core::checkpoint::Checkpoint;
+use ecovla_checkpoint::Checkpoint;
 
 fn ecovla() -> Command {
     Command::new(env!("CARGO_BIN_EXE_ecovla"))
@@ -153,13 +153,9 @@ fn forward_with_noise_on_the_pi05_fixture_matches_lerobot() {
 
     // A noise file of the wrong shape is an error naming the file and the expected shape.
     let bad = dir.path().join("bad-noise.safetensors");
-    let t = ecovla_core::tensor::Tensor::from_f32(vec![1, 10, 32], &[0.0; 320]).unwrap();
-    ecovla_core::checkpoint::write_safetensors(
-        &bad,
-        &[("noise".to_string(), t)],
-        Default::default(),
-    )
-    .unwrap();
+    let t = ecovla_kernels::tensor::Tensor::from_f32(vec![1, 10, 32], &[0.0; 320]).unwrap();
+    ecovla_checkpoint::write_safetensors(&bad, &[("noise".to_string(), t)], Default::default())
+        .unwrap();
     let err = fails(&mut forward(&bad, &dir.path().join("x.safetensors")));
     assert!(
         err.contains("bad-noise.safetensors") && err.contains("[50, 32]"),

@@ -39,7 +39,7 @@ impl Observation {
     /// Checks every image before a model reads it: `data` holds `width × height × 3` bytes,
     /// and — unless `absent_allowed`, where a 0×0 image stands for an absent camera (π0.5's
     /// masked slots) — no image is empty. Adapters call this first in `prepare`.
-    pub fn check_images(&self, absent_allowed: bool) -> Result<(), crate::model::ModelError> {
+    pub fn check_images(&self, absent_allowed: bool) -> Result<(), crate::error::ModelError> {
         for (i, img) in self.images.iter().enumerate() {
             let empty = img.width == 0 || img.height == 0;
             let found = if img.data.len() != img.width * img.height * 3 {
@@ -52,7 +52,7 @@ impl Observation {
             } else {
                 continue;
             };
-            return Err(crate::model::ModelError::Input {
+            return Err(crate::error::ModelError::Input {
                 what: format!("observation image {i}"),
                 expected: if absent_allowed {
                     "width × height × 3 bytes of RGB (0×0 for an absent camera)".into()

@@ -4,7 +4,7 @@
 //! description, a constructor ([`PolicyFactory`]) and an [`AdapterInfo`] (config defaults,
 //! what it can load); `[model] adapter = "…"` picks one. Entries come from two places
 //! ([`AdapterOrigin`]): compiled in (static) or loaded from a shared library
-//! ([`crate::plugin`]). Names are unique across both; an unknown name is an error listing
+//! (the `ecovla-plugin` crate). Names are unique across both; an unknown name is an error listing
 //! the known ones.
 
 use std::path::PathBuf;
@@ -33,7 +33,7 @@ impl std::fmt::Display for AdapterOrigin {
 pub type PolicyFactory = fn(
     &crate::config::Config,
     std::sync::Arc<ecovla_kernels::cpu::Cpu>,
-) -> Result<Box<dyn crate::model::Policy>, crate::engine::EngineError>;
+) -> Result<Box<dyn crate::model::Policy>, crate::error::EngineError>;
 
 /// What an adapter tells users before they write a config for it.
 #[derive(Debug, Clone, Default, PartialEq, Eq, serde::Serialize, serde::Deserialize)]

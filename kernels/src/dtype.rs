@@ -2,32 +2,32 @@ use crate::error::{check_len, KernelError};
 
 /// Storage dtype of a weight operand. Computation is always f32.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Hash)]
-pub enum DType {
+pub enum FloatDType {
     F32,
     BF16,
     F16,
 }
 
-impl DType {
+impl FloatDType {
     /// Bytes per element.
     pub const fn size_bytes(self) -> usize {
         match self {
-            DType::F32 => 4,
-            DType::BF16 | DType::F16 => 2,
+            FloatDType::F32 => 4,
+            FloatDType::BF16 | FloatDType::F16 => 2,
         }
     }
 
     /// The safetensors / PyTorch spelling.
     pub const fn name(self) -> &'static str {
         match self {
-            DType::F32 => "F32",
-            DType::BF16 => "BF16",
-            DType::F16 => "F16",
+            FloatDType::F32 => "F32",
+            FloatDType::BF16 => "BF16",
+            FloatDType::F16 => "F16",
         }
     }
 }
 
-impl std::fmt::Display for DType {
+impl std::fmt::Display for FloatDType {
     fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
         f.write_str(self.name())
     }
@@ -37,12 +37,12 @@ impl std::fmt::Display for DType {
 #[derive(Clone, Copy, Debug)]
 pub struct WeightView<'a> {
     bytes: &'a [u8],
-    dtype: DType,
+    dtype: FloatDType,
 }
 
 impl<'a> WeightView<'a> {
     /// Wraps raw little-endian bytes; the length must be a whole number of elements.
-    pub fn new(bytes: &'a [u8], dtype: DType) -> Result<Self, KernelError> {
+    pub fn new(bytes: &'a [u8], dtype: FloatDType) -> Result<Self, KernelError> {
         if !bytes.len().is_multiple_of(dtype.size_bytes()) {
             return Err(KernelError::Shape {
                 op: "WeightView::new",
@@ -64,7 +64,7 @@ impl<'a> WeightView<'a> {
         };
         Self {
             bytes,
-            dtype: DType::F32,
+            dtype: FloatDType::F32,
         }
     }
 
@@ -76,7 +76,7 @@ impl<'a> WeightView<'a> {
         };
         Self {
             bytes,
-            dtype: DType::BF16,
+            dtype: FloatDType::BF16,
         }
     }
 
@@ -88,11 +88,11 @@ impl<'a> WeightView<'a> {
         };
         Self {
             bytes,
-            dtype: DType::F16,
+            dtype: FloatDType::F16,
         }
     }
 
-    pub fn dtype(&self) -> DType {
+    pub fn dtype(&self) -> FloatDType {
         self.dtype
     }
 
@@ -113,15 +113,15 @@ impl<'a> WeightView<'a> {
     #[inline]
     pub fn get(&self, i: usize) -> f32 {
         match self.dtype {
-            DType::F32 => {
+            FloatDType::F32 => {
                 let b = &self.bytes[4 * i..4 * i + 4];
                 f32::from_le_bytes([b[0], b[1], b[2], b[3]])
             }
-            DType::BF16 => {
+            FloatDType::BF16 => {
                 let b = &self.bytes[2 * i..2 * i + 2];
                 half::bf16::from_bits(u16::from_le_bytes([b[0], b[1]])).to_f32()
             }
-            DType::F16 => {
+            FloatDType::F16 => {
                 let b = &self.bytes[2 * i..2 * i + 2];
                 half::f16::from_bits(u16::from_le_bytes([b[0], b[1]])).to_f32()
             }
@@ -132,19 +132,19 @@ impl<'a> WeightView<'a> {
     pub fn read_into(&self, start: usize, out: &mut [f32]) {
         let n = out.len();
         match self.dtype {
-            DType::F32 => {
+            FloatDType::F32 => {
                 let src = &self.bytes[4 * start..4 * (start + n)];
                 for (o, b) in out.iter_mut().zip(src.chunks_exact(4)) {
                     *o = f32::from_le_bytes([b[0], b[1], b[2], b[3]]);
                 }
             }
-            DType::BF16 => {
+            FloatDType::BF16 => {
                 let src = &self.bytes[2 * start..2 * (start + n)];
                 for (o, b) in out.iter_mut().zip(src.chunks_exact(2)) {
                     *o = f32::from_bits((u16::from_le_bytes([b[0], b[1]]) as u32) << 16);
                 }
             }
-            DType::F16 => {
+            FloatDType::F16 => {
                 let src = &self.bytes[2 * start..2 * (start + n)];
                 for (o, b) in out.iter_mut().zip(src.chunks_exact(2)) {
                     *o = half::f16::from_bits(u16::from_le_bytes([b[0], b[1]])).to_f32();

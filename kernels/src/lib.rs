@@ -17,7 +17,9 @@ pub mod cpu;
 mod dtype;
 mod error;
 mod isa;
+pub mod tensor;
 
-pub use dtype::{DType, MatRef, WeightView};
+pub use dtype::{FloatDType, MatRef, WeightView};
 pub use error::KernelError;
 pub use isa::Isa;
+pub use tensor::{DType, Tensor, TensorError};

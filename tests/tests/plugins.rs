@@ -6,15 +6,15 @@
 use std::path::{Path, PathBuf};
 use std::sync::Arc;
 
-use ecovla_core::checkpoint::Checkpoint;
+use ecovla_checkpoint::Checkpoint;
 use ecovla_core::config::Config;
-use ecovla_core::episode::{SyntheticConfig, SyntheticEpisode};
 use ecovla_core::model::{ActionChunk, Policy};
-use ecovla_core::plugin::{PluginError, PluginLibrary, ECOVLA_PLUGIN_ABI_VERSION, ECOVLA_VERSION};
 use ecovla_core::registry::{AdapterOrigin, AdapterRegistry, RegistryError};
 use ecovla_core::report::StepReport;
+use ecovla_episode::{SyntheticConfig, SyntheticEpisode};
 use ecovla_example_vit_llama_mlp as example;
 use ecovla_kernels::cpu::Cpu;
+use ecovla_plugin::{PluginError, PluginLibrary, ECOVLA_PLUGIN_ABI_VERSION, ECOVLA_VERSION};
 use ecovla_tests::{library_path, plugin_dir};
 
 fn lib(package: &str) -> PathBuf {
@@ -102,7 +102,7 @@ fn a_library_without_the_entry_point_is_refused() {
     let msg = err.to_string();
     assert!(
         msg.contains("entry point `ecovla_plugin_entry_v1` not found")
-            && msg.contains("ecovla_core::export_plugin!"),
+            && msg.contains("ecovla_plugin::export_plugin!"),
         "{msg}"
     );
 }

@@ -3,4 +3,4 @@
 //! --plugin` loads. A thin crate of its own, so the adapter crate stays a plain rlib that
 //! the `ecovla` binary links statically without an exported entry symbol.
 
-ecovla_core::export_plugin!(ecovla_openvla_oft::descriptor);
+ecovla_plugin::export_plugin!(ecovla_openvla_oft::descriptor);

@@ -11,14 +11,14 @@
 
 use std::sync::Arc;
 
-use ecovla_core::blocks::prismatic::{PrismaticVision, PrismaticVisionConfig};
-use ecovla_core::blocks::vit::VitConfig;
 use ecovla_core::eap::{BlockDescriptor, PruningPattern};
 use ecovla_core::model::{Backbone, BackboneFlops, FeatureView, LlmPass, ModelError, ModelSummary};
 use ecovla_core::observation::Observation;
-use ecovla_core::preprocess::PrismaticImageTransform;
-use ecovla_core::tensor::Tensor;
 use ecovla_kernels::cpu::Cpu;
+use ecovla_kernels::tensor::Tensor;
+use ecovla_nn::preprocess::PrismaticImageTransform;
+use ecovla_nn::vision::prismatic::{PrismaticVision, PrismaticVisionConfig};
+use ecovla_nn::vision::vit::VitConfig;
 
 use crate::checkpoint::OftCheckpoint;
 use crate::config::{detect_platform, Bounds, PlatformConstants};

@@ -14,7 +14,7 @@
 
 use std::path::{Path, PathBuf};
 
-use ecovla_core::checkpoint::{Checkpoint, LoadOptions, NameRemap};
+use ecovla_checkpoint::{Checkpoint, LoadOptions, NameRemap};
 
 use crate::config::{DatasetStatistics, OpenVlaConfig};
 use crate::error::OftError;

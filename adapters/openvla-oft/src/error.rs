@@ -3,7 +3,7 @@
 
 use std::path::PathBuf;
 
-use ecovla_core::checkpoint::CheckpointError;
+use ecovla_checkpoint::CheckpointError;
 use ecovla_core::engine::EngineError;
 use ecovla_core::model::ModelError;
 use thiserror::Error;

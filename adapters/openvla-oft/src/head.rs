@@ -14,14 +14,14 @@
 
 use std::sync::Arc;
 
-use ecovla_core::blocks::Linear;
-use ecovla_core::checkpoint::Checkpoint;
+use ecovla_checkpoint::Checkpoint;
 use ecovla_core::flops::linear_flops;
 use ecovla_core::model::{ActionChunk, ActionExpert, ModelError};
-use ecovla_core::tensor::Tensor;
 use ecovla_kernels::cpu::activation::relu;
 use ecovla_kernels::cpu::norm::layer_norm;
 use ecovla_kernels::cpu::Cpu;
+use ecovla_kernels::tensor::Tensor;
+use ecovla_nn::Linear;
 
 use crate::config::Bounds;
 use crate::error::OftError;
@@ -110,7 +110,7 @@ impl L1Head {
             ([a, h], [h1, _]) if h == h1 => (*a, *h),
             (s2, s1) => {
                 return Err(OftError::Checkpoint(
-                    ecovla_core::checkpoint::CheckpointError::ShapeMismatch {
+                    ecovla_checkpoint::CheckpointError::ShapeMismatch {
                         file: ckpt.path().to_path_buf(),
                         tensor: "model.fc2.weight".into(),
                         expected: vec![0, s1.first().copied().unwrap_or(0)],

@@ -18,16 +18,16 @@
 
 use std::sync::Arc;
 
-use ecovla_core::blocks::{AttentionContext, DecoderLayer, DecoderLayerConfig, LayerWorkspace};
-use ecovla_core::checkpoint::Checkpoint;
+use ecovla_checkpoint::Checkpoint;
 use ecovla_core::eap::{BlockDescriptor, PruningPattern};
 use ecovla_core::flops::{layer_flops, LayerShape, MlpKind};
 use ecovla_core::model::{LlmPass, ModelError, PrunableBlock};
-use ecovla_core::tensor::Tensor;
 use ecovla_kernels::cpu::attention::Mask;
 use ecovla_kernels::cpu::norm::{rms_norm, RmsWeight};
 use ecovla_kernels::cpu::rope::RopeTable;
 use ecovla_kernels::cpu::Cpu;
+use ecovla_kernels::tensor::Tensor;
+use ecovla_nn::{AttentionContext, DecoderLayer, DecoderLayerConfig, LayerWorkspace};
 
 use crate::config::TextConfig;
 use crate::error::OftError;
@@ -120,7 +120,7 @@ impl OftLlm {
             [v, d] if *d == t.hidden_size => *v,
             found => {
                 return Err(OftError::Checkpoint(
-                    ecovla_core::checkpoint::CheckpointError::ShapeMismatch {
+                    ecovla_checkpoint::CheckpointError::ShapeMismatch {
                         file: ckpt
                             .origin(&embed_name)
                             .map_or_else(|| ckpt.path().to_path_buf(), |o| o.file.clone()),

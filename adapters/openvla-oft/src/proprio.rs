@@ -4,12 +4,12 @@
 
 use std::sync::Arc;
 
-use ecovla_core::blocks::Linear;
-use ecovla_core::checkpoint::Checkpoint;
+use ecovla_checkpoint::Checkpoint;
 use ecovla_core::flops::linear_flops;
 use ecovla_core::model::ModelError;
 use ecovla_kernels::cpu::activation::gelu_erf;
 use ecovla_kernels::cpu::Cpu;
+use ecovla_nn::Linear;
 
 use crate::config::Bounds;
 use crate::error::OftError;
@@ -37,7 +37,7 @@ impl ProprioProjector {
             [h, p] if *h == hidden => *p,
             found => {
                 return Err(OftError::Checkpoint(
-                    ecovla_core::checkpoint::CheckpointError::ShapeMismatch {
+                    ecovla_checkpoint::CheckpointError::ShapeMismatch {
                         file: ckpt.path().to_path_buf(),
                         tensor: "fc1.weight".into(),
                         expected: vec![hidden, bounds.dim()],

@@ -3,8 +3,8 @@
 
 mod common;
 
-use ecovla_core::episode::{SyntheticConfig, SyntheticEpisode};
 use ecovla_core::report::PassMode;
+use ecovla_episode::{SyntheticConfig, SyntheticEpisode};
 
 use common::*;
 

@@ -23,9 +23,9 @@ mod common;
 
 use std::path::Path;
 
-use ecovla_core::checkpoint::Checkpoint;
+use ecovla_checkpoint::Checkpoint;
 use ecovla_core::model::Policy;
-use ecovla_core::tensor::{DType, Tensor};
+use ecovla_kernels::tensor::{DType, Tensor};
 
 use common::*;
 

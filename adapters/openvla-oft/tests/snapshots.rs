@@ -5,8 +5,8 @@ mod common;
 
 use std::path::Path;
 
-use ecovla_core::episode::{Phase, PhaseKind, SyntheticConfig, SyntheticEpisode};
 use ecovla_core::model::Policy;
+use ecovla_episode::{Phase, PhaseKind, SyntheticConfig, SyntheticEpisode};
 use ecovla_openvla_oft::prompt::PromptBuilder;
 
 use common::*;

@@ -6,7 +6,7 @@
 
 use std::path::{Path, PathBuf};
 
-use ecovla_core::checkpoint::{Checkpoint, LoadOptions, NameRemap};
+use ecovla_checkpoint::{Checkpoint, LoadOptions, NameRemap};
 
 use crate::config::Pi05Config;
 use crate::error::Pi05Error;

@@ -320,8 +320,8 @@ impl Pi05Config {
         Ok(cfg)
     }
 
-    pub fn siglip(&self) -> ecovla_core::blocks::SiglipVisionConfig {
-        ecovla_core::blocks::SiglipVisionConfig {
+    pub fn siglip(&self) -> ecovla_nn::SiglipVisionConfig {
+        ecovla_nn::SiglipVisionConfig {
             hidden: self.vision.hidden,
             layers: self.vision.layers,
             heads: self.vision.heads,

@@ -17,9 +17,9 @@
 use std::collections::HashMap;
 use std::path::Path;
 
-use ecovla_core::checkpoint::write_safetensors;
+use ecovla_checkpoint::write_safetensors;
 use ecovla_core::config::DemoConfig;
-use ecovla_core::tensor::Tensor;
+use ecovla_kernels::tensor::Tensor;
 use serde_json::json;
 
 use crate::checkpoint::{

@@ -19,12 +19,7 @@
 
 use std::sync::Arc;
 
-use ecovla_core::blocks::siglip::SiglipWorkspace;
-use ecovla_core::blocks::{
-    AttentionBlock, AttentionConfig, AttentionContext, AttentionWorkspace, DecoderLayer,
-    DecoderLayerConfig, GatedMlpBlock, LayerWorkspace, Linear, SiglipVision,
-};
-use ecovla_core::checkpoint::{Checkpoint, CheckpointError};
+use ecovla_checkpoint::{Checkpoint, CheckpointError};
 use ecovla_core::eap::{BlockDescriptor, PruningPattern};
 use ecovla_core::flops::{
     attention_flops, layer_flops, linear_flops, mlp_flops, LayerShape, MlpKind,
@@ -34,13 +29,18 @@ use ecovla_core::model::{
     ModelError, ModelSummary, PrunableBlock,
 };
 use ecovla_core::observation::Observation;
-use ecovla_core::preprocess::resize_with_pad_signed;
-use ecovla_core::tensor::Tensor;
 use ecovla_kernels::cpu::activation::{activate, Activation};
 use ecovla_kernels::cpu::attention::{Mask, PackedKv};
 use ecovla_kernels::cpu::norm::{ada_rms_norm, gated_residual_add};
 use ecovla_kernels::cpu::rope::RopeTable;
 use ecovla_kernels::cpu::{Cpu, GateActivation};
+use ecovla_kernels::tensor::Tensor;
+use ecovla_nn::preprocess::resize_with_pad_signed;
+use ecovla_nn::vision::siglip::SiglipWorkspace;
+use ecovla_nn::{
+    AttentionBlock, AttentionConfig, AttentionContext, AttentionWorkspace, DecoderLayer,
+    DecoderLayerConfig, GatedMlpBlock, LayerWorkspace, Linear, SiglipVision,
+};
 
 use crate::checkpoint::{Pi05Checkpoint, EXPERT, PALIGEMMA};
 use crate::config::{GemmaSize, Pi05Config};

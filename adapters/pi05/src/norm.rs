@@ -13,7 +13,7 @@
 
 use std::path::{Path, PathBuf};
 
-use ecovla_core::checkpoint::Checkpoint;
+use ecovla_checkpoint::Checkpoint;
 use serde_json::Value;
 
 use crate::error::Pi05Error;

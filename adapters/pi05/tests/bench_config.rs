@@ -6,7 +6,7 @@ use std::path::Path;
 use std::sync::Arc;
 
 use ecovla_core::config::Config;
-use ecovla_core::episode::{SyntheticConfig, SyntheticEpisode};
+use ecovla_episode::{SyntheticConfig, SyntheticEpisode};
 use ecovla_kernels::cpu::Cpu;
 use ecovla_pi05::config::{GemmaSize, Pi05Config};
 use ecovla_pi05::model::{expert_flops, prefix_flops, vision_flops};

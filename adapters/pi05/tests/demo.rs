@@ -4,7 +4,7 @@
 
 use std::sync::Arc;
 
-use ecovla_core::checkpoint::{Checkpoint, LoadOptions, NameRemap};
+use ecovla_checkpoint::{Checkpoint, LoadOptions, NameRemap};
 use ecovla_core::eap::{GroupStructure, PruningPattern};
 use ecovla_core::model::{ActionExpert, Backbone, LlmPass};
 use ecovla_core::observation::{Observation, RgbImage};

@@ -12,11 +12,11 @@
 use std::path::{Path, PathBuf};
 use std::sync::Arc;
 
-use ecovla_core::checkpoint::Checkpoint;
+use ecovla_checkpoint::Checkpoint;
 use ecovla_core::config::Config;
-use ecovla_core::episode::read_observation;
-use ecovla_core::tensor::Tensor;
+use ecovla_episode::read_observation;
 use ecovla_kernels::cpu::Cpu;
+use ecovla_kernels::tensor::Tensor;
 
 fn fixtures() -> PathBuf {
     Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/fixtures")
@@ -164,7 +164,7 @@ fn rounded_fixture(dir: &Path, as_bf16: bool) {
             (n.to_string(), out.unwrap())
         })
         .collect();
-    ecovla_core::checkpoint::write_safetensors(
+    ecovla_checkpoint::write_safetensors(
         &dir.join("model.safetensors"),
         &tensors,
         Default::default(),

@@ -7,7 +7,7 @@ use std::path::Path;
 use std::sync::Arc;
 
 use ecovla_core::config::Config;
-use ecovla_core::episode::{Phase, PhaseKind, SyntheticConfig, SyntheticEpisode};
+use ecovla_episode::{Phase, PhaseKind, SyntheticConfig, SyntheticEpisode};
 use ecovla_kernels::cpu::Cpu;
 use ecovla_kernels::Isa;
 

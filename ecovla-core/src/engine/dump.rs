@@ -11,10 +11,10 @@
 use std::collections::HashMap;
 use std::path::Path;
 
-use crate::checkpoint::write_safetensors;
 use crate::eap::{BlockDescriptor, EnergySet};
 use crate::orchestration::UpdateRecord;
-use crate::tensor::Tensor;
+use ecovla_checkpoint::write_safetensors;
+use ecovla_kernels::Tensor;
 
 use super::settings::calibration_tensor_name;
 use super::EngineError;

@@ -17,48 +17,23 @@ mod settings;
 pub use dump::{write_calibration, write_pruning_dump};
 pub use settings::{calibration_tensor_name, load_calibration, EngineSettings};
 
-use std::path::PathBuf;
 use std::sync::Arc;
 use std::time::Instant;
 
 use ecovla_kernels::cpu::{reduce::token_cosine, Cpu};
-use thiserror::Error;
+use ecovla_kernels::Tensor;
 
-use crate::checkpoint::CheckpointError;
 use crate::config::PruningMethod;
 use crate::eap::{
-    wanda_sp_pattern, BlockDescriptor, ChannelCountMismatch, EnergySet, GroupStructure,
-    PruningPattern, SimilarityTrigger, TemporalConsistencyPruner, TriggerDecision,
+    wanda_sp_pattern, BlockDescriptor, EnergySet, GroupStructure, PruningPattern,
+    SimilarityTrigger, TemporalConsistencyPruner, TriggerDecision,
 };
-use crate::model::{ActionExpert, Backbone, LlmPass, ModelError, ModelSummary, Policy, StepOutput};
+pub use crate::error::EngineError;
+use crate::error::ModelError;
+use crate::model::{ActionExpert, Backbone, LlmPass, ModelSummary, Policy, StepOutput};
 use crate::observation::Observation;
-use crate::orchestration::{OrchestrationError, Orchestrator, PruningJob, UpdateRecord};
+use crate::orchestration::{Orchestrator, PruningJob, UpdateRecord};
 use crate::report::{PassMode, StepFlops, StepLatency, StepReport};
-use crate::tensor::Tensor;
-
-#[derive(Debug, Error)]
-pub enum EngineError {
-    #[error(transparent)]
-    Model(#[from] ModelError),
-    #[error(transparent)]
-    Orchestration(#[from] OrchestrationError),
-    #[error(transparent)]
-    Checkpoint(#[from] CheckpointError),
-    #[error("calibration {}: {detail}", path.display())]
-    Calibration { path: PathBuf, detail: String },
-    #[error("calibration does not fit the model: {0}")]
-    CalibrationShape(#[from] ChannelCountMismatch),
-    /// A policy loaded from a plugin failed, panicked or answered malformed data.
-    #[error(transparent)]
-    Plugin(#[from] crate::plugin::PluginError),
-    #[error(
-        "vision features changed shape within an episode: {before:?} then {after:?} (tokens, dim)"
-    )]
-    FeatureShape {
-        before: (usize, usize),
-        after: (usize, usize),
-    },
-}
 
 /// How patterns are produced.
 enum Strategy {

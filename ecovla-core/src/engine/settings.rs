@@ -2,9 +2,9 @@
 
 use std::path::{Path, PathBuf};
 
-use crate::checkpoint::Checkpoint;
 use crate::config::{Config, OrchestrationMode, PruningMethod};
 use crate::eap::{BlockDescriptor, EnergySet, GroupStructure, PruningAmount, TemporalParams};
+use ecovla_checkpoint::Checkpoint;
 
 use super::EngineError;
 

@@ -35,10 +35,9 @@
 //! The engine's generic `EcoPolicy<B, E>` implements it for any backbone/expert pair.
 
 mod block;
-mod error;
 
+pub use crate::error::ModelError;
 pub use block::{BlockPass, PrunableBlock};
-pub use error::ModelError;
 
 use crate::eap::{BlockDescriptor, EnergySet, PruningPattern};
 use crate::observation::Observation;
@@ -139,7 +138,7 @@ pub trait Backbone: Send {
         &self,
         prepared: &Self::Prepared,
         output: &Self::Output,
-    ) -> Vec<(String, crate::tensor::Tensor)> {
+    ) -> Vec<(String, ecovla_kernels::Tensor)> {
         let _ = (prepared, output);
         Vec::new()
     }
@@ -175,7 +174,7 @@ pub trait ActionExpert: Send {
     fn reset(&mut self, seed: u64);
 
     /// Named intermediate tensors of the last [`ActionExpert::predict`] (e.g. `head.input`).
-    fn intermediates(&self, input: &Self::Input) -> Vec<(String, crate::tensor::Tensor)> {
+    fn intermediates(&self, input: &Self::Input) -> Vec<(String, ecovla_kernels::Tensor)> {
         let _ = input;
         Vec::new()
     }
@@ -183,7 +182,7 @@ pub trait ActionExpert: Send {
     /// Uses `noise` as the initial sample of the next [`ActionExpert::predict`] instead of
     /// drawing it — what makes a sampling expert comparable with its reference run. Experts
     /// that draw no noise (a regression head) refuse it.
-    fn set_initial_noise(&mut self, noise: &crate::tensor::Tensor) -> Result<(), ModelError> {
+    fn set_initial_noise(&mut self, noise: &ecovla_kernels::Tensor) -> Result<(), ModelError> {
         let _ = noise;
         Err(ModelError::Unsupported {
             what: "initial noise".into(),
@@ -205,7 +204,7 @@ pub struct ModelSummary {
 
 /// A whole policy: `step(observation)` → action chunk + report.
 pub trait Policy: Send {
-    fn step(&mut self, obs: &Observation) -> Result<StepOutput, crate::engine::EngineError>;
+    fn step(&mut self, obs: &Observation) -> Result<StepOutput, crate::error::EngineError>;
 
     /// Forgets the episode: the trigger window, the previous frame, the pattern and the
     /// history return to their initial state, and samplers re-seed.
@@ -217,8 +216,8 @@ pub trait Policy: Send {
     /// sampling experts such as flow matching; others answer an `Unsupported` error.
     fn set_initial_noise(
         &mut self,
-        noise: &crate::tensor::Tensor,
-    ) -> Result<(), crate::engine::EngineError> {
+        noise: &ecovla_kernels::Tensor,
+    ) -> Result<(), crate::error::EngineError> {
         let _ = noise;
         Err(ModelError::Unsupported {
             what: "initial noise".into(),
@@ -233,7 +232,7 @@ pub trait Policy: Send {
     fn inspect(
         &mut self,
         obs: &Observation,
-    ) -> Result<Vec<(String, crate::tensor::Tensor)>, crate::engine::EngineError>;
+    ) -> Result<Vec<(String, ecovla_kernels::Tensor)>, crate::error::EngineError>;
 
     /// The prunable blocks, in pattern order.
     fn blocks(&self) -> &[BlockDescriptor];
@@ -246,14 +245,14 @@ pub trait Policy: Send {
     fn set_recording(&mut self, on: bool);
 
     /// Writes the `--dump-pruning` safetensors file of the updates recorded so far.
-    fn write_pruning_dump(&self, path: &std::path::Path) -> Result<(), crate::engine::EngineError>;
+    fn write_pruning_dump(&self, path: &std::path::Path) -> Result<(), crate::error::EngineError>;
 
     /// `E^(0)`: the mean channel energies per block over `observations` (dense passes
     /// outside the episode), and how many frames were used.
     fn calibrate(
         &mut self,
         observations: &mut dyn Iterator<Item = Observation>,
-    ) -> Result<(EnergySet, usize), crate::engine::EngineError>;
+    ) -> Result<(EnergySet, usize), crate::error::EngineError>;
 }
 
 /// What one policy step returns.

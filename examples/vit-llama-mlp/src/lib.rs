@@ -14,7 +14,7 @@
 //!
 //! It builds both ways: as an rlib registered statically ([`entry`] in an
 //! `AdapterRegistry`) and as a `cdylib` that `ecovla --plugin` loads (the
-//! [`ecovla_core::export_plugin!`] line at the bottom). Weights come from a checkpoint
+//! [`ecovla_plugin::export_plugin!`] line at the bottom). Weights come from a checkpoint
 //! directory (`model.path`: `config.json` + `model.safetensors`, see [`model`]) or, without
 //! `model.path`, from a deterministic random-weight demo written by [`demo`].
 //!
@@ -96,4 +96,4 @@ pub fn build_policy(config: &Config, cpu: Arc<Cpu>) -> Result<Box<dyn Policy>, E
 }
 
 // The plugin entry point `ecovla_plugin_entry_v1` (used when built as a cdylib).
-ecovla_core::export_plugin!(entry);
+ecovla_plugin::export_plugin!(entry);

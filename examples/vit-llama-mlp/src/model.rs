@@ -24,10 +24,7 @@
 use std::path::Path;
 use std::sync::Arc;
 
-use ecovla_core::blocks::{
-    AttentionContext, DecoderLayer, DecoderLayerConfig, LayerWorkspace, Linear,
-};
-use ecovla_core::checkpoint::{Checkpoint, CheckpointError};
+use ecovla_checkpoint::{Checkpoint, CheckpointError};
 use ecovla_core::eap::{BlockDescriptor, PruningPattern};
 use ecovla_core::flops::{layer_flops, linear_flops, LayerShape, MlpKind};
 use ecovla_core::model::{
@@ -35,14 +32,15 @@ use ecovla_core::model::{
     ModelError, ModelSummary, PrunableBlock,
 };
 use ecovla_core::observation::Observation;
-use ecovla_core::tensor::Tensor;
 use ecovla_kernels::cpu::activation::{activate, Activation};
 use ecovla_kernels::cpu::attention::Mask;
 use ecovla_kernels::cpu::norm::{rms_norm, RmsWeight};
 use ecovla_kernels::cpu::patch_embed::{patch_embed, PatchGrid};
 use ecovla_kernels::cpu::rope::RopeTable;
 use ecovla_kernels::cpu::Cpu;
+use ecovla_kernels::tensor::Tensor;
 use ecovla_kernels::MatRef;
+use ecovla_nn::{AttentionContext, DecoderLayer, DecoderLayerConfig, LayerWorkspace, Linear};
 use serde::{Deserialize, Serialize};
 
 /// `config.json` of a checkpoint (mirrors the file; unknown keys are errors).

@@ -7,9 +7,9 @@ use std::path::Path;
 use std::sync::Arc;
 
 use ecovla_core::config::Config;
-use ecovla_core::episode::{SyntheticConfig, SyntheticEpisode};
 use ecovla_core::model::Policy;
 use ecovla_core::registry::AdapterRegistry;
+use ecovla_episode::{SyntheticConfig, SyntheticEpisode};
 use ecovla_example_vit_llama_mlp as example;
 use ecovla_kernels::cpu::Cpu;
 

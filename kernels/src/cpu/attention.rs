@@ -26,7 +26,7 @@ use std::ops::Range;
 use rayon::prelude::*;
 
 use crate::cpu::activation::{exp1, Simd};
-use crate::cpu::gemm::driver::MicroKernel;
+use crate::cpu::gemm::microkernel::MicroKernel;
 use crate::cpu::reduce::channel_energy;
 use crate::cpu::Cpu;
 use crate::error::{check_indices, check_len};

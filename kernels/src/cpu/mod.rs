@@ -6,7 +6,6 @@
 pub mod activation;
 pub mod attention;
 mod context;
-pub mod gated_mlp;
 pub mod gemm;
 pub mod norm;
 pub mod patch_embed;
@@ -15,5 +14,7 @@ pub mod rope;
 pub mod softmax;
 
 pub use context::Cpu;
-pub use gated_mlp::{gated_mlp, gated_mlp_packed, mlp_block, GateActivation, MlpWeights};
-pub use gemm::{gemm, gemm_packed, transpose, OwnedMat, PackedWeight, WeightOperand};
+pub use gemm::{
+    gated_mlp, gated_mlp_packed, gemm, gemm_packed, mlp_block, transpose, GateActivation,
+    MlpWeights, OwnedMat, PackedWeight, WeightOperand,
+};

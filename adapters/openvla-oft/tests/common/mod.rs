@@ -29,7 +29,7 @@ pub fn portable_cpu() -> Arc<Cpu> {
 
 /// An observation file of the fixtures (the format `ecovla forward --obs` reads).
 pub fn read_observation(path: &Path) -> Observation {
-    ecovla_core::episode::read_observation(path).unwrap_or_else(|e| panic!("{e}"))
+    ecovla_episode::read_observation(path).unwrap_or_else(|e| panic!("{e}"))
 }
 
 /// The `obs*.json` files of a fixture directory, sorted.

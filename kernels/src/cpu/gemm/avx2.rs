@@ -11,7 +11,7 @@ use std::arch::x86_64::*;
 #[cfg(target_arch = "x86_64")]
 use super::pack::{self, Lane};
 #[cfg(target_arch = "x86_64")]
-use crate::{DType, WeightView};
+use crate::{FloatDType, WeightView};
 
 pub(crate) const MR: usize = 6;
 pub(crate) const NR: usize = 16;
@@ -19,7 +19,7 @@ pub(crate) const NR: usize = 16;
 /// The kernels of the first `R = 1 ..= 6` rows of a panel, by `R − 1`: an edge panel
 /// (`m mod 6` rows) computes and writes only its rows.
 #[cfg(target_arch = "x86_64")]
-pub(crate) static EDGE: [super::driver::KernelFn; MR] = [
+pub(crate) static EDGE: [super::tile::KernelFn; MR] = [
     kernel::<1>,
     kernel::<2>,
     kernel::<3>,
@@ -84,17 +84,17 @@ pub(crate) unsafe fn kernel<const R: usize>(
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx2,f16c")]
 #[inline]
-unsafe fn load8(p: *const u8, dtype: DType) -> __m256 {
+unsafe fn load8(p: *const u8, dtype: FloatDType) -> __m256 {
     // SAFETY: the caller guarantees 8 readable elements at `p`; unaligned loads.
     unsafe {
         match dtype {
-            DType::F32 => _mm256_loadu_ps(p as *const f32),
+            FloatDType::F32 => _mm256_loadu_ps(p as *const f32),
             // bf16 is the top half of an f32: widen to 32 bits and shift into place.
-            DType::BF16 => {
+            FloatDType::BF16 => {
                 let h = _mm_loadu_si128(p as *const __m128i);
                 _mm256_castsi256_ps(_mm256_slli_epi32(_mm256_cvtepu16_epi32(h), 16))
             }
-            DType::F16 => _mm256_cvtph_ps(_mm_loadu_si128(p as *const __m128i)),
+            FloatDType::F16 => _mm256_cvtph_ps(_mm_loadu_si128(p as *const __m128i)),
         }
     }
 }

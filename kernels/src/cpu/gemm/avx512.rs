@@ -10,7 +10,7 @@ pub(crate) const NR: usize = 32;
 /// The kernels of the first `R = 1 ..= 12` rows of a panel, by `R − 1`: an edge panel
 /// (`m mod 12` rows) computes and writes only its rows.
 #[cfg(target_arch = "x86_64")]
-pub(crate) static EDGE: [super::driver::KernelFn; MR] = [
+pub(crate) static EDGE: [super::tile::KernelFn; MR] = [
     kernel::<1>,
     kernel::<2>,
     kernel::<3>,

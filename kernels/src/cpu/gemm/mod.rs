@@ -15,17 +15,23 @@
 mod avx2;
 mod avx512;
 pub(crate) mod driver;
+mod epilogue;
+mod gated;
+pub(crate) mod microkernel;
 mod pack;
 pub(crate) mod packed;
 mod portable;
 #[cfg(test)]
 mod tests;
+mod tile;
 
 use crate::cpu::Cpu;
 use crate::error::{check_indices, check_len};
-use crate::{DType, KernelError, MatRef, WeightView};
+use crate::{FloatDType, KernelError, MatRef, WeightView};
 
 use driver::{BSource, Epilogue, Problem};
+pub use epilogue::GateActivation;
+pub use gated::{gated_mlp, gated_mlp_packed, mlp_block, MlpWeights};
 pub use packed::{gemm_packed, PackedWeight};
 
 /// The weight operand of [`gemm`], in one of its two storage forms.
@@ -109,6 +115,34 @@ pub(crate) fn check_mat(
     check_len(op, name, need, w.data.len())
 }
 
+/// Validated shapes of a gated MLP: `(k, c)` = (hidden size, output channels).
+pub(crate) fn check_gated(
+    op: &'static str,
+    x: &[f32],
+    m: usize,
+    gate: &MatRef<'_>,
+    up: &MatRef<'_>,
+    kept: Option<&[u32]>,
+) -> Result<(usize, usize), KernelError> {
+    check_mat(op, "gate", gate)?;
+    check_mat(op, "up", up)?;
+    if gate.rows != up.rows || gate.cols != up.cols {
+        return Err(KernelError::Shape {
+            op,
+            detail: format!(
+                "gate is {}×{} but up is {}×{}",
+                gate.rows, gate.cols, up.rows, up.cols
+            ),
+        });
+    }
+    if let Some(kept) = kept {
+        check_indices(op, kept, gate.rows)?;
+    }
+    let k = gate.cols;
+    check_len(op, "x", checked_area(op, m, k)?, x.len())?;
+    Ok((k, kept.map_or(gate.rows, <[u32]>::len)))
+}
+
 /// `rows · cols`, or a shape error on overflow.
 pub(crate) fn checked_area(
     op: &'static str,
@@ -161,7 +195,7 @@ pub fn gemm(
 /// A row-major matrix that owns its elements, in their stored dtype.
 #[derive(Clone, Debug, PartialEq, Eq)]
 pub struct OwnedMat {
-    pub dtype: DType,
+    pub dtype: FloatDType,
     pub rows: usize,
     pub cols: usize,
     /// Little-endian elements, `rows · cols · dtype.size_bytes()` bytes.

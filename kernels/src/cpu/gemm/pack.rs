@@ -13,7 +13,7 @@
 
 use std::ops::Range;
 
-use crate::{DType, WeightView};
+use crate::{FloatDType, WeightView};
 
 /// One column of a B micro-panel whose `kc` values are consecutive elements of a stored
 /// weight row (the row-major `N × K` form): element `start + k` of `view`.
@@ -67,17 +67,17 @@ pub(crate) fn pack_lane(
     let sz = dtype.size_bytes();
     let src = &lane.view.bytes()[lane.start * sz..(lane.start + kc) * sz];
     match dtype {
-        DType::F32 => {
+        FloatDType::F32 => {
             for k in k_from..kc {
                 dst[k * nr + j] = f32_at(src, k);
             }
         }
-        DType::BF16 => {
+        FloatDType::BF16 => {
             for k in k_from..kc {
                 dst[k * nr + j] = bf16_to_f32(u16_at(src, k));
             }
         }
-        DType::F16 => {
+        FloatDType::F16 => {
             for k in k_from..kc {
                 dst[k * nr + j] = half::f16::from_bits(u16_at(src, k)).to_f32();
             }
@@ -109,17 +109,17 @@ pub(crate) fn convert(view: WeightView<'_>, start: usize, out: &mut [f32]) {
     let sz = view.dtype().size_bytes();
     let src = &view.bytes()[start * sz..(start + n) * sz];
     match view.dtype() {
-        DType::F32 => {
+        FloatDType::F32 => {
             for (o, b) in out.iter_mut().zip(src.chunks_exact(4)) {
                 *o = f32::from_le_bytes([b[0], b[1], b[2], b[3]]);
             }
         }
-        DType::BF16 => {
+        FloatDType::BF16 => {
             for (o, b) in out.iter_mut().zip(src.chunks_exact(2)) {
                 *o = bf16_to_f32(u16::from_le_bytes([b[0], b[1]]));
             }
         }
-        DType::F16 => {
+        FloatDType::F16 => {
             for (o, b) in out.iter_mut().zip(src.chunks_exact(2)) {
                 *o = half::f16::from_bits(u16::from_le_bytes([b[0], b[1]])).to_f32();
             }

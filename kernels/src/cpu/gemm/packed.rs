@@ -8,9 +8,10 @@
 //! f32 — for bf16/f16 checkpoints twice their stored size — for the microkernel of the
 //! context it was packed with, and refuses any other.
 
-use super::driver::{self, BSource, Epilogue, MicroKernel, Problem};
-use super::{checked_area, WeightOperand};
-use crate::cpu::gated_mlp::{check_gated, GateActivation};
+use super::driver::{self, BSource, Epilogue, Problem};
+use super::epilogue::GateActivation;
+use super::microkernel::MicroKernel;
+use super::{check_gated, checked_area, WeightOperand};
 use crate::cpu::Cpu;
 use crate::error::check_len;
 use crate::{Isa, KernelError, MatRef};
@@ -36,7 +37,7 @@ impl PackedWeight {
     }
 
     /// Packs a gated MLP's `gate` and `up` (`C × K`, nn.Linear layout) for
-    /// [`gated_mlp_packed`](crate::cpu::gated_mlp::gated_mlp_packed), on the channels in
+    /// [`gated_mlp_packed`](super::gated::gated_mlp_packed), on the channels in
     /// `kept` (all when `None`).
     pub fn pack_gated(
         cpu: &Cpu,

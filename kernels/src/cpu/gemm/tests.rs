@@ -7,7 +7,7 @@
 //! pack identical panels and accumulate in the same order.
 
 use super::*;
-use crate::cpu::gated_mlp::{gated_mlp, mlp_block, GateActivation, MlpWeights};
+use super::{gated_mlp, mlp_block, GateActivation, MlpWeights};
 use crate::Isa;
 
 const TOL: f64 = 1e-5;
@@ -26,14 +26,14 @@ fn rand_vec(n: usize, seed: u64) -> Vec<f32> {
 }
 
 /// Little-endian bytes of `v` in `dtype` (rounded to it).
-fn encode(v: &[f32], dtype: DType) -> Vec<u8> {
+fn encode(v: &[f32], dtype: FloatDType) -> Vec<u8> {
     match dtype {
-        DType::F32 => v.iter().flat_map(|x| x.to_le_bytes()).collect(),
-        DType::BF16 => v
+        FloatDType::F32 => v.iter().flat_map(|x| x.to_le_bytes()).collect(),
+        FloatDType::BF16 => v
             .iter()
             .flat_map(|&x| half::bf16::from_f32(x).to_bits().to_le_bytes())
             .collect(),
-        DType::F16 => v
+        FloatDType::F16 => v
             .iter()
             .flat_map(|&x| half::f16::from_f32(x).to_bits().to_le_bytes())
             .collect(),
@@ -43,13 +43,13 @@ fn encode(v: &[f32], dtype: DType) -> Vec<u8> {
 /// A stored weight, kept at an odd byte offset so that reads are unaligned.
 struct Stored {
     buf: Vec<u8>,
-    dtype: DType,
+    dtype: FloatDType,
     rows: usize,
     cols: usize,
 }
 
 impl Stored {
-    fn new(v: &[f32], rows: usize, cols: usize, dtype: DType) -> Self {
+    fn new(v: &[f32], rows: usize, cols: usize, dtype: FloatDType) -> Self {
         let mut buf = vec![0u8];
         buf.extend(encode(v, dtype));
         Self {
@@ -140,7 +140,7 @@ const SHAPES: &[(usize, usize, usize)] = &[
     (5, 20, 2100),
 ];
 
-const DTYPES: [DType; 3] = [DType::F32, DType::BF16, DType::F16];
+const DTYPES: [FloatDType; 3] = [FloatDType::F32, FloatDType::BF16, FloatDType::F16];
 
 #[test]
 fn dense_row_major_and_transposed_match_reference() {
@@ -591,7 +591,7 @@ fn gated_mlp_matches_reference_dense_and_sparse() {
 
 #[test]
 fn gated_epilogue_handles_extreme_gates() {
-    use crate::cpu::gated_mlp::gated_row;
+    use super::epilogue::gated_row;
     let gates = [
         -1e20, -100.0, -87.5, -30.0, -5.0, -0.3, 0.0, 1e-3, 0.7, 5.0, 30.0, 89.0, 100.0, 1e20,
         -2.5, 2.5,
@@ -665,7 +665,8 @@ fn mlp_block_is_gated_then_down_on_the_kept_channels() {
 /// driver with the generic portable kernel in its place.
 #[test]
 fn avx512_geometry_through_the_driver() {
-    use super::driver::{execute_with, BSource, Epilogue, MicroKernel, Problem};
+    use super::driver::{execute_with, BSource, Epilogue, Problem};
+    use super::microkernel::MicroKernel;
     let real = MicroKernel::for_isa(Isa::Avx512F);
     assert_eq!((real.mr, real.nr), (12, 32));
     let emu: &'static MicroKernel = Box::leak(Box::new(MicroKernel {

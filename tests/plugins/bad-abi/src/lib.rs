@@ -4,7 +4,7 @@
 
 use std::ffi::c_char;
 
-use ecovla_core::plugin::abi::{PluginHeader, ECOVLA_PLUGIN_ABI_VERSION, ECOVLA_VERSION_NUL};
+use ecovla_plugin::abi::{PluginHeader, ECOVLA_PLUGIN_ABI_VERSION, ECOVLA_VERSION_NUL};
 
 /// What this plugin claims to speak: the next ABI version.
 pub const CLAIMED_ABI_VERSION: u32 = ECOVLA_PLUGIN_ABI_VERSION + 1;

@@ -4,7 +4,7 @@
 
 use std::ffi::c_char;
 
-use ecovla_core::plugin::abi::{PluginHeader, ECOVLA_PLUGIN_ABI_VERSION};
+use ecovla_plugin::abi::{PluginHeader, ECOVLA_PLUGIN_ABI_VERSION};
 
 /// The ecovla version this plugin claims.
 pub const CLAIMED_ECOVLA_VERSION: &str = "0.0.0-other";

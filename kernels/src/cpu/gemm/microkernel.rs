@@ -1,0 +1,133 @@
+//! The microkernel of each instruction set and the cache blocking it is tuned with: what
+//! the GEMM driver and the attention kernel run their tiles on. [`MicroKernel::for_isa`]
+//! is the one place an ISA picks its kernel, its tile shape and its packers.
+
+use std::ops::Range;
+
+use super::pack::{self, Lane};
+use super::tile::KernelFn;
+use super::{avx2, avx512, portable};
+use crate::{Isa, WeightView};
+
+/// A microkernel and the cache blocking it is tuned with.
+pub(crate) struct MicroKernel {
+    pub mr: usize,
+    pub nr: usize,
+    /// Rows of an A block (multiple of `mr`): `mc · kc` floats sit in L2.
+    pub mc: usize,
+    /// Depth of a block: one `kc × nr` B micro-panel plus an A micro-panel sit in L1.
+    pub kc: usize,
+    /// Columns of a B block (multiple of `nr`): `kc · nc` floats per thread sit in L3.
+    pub nc: usize,
+    pub run: KernelFn,
+    /// Kernels of the first `r` rows of a panel, by `r − 1` (for the `m mod mr` edge);
+    /// `None`: the edge runs a full tile into a scratch tile.
+    pub edge: Option<&'static [KernelFn]>,
+    /// Pack B with the AVX2/F16C packers and run the AVX2 gated epilogue (when the CPU has
+    /// AVX2, FMA and F16C).
+    pub simd_pack: bool,
+}
+
+static PORTABLE: MicroKernel = MicroKernel {
+    mr: portable::MR,
+    nr: portable::NR,
+    mc: 64,
+    kc: 256,
+    nc: 1024,
+    run: portable::kernel::<{ portable::MR }, { portable::NR }>,
+    edge: None,
+    simd_pack: false,
+};
+
+// Zen1: L1d 32 KiB, L2 512 KiB per core, L3 8 MiB shared. kc·nr·4 = 16 KiB of B plus
+// kc·mr·4 = 6 KiB of A in L1; mc·kc·4 = 144 KiB of A in L2; kc·nc·4 = 2 MiB of B per thread.
+#[cfg(target_arch = "x86_64")]
+static AVX2: MicroKernel = MicroKernel {
+    mr: avx2::MR,
+    nr: avx2::NR,
+    mc: 144,
+    kc: 256,
+    nc: 2048,
+    run: avx2::kernel::<{ avx2::MR }>,
+    edge: Some(&avx2::EDGE),
+    simd_pack: true,
+};
+
+#[cfg(target_arch = "x86_64")]
+static AVX512: MicroKernel = MicroKernel {
+    mr: avx512::MR,
+    nr: avx512::NR,
+    mc: 144,
+    kc: 384,
+    nc: 3072,
+    run: avx512::kernel::<{ avx512::MR }>,
+    edge: Some(&avx512::EDGE),
+    simd_pack: true,
+};
+
+impl MicroKernel {
+    /// Whether the AVX2/F16C packers and the AVX2+FMA epilogue may run.
+    pub(crate) fn use_simd_pack(&self) -> bool {
+        #[cfg(target_arch = "x86_64")]
+        {
+            self.simd_pack
+                && std::arch::is_x86_feature_detected!("avx2")
+                && std::arch::is_x86_feature_detected!("fma")
+                && std::arch::is_x86_feature_detected!("f16c")
+        }
+        #[cfg(not(target_arch = "x86_64"))]
+        {
+            false
+        }
+    }
+
+    pub(crate) fn pack_lanes(&self, panel: &mut [f32], kc: usize, lanes: &[Option<Lane<'_>>]) {
+        #[cfg(target_arch = "x86_64")]
+        if self.use_simd_pack() {
+            // SAFETY: AVX2 and F16C were detected; lane ranges are checked inside.
+            unsafe { avx2::pack_b_lanes(panel, kc, lanes) };
+            return;
+        }
+        pack::pack_b_lanes(panel, kc, lanes);
+    }
+
+    /// Packs an A block (see [`pack::pack_a`]) with this kernel's `mr`.
+    pub(crate) fn pack_a(
+        &self,
+        dst: &mut [f32],
+        x: &[f32],
+        ldx: usize,
+        rows: Range<usize>,
+        ks: Range<usize>,
+    ) {
+        #[cfg(target_arch = "x86_64")]
+        if self.use_simd_pack() && self.mr.is_multiple_of(2) {
+            // SAFETY: AVX2 was detected; the ranges are those the portable packer takes.
+            unsafe { avx2::pack_a(dst, x, ldx, rows, ks, self.mr) };
+            return;
+        }
+        pack::pack_a(dst, x, ldx, rows, ks, self.mr);
+    }
+
+    pub(crate) fn convert(&self, view: WeightView<'_>, start: usize, out: &mut [f32]) {
+        #[cfg(target_arch = "x86_64")]
+        if self.use_simd_pack() {
+            // SAFETY: AVX2 and F16C were detected.
+            unsafe { avx2::convert(view, start, out) };
+            return;
+        }
+        pack::convert(view, start, out);
+    }
+
+    pub(crate) fn for_isa(isa: Isa) -> &'static MicroKernel {
+        match isa {
+            Isa::Portable => &PORTABLE,
+            #[cfg(target_arch = "x86_64")]
+            Isa::Avx2Fma => &AVX2,
+            #[cfg(target_arch = "x86_64")]
+            Isa::Avx512F => &AVX512,
+            #[cfg(not(target_arch = "x86_64"))]
+            _ => &PORTABLE,
+        }
+    }
+}
