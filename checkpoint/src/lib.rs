@@ -219,7 +219,13 @@ impl Checkpoint {
                         && tensor.dtype() != DType::F32
                         && tensor.numel() <= max_numel =>
                 {
-                    tensor.to_f32()
+                    tensor
+                        .to_f32()
+                        .map_err(|source| CheckpointError::BadTensor {
+                            file: file.to_path_buf(),
+                            tensor: name.clone(),
+                            source,
+                        })?
                 }
                 _ => tensor,
             };

@@ -37,7 +37,10 @@ pub fn write_safetensors(
     let views = tensors
         .iter()
         .map(|(name, t)| {
-            TensorView::new(safetensors_dtype(t.dtype()), t.shape().to_vec(), t.bytes())
+            let bytes = t
+                .bytes()
+                .map_err(|e| corrupt(format!("tensor `{name}`: {e}")))?;
+            TensorView::new(safetensors_dtype(t.dtype()), t.shape().to_vec(), bytes)
                 .map(|v| (name.clone(), v))
                 .map_err(|e| corrupt(format!("tensor `{name}`: {e}")))
         })
@@ -70,7 +73,7 @@ mod tests {
         .unwrap();
         let c = Checkpoint::open(&path).unwrap();
         assert_eq!(c.get("a").unwrap().shape(), &[2, 3]);
-        assert_eq!(c.get("a").unwrap().to_f32_vec()[4], 5.0);
+        assert_eq!(c.get("a").unwrap().to_f32_vec().unwrap()[4], 5.0);
         assert_eq!(c.get("b.kept").unwrap().to_i64_vec().unwrap(), [7, -8]);
     }
 

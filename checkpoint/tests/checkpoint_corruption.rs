@@ -42,7 +42,7 @@ fn mutate(rng: &mut Rng, original: &[u8], protect_prefix: usize) -> Vec<u8> {
 fn load_and_touch(path: &Path) {
     if let Ok(ckpt) = Checkpoint::open(path) {
         for (_, tensor) in ckpt.iter() {
-            let values = tensor.to_f32_vec();
+            let values = tensor.to_f32_vec().unwrap();
             assert_eq!(values.len(), tensor.numel());
             if let Ok(view) = tensor.weight_view() {
                 assert_eq!(view.len(), tensor.numel());

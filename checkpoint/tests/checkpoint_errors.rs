@@ -38,7 +38,10 @@ fn a_good_crafted_safetensors_loads() {
         .collect();
     write_safetensors(&path, GOOD_HEADER, &data);
     let ckpt = Checkpoint::open(&path).unwrap();
-    assert_eq!(ckpt.get("a").unwrap().to_f32_vec(), vec![1.0, -2.0]);
+    assert_eq!(
+        ckpt.get("a").unwrap().to_f32_vec().unwrap(),
+        vec![1.0, -2.0]
+    );
 }
 
 #[test]
@@ -255,7 +258,10 @@ fn a_good_crafted_pt_loads() {
     let pickle = PickleWriter::state_dict_with_one_tensor("FloatStorage", 4, 1, &[3], &[1]);
     let path = pt_with_pickle(dir.path(), &pickle, &[("data/0", &FOUR_F32)]);
     let ckpt = Checkpoint::open(&path).unwrap();
-    assert_eq!(ckpt.get("w").unwrap().to_f32_vec(), vec![2.0, 3.0, 4.0]);
+    assert_eq!(
+        ckpt.get("w").unwrap().to_f32_vec().unwrap(),
+        vec![2.0, 3.0, 4.0]
+    );
 }
 
 #[test]

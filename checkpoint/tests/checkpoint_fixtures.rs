@@ -36,7 +36,12 @@ fn assert_tensor(name: &str, t: &Tensor, want: &Expected) {
         let want: Vec<i64> = want.values.iter().map(|&v| v as i64).collect();
         assert_eq!(got, want, "{name}");
     } else {
-        let got: Vec<f64> = t.to_f32_vec().iter().map(|&v| f64::from(v)).collect();
+        let got: Vec<f64> = t
+            .to_f32_vec()
+            .unwrap()
+            .iter()
+            .map(|&v| f64::from(v))
+            .collect();
         assert_eq!(got, want.values, "{name}");
     }
 }
@@ -78,12 +83,18 @@ fn torch_tensors_point_into_the_map_and_share_storage() {
     let transposed = ckpt.get("model.llm_backbone.module.transposed").unwrap();
     assert!(base.is_mapped() && rows.is_mapped() && again.is_mapped());
     // `rows` is base[1:3]: storage offset 6 elements = 24 bytes into the same record.
-    assert_eq!(rows.bytes().as_ptr(), base.bytes()[24..].as_ptr());
-    assert_eq!(again.bytes().as_ptr(), base.bytes().as_ptr());
+    assert_eq!(
+        rows.bytes().unwrap().as_ptr(),
+        base.bytes().unwrap()[24..].as_ptr()
+    );
+    assert_eq!(
+        again.bytes().unwrap().as_ptr(),
+        base.bytes().unwrap().as_ptr()
+    );
     // The transpose is non-contiguous in the file, so it was copied.
     assert!(!transposed.is_mapped());
-    let b = base.to_f32_vec();
-    let t = transposed.to_f32_vec();
+    let b = base.to_f32_vec().unwrap();
+    let t = transposed.to_f32_vec().unwrap();
     for i in 0..4 {
         for j in 0..6 {
             assert_eq!(t[j * 4 + i], b[i * 6 + j]);
@@ -96,7 +107,10 @@ fn torch_tensors_point_into_the_map_and_share_storage() {
     assert!(bf16.is_mapped());
     assert_eq!(bf16.weight_view().unwrap().bytes().len(), 10);
     let scalar = ckpt.get("model.action_model.module.net.scale").unwrap();
-    assert_eq!((scalar.rank(), scalar.to_f32_vec()), (0, vec![1.5]));
+    assert_eq!(
+        (scalar.rank(), scalar.to_f32_vec().unwrap()),
+        (0, vec![1.5])
+    );
 }
 
 #[test]
@@ -194,11 +208,12 @@ fn dtype_policy_upcasts_only_small_float_tensors() {
     assert_eq!(embed.dtype(), DType::F32);
     assert!(!embed.is_mapped());
     assert_eq!(
-        embed.to_f32_vec(),
+        embed.to_f32_vec().unwrap(),
         stored
             .get("language_model.model.embed_tokens.weight")
             .unwrap()
             .to_f32_vec()
+            .unwrap()
     );
     let gate = ckpt
         .get("language_model.model.layers.0.mlp.gate_proj.weight")
@@ -285,5 +300,8 @@ fn compressed_records_are_decompressed_once() {
     let base = ckpt.get("model.llm_backbone.module.base").unwrap();
     let rows = ckpt.get("model.llm_backbone.module.rows").unwrap();
     assert!(!base.is_mapped());
-    assert_eq!(rows.bytes().as_ptr(), base.bytes()[24..].as_ptr());
+    assert_eq!(
+        rows.bytes().unwrap().as_ptr(),
+        base.bytes().unwrap()[24..].as_ptr()
+    );
 }

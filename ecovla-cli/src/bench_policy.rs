@@ -134,7 +134,7 @@ pub fn run(args: &BenchPolicyArgs) -> anyhow::Result<()> {
         cfg.orchestration.mode = mode;
         policies.push(build_policy(cfg)?);
     }
-    let threads = policies.first().map_or(0, |p| p.cpu.threads());
+    let threads = policies.first().map_or(0, |p| p.device.threads());
     // Each round resets every policy and steps them in lockstep over the same frames (frame
     // t through every row, then frame t + 1): the rows' latencies are measured seconds
     // apart, so a shared machine's drifts hit them alike. Each policy keeps its own state.

@@ -7,13 +7,13 @@
 //! plugin exactly like a static adapter. A plugin whose name is already taken is refused.
 
 use std::path::{Path, PathBuf};
-use std::sync::{Arc, OnceLock};
+use std::sync::OnceLock;
 
 use anyhow::{anyhow, Context};
-use ecovla_core::config::{Config, Device};
+use ecovla_core::config::{Config, DeviceKind};
 use ecovla_core::model::Policy;
 use ecovla_core::registry::{AdapterEntry, AdapterOrigin, AdapterRegistry};
-use ecovla_kernels::cpu::Cpu;
+use ecovla_kernels::Device;
 use ecovla_plugin::PluginLibrary;
 
 /// The adapters compiled into this binary.
@@ -39,7 +39,7 @@ pub fn set_cli_plugins(paths: Vec<PathBuf>) {
 /// A loaded config and the policy it describes.
 pub struct LoadedPolicy {
     pub config: Config,
-    pub cpu: Arc<Cpu>,
+    pub device: Device,
     pub policy: Box<dyn Policy>,
 }
 
@@ -80,7 +80,7 @@ pub fn load_policy(path: &Path) -> anyhow::Result<LoadedPolicy> {
 
 /// Builds the policy of an already loaded (possibly modified) config.
 pub fn build_policy(config: Config) -> anyhow::Result<LoadedPolicy> {
-    if config.model.device != Device::Cpu {
+    if config.model.device != DeviceKind::Cpu {
         return Err(anyhow!(
             "`model.device = \"wgpu\"`: this build runs on the CPU only (the wgpu backend is not part of it yet); use device = \"cpu\""
         ));
@@ -88,13 +88,13 @@ pub fn build_policy(config: Config) -> anyhow::Result<LoadedPolicy> {
     let adapters = adapters(config.plugin.as_ref().map(|p| p.path.as_path()))?;
     let entry = adapters.registry.get(&config.model.adapter)?;
     let threads = (config.model.threads > 0).then_some(config.model.threads);
-    let cpu = Arc::new(Cpu::new(threads));
+    let device = Device::cpu(threads);
     let policy: Box<dyn Policy> = match &entry.origin {
         AdapterOrigin::Static => {
             let build = entry
                 .build
                 .ok_or_else(|| anyhow!("adapter `{}` cannot build a policy", entry.name))?;
-            build(&config, cpu.clone())
+            build(&config, device.clone())
                 .with_context(|| format!("building the `{}` policy", entry.name))?
         }
         AdapterOrigin::Plugin { path } => {
@@ -109,7 +109,7 @@ pub fn build_policy(config: Config) -> anyhow::Result<LoadedPolicy> {
     };
     Ok(LoadedPolicy {
         config,
-        cpu,
+        device,
         policy,
     })
 }

@@ -62,7 +62,7 @@ pub fn run(args: &RunArgs) -> anyhow::Result<()> {
         cfg.pruning.method.name(),
         cfg.pruning.ratio,
         orchestration_name(cfg),
-        loaded.cpu.threads()
+        loaded.device.threads()
     );
     println!("episode: {}", episode.describe());
     if args.dump_pruning.is_some() {
@@ -91,7 +91,7 @@ pub fn run(args: &RunArgs) -> anyhow::Result<()> {
             adapter: &cfg.model.adapter,
             method: cfg.pruning.method.name(),
             orchestration: orchestration_name(cfg),
-            threads: loaded.cpu.threads(),
+            threads: loaded.device.threads(),
             episode: episode.describe(),
             model: &summary_model,
             steps: &reports,

@@ -86,11 +86,16 @@ fn forward_on_the_fixture_matches_the_pytorch_reference() {
     ] {
         let (g, w) = (got.get(name).unwrap(), want.get(name).unwrap());
         assert_eq!(g.shape(), w.shape(), "{name}");
-        let scale = w.to_f32_vec().iter().fold(1.0f32, |m, v| m.max(v.abs()));
+        let scale = w
+            .to_f32_vec()
+            .unwrap()
+            .iter()
+            .fold(1.0f32, |m, v| m.max(v.abs()));
         let err = g
             .to_f32_vec()
+            .unwrap()
             .iter()
-            .zip(w.to_f32_vec())
+            .zip(w.to_f32_vec().unwrap())
             .fold(0.0f32, |m, (a, b)| m.max((a - b).abs()));
         let tol = if name.starts_with("actions") {
             1e-4
@@ -145,8 +150,9 @@ fn forward_with_noise_on_the_pi05_fixture_matches_lerobot() {
         assert_eq!(g.shape(), w.shape(), "{name}");
         let err = g
             .to_f32_vec()
+            .unwrap()
             .iter()
-            .zip(w.to_f32_vec())
+            .zip(w.to_f32_vec().unwrap())
             .fold(0.0f32, |m, (a, b)| m.max((a - b).abs()));
         assert!(err <= 1e-4, "{name}: max abs error {err} > 1e-4");
     }
@@ -234,8 +240,11 @@ fn run_calibrate_and_bench_on_the_demo_write_their_reports() {
     assert!(d.contains("step0.layer0.mlp.kept") && d.contains("step0.layer0.attn.history_prev"));
     // With calibration, step 0's history_prev is the calibration mean.
     assert_eq!(
-        d.get("step0.layer0.mlp.history_prev").unwrap().to_f32_vec(),
-        c.get("layer0.mlp.energy").unwrap().to_f32_vec()
+        d.get("step0.layer0.mlp.history_prev")
+            .unwrap()
+            .to_f32_vec()
+            .unwrap(),
+        c.get("layer0.mlp.energy").unwrap().to_f32_vec().unwrap()
     );
 
     let bench = dir.path().join("bench.json");

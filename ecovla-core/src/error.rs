@@ -4,7 +4,7 @@
 use std::path::PathBuf;
 
 use ecovla_checkpoint::CheckpointError;
-use ecovla_kernels::KernelError;
+use ecovla_kernels::{KernelError, TensorError};
 use thiserror::Error;
 
 use crate::eap::ChannelCountMismatch;
@@ -32,6 +32,9 @@ pub enum ModelError {
     /// A checkpoint variant or feature this adapter does not implement.
     #[error("unsupported {what}: {detail}")]
     Unsupported { what: String, detail: String },
+    /// A tensor that does not fit how it is used (a shape, a dtype, host access).
+    #[error(transparent)]
+    Tensor(#[from] TensorError),
 }
 
 impl ModelError {
@@ -67,4 +70,10 @@ pub enum EngineError {
         before: (usize, usize),
         after: (usize, usize),
     },
+}
+
+impl From<TensorError> for EngineError {
+    fn from(e: TensorError) -> Self {
+        EngineError::Model(e.into())
+    }
 }

@@ -29,10 +29,10 @@ impl std::fmt::Display for AdapterOrigin {
     }
 }
 
-/// Builds a policy from a validated config on a kernel context.
+/// Builds a policy from a validated config on a device.
 pub type PolicyFactory = fn(
     &crate::config::Config,
-    std::sync::Arc<ecovla_kernels::cpu::Cpu>,
+    ecovla_kernels::Device,
 ) -> Result<Box<dyn crate::model::Policy>, crate::error::EngineError>;
 
 /// What an adapter tells users before they write a config for it.

@@ -1,4 +1,7 @@
-use crate::error::{check_len, KernelError};
+//! Element types: [`DType`], what a tensor stores, and [`FloatDType`], the float dtypes the
+//! kernels read weights in.
+
+use std::fmt;
 
 /// Storage dtype of a weight operand. Computation is always f32.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Hash)]
@@ -33,150 +36,76 @@ impl std::fmt::Display for FloatDType {
     }
 }
 
-/// Read-only elements in their stored dtype: little-endian bytes, any alignment.
-#[derive(Clone, Copy, Debug)]
-pub struct WeightView<'a> {
-    bytes: &'a [u8],
-    dtype: FloatDType,
+/// Element type of a tensor, as stored.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Hash)]
+pub enum DType {
+    F64,
+    F32,
+    F16,
+    BF16,
+    I64,
+    I32,
+    I16,
+    I8,
+    U8,
+    Bool,
 }
 
-impl<'a> WeightView<'a> {
-    /// Wraps raw little-endian bytes; the length must be a whole number of elements.
-    pub fn new(bytes: &'a [u8], dtype: FloatDType) -> Result<Self, KernelError> {
-        if !bytes.len().is_multiple_of(dtype.size_bytes()) {
-            return Err(KernelError::Shape {
-                op: "WeightView::new",
-                detail: format!(
-                    "{} bytes is not a whole number of {} elements",
-                    bytes.len(),
-                    dtype
-                ),
-            });
-        }
-        Ok(Self { bytes, dtype })
-    }
-
-    /// Views an f32 slice.
-    pub fn from_f32(data: &'a [f32]) -> Self {
-        // SAFETY: f32 has no padding and any byte pattern is a valid u8.
-        let bytes = unsafe {
-            std::slice::from_raw_parts(data.as_ptr() as *const u8, std::mem::size_of_val(data))
-        };
-        Self {
-            bytes,
-            dtype: FloatDType::F32,
+impl DType {
+    /// Bytes per element.
+    pub const fn size_bytes(self) -> usize {
+        match self {
+            DType::F64 | DType::I64 => 8,
+            DType::F32 | DType::I32 => 4,
+            DType::F16 | DType::BF16 | DType::I16 => 2,
+            DType::I8 | DType::U8 | DType::Bool => 1,
         }
     }
 
-    /// Views a bf16 slice.
-    pub fn from_bf16(data: &'a [half::bf16]) -> Self {
-        // SAFETY: bf16 is a plain u16.
-        let bytes = unsafe {
-            std::slice::from_raw_parts(data.as_ptr() as *const u8, std::mem::size_of_val(data))
-        };
-        Self {
-            bytes,
-            dtype: FloatDType::BF16,
+    /// The safetensors spelling (`"F32"`, `"BF16"`, `"BOOL"`, …).
+    pub const fn name(self) -> &'static str {
+        match self {
+            DType::F64 => "F64",
+            DType::F32 => "F32",
+            DType::F16 => "F16",
+            DType::BF16 => "BF16",
+            DType::I64 => "I64",
+            DType::I32 => "I32",
+            DType::I16 => "I16",
+            DType::I8 => "I8",
+            DType::U8 => "U8",
+            DType::Bool => "BOOL",
         }
     }
 
-    /// Views an f16 slice.
-    pub fn from_f16(data: &'a [half::f16]) -> Self {
-        // SAFETY: f16 is a plain u16.
-        let bytes = unsafe {
-            std::slice::from_raw_parts(data.as_ptr() as *const u8, std::mem::size_of_val(data))
-        };
-        Self {
-            bytes,
-            dtype: FloatDType::F16,
+    /// Whether this is a floating-point dtype.
+    pub const fn is_float(self) -> bool {
+        matches!(self, DType::F64 | DType::F32 | DType::F16 | DType::BF16)
+    }
+
+    /// The float dtype the kernels read directly (F32, BF16, F16); `None` otherwise.
+    pub const fn to_float(self) -> Option<FloatDType> {
+        match self {
+            DType::F32 => Some(FloatDType::F32),
+            DType::BF16 => Some(FloatDType::BF16),
+            DType::F16 => Some(FloatDType::F16),
+            _ => None,
         }
-    }
-
-    pub fn dtype(&self) -> FloatDType {
-        self.dtype
-    }
-
-    pub fn bytes(&self) -> &'a [u8] {
-        self.bytes
-    }
-
-    /// Number of elements.
-    pub fn len(&self) -> usize {
-        self.bytes.len() / self.dtype.size_bytes()
-    }
-
-    pub fn is_empty(&self) -> bool {
-        self.bytes.is_empty()
-    }
-
-    /// Element `i` converted to f32. Scalar path, for references and edge handling.
-    #[inline]
-    pub fn get(&self, i: usize) -> f32 {
-        match self.dtype {
-            FloatDType::F32 => {
-                let b = &self.bytes[4 * i..4 * i + 4];
-                f32::from_le_bytes([b[0], b[1], b[2], b[3]])
-            }
-            FloatDType::BF16 => {
-                let b = &self.bytes[2 * i..2 * i + 2];
-                half::bf16::from_bits(u16::from_le_bytes([b[0], b[1]])).to_f32()
-            }
-            FloatDType::F16 => {
-                let b = &self.bytes[2 * i..2 * i + 2];
-                half::f16::from_bits(u16::from_le_bytes([b[0], b[1]])).to_f32()
-            }
-        }
-    }
-
-    /// Converts elements `[start, start + out.len())` to f32 into `out`.
-    pub fn read_into(&self, start: usize, out: &mut [f32]) {
-        let n = out.len();
-        match self.dtype {
-            FloatDType::F32 => {
-                let src = &self.bytes[4 * start..4 * (start + n)];
-                for (o, b) in out.iter_mut().zip(src.chunks_exact(4)) {
-                    *o = f32::from_le_bytes([b[0], b[1], b[2], b[3]]);
-                }
-            }
-            FloatDType::BF16 => {
-                let src = &self.bytes[2 * start..2 * (start + n)];
-                for (o, b) in out.iter_mut().zip(src.chunks_exact(2)) {
-                    *o = f32::from_bits((u16::from_le_bytes([b[0], b[1]]) as u32) << 16);
-                }
-            }
-            FloatDType::F16 => {
-                let src = &self.bytes[2 * start..2 * (start + n)];
-                for (o, b) in out.iter_mut().zip(src.chunks_exact(2)) {
-                    *o = half::f16::from_bits(u16::from_le_bytes([b[0], b[1]])).to_f32();
-                }
-            }
-        }
-    }
-
-    /// All elements as a new f32 vector (tests, small tensors).
-    pub fn to_f32_vec(&self) -> Vec<f32> {
-        let mut v = vec![0.0; self.len()];
-        self.read_into(0, &mut v);
-        v
     }
 }
 
-/// A row-major `rows × cols` matrix in its stored dtype.
-#[derive(Clone, Copy, Debug)]
-pub struct MatRef<'a> {
-    pub data: WeightView<'a>,
-    pub rows: usize,
-    pub cols: usize,
+impl From<FloatDType> for DType {
+    fn from(d: FloatDType) -> Self {
+        match d {
+            FloatDType::F32 => DType::F32,
+            FloatDType::BF16 => DType::BF16,
+            FloatDType::F16 => DType::F16,
+        }
+    }
 }
 
-impl<'a> MatRef<'a> {
-    pub fn new(data: WeightView<'a>, rows: usize, cols: usize) -> Result<Self, KernelError> {
-        check_len("MatRef::new", "data", rows * cols, data.len())?;
-        Ok(Self { data, rows, cols })
-    }
-
-    /// A row-major f32 matrix.
-    pub fn f32(data: &'a [f32], rows: usize, cols: usize) -> Result<Self, KernelError> {
-        Self::new(WeightView::from_f32(data), rows, cols)
+impl fmt::Display for DType {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        f.write_str(self.name())
     }
 }

@@ -1,5 +1,40 @@
 use thiserror::Error;
 
+/// Misuse of a tensor: a dtype the operation cannot handle, data of the wrong length, a
+/// shape that does not fit.
+#[derive(Debug, Clone, PartialEq, Eq, thiserror::Error)]
+pub enum TensorError {
+    #[error("{op}: dtype {dtype} is not supported here (needs {needs})")]
+    DType {
+        op: &'static str,
+        dtype: crate::dtype::DType,
+        needs: &'static str,
+    },
+    #[error("{op}: shape {shape:?} needs {expected} bytes, found {found}")]
+    Length {
+        op: &'static str,
+        shape: Vec<usize>,
+        expected: usize,
+        found: usize,
+    },
+    #[error("{op}: the element count of shape {shape:?} overflows")]
+    Overflow { op: &'static str, shape: Vec<usize> },
+    #[error("reshape: {from:?} has {from_numel} elements, {to:?} has {to_numel}")]
+    Reshape {
+        from: Vec<usize>,
+        from_numel: usize,
+        to: Vec<usize>,
+        to_numel: usize,
+    },
+    #[error("{op}: rows {start}..{end} of a tensor of shape {shape:?}")]
+    Rows {
+        op: &'static str,
+        start: usize,
+        end: usize,
+        shape: Vec<usize>,
+    },
+}
+
 /// An operand did not have the shape or length a kernel needs.
 #[derive(Debug, Error, Clone, PartialEq, Eq)]
 pub enum KernelError {
@@ -24,6 +59,25 @@ pub enum KernelError {
     /// A forced instruction set is not available on this machine.
     #[error("instruction set {0} is not supported on this CPU")]
     UnsupportedIsa(Isa),
+    /// A view or tensor an op cannot use as that operand (not f32, read-only, elsewhere).
+    #[error("{op}: operand `{operand}`: {detail}")]
+    Operand {
+        op: &'static str,
+        operand: &'static str,
+        detail: String,
+    },
+    /// A parameter whose dtype, shape or role does not fit how it is used.
+    #[error("weight `{name}`: {detail}")]
+    Weight { name: String, detail: String },
+    /// A parameter read on a device it was not prepared for.
+    #[error("{op}: weight `{name}` is not prepared for {device} (prepare the model's parameters once after loading)")]
+    NotPrepared {
+        op: &'static str,
+        name: String,
+        device: String,
+    },
+    #[error(transparent)]
+    Tensor(#[from] TensorError),
 }
 
 use crate::Isa;

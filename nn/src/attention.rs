@@ -1,21 +1,18 @@
 //! The attention half of a decoder layer as a prunable block: q/k/v → attention → o.
 //!
 //! Groups are query heads. Head `h` is rows `h·d … h·d+d−1` of `q_proj` and the same
-//! columns of `o_proj` (`vla-architectures.md` §4.1, §4.3). With MHA the k/v rows of the
-//! head go with it; with GQA/MQA every k/v head stays (only query heads are pruned).
-//! The EAP energy is taken at the o_proj input (attention output, heads × head_dim).
+//! columns of `o_proj` (`docs/pruning.md`). With MHA the k/v rows of the head go with it;
+//! with GQA/MQA every k/v head stays (only query heads are pruned). The EAP energy is taken
+//! at the o_proj input (attention output, heads × head_dim).
 
-use ecovla_kernels::cpu::attention::{
-    attention, attention_with_prefix, AttentionParams, HeadLayout, KvHeads, Mask, PackedKv,
-};
-use ecovla_kernels::cpu::rope::{apply_rope, RopeTable};
-use ecovla_kernels::cpu::Cpu;
-use ecovla_kernels::KernelError;
+use ecovla_checkpoint::Checkpoint;
+use ecovla_core::eap::{BlockDescriptor, BlockId, BlockKind, FinalWeightStats, GroupStructure};
+use ecovla_core::model::{BlockPass, Module, ModuleVisitor, PrunableBlock};
+use ecovla_core::ModelError;
+use ecovla_kernels::ops::{self, AttentionParams, Heads, KvCache, KvHeads, Mask, Rope};
+use ecovla_kernels::{Device, Tensor, View, ViewMut};
 
 use crate::linear::{Linear, TransposedLinear};
-use ecovla_checkpoint::{Checkpoint, CheckpointError};
-use ecovla_core::eap::{BlockDescriptor, BlockKind, FinalWeightStats, GroupStructure};
-use ecovla_core::model::{BlockPass, ModelError, PrunableBlock};
 
 /// Dimensions and biases of an attention block.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -39,20 +36,20 @@ impl AttentionConfig {
 #[derive(Clone, Copy)]
 pub struct AttentionContext<'a> {
     /// RoPE for the block's own tokens (applied to q and k); `None`: no rotary embedding.
-    pub rope: Option<&'a RopeTable>,
+    pub rope: Option<&'a Rope>,
     pub mask: Mask<'a>,
     /// Per-key validity over all keys (prefix keys first).
     pub key_valid: Option<&'a [bool]>,
     /// Keys/values in front of the block's own (π0.5's expert reads the prefix cache),
-    /// post-RoPE, packed once ([`PackedKv::pack`]) for all the calls that read them.
-    pub prefix_kv: Option<&'a PackedKv>,
+    /// post-RoPE, packed once ([`KvCache::pack`]) for all the calls that read them.
+    pub prefix_kv: Option<&'a KvCache>,
     /// Softmax scale; `None`: `1/sqrt(head_dim)`.
     pub scale: Option<f32>,
 }
 
 impl<'a> AttentionContext<'a> {
     /// Self-attention over the block's own tokens.
-    pub fn new(rope: Option<&'a RopeTable>, mask: Mask<'a>) -> Self {
+    pub fn new(rope: Option<&'a Rope>, mask: Mask<'a>) -> Self {
         Self {
             rope,
             mask,
@@ -63,20 +60,19 @@ impl<'a> AttentionContext<'a> {
     }
 }
 
-/// Scratch buffers of one attention call, reused across calls (they grow, never shrink).
+/// Scratch tensors of one attention call, reused across calls (they grow, never shrink).
 #[derive(Debug, Default, Clone)]
 pub struct AttentionWorkspace {
-    rows: Vec<u32>,
-    q: Vec<f32>,
+    q: Tensor,
     /// Post-RoPE keys of the block's own tokens after a call (for a K/V cache).
-    pub k: Vec<f32>,
+    pub k: Tensor,
     /// Values of the block's own tokens after a call.
-    pub v: Vec<f32>,
-    out: Vec<f32>,
+    pub v: Tensor,
+    out: Tensor,
 }
 
 /// q/k/v → attention → o over checkpoint weights.
-#[derive(Clone)]
+#[derive(Clone, Debug)]
 pub struct AttentionBlock {
     cfg: AttentionConfig,
     q: Linear,
@@ -84,6 +80,7 @@ pub struct AttentionBlock {
     v: Linear,
     o: TransposedLinear,
     descriptor: BlockDescriptor,
+    id: Option<BlockId>,
 }
 
 impl AttentionBlock {
@@ -93,7 +90,7 @@ impl AttentionBlock {
         prefix: &str,
         layer: usize,
         cfg: AttentionConfig,
-    ) -> Result<Self, CheckpointError> {
+    ) -> Result<Self, ModelError> {
         Self::load_named(ckpt, layer, cfg, |p| format!("{prefix}.{p}_proj"))
     }
 
@@ -104,13 +101,13 @@ impl AttentionBlock {
         layer: usize,
         cfg: AttentionConfig,
         name: impl Fn(&str) -> String,
-    ) -> Result<Self, CheckpointError> {
+    ) -> Result<Self, ModelError> {
         let (d, hd) = (cfg.hidden, cfg.head_dim);
         let q = Linear::load(ckpt, &name("q"), cfg.heads * hd, d, cfg.qkv_bias)?;
         let k = Linear::load(ckpt, &name("k"), cfg.kv_heads * hd, d, cfg.qkv_bias)?;
         let v = Linear::load(ckpt, &name("v"), cfg.kv_heads * hd, d, cfg.qkv_bias)?;
         let o = TransposedLinear::load(ckpt, &name("o"), d, cfg.heads * hd, cfg.o_bias)?;
-        let stats = FinalWeightStats::from_in_out(&o.weight_t_f32(), cfg.heads * hd, d);
+        let stats = FinalWeightStats::from_in_out(&o.weight_t_f32()?, cfg.heads * hd, d);
         Ok(Self {
             descriptor: BlockDescriptor {
                 layer,
@@ -126,6 +123,7 @@ impl AttentionBlock {
             k,
             v,
             o,
+            id: None,
         })
     }
 
@@ -133,46 +131,26 @@ impl AttentionBlock {
         &self.cfg
     }
 
-    /// Packs q/k/v/o once for `cpu`'s microkernel (see [`Linear::prepack`]): dense passes
-    /// on a context of that ISA skip packing; pruned passes are unchanged.
-    pub fn prepack(&mut self, cpu: &Cpu) -> Result<(), KernelError> {
-        self.q.prepack(cpu)?;
-        self.k.prepack(cpu)?;
-        self.v.prepack(cpu)?;
-        self.o.prepack(cpu)
-    }
-
     /// `y[s × hidden] = o(attention(q(h), k(h), v(h)))` for the block's own `s` tokens `h`
-    /// (already normalized).
-    #[allow(clippy::too_many_arguments)]
+    /// (already normalized; `s` = rows of `h`).
     pub fn forward(
         &self,
-        cpu: &Cpu,
-        h: &[f32],
-        s: usize,
+        device: &Device,
+        h: View<'_>,
         ctx: &AttentionContext<'_>,
         pass: BlockPass<'_>,
         ws: &mut AttentionWorkspace,
-        y: &mut [f32],
+        y: ViewMut<'_>,
     ) -> Result<(), ModelError> {
         let cfg = &self.cfg;
-        let hd = cfg.head_dim;
+        let (hd, s) = (cfg.head_dim, h.row_count());
         let err =
             |what: &str| ModelError::kernel(format!("layer{}.attn.{what}", self.descriptor.layer));
-        let (kept_heads, energy) = pass.split();
+        let (kept, energy) = pass.split();
         // Channel rows of the kept heads (q rows, o columns; k/v rows too for MHA).
-        let rows = match kept_heads {
-            Some(heads) => {
-                ws.rows.clear();
-                for &h in heads {
-                    ws.rows.extend(h * hd as u32..(h + 1) * hd as u32);
-                }
-                Some(ws.rows.as_slice())
-            }
-            None => None,
-        };
-        let n_q = kept_heads.map_or(cfg.heads, <[u32]>::len);
-        let kv_pruned = cfg.is_mha() && kept_heads.is_some();
+        let rows = kept.map(|k| k.channels());
+        let n_q = kept.map_or(cfg.heads, |k| k.len());
+        let kv_pruned = cfg.is_mha() && kept.is_some();
         let n_kv = if kv_pruned { n_q } else { cfg.kv_heads };
         if kv_pruned && ctx.prefix_kv.is_some() {
             return Err(ModelError::Unsupported {
@@ -180,59 +158,57 @@ impl AttentionBlock {
                 detail: "pruning MHA heads would need the cache pruned the same way".into(),
             });
         }
-        ws.q.resize(s * n_q * hd, 0.0);
-        ws.k.resize(s * n_kv * hd, 0.0);
-        ws.v.resize(s * n_kv * hd, 0.0);
+        ws.q.resize(device, &[s, n_q * hd])?;
+        ws.k.resize(device, &[s, n_kv * hd])?;
+        ws.v.resize(device, &[s, n_kv * hd])?;
         let kv_rows = if kv_pruned { rows } else { None };
         self.q
-            .forward(cpu, h, s, rows, &mut ws.q)
+            .forward(device, h, rows, ws.q.view_mut())
             .map_err(err("q_proj"))?;
         self.k
-            .forward(cpu, h, s, kv_rows, &mut ws.k)
+            .forward(device, h, kv_rows, ws.k.view_mut())
             .map_err(err("k_proj"))?;
         self.v
-            .forward(cpu, h, s, kv_rows, &mut ws.v)
+            .forward(device, h, kv_rows, ws.v.view_mut())
             .map_err(err("v_proj"))?;
         if let Some(rope) = ctx.rope {
-            apply_rope(cpu, &mut ws.q, n_q, rope).map_err(err("rope(q)"))?;
-            apply_rope(cpu, &mut ws.k, n_kv, rope).map_err(err("rope(k)"))?;
+            ops::apply_rope(device, ws.q.view_mut(), n_q, rope).map_err(err("rope(q)"))?;
+            ops::apply_rope(device, ws.k.view_mut(), n_kv, rope).map_err(err("rope(k)"))?;
         }
-        let layout = HeadLayout {
-            n_q_heads: cfg.heads,
-            n_kv_heads: cfg.kv_heads,
-            head_dim: hd,
-            q_heads: kept_heads,
-            kv: if kv_pruned {
-                KvHeads::SameAsQuery
-            } else {
-                KvHeads::All
-            },
-        };
         let params = AttentionParams {
-            layout,
+            heads: Heads {
+                n_q_heads: cfg.heads,
+                n_kv_heads: cfg.kv_heads,
+                head_dim: hd,
+                q_heads: kept.map(|k| k.groups()),
+                kv: if kv_pruned {
+                    KvHeads::SameAsQuery
+                } else {
+                    KvHeads::All
+                },
+            },
             mask: ctx.mask,
             key_valid: ctx.key_valid,
             scale: ctx.scale,
         };
-        ws.out.resize(s * n_q * hd, 0.0);
+        ws.out.resize(device, &[s, n_q * hd])?;
+        let (q, k, v) = (ws.q.view(), ws.k.view(), ws.v.view());
         match ctx.prefix_kv {
-            None => attention(cpu, &params, &ws.q, &ws.k, &ws.v, s, s, &mut ws.out, energy),
-            Some(prefix) => attention_with_prefix(
-                cpu,
+            None => ops::attention(device, &params, q, k, v, ws.out.view_mut(), energy),
+            Some(prefix) => ops::attention_with_prefix(
+                device,
                 &params,
-                &ws.q,
+                q,
                 prefix,
-                &ws.k,
-                &ws.v,
-                s,
-                s,
-                &mut ws.out,
+                k,
+                v,
+                ws.out.view_mut(),
                 energy,
             ),
         }
         .map_err(err("attention"))?;
         self.o
-            .forward(cpu, &ws.out, s, rows, y)
+            .forward(device, ws.out.view(), rows, y)
             .map_err(err("o_proj"))
     }
 }
@@ -240,5 +216,23 @@ impl AttentionBlock {
 impl PrunableBlock for AttentionBlock {
     fn descriptor(&self) -> &BlockDescriptor {
         &self.descriptor
+    }
+
+    fn id(&self) -> Option<BlockId> {
+        self.id
+    }
+
+    fn set_id(&mut self, id: BlockId) {
+        self.id = Some(id);
+    }
+}
+
+impl Module for AttentionBlock {
+    fn visit(&mut self, v: &mut dyn ModuleVisitor) -> Result<(), ModelError> {
+        v.block(self)?;
+        self.q.visit(v)?;
+        self.k.visit(v)?;
+        self.v.visit(v)?;
+        self.o.visit(v)
     }
 }

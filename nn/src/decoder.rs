@@ -8,14 +8,15 @@
 //! Its two halves are prunable blocks; each runs dense, dense while collecting energies,
 //! or sparse with a kept set, without copying weights.
 
-use ecovla_kernels::cpu::norm::{rms_norm, RmsWeight};
-use ecovla_kernels::cpu::{Cpu, GateActivation};
+use ecovla_checkpoint::Checkpoint;
+use ecovla_core::model::{LlmPass, Module, ModuleVisitor, PrunableBlock};
+use ecovla_core::ModelError;
+use ecovla_kernels::ops::{self, Gain, GateActivation};
+use ecovla_kernels::{Device, Role, Tensor, Weight};
 
 use crate::attention::{AttentionBlock, AttentionConfig, AttentionContext, AttentionWorkspace};
 use crate::mlp::GatedMlpBlock;
-use ecovla_checkpoint::{Checkpoint, CheckpointError};
-use ecovla_core::model::{BlockPass, ModelError};
-use ecovla_kernels::tensor::Tensor;
+use crate::param;
 
 /// How the layer's RMSNorms apply their weight.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -90,18 +91,18 @@ impl DecoderLayerConfig {
 /// Scratch of one layer call, reused across layers and steps.
 #[derive(Debug, Default, Clone)]
 pub struct LayerWorkspace {
-    normed: Vec<f32>,
-    branch: Vec<f32>,
-    mlp: Vec<f32>,
+    normed: Tensor,
+    branch: Tensor,
+    mlp: Tensor,
     pub attention: AttentionWorkspace,
 }
 
 /// One decoder layer over checkpoint weights (HF tensor names).
-#[derive(Clone)]
+#[derive(Clone, Debug)]
 pub struct DecoderLayer {
     cfg: DecoderLayerConfig,
-    input_norm: Tensor,
-    post_norm: Tensor,
+    input_norm: Weight,
+    post_norm: Weight,
     pub attn: AttentionBlock,
     pub mlp: GatedMlpBlock,
 }
@@ -114,13 +115,10 @@ impl DecoderLayer {
         prefix: &str,
         layer: usize,
         cfg: DecoderLayerConfig,
-    ) -> Result<Self, CheckpointError> {
+    ) -> Result<Self, ModelError> {
         let d = cfg.attention.hidden;
-        let norm = |name: &str| -> Result<Tensor, CheckpointError> {
-            let n = format!("{prefix}.{name}.weight");
-            ckpt.weight(&n, &[d])?;
-            Ok(ckpt.get(&n)?.clone())
-        };
+        let norm =
+            |name: &str| param::load(ckpt, &format!("{prefix}.{name}.weight"), &[d], Role::Values);
         Ok(Self {
             input_norm: norm("input_layernorm")?,
             post_norm: norm("post_attention_layernorm")?,
@@ -141,76 +139,73 @@ impl DecoderLayer {
         &self.cfg
     }
 
-    fn gain<'a>(&self, w: &'a Tensor) -> RmsWeight<'a> {
-        let view = w.weight_view().expect("float dtype checked at load");
+    fn gain<'a>(&self, w: &'a Weight) -> Gain<'a> {
         match self.cfg.rms_gain {
-            RmsGain::Weight => RmsWeight::Mul(view),
-            RmsGain::OnePlusWeight => RmsWeight::OnePlus(view),
+            RmsGain::Weight => Gain::Mul(w),
+            RmsGain::OnePlusWeight => Gain::OnePlus(w),
         }
     }
 
-    /// Runs the layer on `x` (`s × hidden`, the residual stream) in place.
-    #[allow(clippy::too_many_arguments)]
+    /// Runs the layer on `x` (`s × hidden`, the residual stream) in place; each half runs
+    /// as `pass` says for it.
     pub fn forward(
         &self,
-        cpu: &Cpu,
-        x: &mut [f32],
-        s: usize,
+        device: &Device,
+        x: &mut Tensor,
         ctx: &AttentionContext<'_>,
-        attn_pass: BlockPass<'_>,
-        mlp_pass: BlockPass<'_>,
+        pass: &mut LlmPass<'_>,
         ws: &mut LayerWorkspace,
     ) -> Result<(), ModelError> {
-        let d = self.cfg.attention.hidden;
-        let layer = self.attn_layer();
+        let (s, d) = x.view().shape();
+        let layer = self.attn.descriptor().layer;
         let err = |what: &str| ModelError::kernel(format!("layer{layer}.{what}"));
-        ws.normed.resize(s * d, 0.0);
-        ws.branch.resize(s * d, 0.0);
+        ws.normed.resize(device, &[s, d])?;
+        ws.branch.resize(device, &[s, d])?;
 
-        rms_norm(
-            cpu,
-            x,
-            d,
+        let eps = self.cfg.rms_eps;
+        ops::rms_norm(
+            device,
+            x.view(),
             self.gain(&self.input_norm),
-            self.cfg.rms_eps,
-            &mut ws.normed,
+            eps,
+            ws.normed.view_mut(),
         )
         .map_err(err("input_layernorm"))?;
         self.attn.forward(
-            cpu,
-            &ws.normed,
-            s,
+            device,
+            ws.normed.view(),
             ctx,
-            attn_pass,
+            pass.block(&self.attn),
             &mut ws.attention,
-            &mut ws.branch,
+            ws.branch.view_mut(),
         )?;
-        add_into(x, &ws.branch);
+        ops::add(device, x.view_mut(), ws.branch.view()).map_err(err("residual"))?;
 
-        rms_norm(
-            cpu,
-            x,
-            d,
+        ops::rms_norm(
+            device,
+            x.view(),
             self.gain(&self.post_norm),
-            self.cfg.rms_eps,
-            &mut ws.normed,
+            eps,
+            ws.normed.view_mut(),
         )
         .map_err(err("post_attention_layernorm"))?;
-        self.mlp
-            .forward(cpu, &ws.normed, s, mlp_pass, &mut ws.mlp, &mut ws.branch)?;
-        add_into(x, &ws.branch);
+        self.mlp.forward(
+            device,
+            ws.normed.view(),
+            pass.block(&self.mlp),
+            &mut ws.mlp,
+            ws.branch.view_mut(),
+        )?;
+        ops::add(device, x.view_mut(), ws.branch.view()).map_err(err("residual"))?;
         Ok(())
-    }
-
-    fn attn_layer(&self) -> usize {
-        use ecovla_core::model::PrunableBlock;
-        self.attn.descriptor().layer
     }
 }
 
-/// `x += y`.
-fn add_into(x: &mut [f32], y: &[f32]) {
-    for (a, b) in x.iter_mut().zip(y) {
-        *a += *b;
+impl Module for DecoderLayer {
+    fn visit(&mut self, v: &mut dyn ModuleVisitor) -> Result<(), ModelError> {
+        self.input_norm.visit(v)?;
+        self.attn.visit(v)?;
+        self.post_norm.visit(v)?;
+        self.mlp.visit(v)
     }
 }

@@ -1,29 +1,28 @@
 //! The MLP half of a decoder layer as a prunable block: gate/up → act ⊙ → down.
 //!
 //! Groups are intermediate channels: rows of `gate_proj` and `up_proj`, columns of
-//! `down_proj` (`vla-architectures.md` §4.1, §4.3). The EAP energy is taken at the
-//! down_proj input (the gated activations).
+//! `down_proj` (`docs/pruning.md`). The EAP energy is taken at the down_proj input (the
+//! gated activations).
 
-use std::sync::Arc;
+use ecovla_checkpoint::Checkpoint;
+use ecovla_core::eap::{BlockDescriptor, BlockId, BlockKind, FinalWeightStats, GroupStructure};
+use ecovla_core::model::{BlockPass, Module, ModuleVisitor, PrunableBlock};
+use ecovla_core::ModelError;
+use ecovla_kernels::ops::{self, GateActivation};
+use ecovla_kernels::{Device, GateUp, Role, Tensor, View, ViewMut};
 
-use ecovla_kernels::cpu::{gated_mlp, gated_mlp_packed, Cpu, GateActivation, PackedWeight};
-use ecovla_kernels::KernelError;
-
-use crate::linear::{Linear, TransposedLinear};
-use ecovla_checkpoint::{Checkpoint, CheckpointError};
-use ecovla_core::eap::{BlockDescriptor, BlockKind, FinalWeightStats, GroupStructure};
-use ecovla_core::model::{BlockPass, ModelError, PrunableBlock};
+use crate::linear::TransposedLinear;
+use crate::param;
 
 /// SwiGLU (Llama: SiLU) or GeGLU (Gemma: GELU-tanh) MLP over checkpoint weights.
-#[derive(Clone)]
+#[derive(Clone, Debug)]
 pub struct GatedMlpBlock {
-    gate: Linear,
-    up: Linear,
-    /// Gate and up packed once for dense passes ([`GatedMlpBlock::prepack`]).
-    gate_up_packed: Option<Arc<PackedWeight>>,
+    gate_up: GateUp,
     down: TransposedLinear,
     activation: GateActivation,
+    channels: usize,
     descriptor: BlockDescriptor,
+    id: Option<BlockId>,
 }
 
 impl GatedMlpBlock {
@@ -35,21 +34,17 @@ impl GatedMlpBlock {
         hidden: usize,
         intermediate: usize,
         activation: GateActivation,
-    ) -> Result<Self, CheckpointError> {
-        let gate = Linear::load(
-            ckpt,
-            &format!("{prefix}.gate_proj"),
-            intermediate,
-            hidden,
-            false,
-        )?;
-        let up = Linear::load(
-            ckpt,
-            &format!("{prefix}.up_proj"),
-            intermediate,
-            hidden,
-            false,
-        )?;
+    ) -> Result<Self, ModelError> {
+        let lin = |n: &str| {
+            param::load(
+                ckpt,
+                &format!("{prefix}.{n}.weight"),
+                &[intermediate, hidden],
+                Role::Linear,
+            )
+        };
+        let gate_up = GateUp::new(lin("gate_proj")?, lin("up_proj")?)
+            .map_err(ModelError::kernel(format!("{prefix}.gate_proj/up_proj")))?;
         let down = TransposedLinear::load(
             ckpt,
             &format!("{prefix}.down_proj"),
@@ -57,13 +52,12 @@ impl GatedMlpBlock {
             intermediate,
             false,
         )?;
-        let stats = FinalWeightStats::from_in_out(&down.weight_t_f32(), intermediate, hidden);
+        let stats = FinalWeightStats::from_in_out(&down.weight_t_f32()?, intermediate, hidden);
         Ok(Self {
-            gate,
-            up,
-            gate_up_packed: None,
+            gate_up,
             down,
             activation,
+            channels: intermediate,
             descriptor: BlockDescriptor {
                 layer,
                 kind: BlockKind::Mlp,
@@ -72,52 +66,38 @@ impl GatedMlpBlock {
                 },
                 weight_stats: stats,
             },
+            id: None,
         })
     }
 
-    /// Packs gate/up and down once for `cpu`'s microkernel (see [`Linear::prepack`]):
-    /// dense passes on a context of that ISA skip packing; pruned passes are unchanged.
-    pub fn prepack(&mut self, cpu: &Cpu) -> Result<(), KernelError> {
-        let packed = PackedWeight::pack_gated(cpu, self.gate.mat(), self.up.mat(), None)?;
-        self.gate_up_packed = Some(Arc::new(packed));
-        self.down.prepack(cpu)
-    }
-
-    /// `y[s × hidden] = down(act(h·gateᵀ) ⊙ (h·upᵀ))` on the pass's channels; `scratch`
-    /// holds the gated activations afterwards.
+    /// `y[s × hidden] = down(act(h·gateᵀ) ⊙ (h·upᵀ))` on the pass's channels (`s` = rows
+    /// of `h`); `scratch` holds the gated activations afterwards.
     pub fn forward(
         &self,
-        cpu: &Cpu,
-        h: &[f32],
-        s: usize,
+        device: &Device,
+        h: View<'_>,
         pass: BlockPass<'_>,
-        scratch: &mut Vec<f32>,
-        y: &mut [f32],
+        scratch: &mut Tensor,
+        y: ViewMut<'_>,
     ) -> Result<(), ModelError> {
         let err =
             |what: &str| ModelError::kernel(format!("layer{}.mlp.{what}", self.descriptor.layer));
         let (kept, energy) = pass.split();
-        let c = kept.map_or(self.gate.out_features(), <[u32]>::len);
-        scratch.resize(s * c, 0.0);
-        match (&self.gate_up_packed, kept) {
-            (Some(p), None) if p.isa() == cpu.isa() => {
-                gated_mlp_packed(cpu, h, s, p, self.activation, scratch, energy)
-            }
-            _ => gated_mlp(
-                cpu,
-                h,
-                s,
-                self.gate.mat(),
-                self.up.mat(),
-                kept,
-                self.activation,
-                scratch,
-                energy,
-            ),
-        }
+        let channels = kept.map(|k| k.channels());
+        let c = channels.map_or(self.channels, |k| k.len());
+        scratch.resize(device, &[h.row_count(), c])?;
+        ops::gated_mlp(
+            device,
+            h,
+            &self.gate_up,
+            self.activation,
+            channels,
+            scratch.view_mut(),
+            energy,
+        )
         .map_err(err("gate_up"))?;
         self.down
-            .forward(cpu, scratch, s, kept, y)
+            .forward(device, scratch.view(), channels, y)
             .map_err(err("down_proj"))
     }
 }
@@ -125,5 +105,21 @@ impl GatedMlpBlock {
 impl PrunableBlock for GatedMlpBlock {
     fn descriptor(&self) -> &BlockDescriptor {
         &self.descriptor
+    }
+
+    fn id(&self) -> Option<BlockId> {
+        self.id
+    }
+
+    fn set_id(&mut self, id: BlockId) {
+        self.id = Some(id);
+    }
+}
+
+impl Module for GatedMlpBlock {
+    fn visit(&mut self, v: &mut dyn ModuleVisitor) -> Result<(), ModelError> {
+        v.block(self)?;
+        self.gate_up.visit(v)?;
+        self.down.visit(v)
     }
 }

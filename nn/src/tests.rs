@@ -3,13 +3,13 @@
 
 use std::collections::HashMap;
 
-use ecovla_kernels::cpu::attention::Mask;
-use ecovla_kernels::cpu::rope::RopeTable;
-use ecovla_kernels::cpu::Cpu;
+use ecovla_checkpoint::Checkpoint;
+use ecovla_core::eap::{DevicePattern, EnergySet, GroupStructure, PruningPattern};
+use ecovla_core::model::{enumerate_blocks, prepare, LlmPass, PrunableBlock};
+use ecovla_kernels::ops::{GateActivation, Mask, Rope};
+use ecovla_kernels::{Device, Packing, Tensor};
 
 use super::*;
-use ecovla_checkpoint::Checkpoint;
-use ecovla_core::model::{BlockPass, PrunableBlock};
 
 /// Deterministic pseudo-random values in [-scale, scale].
 fn values(n: usize, seed: u64, scale: f32) -> Vec<f32> {
@@ -210,7 +210,7 @@ fn reference(
         .zip(&u)
         .map(|(&g, &u)| {
             let a = match cfg.activation {
-                ecovla_kernels::cpu::GateActivation::Silu => g / (1.0 + (-g).exp()),
+                GateActivation::Silu => g / (1.0 + (-g).exp()),
                 _ => {
                     0.5 * g
                         * (1.0
@@ -240,22 +240,23 @@ fn reference(
 
 fn run_layer(
     layer: &DecoderLayer,
-    cpu: &Cpu,
+    dev: &Device,
     x: &[f32],
     s: usize,
-    attn_pass: BlockPass<'_>,
-    mlp_pass: BlockPass<'_>,
+    pass: LlmPass<'_>,
 ) -> Vec<f32> {
     let hd = layer.config().attention.head_dim;
+    let d = layer.config().attention.hidden;
     let positions: Vec<i64> = (0..s as i64).collect();
-    let rope = RopeTable::new(&positions, hd, 10000.0).unwrap();
+    let rope = Rope::new(dev, &positions, hd, 10000.0).unwrap();
     let ctx = AttentionContext::new(Some(&rope), Mask::Full);
-    let mut out = x.to_vec();
+    let mut out = Tensor::from_f32(vec![s, d], x).unwrap();
     let mut ws = LayerWorkspace::default();
+    let mut pass = pass;
     layer
-        .forward(cpu, &mut out, s, &ctx, attn_pass, mlp_pass, &mut ws)
+        .forward(dev, &mut out, &ctx, &mut pass, &mut ws)
         .unwrap();
-    out
+    out.to_f32_vec().unwrap()
 }
 
 fn assert_close(got: &[f32], want: &[f64], tol: f64, what: &str) {
@@ -277,8 +278,12 @@ fn check_family(cfg: DecoderLayerConfig, s: usize) {
     let dir = tempfile::tempdir().unwrap();
     let (weights, tensors) = layer_weights(cfg);
     let ckpt = write_checkpoint(dir.path(), &tensors);
-    let layer = DecoderLayer::load(&ckpt, "model.layers.0", 0, cfg).unwrap();
-    let cpu = Cpu::new(Some(2));
+    let mut layer = DecoderLayer::load(&ckpt, "model.layers.0", 0, cfg).unwrap();
+    let dev = Device::cpu(Some(2));
+    prepare(&mut layer, &dev, Packing::InPlace).unwrap();
+    let blocks = enumerate_blocks(&mut layer).unwrap();
+    assert_eq!(blocks.len(), 2, "the attention half, then the MLP half");
+    let structures: Vec<GroupStructure> = blocks.iter().map(|b| b.structure).collect();
     let d = cfg.attention.hidden;
     let x = values(s * d, 7, 1.0);
     let all_heads: Vec<usize> = (0..cfg.attention.heads).collect();
@@ -286,22 +291,14 @@ fn check_family(cfg: DecoderLayerConfig, s: usize) {
 
     // Dense, and dense while collecting energies: same output, energies as the reference.
     let (want, want_ea, want_em) = reference(&weights, &x, s, &all_heads, &all_channels);
-    let got = run_layer(&layer, &cpu, &x, s, BlockPass::Dense, BlockPass::Dense);
+    let got = run_layer(&layer, &dev, &x, s, LlmPass::Dense);
     assert_close(&got, &want, TOL, "dense");
     let hd = cfg.attention.head_dim;
-    let mut ea = vec![0.0; cfg.attention.heads * hd];
-    let mut em = vec![0.0; cfg.intermediate];
-    let got_c = run_layer(
-        &layer,
-        &cpu,
-        &x,
-        s,
-        BlockPass::Collect(&mut ea),
-        BlockPass::Collect(&mut em),
-    );
+    let mut energies = EnergySet::new(&structures);
+    let got_c = run_layer(&layer, &dev, &x, s, LlmPass::Collect(&mut energies));
     assert_eq!(got_c, got, "collecting energies does not change the output");
-    assert_close(&ea, &want_ea, TOL, "attention energy");
-    assert_close(&em, &want_em, TOL, "mlp energy");
+    assert_close(energies.block(0), &want_ea, TOL, "attention energy");
+    assert_close(energies.block(1), &want_em, TOL, "mlp energy");
 
     // Sparse: kept heads and channels equal the reference on sliced weights.
     let heads: Vec<u32> = (0..cfg.attention.heads as u32)
@@ -313,14 +310,12 @@ fn check_family(cfg: DecoderLayerConfig, s: usize) {
     let hs: Vec<usize> = heads.iter().map(|&h| h as usize).collect();
     let cs: Vec<usize> = channels.iter().map(|&c| c as usize).collect();
     let (want_s, _, _) = reference(&weights, &x, s, &hs, &cs);
-    let got_s = run_layer(
-        &layer,
-        &cpu,
-        &x,
-        s,
-        BlockPass::Sparse(&heads),
-        BlockPass::Sparse(&channels),
-    );
+    let mut pattern = PruningPattern::dense(&structures);
+    pattern.set_kept(0, &heads);
+    pattern.set_kept(1, &channels);
+    let mut on_device = DevicePattern::dense(&dev, &structures);
+    on_device.update(&pattern);
+    let got_s = run_layer(&layer, &dev, &x, s, LlmPass::Sparse(&on_device));
     assert_close(&got_s, &want_s, TOL, "sparse");
 
     // Descriptors carry the structure and n_k of the final projections.

@@ -9,8 +9,9 @@
 use std::path::{Path, PathBuf};
 
 use ecovla_checkpoint::Checkpoint;
+use ecovla_core::model::prepare;
 use ecovla_core::observation::RgbImage;
-use ecovla_kernels::cpu::Cpu;
+use ecovla_kernels::{Device, Packing, Tensor};
 use ecovla_nn::preprocess::PrismaticImageTransform;
 use ecovla_nn::{PrismaticVision, PrismaticVisionConfig, VitConfig};
 use serde_json::Value;
@@ -72,8 +73,9 @@ fn check_fixture(name: &str) {
     ))
     .unwrap();
     let ckpt = Checkpoint::open(&dir).unwrap();
-    let model = PrismaticVision::load(&ckpt, cfg).unwrap();
-    let cpu = Cpu::new(None);
+    let mut model = PrismaticVision::load(&ckpt, cfg).unwrap();
+    let dev = Device::cpu(None);
+    prepare(&mut model, &dev, Packing::InPlace).unwrap();
     // Preprocessing does not depend on the weights: pixel_values live in the f32 fixture.
     let pixel_golden = fixtures().join("expected/tiny-oft");
 
@@ -89,7 +91,10 @@ fn check_fixture(name: &str) {
         let mut pixels = Vec::new();
         transform.apply_all(&images, &mut pixels);
         let want_px = Checkpoint::open(pixel_golden.join(format!("{obs}.safetensors"))).unwrap();
-        let (err, _) = max_abs_err(&pixels, &want_px.get("pixel_values").unwrap().to_f32_vec());
+        let (err, _) = max_abs_err(
+            &pixels,
+            &want_px.get("pixel_values").unwrap().to_f32_vec().unwrap(),
+        );
         assert!(
             err <= 1e-6,
             "{name}/{obs} pixel_values: max abs error {err:e}"
@@ -100,15 +105,27 @@ fn check_fixture(name: &str) {
             .join(name)
             .join(format!("{obs}.safetensors"));
         let expected = Checkpoint::open(expected_file).unwrap();
-        let (mut features, mut projected) = (Vec::new(), Vec::new());
+        let (mut features, mut projected) = (Tensor::default(), Tensor::default());
+        let size = cfg.dino.img_size;
+        let pixel_values = Tensor::from_f32(vec![6 * images.len(), size, size], &pixels).unwrap();
         model
-            .forward(&cpu, &pixels, images.len(), &mut features, &mut projected)
+            .forward(
+                &dev,
+                &pixel_values,
+                images.len(),
+                &mut features,
+                &mut projected,
+            )
             .unwrap();
+        let (features, projected) = (
+            features.to_f32_vec().unwrap(),
+            projected.to_f32_vec().unwrap(),
+        );
         for (tensor, got) in [
             ("vision.features", &features),
             ("projector.out", &projected),
         ] {
-            let want = expected.get(tensor).unwrap().to_f32_vec();
+            let want = expected.get(tensor).unwrap().to_f32_vec().unwrap();
             let (err, scale) = max_abs_err(got, &want);
             eprintln!("{name}/{obs} {tensor}: max abs error {err:.2e}, max |ref| {scale:.3}");
             assert!(

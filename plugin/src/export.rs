@@ -12,7 +12,6 @@ use std::error::Error;
 use std::ffi::c_void;
 use std::panic::{catch_unwind, AssertUnwindSafe};
 use std::path::Path;
-use std::sync::Arc;
 
 use super::abi::*;
 use super::wire::{encode_tensors, AdapterWire, BlockWire, EnergiesWire, PatternWire, SummaryWire};
@@ -284,8 +283,8 @@ unsafe extern "C" fn create<P: PluginExport>(
             )
         })?;
         let threads = (config.model.threads > 0).then_some(config.model.threads);
-        let cpu = Arc::new(ecovla_kernels::cpu::Cpu::new(threads));
-        let policy = build(&config, cpu).map_err(|e| error_chain(&e))?;
+        let device = ecovla_kernels::Device::cpu(threads);
+        let policy = build(&config, device).map_err(|e| error_chain(&e))?;
         let g = Box::new(GuestPolicy {
             policy,
             poisoned: false,
@@ -384,7 +383,7 @@ unsafe extern "C" fn inspect(
         }
         let o = observation(&*obs)?;
         let tensors = p.inspect(&o).map_err(|e| error_chain(&e))?;
-        set_out(out, encode_tensors(&tensors))
+        set_out(out, encode_tensors(&tensors)?)
     })
 }
 

@@ -176,14 +176,14 @@ path = "/libx.so"
                 Tensor::from_i64(vec![3], &[1, -2, 3]).unwrap(),
             ),
         ];
-        let bytes = encode_tensors(&t);
+        let bytes = encode_tensors(&t).unwrap();
         let back = decode_tensors(&bytes).unwrap();
         assert_eq!(back.len(), 2);
         for ((na, a), (nb, b)) in t.iter().zip(&back) {
             assert_eq!(na, nb);
             assert_eq!(
-                (a.dtype(), a.shape(), a.bytes()),
-                (b.dtype(), b.shape(), b.bytes())
+                (a.dtype(), a.shape(), a.bytes().unwrap()),
+                (b.dtype(), b.shape(), b.bytes().unwrap())
             );
         }
         assert!(decode_tensors(&bytes[..bytes.len() - 1]).is_err());

@@ -245,26 +245,28 @@ fn dtype_from(name: &str) -> Option<DType> {
 }
 
 /// Named tensors as `u64 LE header length | JSON header | data`; the header lists name,
-/// dtype, shape and the byte range of each tensor in the data, in order.
-pub fn encode_tensors(tensors: &[(String, Tensor)]) -> Vec<u8> {
+/// dtype, shape and the byte range of each tensor in the data, in order. A tensor whose
+/// bytes cannot be read on the host is an error naming it.
+pub fn encode_tensors(tensors: &[(String, Tensor)]) -> Result<Vec<u8>, String> {
     let mut data = Vec::new();
     let mut entries = Vec::with_capacity(tensors.len());
     for (name, t) in tensors {
+        let bytes = t.bytes().map_err(|e| format!("tensor `{name}`: {e}"))?;
         entries.push(TensorEntry {
             name: name.clone(),
             dtype: t.dtype().name().to_string(),
             shape: t.shape().to_vec(),
             offset: data.len(),
-            len: t.bytes().len(),
+            len: bytes.len(),
         });
-        data.extend_from_slice(t.bytes());
+        data.extend_from_slice(bytes);
     }
     let header = serde_json::to_vec(&entries).expect("tensor headers serialize");
     let mut out = Vec::with_capacity(8 + header.len() + data.len());
     out.extend_from_slice(&(header.len() as u64).to_le_bytes());
     out.extend_from_slice(&header);
     out.extend_from_slice(&data);
-    out
+    Ok(out)
 }
 
 /// The inverse of [`encode_tensors`].

@@ -5,7 +5,6 @@
 
 use std::collections::HashMap;
 use std::path::Path;
-use std::sync::Arc;
 
 use ecovla_checkpoint::Checkpoint;
 use ecovla_core::config::{Config, OrchestrationMode, PruningMethod};
@@ -13,18 +12,17 @@ use ecovla_core::eap::{BlockDescriptor, PruningPattern};
 use ecovla_core::engine::{write_calibration, EcoPolicy, EngineSettings};
 use ecovla_core::flops::{layer_flops, linear_flops, LayerShape, MlpKind};
 use ecovla_core::model::{
-    ActionChunk, ActionExpert, Backbone, BackboneFlops, FeatureView, LlmPass, ModelError,
-    ModelSummary, Policy, PrunableBlock,
+    enumerate_blocks, prepare, ActionChunk, ActionExpert, Backbone, BackboneFlops, LlmPass,
+    ModelError, ModelSummary, Policy, PrunableBlock,
 };
 use ecovla_core::observation::Observation;
 use ecovla_core::report::{PassMode, RunSummary, StepReport};
 use ecovla_episode::{Phase, PhaseKind, SyntheticConfig, SyntheticEpisode};
-use ecovla_kernels::cpu::attention::Mask;
-use ecovla_kernels::cpu::patch_embed::{patch_embed, PatchGrid};
-use ecovla_kernels::cpu::rope::RopeTable;
-use ecovla_kernels::cpu::Cpu;
-use ecovla_kernels::MatRef;
-use ecovla_nn::{AttentionContext, DecoderLayer, DecoderLayerConfig, LayerWorkspace, Linear};
+use ecovla_kernels::ops::{self, Mask, PatchGrid, Rope};
+use ecovla_kernels::{Device, Packing, Role, Tensor, View};
+use ecovla_nn::{
+    param, AttentionContext, DecoderLayer, DecoderLayerConfig, LayerWorkspace, Linear,
+};
 
 const IMG: usize = 32; // cameras are box-downsampled to IMG × IMG
 const PATCH: usize = 8;
@@ -119,9 +117,8 @@ fn write_model(dir: &Path) -> Checkpoint {
 }
 
 struct TinyBackbone {
-    cpu: Arc<Cpu>,
-    patch: MatRef<'static>,
-    patch_bias: Vec<f32>,
+    device: Device,
+    patch: Linear,
     state_proj: Linear,
     layers: Vec<DecoderLayer>,
     blocks: Vec<BlockDescriptor>,
@@ -130,8 +127,7 @@ struct TinyBackbone {
 }
 
 struct Prepared {
-    features: Vec<f32>,
-    tokens: usize,
+    features: Tensor,
     state: Vec<f32>,
 }
 
@@ -139,26 +135,29 @@ struct Prepared {
 struct Hidden(Vec<f32>);
 
 impl TinyBackbone {
-    fn new(ckpt: &'static Checkpoint, cpu: Arc<Cpu>, cameras: usize) -> Self {
+    fn new(ckpt: &'static Checkpoint, device: &Device, cameras: usize) -> Self {
         let cfg = DecoderLayerConfig::llama(HIDDEN, HEADS, HEADS, INTER, 1e-5);
-        let layers: Vec<DecoderLayer> = (0..LAYERS)
+        let mut layers: Vec<DecoderLayer> = (0..LAYERS)
             .map(|l| DecoderLayer::load(ckpt, &format!("llm.layers.{l}"), l, cfg).unwrap())
             .collect();
-        let blocks = layers
-            .iter()
-            .flat_map(|l| [l.attn.descriptor().clone(), l.mlp.descriptor().clone()])
-            .collect();
+        let blocks = enumerate_blocks(&mut layers).unwrap();
+        let patch_w = ckpt
+            .get("vision.patch_embed.weight")
+            .unwrap()
+            .reshape(vec![HIDDEN, 3 * PATCH * PATCH])
+            .unwrap();
+        let mut patch = Linear::from_weights(
+            param::from_tensor("vision.patch_embed.weight", patch_w, Role::Linear).unwrap(),
+            Some(param::load(ckpt, "vision.patch_embed.bias", &[HIDDEN], Role::Values).unwrap()),
+        );
+        let mut state_proj = Linear::load(ckpt, "state_proj", HIDDEN, STATE, false).unwrap();
+        prepare(&mut layers, device, Packing::InPlace).unwrap();
+        prepare(&mut patch, device, Packing::InPlace).unwrap();
+        prepare(&mut state_proj, device, Packing::InPlace).unwrap();
         Self {
-            cpu,
-            patch: MatRef {
-                data: ckpt
-                    .weight("vision.patch_embed.weight", &[HIDDEN, 3, PATCH, PATCH])
-                    .unwrap(),
-                rows: HIDDEN,
-                cols: 3 * PATCH * PATCH,
-            },
-            patch_bias: ckpt.get("vision.patch_embed.bias").unwrap().to_f32_vec(),
-            state_proj: Linear::load(ckpt, "state_proj", HIDDEN, STATE, false).unwrap(),
+            device: device.clone(),
+            patch,
+            state_proj,
             layers,
             blocks,
             ws: LayerWorkspace::default(),
@@ -189,7 +188,8 @@ impl Backbone for TinyBackbone {
 
     fn prepare(&mut self, obs: &Observation) -> Result<Prepared, ModelError> {
         let tpc = Self::tokens_per_camera();
-        let mut features = vec![0.0; self.cameras * tpc * HIDDEN];
+        let dev = &self.device;
+        let mut features = Tensor::zeros(dev, &[self.cameras * tpc, HIDDEN])?;
         let grid = PatchGrid {
             channels: 3,
             height: IMG,
@@ -213,30 +213,25 @@ impl Backbone for TinyBackbone {
                     }
                 }
             }
-            let bias = ecovla_kernels::WeightView::from_f32(&self.patch_bias);
-            patch_embed(
-                &self.cpu,
-                &chw,
+            let (w, b) = self.patch.weights();
+            ops::patch_embed(
+                dev,
+                View::host(&chw, IMG)?,
                 &grid,
-                self.patch,
-                Some(bias),
-                &mut features[c * tpc * HIDDEN..(c + 1) * tpc * HIDDEN],
+                w,
+                b,
+                features.rows_mut(c * tpc..(c + 1) * tpc)?,
             )
             .map_err(ModelError::kernel("vision.patch_embed"))?;
         }
         Ok(Prepared {
-            tokens: self.cameras * tpc,
             features,
             state: obs.state.clone(),
         })
     }
 
-    fn vision_features<'a>(&self, p: &'a Prepared) -> FeatureView<'a> {
-        FeatureView {
-            data: &p.features,
-            tokens: p.tokens,
-            dim: HIDDEN,
-        }
+    fn vision_features<'a>(&self, p: &'a Prepared) -> View<'a> {
+        p.features.view()
     }
 
     fn prunable_blocks(&self) -> &[BlockDescriptor] {
@@ -244,23 +239,29 @@ impl Backbone for TinyBackbone {
     }
 
     fn forward(&mut self, p: &Prepared, mut pass: LlmPass<'_>) -> Result<Hidden, ModelError> {
-        let s = p.tokens + 1;
-        let mut x = p.features.clone();
-        x.resize(s * HIDDEN, 0.0);
+        let tokens = p.features.view().row_count();
+        let s = tokens + 1;
+        let dev = &self.device;
+        let mut x = Tensor::zeros(dev, &[s, HIDDEN])?;
+        ops::copy(dev, p.features.view(), x.rows_mut(0..tokens)?)
+            .map_err(ModelError::kernel("input"))?;
         self.state_proj
-            .forward(&self.cpu, &p.state, 1, None, &mut x[p.tokens * HIDDEN..])
+            .forward(
+                dev,
+                View::host(&p.state, STATE)?,
+                None,
+                x.rows_mut(tokens..s)?,
+            )
             .map_err(ModelError::kernel("state_proj"))?;
         let positions: Vec<i64> = (0..s as i64).collect();
-        let rope = RopeTable::new(&positions, HIDDEN / HEADS, 10000.0)
+        let rope = Rope::new(dev, &positions, HIDDEN / HEADS, 10000.0)
             .map_err(ModelError::kernel("rope"))?;
         let ctx = AttentionContext::new(Some(&rope), Mask::Full);
-        for (l, layer) in self.layers.iter().enumerate() {
-            // Temporarily take the pass of each half (blocks 2l and 2l+1).
-            let (a, m) = pass.layer(2 * l);
-            layer.forward(&self.cpu, &mut x, s, &ctx, a, m, &mut self.ws)?;
+        for layer in &self.layers {
+            layer.forward(dev, &mut x, &ctx, &mut pass, &mut self.ws)?;
         }
         let mut mean = vec![0.0; HIDDEN];
-        for row in x.chunks_exact(HIDDEN) {
+        for row in x.to_f32_vec()?.chunks_exact(HIDDEN) {
             for (m, v) in mean.iter_mut().zip(row) {
                 *m += v / s as f32;
             }
@@ -269,17 +270,22 @@ impl Backbone for TinyBackbone {
     }
 
     fn flops(&self, p: &Prepared, pattern: Option<&PruningPattern>) -> BackboneFlops {
-        let s = p.tokens + 1;
+        let tokens = p.features.view().row_count();
+        let s = tokens + 1;
         let shape = Self::shape();
-        let llm = (0..LAYERS)
-            .map(|l| {
-                let kept =
-                    |b: usize, all: usize| pattern.and_then(|p| p.kept(b)).map_or(all, |k| k.len());
-                layer_flops(&shape, s, s, kept(2 * l, HEADS), kept(2 * l + 1, INTER))
-            })
+        let kept = |b: &dyn PrunableBlock, all: usize| {
+            pattern
+                .zip(b.id())
+                .and_then(|(p, id)| p.kept(id.index()))
+                .map_or(all, |k| k.len())
+        };
+        let llm = self
+            .layers
+            .iter()
+            .map(|l| layer_flops(&shape, s, s, kept(&l.attn, HEADS), kept(&l.mlp, INTER)))
             .sum();
         BackboneFlops {
-            vision: linear_flops(p.tokens, 3 * PATCH * PATCH, HIDDEN),
+            vision: linear_flops(tokens, 3 * PATCH * PATCH, HIDDEN),
             llm,
         }
     }
@@ -298,7 +304,7 @@ impl Backbone for TinyBackbone {
 /// Three seeded refinement iterations towards a linear readout: x ← x − ½(x − W·h).
 struct IterativeHead {
     head: Linear,
-    cpu: Arc<Cpu>,
+    device: Device,
     rng: u64,
 }
 
@@ -307,10 +313,16 @@ impl ActionExpert for IterativeHead {
 
     fn predict(&mut self, h: &Hidden) -> Result<ActionChunk, ModelError> {
         let n = HORIZON * ACT;
-        let mut target = vec![0.0; n];
+        let mut target = Tensor::zeros(&self.device, &[1, n])?;
         self.head
-            .forward(&self.cpu, &h.0, 1, None, &mut target)
+            .forward(
+                &self.device,
+                View::host(&h.0, HIDDEN)?,
+                None,
+                target.view_mut(),
+            )
             .map_err(ModelError::kernel("head"))?;
+        let target = target.to_f32_vec()?;
         self.rng = self.rng.wrapping_mul(6364136223846793005).wrapping_add(1);
         let mut x = values(n, self.rng, 1.0);
         for _ in 0..3 {
@@ -355,16 +367,18 @@ fn config(method: &str, mode: &str, extra: &str) -> Config {
 }
 
 fn policy(cfg: &Config) -> EcoPolicy<TinyBackbone, IterativeHead> {
-    let cpu = Arc::new(Cpu::new(Some(2)));
+    let device = Device::cpu(Some(2));
     let ckpt = checkpoint();
-    let backbone = TinyBackbone::new(ckpt, cpu.clone(), 2);
+    let backbone = TinyBackbone::new(ckpt, &device, 2);
     let settings = EngineSettings::from_config(cfg, backbone.prunable_blocks()).unwrap();
+    let mut head = Linear::load(ckpt, "head", HORIZON * ACT, HIDDEN, false).unwrap();
+    prepare(&mut head, &device, Packing::InPlace).unwrap();
     let expert = IterativeHead {
-        head: Linear::load(ckpt, "head", HORIZON * ACT, HIDDEN, false).unwrap(),
-        cpu: cpu.clone(),
+        head,
+        device: device.clone(),
         rng: 0,
     };
-    EcoPolicy::new(backbone, expert, cpu, settings).unwrap()
+    EcoPolicy::new(backbone, expert, device, settings).unwrap()
 }
 
 fn episode(phases: Vec<Phase>) -> SyntheticEpisode {
@@ -558,14 +572,15 @@ fn the_dump_lets_anyone_recompute_every_pattern() {
         let n = dump
             .get(&format!("{key}.weight_norm"))
             .unwrap()
-            .to_f32_vec();
+            .to_f32_vec()
+            .unwrap();
         for &t in &trigger_steps {
             let g = |q: &str| dump.get(&format!("step{t}.{key}.{q}")).unwrap();
             let (e, prev, fused, score) = (
-                g("energy").to_f32_vec(),
-                g("history_prev").to_f32_vec(),
-                g("fused").to_f32_vec(),
-                g("score").to_f32_vec(),
+                g("energy").to_f32_vec().unwrap(),
+                g("history_prev").to_f32_vec().unwrap(),
+                g("fused").to_f32_vec().unwrap(),
+                g("score").to_f32_vec().unwrap(),
             );
             let kept = g("kept").to_i64_vec().unwrap();
             // fused = α·prev + (1−α)·ε with α = 0.7.

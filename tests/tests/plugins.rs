@@ -4,7 +4,6 @@
 //! The plugins are built by `ecovla_tests::plugin_dir()` (a nested `cargo build --lib`).
 
 use std::path::{Path, PathBuf};
-use std::sync::Arc;
 
 use ecovla_checkpoint::Checkpoint;
 use ecovla_core::config::Config;
@@ -13,7 +12,7 @@ use ecovla_core::registry::{AdapterOrigin, AdapterRegistry, RegistryError};
 use ecovla_core::report::StepReport;
 use ecovla_episode::{SyntheticConfig, SyntheticEpisode};
 use ecovla_example_vit_llama_mlp as example;
-use ecovla_kernels::cpu::Cpu;
+use ecovla_kernels::Device;
 use ecovla_plugin::{PluginError, PluginLibrary, ECOVLA_PLUGIN_ABI_VERSION, ECOVLA_VERSION};
 use ecovla_tests::{library_path, plugin_dir};
 
@@ -237,7 +236,7 @@ fn static_and_plugin_paths_give_identical_actions_and_reports() {
         ("none", "sync"),
     ] {
         let cfg = config("", method, mode);
-        let mut stat = example::build_policy(&cfg, Arc::new(Cpu::new(Some(2)))).unwrap();
+        let mut stat = example::build_policy(&cfg, Device::cpu(Some(2))).unwrap();
         let mut plug = plugin.create(&cfg).unwrap();
         assert_eq!(stat.summary(), plug.summary());
         assert_eq!(stat.blocks(), plug.blocks());
@@ -272,7 +271,7 @@ fn static_and_plugin_paths_give_identical_actions_and_reports() {
             for n in names {
                 let (x, y) = (da.get(n).unwrap(), db.get(n).unwrap());
                 assert!(
-                    x.shape() == y.shape() && x.bytes() == y.bytes(),
+                    x.shape() == y.shape() && x.bytes().unwrap() == y.bytes().unwrap(),
                     "pruning dump tensor {n} differs"
                 );
             }
@@ -289,7 +288,7 @@ fn static_and_plugin_paths_give_identical_actions_and_reports() {
 fn inspect_and_calibrate_cross_the_boundary_bit_exactly() {
     let plugin = PluginLibrary::load(&example_lib()).unwrap();
     let cfg = config("", "none", "sync");
-    let mut stat = example::build_policy(&cfg, Arc::new(Cpu::new(Some(2)))).unwrap();
+    let mut stat = example::build_policy(&cfg, Device::cpu(Some(2))).unwrap();
     let mut plug = plugin.create(&cfg).unwrap();
     let e = episode(4);
     let ta = stat.inspect(&e.frame(0)).unwrap();
@@ -298,8 +297,8 @@ fn inspect_and_calibrate_cross_the_boundary_bit_exactly() {
     for ((na, a), (nb, b)) in ta.iter().zip(&tb) {
         assert_eq!(na, nb);
         assert_eq!(
-            (a.dtype(), a.shape(), a.bytes()),
-            (b.dtype(), b.shape(), b.bytes()),
+            (a.dtype(), a.shape(), a.bytes().unwrap()),
+            (b.dtype(), b.shape(), b.bytes().unwrap()),
             "{na}"
         );
     }
@@ -359,7 +358,7 @@ fn openvla_oft_static_and_plugin_paths_are_identical() {
                 [pruning]\nmethod = \"eap\"\nratio = 0.25\n\
                 [pruning.eap]\nsensitivity = 20\nwindow = 8\n";
     let cfg = Config::parse(text, Path::new("oft.toml")).unwrap();
-    let mut stat = ecovla_openvla_oft::build_policy(&cfg, Arc::new(Cpu::new(Some(2)))).unwrap();
+    let mut stat = ecovla_openvla_oft::build_policy(&cfg, Device::cpu(Some(2))).unwrap();
     let mut plug = plugin.create(&cfg).unwrap();
     assert_eq!(stat.summary(), plug.summary());
     assert_eq!(stat.blocks(), plug.blocks());

@@ -9,19 +9,21 @@
 //! features (`256·n_img × (D_dino + D_siglip)`): the paper's "image token features from the
 //! VLA visual encoder", before the projector maps them into the LLM.
 
-use std::sync::Arc;
-
 use ecovla_core::eap::{BlockDescriptor, PruningPattern};
-use ecovla_core::model::{Backbone, BackboneFlops, FeatureView, LlmPass, ModelError, ModelSummary};
+use ecovla_core::model::{
+    enumerate_blocks, prepare, Backbone, BackboneFlops, LlmPass, ModelError, ModelSummary, Module,
+    ModuleVisitor,
+};
 use ecovla_core::observation::Observation;
-use ecovla_kernels::cpu::Cpu;
-use ecovla_kernels::tensor::Tensor;
+use ecovla_kernels::{Device, Packing, Tensor, View};
+use ecovla_nn::openvla::Bounds;
 use ecovla_nn::preprocess::PrismaticImageTransform;
 use ecovla_nn::vision::prismatic::{PrismaticVision, PrismaticVisionConfig};
 use ecovla_nn::vision::vit::VitConfig;
+use ecovla_nn::LoadError;
 
 use crate::checkpoint::OftCheckpoint;
-use crate::config::{detect_platform, Bounds, PlatformConstants};
+use crate::config::{detect_platform, PlatformConstants};
 use crate::error::OftError;
 use crate::head::L1Head;
 use crate::llm::{LlmInput, OftHidden, OftLlm};
@@ -36,19 +38,18 @@ pub struct OftPrepared {
     pub tokens: PromptTokens,
     pub n_images: usize,
     /// `6·n_img × 224 × 224`, per image `[dino | siglip]`.
-    pub pixel_values: Vec<f32>,
+    pub pixel_values: Tensor,
     /// Fused features `256·n_img × feature_dim`.
-    pub features: Vec<f32>,
-    pub feature_dim: usize,
+    pub features: Tensor,
     /// Projector output `256·n_img × hidden`.
-    pub projected: Vec<f32>,
-    /// The normalized proprio and its token, with a proprio projector.
-    pub proprio: Option<(Vec<f32>, Vec<f32>)>,
+    pub projected: Tensor,
+    /// The normalized proprio (host) and its token (`1 × hidden`), with a proprio projector.
+    pub proprio: Option<(Vec<f32>, Tensor)>,
 }
 
 impl OftPrepared {
     pub fn vision_tokens(&self) -> usize {
-        self.features.len() / self.feature_dim.max(1)
+        self.features.view().row_count()
     }
 }
 
@@ -63,13 +64,14 @@ pub struct OftFacts {
 
 /// Vision backbone + projector + proprio token + bidirectional Llama-2.
 pub struct OftBackbone {
-    cpu: Arc<Cpu>,
+    device: Device,
     transform: PrismaticImageTransform,
     vision: PrismaticVision,
     llm: OftLlm,
     prompt: PromptBuilder,
     proprio: Option<ProprioProjector>,
     facts: OftFacts,
+    blocks: Vec<BlockDescriptor>,
     head_dims: (usize, usize, usize),
     description: String,
     /// The last instruction and its tokens (instructions rarely change within an episode).
@@ -90,38 +92,45 @@ fn vit_config(ckpt: &OftCheckpoint, id: &str) -> Result<VitConfig, OftError> {
                         obj.remove("act_layer");
                     }
                     Some(other) => {
-                        return Err(OftError::Key {
+                        return Err(LoadError::Key {
                             file,
                             key: format!("timm_model_args.{id}.act_layer"),
                             detail: format!(
                                 "{other} (only null, timm's exact-erf GELU, is supported)"
                             ),
-                        })
+                        }
+                        .into())
                     }
                     None => {}
                 }
             }
-            VitConfig::from_timm_args(id, &args).map_err(|e| OftError::Key {
-                file,
-                key: format!("timm_model_args.{id}"),
-                detail: e.to_string(),
+            VitConfig::from_timm_args(id, &args).map_err(|e| {
+                LoadError::Key {
+                    file,
+                    key: format!("timm_model_args.{id}"),
+                    detail: e.to_string(),
+                }
+                .into()
             })
         }
-        None => VitConfig::from_timm_id(id).ok_or_else(|| OftError::Key {
-            file,
-            key: "timm_model_ids".into(),
-            detail: format!(
-                "unknown timm model `{id}` (the Prismatic backbone uses \
+        None => VitConfig::from_timm_id(id).ok_or_else(|| {
+            LoadError::Key {
+                file,
+                key: "timm_model_ids".into(),
+                detail: format!(
+                    "unknown timm model `{id}` (the Prismatic backbone uses \
                  vit_large_patch14_reg4_dinov2 and vit_so400m_patch14_siglip_224; a small tower \
                  needs a `timm_model_args` entry)"
-            ),
+                ),
+            }
+            .into()
         }),
     }
 }
 
-/// Builds the backbone and the head of a checkpoint.
+/// Builds the backbone and the head of a checkpoint, prepared for `device`.
 pub fn build_model(
-    cpu: Arc<Cpu>,
+    device: &Device,
     ckpt: OftCheckpoint,
     unnorm_key: Option<&str>,
 ) -> Result<(OftBackbone, L1Head), OftError> {
@@ -143,26 +152,27 @@ pub fn build_model(
             &format!("{key}.proprio"),
         )?),
         (Some(_), None) => {
-            return Err(OftError::Key {
+            return Err(LoadError::Key {
                 file: stats_file,
                 key: format!("{key}.proprio"),
                 detail: "missing, but the checkpoint has a proprio projector".into(),
-            })
+            }
+            .into())
         }
         (None, _) => None,
     };
 
     let text = ckpt.config.text_config.clone();
-    let llm = OftLlm::load(cpu.clone(), &ckpt.model, &text)?;
-    let head = L1Head::load(
-        cpu.clone(),
+    let mut llm = OftLlm::load(&ckpt.model, &text)?;
+    let mut head = L1Head::load(
+        device,
         &ckpt.action_head,
         text.hidden_size,
         platform.num_actions_chunk,
         action_bounds,
     )?;
     let proprio = match (&ckpt.proprio_projector, proprio_bounds) {
-        (Some(p), Some(b)) => Some(ProprioProjector::load(cpu.clone(), p, text.hidden_size, b)?),
+        (Some(p), Some(b)) => Some(ProprioProjector::load(device, p, text.hidden_size, b)?),
         _ => None,
     };
 
@@ -175,15 +185,17 @@ pub fn build_model(
         siglip,
         llm_hidden: text.hidden_size,
     };
-    vision_cfg.validate().map_err(|e| OftError::Key {
+    vision_cfg.validate().map_err(|e| LoadError::Key {
         file: ckpt.files.config.clone(),
         key: "timm_model_args".into(),
         detail: e.to_string(),
     })?;
     let vision = PrismaticVision::load(&ckpt.model, vision_cfg)?;
+    // Every layer here is prunable or runs once per step: read the weights in place.
+    let blocks = enumerate_blocks(&mut llm)?;
     let transform =
         PrismaticImageTransform::from_preprocessor_config(&ckpt.preprocessor).map_err(|e| {
-            OftError::Json {
+            LoadError::Json {
                 file: ckpt.files.preprocessor.clone(),
                 detail: e.to_string(),
             }
@@ -201,8 +213,8 @@ pub fn build_model(
         shape.action_dim,
         key
     );
-    let backbone = OftBackbone {
-        cpu,
+    let mut backbone = OftBackbone {
+        device: device.clone(),
         transform,
         vision,
         llm,
@@ -214,11 +226,14 @@ pub fn build_model(
             dino_width,
             siglip_width,
         },
+        blocks,
         head_dims: (shape.chunk, shape.action_dim, shape.hidden),
         description,
         prompt_cache: None,
         _keep: ckpt._keep,
     };
+    prepare(&mut backbone, device, Packing::InPlace)?;
+    prepare(&mut head, device, Packing::InPlace)?;
     Ok((backbone, head))
 }
 
@@ -266,20 +281,18 @@ impl Backbone for OftBackbone {
         }
         obs.check_images(false)?;
         let tokens = self.tokens(&obs.prompt)?;
-        let mut pixel_values = Vec::new();
-        self.transform.apply_all(&obs.images, &mut pixel_values);
-        let mut features = Vec::new();
-        let mut projected = Vec::new();
-        // On the pool, so the kernels' parallel loops do not cross threads.
-        let (vision, cpu) = (&self.vision, &self.cpu);
-        cpu.pool()
-            .install(|| vision.forward(cpu, &pixel_values, n, &mut features, &mut projected))?;
-        let tokens_per_image = self.vision.patches_per_image();
-        let feature_dim = features.len() / (n * tokens_per_image);
+        let mut pixels = Vec::new();
+        self.transform.apply_all(&obs.images, &mut pixels);
+        let size = self.transform.size;
+        let pixel_values = Tensor::from_vec(vec![6 * n, size, size], pixels)?;
+        let (mut features, mut projected) = (Tensor::default(), Tensor::default());
+        let (vision, device) = (&self.vision, &self.device);
+        device
+            .install(|| vision.forward(device, &pixel_values, n, &mut features, &mut projected))?;
         let proprio = match &self.proprio {
             Some(p) => {
                 let normalized = p.normalize(&obs.state)?;
-                let token = p.forward(&normalized)?;
+                let token = p.forward(device, &normalized)?;
                 Some((normalized, token))
             }
             None => None,
@@ -289,22 +302,17 @@ impl Backbone for OftBackbone {
             n_images: n,
             pixel_values,
             features,
-            feature_dim,
             projected,
             proprio,
         })
     }
 
-    fn vision_features<'a>(&self, p: &'a OftPrepared) -> FeatureView<'a> {
-        FeatureView {
-            data: &p.features,
-            tokens: p.vision_tokens(),
-            dim: p.feature_dim,
-        }
+    fn vision_features<'a>(&self, p: &'a OftPrepared) -> View<'a> {
+        p.features.view()
     }
 
     fn prunable_blocks(&self) -> &[BlockDescriptor] {
-        self.llm.blocks()
+        &self.blocks
     }
 
     fn forward(&mut self, p: &OftPrepared, pass: LlmPass<'_>) -> Result<OftHidden, ModelError> {
@@ -312,17 +320,16 @@ impl Backbone for OftBackbone {
             ids: &p.tokens.ids,
             action_range: p.tokens.action_range(),
             prompt_len: p.tokens.prompt_len,
-            patches: &p.projected,
-            proprio: p.proprio.as_ref().map(|(_, t)| t.as_slice()),
+            patches: p.projected.view(),
+            proprio: p.proprio.as_ref().map(|(_, t)| t.view()),
         };
-        let (llm, cpu) = (&mut self.llm, &self.cpu);
-        cpu.pool().install(|| llm.forward(&input, pass))
+        let (llm, device) = (&mut self.llm, &self.device);
+        device.install(|| llm.forward(device, &input, pass))
     }
 
     fn flops(&self, p: &OftPrepared, pattern: Option<&PruningPattern>) -> BackboneFlops {
-        let hidden = self.llm.shape().hidden;
         let seq =
-            p.tokens.ids.len() + p.projected.len() / hidden + usize::from(p.proprio.is_some());
+            p.tokens.ids.len() + p.projected.view().row_count() + usize::from(p.proprio.is_some());
         let proprio = self.proprio.as_ref().map_or(0, |x| x.flops());
         BackboneFlops {
             vision: self.vision.flops(p.n_images),
@@ -333,7 +340,7 @@ impl Backbone for OftBackbone {
     fn summary(&self) -> ModelSummary {
         let s = self.llm.shape();
         let (chunk, action_dim, head_hidden) = self.head_dims;
-        let blocks = self.llm.blocks();
+        let blocks = &self.blocks;
         ModelSummary {
             adapter: crate::ADAPTER_NAME.into(),
             description: self.description.clone(),
@@ -362,7 +369,6 @@ impl Backbone for OftBackbone {
     }
 
     fn intermediates(&self, p: &OftPrepared, out: &OftHidden) -> Vec<(String, Tensor)> {
-        let hidden = out.hidden;
         let mut v = Vec::new();
         let mut push = |name: &str, t: Result<Tensor, _>| {
             if let Ok(t) = t {
@@ -380,32 +386,25 @@ impl Backbone for OftBackbone {
             "tokens.sequence",
             Tensor::from_i64(vec![p.tokens.ids.len()], &p.tokens.ids),
         );
-        push(
-            "pixel_values",
-            Tensor::from_f32(
-                vec![6 * p.n_images, self.transform.size, self.transform.size],
-                &p.pixel_values,
-            ),
-        );
-        push(
-            "vision.features",
-            Tensor::from_f32(vec![p.vision_tokens(), p.feature_dim], &p.features),
-        );
-        push(
-            "projector.out",
-            Tensor::from_f32(vec![p.projected.len() / hidden, hidden], &p.projected),
-        );
+        push("pixel_values", Ok(p.pixel_values.clone()));
+        push("vision.features", Ok(p.features.clone()));
+        push("projector.out", Ok(p.projected.clone()));
         if let Some((normalized, token)) = &p.proprio {
             push(
                 "proprio.normalized",
                 Tensor::from_f32(vec![normalized.len()], normalized),
             );
-            push("proprio.token", Tensor::from_f32(vec![hidden], token));
+            push("proprio.token", token.reshape(vec![token.numel()]));
         }
-        push(
-            "llm.hidden_last",
-            Tensor::from_f32(vec![out.seq, hidden], &out.last),
-        );
+        push("llm.hidden_last", Ok(out.last.clone()));
         v
+    }
+}
+
+impl Module for OftBackbone {
+    fn visit(&mut self, v: &mut dyn ModuleVisitor) -> Result<(), ModelError> {
+        self.vision.visit(v)?;
+        self.proprio.visit(v)?;
+        self.llm.visit(v)
     }
 }

@@ -16,8 +16,11 @@ use std::path::{Path, PathBuf};
 
 use ecovla_checkpoint::{Checkpoint, LoadOptions, NameRemap};
 
-use crate::config::{DatasetStatistics, OpenVlaConfig};
+use ecovla_nn::openvla::DatasetStatistics;
+
+use crate::config::OpenVlaConfig;
 use crate::error::OftError;
+use ecovla_nn::LoadError;
 
 pub const CONFIG_FILE: &str = "config.json";
 pub const PREPROCESSOR_FILE: &str = "preprocessor_config.json";
@@ -164,9 +167,12 @@ pub(crate) fn open_pt(path: &Path) -> Result<Checkpoint, OftError> {
 }
 
 pub(crate) fn load_tokenizer(path: &Path) -> Result<tokenizers::Tokenizer, OftError> {
-    tokenizers::Tokenizer::from_file(path).map_err(|e| OftError::Tokenizer {
-        file: path.to_path_buf(),
-        detail: e.to_string(),
+    tokenizers::Tokenizer::from_file(path).map_err(|e| {
+        LoadError::Tokenizer {
+            file: path.to_path_buf(),
+            detail: e.to_string(),
+        }
+        .into()
     })
 }
 
@@ -176,7 +182,7 @@ impl OftCheckpoint {
         let files = OftFiles::discover(dir)?;
         let config = OpenVlaConfig::load(&files.config)?;
         let statistics = DatasetStatistics::load(&files.statistics)?;
-        let preprocessor = crate::config::read_json(&files.preprocessor)?;
+        let preprocessor = ecovla_nn::files::read_json(&files.preprocessor)?;
         let tokenizer = load_tokenizer(&files.tokenizer)?;
         let model = Checkpoint::open(dir)?;
         let action_head = open_pt(&files.action_head)?;

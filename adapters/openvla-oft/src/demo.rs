@@ -24,8 +24,11 @@ use crate::checkpoint::{
     load_tokenizer, OftCheckpoint, OftFiles, CONFIG_FILE, PREPROCESSOR_FILE, STATISTICS_FILE,
     TOKENIZER_FILE,
 };
-use crate::config::{DatasetStatistics, OpenVlaConfig};
+use ecovla_nn::openvla::DatasetStatistics;
+
+use crate::config::OpenVlaConfig;
 use crate::error::OftError;
+use ecovla_nn::LoadError;
 
 pub const DINO_ID: &str = "vit_large_patch14_reg4_dinov2.lvd142m";
 pub const SIGLIP_ID: &str = "vit_so400m_patch14_siglip_224";
@@ -181,16 +184,17 @@ impl TensorSet {
                     .map(|v| (n.clone(), v))
             })
             .collect::<Result<Vec<_>, _>>()
-            .map_err(|e| OftError::Json {
+            .map_err(|e| LoadError::Json {
                 file: path.to_path_buf(),
                 detail: format!("building the demo tensors: {e}"),
             })?;
         let meta: HashMap<String, String> = [("format".to_string(), "pt".to_string())].into();
         safetensors::tensor::serialize_to_file(views, Some(meta), path).map_err(|e| {
-            OftError::Json {
+            LoadError::Json {
                 file: path.to_path_buf(),
                 detail: format!("writing the demo checkpoint: {e}"),
             }
+            .into()
         })
     }
 }
@@ -579,7 +583,7 @@ pub fn write_demo(dir: &Path, seed: u64, d: &DemoDims) -> Result<OftCheckpoint, 
     Ok(OftCheckpoint {
         config: OpenVlaConfig::load(&files.config)?,
         statistics: DatasetStatistics::load(&files.statistics)?,
-        preprocessor: crate::config::read_json(&files.preprocessor)?,
+        preprocessor: ecovla_nn::files::read_json(&files.preprocessor)?,
         tokenizer: load_tokenizer(&files.tokenizer)?,
         model: ecovla_checkpoint::Checkpoint::open(dir.join("model.safetensors"))?,
         action_head: ecovla_checkpoint::Checkpoint::open(&files.action_head)?,
@@ -599,10 +603,13 @@ pub fn dims_from_config(
 ) -> Result<DemoDims, OftError> {
     let mut d = DEMO_DIMS;
     let Some(demo) = demo else { return Ok(d) };
-    let bad = |key: &str, detail: String| OftError::Key {
-        file: "[model.demo]".into(),
-        key: key.into(),
-        detail,
+    let bad = |key: &str, detail: String| {
+        LoadError::Key {
+            file: "[model.demo]".into(),
+            key: key.into(),
+            detail,
+        }
+        .into()
     };
     if demo.expert.is_some() {
         return Err(bad(

@@ -4,30 +4,16 @@
 use std::path::PathBuf;
 
 use ecovla_checkpoint::CheckpointError;
-use ecovla_core::engine::EngineError;
-use ecovla_core::model::ModelError;
+use ecovla_core::{EngineError, ModelError};
+use ecovla_nn::LoadError;
 use thiserror::Error;
 
 #[derive(Debug, Error)]
 pub enum OftError {
-    #[error("{}: {source}", path.display())]
-    Io {
-        path: PathBuf,
-        #[source]
-        source: std::io::Error,
-    },
-
-    /// A JSON file that does not parse, or whose structure serde rejects.
-    #[error("{}: {detail}", file.display())]
-    Json { file: PathBuf, detail: String },
-
-    /// A key with a value this adapter cannot take.
-    #[error("{}: key `{key}`: {detail}", file.display())]
-    Key {
-        file: PathBuf,
-        key: String,
-        detail: String,
-    },
+    /// A file of the directory that cannot be read or says something unusable (I/O, JSON,
+    /// a key, the `unnorm_key`, the tokenizer).
+    #[error(transparent)]
+    Load(#[from] LoadError),
 
     /// A file of the checkpoint layout is missing.
     #[error("{}: missing {what} (expected a file matching `{pattern}`)", dir.display())]
@@ -44,17 +30,6 @@ pub enum OftError {
         variant: String,
         detail: String,
     },
-
-    /// `unnorm_key` not in `dataset_statistics.json`, or not set while it is ambiguous.
-    #[error("{}: {detail}; available keys: {}", file.display(), available.join(", "))]
-    UnnormKey {
-        file: PathBuf,
-        detail: String,
-        available: Vec<String>,
-    },
-
-    #[error("{}: tokenizer: {detail}", file.display())]
-    Tokenizer { file: PathBuf, detail: String },
 
     /// Two parts of the checkpoint disagree on a dimension.
     #[error("inconsistent checkpoint: {what}: {a_name} has {a}, {b_name} has {b}")]
@@ -75,10 +50,7 @@ pub enum OftError {
 
 impl OftError {
     pub(crate) fn io(path: impl Into<PathBuf>, source: std::io::Error) -> Self {
-        OftError::Io {
-            path: path.into(),
-            source,
-        }
+        LoadError::io(path, source).into()
     }
 }
 

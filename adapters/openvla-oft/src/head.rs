@@ -12,58 +12,19 @@
 //! action dimension is fc2's row count, the inner width fc1's, the block count is counted
 //! in the file; the chunk length K is the platform constant (§1.2).
 
-use std::sync::Arc;
-
-use ecovla_checkpoint::Checkpoint;
+use ecovla_checkpoint::{Checkpoint, CheckpointError};
 use ecovla_core::flops::linear_flops;
-use ecovla_core::model::{ActionChunk, ActionExpert, ModelError};
-use ecovla_kernels::cpu::activation::relu;
-use ecovla_kernels::cpu::norm::layer_norm;
-use ecovla_kernels::cpu::Cpu;
-use ecovla_kernels::tensor::Tensor;
-use ecovla_nn::Linear;
+use ecovla_core::model::{ActionChunk, ActionExpert, ModelError, Module, ModuleVisitor};
+use ecovla_kernels::ops::{self, Activation};
+use ecovla_kernels::{Device, Tensor};
+use ecovla_nn::openvla::{Bounds, OFT_RANGE_EPS};
+use ecovla_nn::{LayerNorm, Linear};
 
-use crate::config::Bounds;
 use crate::error::OftError;
 use crate::llm::OftHidden;
 
 /// `nn.LayerNorm` default eps.
 pub const HEAD_LN_EPS: f32 = 1e-5;
-
-/// A LayerNorm with affine weight and bias as stored.
-#[derive(Clone)]
-struct LayerNormWeights {
-    weight: Tensor,
-    bias: Tensor,
-    dim: usize,
-}
-
-impl LayerNormWeights {
-    fn load(ckpt: &Checkpoint, prefix: &str, dim: usize) -> Result<Self, OftError> {
-        let w = format!("{prefix}.weight");
-        let b = format!("{prefix}.bias");
-        ckpt.weight(&w, &[dim])?;
-        ckpt.weight(&b, &[dim])?;
-        Ok(Self {
-            weight: ckpt.get(&w)?.clone(),
-            bias: ckpt.get(&b)?.clone(),
-            dim,
-        })
-    }
-
-    fn forward(&self, cpu: &Cpu, x: &[f32], y: &mut [f32], what: &str) -> Result<(), ModelError> {
-        layer_norm(
-            cpu,
-            x,
-            self.dim,
-            Some(self.weight.weight_view().expect("float checked at load")),
-            Some(self.bias.weight_view().expect("float checked at load")),
-            HEAD_LN_EPS,
-            y,
-        )
-        .map_err(ModelError::kernel(what.to_string()))
-    }
-}
 
 /// Shapes of the head.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, serde::Serialize)]
@@ -81,24 +42,26 @@ pub struct HeadShape {
 
 /// The L1 MLPResNet head plus un-normalization: an [`ActionExpert`] (deterministic).
 pub struct L1Head {
-    cpu: Arc<Cpu>,
+    device: Device,
     shape: HeadShape,
-    ln1: LayerNormWeights,
+    ln1: LayerNorm,
     fc1: Linear,
-    blocks: Vec<(LayerNormWeights, Linear)>,
-    ln2: LayerNormWeights,
+    blocks: Vec<(LayerNorm, Linear)>,
+    ln2: LayerNorm,
     fc2: Linear,
     bounds: Bounds,
-    ws_in: Vec<f32>,
-    ws_x: Vec<f32>,
-    ws_t: Vec<f32>,
+    ws_in: Tensor,
+    ws_x: Tensor,
+    ws_t: Tensor,
+    ws_normed: Tensor,
+    ws_out: Tensor,
 }
 
 impl L1Head {
     /// Loads `model.*` from the (prefix-stripped) head checkpoint for an LLM of width
     /// `llm_hidden` and chunk length `chunk`, un-normalizing with `bounds`.
     pub fn load(
-        cpu: Arc<Cpu>,
+        device: &Device,
         ckpt: &Checkpoint,
         llm_hidden: usize,
         chunk: usize,
@@ -109,14 +72,12 @@ impl L1Head {
         let (action_dim, hidden) = match (fc2.shape(), fc1.shape()) {
             ([a, h], [h1, _]) if h == h1 => (*a, *h),
             (s2, s1) => {
-                return Err(OftError::Checkpoint(
-                    ecovla_checkpoint::CheckpointError::ShapeMismatch {
-                        file: ckpt.path().to_path_buf(),
-                        tensor: "model.fc2.weight".into(),
-                        expected: vec![0, s1.first().copied().unwrap_or(0)],
-                        found: s2.to_vec(),
-                    },
-                ))
+                return Err(OftError::Checkpoint(CheckpointError::ShapeMismatch {
+                    file: ckpt.path().to_path_buf(),
+                    tensor: "model.fc2.weight".into(),
+                    expected: vec![0, s1.first().copied().unwrap_or(0)],
+                    found: s2.to_vec(),
+                }))
             }
         };
         let input_dim = action_dim * llm_hidden;
@@ -124,15 +85,16 @@ impl L1Head {
         while ckpt.contains(&format!("model.mlp_resnet_blocks.{n_blocks}.ffn.1.weight")) {
             n_blocks += 1;
         }
+        let ln = |prefix: &str, d: usize| LayerNorm::load(ckpt, prefix, d, HEAD_LN_EPS);
         let blocks = (0..n_blocks)
             .map(|b| {
                 let p = format!("model.mlp_resnet_blocks.{b}.ffn");
                 Ok((
-                    LayerNormWeights::load(ckpt, &format!("{p}.0"), hidden)?,
+                    ln(&format!("{p}.0"), hidden)?,
                     Linear::load(ckpt, &format!("{p}.1"), hidden, hidden, true)?,
                 ))
             })
-            .collect::<Result<Vec<_>, OftError>>()?;
+            .collect::<Result<Vec<_>, ModelError>>()?;
         if bounds.dim() != action_dim {
             return Err(OftError::Inconsistent {
                 what: "action dimension".into(),
@@ -143,7 +105,7 @@ impl L1Head {
             });
         }
         Ok(Self {
-            cpu,
+            device: device.clone(),
             shape: HeadShape {
                 chunk,
                 action_dim,
@@ -151,15 +113,17 @@ impl L1Head {
                 hidden,
                 blocks: n_blocks,
             },
-            ln1: LayerNormWeights::load(ckpt, "model.layer_norm1", input_dim)?,
+            ln1: ln("model.layer_norm1", input_dim)?,
             fc1: Linear::load(ckpt, "model.fc1", hidden, input_dim, true)?,
             blocks,
-            ln2: LayerNormWeights::load(ckpt, "model.layer_norm2", hidden)?,
+            ln2: ln("model.layer_norm2", hidden)?,
             fc2: Linear::load(ckpt, "model.fc2", action_dim, hidden, true)?,
             bounds,
-            ws_in: Vec::new(),
-            ws_x: Vec::new(),
-            ws_t: Vec::new(),
+            ws_in: Tensor::default(),
+            ws_x: Tensor::default(),
+            ws_t: Tensor::default(),
+            ws_normed: Tensor::default(),
+            ws_out: Tensor::default(),
         })
     }
 
@@ -172,8 +136,9 @@ impl L1Head {
         self.shape.chunk * self.shape.action_dim
     }
 
-    /// Normalized actions (`K × A`) of `x` (`K × A·D`).
-    pub fn normalized(&mut self, x: &[f32]) -> Result<Vec<f32>, ModelError> {
+    /// Normalized actions (`K × A`) of the shifted action hidden states (`A·K × D`, read
+    /// as `K × A·D`: row `c` is hidden rows `A·c … A·c+A−1`).
+    pub fn normalized(&mut self, input: &OftHidden) -> Result<Vec<f32>, ModelError> {
         let HeadShape {
             chunk: k,
             input_dim,
@@ -181,46 +146,45 @@ impl L1Head {
             action_dim,
             ..
         } = self.shape;
-        if x.len() != k * input_dim {
+        let actions = input.actions()?;
+        if actions.len() != k * input_dim {
             return Err(ModelError::Input {
                 what: "action head input".into(),
                 expected: format!("{k} × {input_dim}"),
-                found: format!("{} values", x.len()),
+                found: format!("{} values", actions.len()),
             });
         }
-        let cpu = &*self.cpu;
+        let x = actions.reshape(k, input_dim)?;
+        let dev = &self.device;
         let kerr = |w: &str| ModelError::kernel(format!("action_head.{w}"));
-        self.ws_in.resize(k * input_dim, 0.0);
+        self.ws_in.resize(dev, &[k, input_dim])?;
         self.ln1
-            .forward(cpu, x, &mut self.ws_in, "action_head.layer_norm1")?;
-        self.ws_x.resize(k * hidden, 0.0);
+            .forward(dev, x, self.ws_in.view_mut())
+            .map_err(kerr("layer_norm1"))?;
+        self.ws_x.resize(dev, &[k, hidden])?;
         self.fc1
-            .forward(cpu, &self.ws_in, k, None, &mut self.ws_x)
+            .forward(dev, self.ws_in.view(), None, self.ws_x.view_mut())
             .map_err(kerr("fc1"))?;
-        relu(cpu, &mut self.ws_x);
-        self.ws_t.resize(k * hidden, 0.0);
-        let mut normed = vec![0.0; k * hidden];
+        ops::activate(dev, Activation::Relu, self.ws_x.view_mut()).map_err(kerr("fc1.relu"))?;
+        self.ws_t.resize(dev, &[k, hidden])?;
+        self.ws_normed.resize(dev, &[k, hidden])?;
         for (b, (ln, lin)) in self.blocks.iter().enumerate() {
-            ln.forward(
-                cpu,
-                &self.ws_x,
-                &mut normed,
-                "action_head.mlp_resnet_blocks.ffn.0",
-            )?;
-            lin.forward(cpu, &normed, k, None, &mut self.ws_t)
-                .map_err(kerr(&format!("mlp_resnet_blocks.{b}.ffn.1")))?;
-            relu(cpu, &mut self.ws_t);
-            for (a, t) in self.ws_x.iter_mut().zip(&self.ws_t) {
-                *a += *t;
-            }
+            let berr = |w: &str| kerr(&format!("mlp_resnet_blocks.{b}.ffn.{w}"));
+            ln.forward(dev, self.ws_x.view(), self.ws_normed.view_mut())
+                .map_err(berr("0"))?;
+            lin.forward(dev, self.ws_normed.view(), None, self.ws_t.view_mut())
+                .map_err(berr("1"))?;
+            ops::activate(dev, Activation::Relu, self.ws_t.view_mut()).map_err(berr("2"))?;
+            ops::add(dev, self.ws_x.view_mut(), self.ws_t.view()).map_err(berr("residual"))?;
         }
         self.ln2
-            .forward(cpu, &self.ws_x, &mut normed, "action_head.layer_norm2")?;
-        let mut out = vec![0.0; k * action_dim];
+            .forward(dev, self.ws_x.view(), self.ws_normed.view_mut())
+            .map_err(kerr("layer_norm2"))?;
+        self.ws_out.resize(dev, &[k, action_dim])?;
         self.fc2
-            .forward(cpu, &normed, k, None, &mut out)
+            .forward(dev, self.ws_normed.view(), None, self.ws_out.view_mut())
             .map_err(kerr("fc2"))?;
-        Ok(out)
+        Ok(self.ws_out.to_f32_vec()?)
     }
 
     /// FLOPs of one prediction (linear layers, LayerNorms, ReLUs and the residual adds).
@@ -247,9 +211,10 @@ impl ActionExpert for L1Head {
     type Input = OftHidden;
 
     fn predict(&mut self, input: &OftHidden) -> Result<ActionChunk, ModelError> {
-        let normalized = self.normalized(&input.actions)?;
+        let normalized = self.normalized(input)?;
         let mut actions = vec![0.0; normalized.len()];
-        self.bounds.unnormalize(&normalized, &mut actions);
+        self.bounds
+            .unnormalize(&normalized, OFT_RANGE_EPS, &mut actions);
         Ok(ActionChunk {
             horizon: self.shape.chunk,
             dim: self.shape.action_dim,
@@ -267,9 +232,26 @@ impl ActionExpert for L1Head {
 
     fn intermediates(&self, input: &OftHidden) -> Vec<(String, Tensor)> {
         let shape = vec![self.shape.chunk, self.shape.input_dim];
-        match Tensor::from_f32(shape, &input.actions) {
+        match input
+            .last
+            .narrow_rows(input.action_rows.clone())
+            .and_then(|t| t.into_shape(shape))
+        {
             Ok(t) => vec![("head.input".into(), t)],
             Err(_) => Vec::new(),
         }
+    }
+}
+
+impl Module for L1Head {
+    fn visit(&mut self, v: &mut dyn ModuleVisitor) -> Result<(), ModelError> {
+        self.ln1.visit(v)?;
+        self.fc1.visit(v)?;
+        for (ln, lin) in &mut self.blocks {
+            ln.visit(v)?;
+            lin.visit(v)?;
+        }
+        self.ln2.visit(v)?;
+        self.fc2.visit(v)
     }
 }

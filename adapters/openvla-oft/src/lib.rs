@@ -4,12 +4,11 @@
 //! (or, without `model.path`, the built-in random-weight demo of the same structure).
 //!
 //! ```no_run
-//! use std::sync::Arc;
 //! use ecovla_core::config::Config;
-//! use ecovla_kernels::cpu::Cpu;
+//! use ecovla_kernels::Device;
 //!
 //! let config = Config::load("configs/openvla-oft-demo.toml".as_ref())?;
-//! let mut policy = ecovla_openvla_oft::build_policy(&config, Arc::new(Cpu::new(None)))?;
+//! let mut policy = ecovla_openvla_oft::build_policy(&config, Device::cpu(None))?;
 //! # Ok::<(), Box<dyn std::error::Error>>(())
 //! ```
 
@@ -23,13 +22,11 @@ pub mod llm;
 pub mod prompt;
 pub mod proprio;
 
-use std::sync::Arc;
-
 use ecovla_core::config::Config;
 use ecovla_core::engine::{EcoPolicy, EngineError, EngineSettings};
 use ecovla_core::model::{Backbone, Policy};
 use ecovla_core::registry::{AdapterDescriptor, AdapterEntry, AdapterInfo, AdapterOrigin};
-use ecovla_kernels::cpu::Cpu;
+use ecovla_kernels::Device;
 
 pub use backbone::{build_model, OftBackbone, OftPrepared};
 pub use checkpoint::{OftCheckpoint, OftFiles};
@@ -71,16 +68,17 @@ pub fn entry() -> AdapterEntry {
 }
 
 /// Loads the backbone and head of `config` (`model.path`, or the demo for `model.seed`).
-pub fn load_model(config: &Config, cpu: Arc<Cpu>) -> Result<(OftBackbone, L1Head), OftError> {
+pub fn load_model(config: &Config, device: &Device) -> Result<(OftBackbone, L1Head), OftError> {
     match &config.model.path {
         Some(path) => {
             let ckpt = OftCheckpoint::open(path)?;
-            build_model(cpu, ckpt, config.model.unnorm_key.as_deref())
+            build_model(device, ckpt, config.model.unnorm_key.as_deref())
         }
         None => {
             let dims = demo::dims_from_config(config.model.demo.as_ref())?;
             let ckpt = demo::demo_checkpoint_with(config.model.seed, &dims)?;
-            let (mut backbone, head) = build_model(cpu, ckpt, config.model.unnorm_key.as_deref())?;
+            let (mut backbone, head) =
+                build_model(device, ckpt, config.model.unnorm_key.as_deref())?;
             backbone.set_description(format!(
                 "OpenVLA-OFT built-in demo (random weights, seed {}): same structure, {} dimensions",
                 config.model.seed,
@@ -93,14 +91,14 @@ pub fn load_model(config: &Config, cpu: Arc<Cpu>) -> Result<(OftBackbone, L1Head
 
 /// The typed policy.
 #[allow(clippy::result_large_err)] // EngineError is the registry's signature
-pub fn build_oft_policy(config: &Config, cpu: Arc<Cpu>) -> Result<OftPolicy, EngineError> {
-    let (backbone, head) = load_model(config, cpu.clone())?;
+pub fn build_oft_policy(config: &Config, device: Device) -> Result<OftPolicy, EngineError> {
+    let (backbone, head) = load_model(config, &device)?;
     let settings = EngineSettings::from_config(config, backbone.prunable_blocks())?;
-    EcoPolicy::new(backbone, head, cpu, settings)
+    EcoPolicy::new(backbone, head, device, settings)
 }
 
 /// The registry's [`ecovla_core::registry::PolicyFactory`].
 #[allow(clippy::result_large_err)] // EngineError is the registry's signature
-pub fn build_policy(config: &Config, cpu: Arc<Cpu>) -> Result<Box<dyn Policy>, EngineError> {
-    Ok(Box::new(build_oft_policy(config, cpu)?))
+pub fn build_policy(config: &Config, device: Device) -> Result<Box<dyn Policy>, EngineError> {
+    Ok(Box::new(build_oft_policy(config, device)?))
 }

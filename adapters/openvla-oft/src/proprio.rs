@@ -1,21 +1,19 @@
-//! The proprio token (`ProprioProjector`, `prismatic/models/projectors.py`; §1.1, §1.3):
-//! `fc2(GELU_erf(fc1(p)))` on the normalized proprio `p` (`proprio_projector--*.pt`, keys
-//! `fc1.*`, `fc2.*` after stripping `module.`).
+//! The proprio token (`ProprioProjector`, `moojink/openvla-oft:
+//! prismatic/models/projectors.py`): `fc2(GELU_erf(fc1(p)))` on the normalized proprio `p`
+//! (`proprio_projector--*.pt`, keys `fc1.*`, `fc2.*` after stripping `module.`).
 
-use std::sync::Arc;
-
-use ecovla_checkpoint::Checkpoint;
+use ecovla_checkpoint::{Checkpoint, CheckpointError};
 use ecovla_core::flops::linear_flops;
-use ecovla_core::model::ModelError;
-use ecovla_kernels::cpu::activation::gelu_erf;
-use ecovla_kernels::cpu::Cpu;
+use ecovla_core::model::{Module, ModuleVisitor};
+use ecovla_core::ModelError;
+use ecovla_kernels::ops::{self, Activation};
+use ecovla_kernels::{Device, Tensor, View};
+use ecovla_nn::openvla::Bounds;
 use ecovla_nn::Linear;
 
-use crate::config::Bounds;
 use crate::error::OftError;
 
 pub struct ProprioProjector {
-    cpu: Arc<Cpu>,
     fc1: Linear,
     fc2: Linear,
     bounds: Bounds,
@@ -27,23 +25,22 @@ impl ProprioProjector {
     /// Loads the projector for an LLM of width `hidden`; `fc1`'s column count is the proprio
     /// dimension and must match the statistics.
     pub fn load(
-        cpu: Arc<Cpu>,
+        device: &Device,
         ckpt: &Checkpoint,
         hidden: usize,
         bounds: Bounds,
     ) -> Result<Self, OftError> {
+        let _ = device;
         let w = ckpt.get("fc1.weight")?;
         let proprio_dim = match w.shape() {
             [h, p] if *h == hidden => *p,
             found => {
-                return Err(OftError::Checkpoint(
-                    ecovla_checkpoint::CheckpointError::ShapeMismatch {
-                        file: ckpt.path().to_path_buf(),
-                        tensor: "fc1.weight".into(),
-                        expected: vec![hidden, bounds.dim()],
-                        found: found.to_vec(),
-                    },
-                ))
+                return Err(OftError::Checkpoint(CheckpointError::ShapeMismatch {
+                    file: ckpt.path().to_path_buf(),
+                    tensor: "fc1.weight".into(),
+                    expected: vec![hidden, bounds.dim()],
+                    found: found.to_vec(),
+                }))
             }
         };
         if proprio_dim != bounds.dim() {
@@ -58,7 +55,6 @@ impl ProprioProjector {
         Ok(Self {
             fc1: Linear::load(ckpt, "fc1", hidden, proprio_dim, true)?,
             fc2: Linear::load(ckpt, "fc2", hidden, hidden, true)?,
-            cpu,
             bounds,
             proprio_dim,
             hidden,
@@ -83,17 +79,19 @@ impl ProprioProjector {
         Ok(out)
     }
 
-    /// The proprio token of a normalized proprio vector.
-    pub fn forward(&self, normalized: &[f32]) -> Result<Vec<f32>, ModelError> {
-        let mut h = vec![0.0; self.hidden];
+    /// The proprio token (`1 × hidden`, on `device`) of a normalized proprio vector.
+    pub fn forward(&self, device: &Device, normalized: &[f32]) -> Result<Tensor, ModelError> {
+        let err = |w: &'static str| ModelError::kernel(format!("proprio_projector.{w}"));
+        let mut h = Tensor::zeros(device, &[1, self.hidden])?;
+        let p = View::host(normalized, self.proprio_dim)?;
         self.fc1
-            .forward(&self.cpu, normalized, 1, None, &mut h)
-            .map_err(ModelError::kernel("proprio_projector.fc1"))?;
-        gelu_erf(&self.cpu, &mut h);
-        let mut out = vec![0.0; self.hidden];
+            .forward(device, p, None, h.view_mut())
+            .map_err(err("fc1"))?;
+        ops::activate(device, Activation::GeluErf, h.view_mut()).map_err(err("act"))?;
+        let mut out = Tensor::zeros(device, &[1, self.hidden])?;
         self.fc2
-            .forward(&self.cpu, &h, 1, None, &mut out)
-            .map_err(ModelError::kernel("proprio_projector.fc2"))?;
+            .forward(device, h.view(), None, out.view_mut())
+            .map_err(err("fc2"))?;
         Ok(out)
     }
 
@@ -101,5 +99,12 @@ impl ProprioProjector {
         linear_flops(1, self.proprio_dim, self.hidden)
             + 8 * self.hidden as u64
             + linear_flops(1, self.hidden, self.hidden)
+    }
+}
+
+impl Module for ProprioProjector {
+    fn visit(&mut self, v: &mut dyn ModuleVisitor) -> Result<(), ModelError> {
+        self.fc1.visit(v)?;
+        self.fc2.visit(v)
     }
 }

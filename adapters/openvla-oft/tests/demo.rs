@@ -82,7 +82,7 @@ fn the_shipped_demo_config_builds() {
 fn the_bench_mini_model_has_the_full_size_llm_share() {
     use ecovla_core::model::Backbone;
     let cfg = shipped("bench/openvla-oft-mini.toml");
-    let (mut backbone, head) = ecovla_openvla_oft::load_model(&cfg, cpu()).unwrap();
+    let (mut backbone, head) = ecovla_openvla_oft::load_model(&cfg, &cpu()).unwrap();
     let mut c = SyntheticConfig::standard(1);
     c.prompt =
         "pick up the black bowl between the plate and the ramekin and place it on the plate".into();

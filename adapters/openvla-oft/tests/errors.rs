@@ -5,7 +5,7 @@ mod common;
 
 use std::path::Path;
 
-use ecovla_openvla_oft::config::DatasetStatistics;
+use ecovla_nn::openvla::DatasetStatistics;
 use ecovla_openvla_oft::{OftError, OftFiles};
 
 use common::*;

@@ -100,7 +100,7 @@ fn check_fixture(fixture: &str, tol: Tol) -> Vec<String> {
                 }
                 continue;
             }
-            let (w, h) = (want.to_f32_vec(), have.to_f32_vec());
+            let (w, h) = (want.to_f32_vec().unwrap(), have.to_f32_vec().unwrap());
             assert_eq!(
                 w.len(),
                 h.len(),

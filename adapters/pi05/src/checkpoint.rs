@@ -11,6 +11,7 @@ use ecovla_checkpoint::{Checkpoint, LoadOptions, NameRemap};
 use crate::config::Pi05Config;
 use crate::error::Pi05Error;
 use crate::norm::NormStats;
+use ecovla_nn::LoadError;
 
 pub const MODEL_FILE: &str = "model.safetensors";
 pub const CONFIG_FILE: &str = "config.json";
@@ -34,9 +35,12 @@ pub struct Pi05Checkpoint {
 }
 
 pub(crate) fn load_tokenizer(path: &Path) -> Result<tokenizers::Tokenizer, Pi05Error> {
-    tokenizers::Tokenizer::from_file(path).map_err(|e| Pi05Error::Tokenizer {
-        file: path.to_path_buf(),
-        detail: e.to_string(),
+    tokenizers::Tokenizer::from_file(path).map_err(|e| {
+        LoadError::Tokenizer {
+            file: path.to_path_buf(),
+            detail: e.to_string(),
+        }
+        .into()
     })
 }
 

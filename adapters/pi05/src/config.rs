@@ -19,6 +19,7 @@ use std::path::{Path, PathBuf};
 use serde_json::Value;
 
 use crate::error::Pi05Error;
+use ecovla_nn::LoadError;
 
 /// One Gemma tower (MQA: one K/V head).
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -153,7 +154,7 @@ impl Pi05Config {
     /// Reads `config.json`.
     pub fn load(path: &Path) -> Result<Self, Pi05Error> {
         let text = std::fs::read_to_string(path).map_err(|e| Pi05Error::io(path, e))?;
-        let v: Value = serde_json::from_str(&text).map_err(|e| Pi05Error::Json {
+        let v: Value = serde_json::from_str(&text).map_err(|e| LoadError::Json {
             file: path.to_path_buf(),
             detail: e.to_string(),
         })?;

@@ -4,28 +4,16 @@
 use std::path::PathBuf;
 
 use ecovla_checkpoint::CheckpointError;
-use ecovla_core::engine::EngineError;
-use ecovla_core::model::ModelError;
+use ecovla_core::{EngineError, ModelError};
+use ecovla_nn::LoadError;
 use thiserror::Error;
 
 #[derive(Debug, Error)]
 pub enum Pi05Error {
-    #[error("{}: {source}", path.display())]
-    Io {
-        path: PathBuf,
-        #[source]
-        source: std::io::Error,
-    },
-    /// A JSON file that does not parse.
-    #[error("{}: {detail}", file.display())]
-    Json { file: PathBuf, detail: String },
-    /// A key that is missing or has a value this adapter cannot take.
-    #[error("{}: key `{key}`: {detail}", file.display())]
-    Key {
-        file: PathBuf,
-        key: String,
-        detail: String,
-    },
+    /// A file of the directory that cannot be read or says something unusable (I/O, JSON,
+    /// a key, the tokenizer).
+    #[error(transparent)]
+    Load(#[from] LoadError),
     /// A file of the checkpoint layout is missing.
     #[error("{}: missing {what} (looked for {looked_for})", dir.display())]
     MissingFile {
@@ -33,8 +21,6 @@ pub enum Pi05Error {
         what: String,
         looked_for: String,
     },
-    #[error("{}: tokenizer: {detail}", file.display())]
-    Tokenizer { file: PathBuf, detail: String },
     #[error(transparent)]
     Checkpoint(#[from] CheckpointError),
     #[error(transparent)]
@@ -43,10 +29,7 @@ pub enum Pi05Error {
 
 impl Pi05Error {
     pub(crate) fn io(path: impl Into<PathBuf>, source: std::io::Error) -> Self {
-        Pi05Error::Io {
-            path: path.into(),
-            source,
-        }
+        LoadError::io(path, source).into()
     }
 
     pub(crate) fn key(
@@ -54,11 +37,13 @@ impl Pi05Error {
         key: impl Into<String>,
         detail: impl Into<String>,
     ) -> Self {
-        Pi05Error::Key {
-            file: file.into(),
-            key: key.into(),
-            detail: detail.into(),
-        }
+        LoadError::key(file, key, detail).into()
+    }
+}
+
+impl From<ecovla_kernels::TensorError> for Pi05Error {
+    fn from(e: ecovla_kernels::TensorError) -> Self {
+        Pi05Error::Model(e.into())
     }
 }
 

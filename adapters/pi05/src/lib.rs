@@ -4,12 +4,11 @@
 //! `model.safetensors` layout — or, without `model.path`, the built-in random-weight demo.
 //!
 //! ```no_run
-//! use std::sync::Arc;
 //! use ecovla_core::config::Config;
-//! use ecovla_kernels::cpu::Cpu;
+//! use ecovla_kernels::Device;
 //!
 //! let config = Config::load("configs/pi05-demo.toml".as_ref())?;
-//! let mut policy = ecovla_pi05::build_policy(&config, Arc::new(Cpu::new(None)))?;
+//! let mut policy = ecovla_pi05::build_policy(&config, Device::cpu(None))?;
 //! # Ok::<(), Box<dyn std::error::Error>>(())
 //! ```
 
@@ -21,13 +20,11 @@ pub mod model;
 pub mod norm;
 pub mod prompt;
 
-use std::sync::Arc;
-
 use ecovla_core::config::Config;
 use ecovla_core::engine::{EcoPolicy, EngineError, EngineSettings};
 use ecovla_core::model::{Backbone, Policy};
 use ecovla_core::registry::{AdapterDescriptor, AdapterEntry, AdapterInfo, AdapterOrigin};
-use ecovla_kernels::cpu::Cpu;
+use ecovla_kernels::Device;
 
 pub use checkpoint::Pi05Checkpoint;
 pub use error::Pi05Error;
@@ -66,14 +63,17 @@ pub fn entry() -> AdapterEntry {
 }
 
 /// Loads the backbone and expert of `config` (`model.path`, or the demo for `model.seed`).
-pub fn load_model(config: &Config, cpu: Arc<Cpu>) -> Result<(Pi05Backbone, Pi05Expert), Pi05Error> {
+pub fn load_model(
+    config: &Config,
+    device: &Device,
+) -> Result<(Pi05Backbone, Pi05Expert), Pi05Error> {
     let key = config.model.unnorm_key.as_deref();
     match &config.model.path {
-        Some(path) => build_model(cpu, Pi05Checkpoint::open(path, key)?),
+        Some(path) => build_model(device, Pi05Checkpoint::open(path, key)?),
         None => {
             let dims = demo::dims_from_config(config.model.demo.as_ref())?;
             let ckpt = demo::demo_checkpoint_with(config.model.seed, &dims)?;
-            let (mut backbone, expert) = build_model(cpu, ckpt)?;
+            let (mut backbone, expert) = build_model(device, ckpt)?;
             backbone.set_description(format!(
                 "π0.5 built-in demo (random weights, seed {}): same structure, {} dimensions",
                 config.model.seed,
@@ -90,14 +90,14 @@ pub fn load_model(config: &Config, cpu: Arc<Cpu>) -> Result<(Pi05Backbone, Pi05E
 
 /// The typed policy.
 #[allow(clippy::result_large_err)] // EngineError is the registry's signature
-pub fn build_pi05_policy(config: &Config, cpu: Arc<Cpu>) -> Result<Pi05Policy, EngineError> {
-    let (backbone, expert) = load_model(config, cpu.clone())?;
+pub fn build_pi05_policy(config: &Config, device: Device) -> Result<Pi05Policy, EngineError> {
+    let (backbone, expert) = load_model(config, &device)?;
     let settings = EngineSettings::from_config(config, backbone.prunable_blocks())?;
-    EcoPolicy::new(backbone, expert, cpu, settings)
+    EcoPolicy::new(backbone, expert, device, settings)
 }
 
 /// The registry's [`ecovla_core::registry::PolicyFactory`].
 #[allow(clippy::result_large_err)] // EngineError is the registry's signature
-pub fn build_policy(config: &Config, cpu: Arc<Cpu>) -> Result<Box<dyn Policy>, EngineError> {
-    Ok(Box::new(build_pi05_policy(config, cpu)?))
+pub fn build_policy(config: &Config, device: Device) -> Result<Box<dyn Policy>, EngineError> {
+    Ok(Box::new(build_pi05_policy(config, device)?))
 }

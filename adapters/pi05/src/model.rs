@@ -17,28 +17,22 @@
 //! actions as `Padded`, the reference's fixed layout (every camera slot, masked ones as all −1
 //! images, text padded to `tokenizer_max_length`, padding excluded by a key mask).
 
-use std::sync::Arc;
-
 use ecovla_checkpoint::{Checkpoint, CheckpointError};
 use ecovla_core::eap::{BlockDescriptor, PruningPattern};
 use ecovla_core::flops::{
     attention_flops, layer_flops, linear_flops, mlp_flops, LayerShape, MlpKind,
 };
 use ecovla_core::model::{
-    ActionChunk, ActionExpert, Backbone, BackboneFlops, BlockPass, FeatureView, LlmPass,
-    ModelError, ModelSummary, PrunableBlock,
+    enumerate_blocks, prepare, ActionChunk, ActionExpert, Backbone, BackboneFlops, BlockPass,
+    LlmPass, ModelError, ModelSummary, Module, ModuleVisitor, PrunableBlock,
 };
 use ecovla_core::observation::Observation;
-use ecovla_kernels::cpu::activation::{activate, Activation};
-use ecovla_kernels::cpu::attention::{Mask, PackedKv};
-use ecovla_kernels::cpu::norm::{ada_rms_norm, gated_residual_add};
-use ecovla_kernels::cpu::rope::RopeTable;
-use ecovla_kernels::cpu::{Cpu, GateActivation};
-use ecovla_kernels::tensor::Tensor;
+use ecovla_kernels::ops::{self, Activation, GateActivation, KvCache, Mask, Rope};
+use ecovla_kernels::{Device, Packing, Role, Tensor, View, Weight};
 use ecovla_nn::preprocess::resize_with_pad_signed;
 use ecovla_nn::vision::siglip::SiglipWorkspace;
 use ecovla_nn::{
-    AttentionBlock, AttentionConfig, AttentionContext, AttentionWorkspace, DecoderLayer,
+    param, AttentionBlock, AttentionConfig, AttentionContext, AttentionWorkspace, DecoderLayer,
     DecoderLayerConfig, GatedMlpBlock, LayerWorkspace, Linear, SiglipVision,
 };
 
@@ -69,21 +63,21 @@ pub struct Pi05Prepared {
     pub camera_valid: Vec<bool>,
     /// Slots run through SigLIP (Compact: the valid ones; Padded: all), in slot order.
     pub computed_slots: Vec<usize>,
-    /// `[3 × S × S]` per computed slot.
+    /// `[3 × S × S]` per computed slot (host memory: what goes up to the device).
     pub pixels: Vec<f32>,
     /// SigLIP features of the computed slots, `tokens × vision_hidden`.
-    pub features: Vec<f32>,
+    pub features: Tensor,
     /// Projector output of the computed slots, `tokens × width`.
-    pub projected: Vec<f32>,
+    pub projected: Tensor,
     /// SigLIP features of the valid cameras only (what the trigger compares).
-    pub valid_features: Vec<f32>,
+    pub valid_features: Tensor,
 }
 
-/// The backbone's output: post-RoPE K and V of every prefix layer.
-#[derive(Debug, Clone, PartialEq)]
+/// The backbone's output: post-RoPE K and V of every prefix layer, on the device.
+#[derive(Debug, Clone)]
 pub struct PrefixCache {
     /// Per layer `(k, v)`, each `tokens × head_dim` (one K/V head).
-    pub layers: Vec<(Vec<f32>, Vec<f32>)>,
+    pub layers: Vec<(Tensor, Tensor)>,
     pub tokens: usize,
     /// Valid prefix positions (the suffix positions start here).
     pub n_valid: usize,
@@ -93,11 +87,11 @@ pub struct PrefixCache {
 
 /// Vision, projector, prompt and the Gemma prefix.
 pub struct Pi05Backbone {
-    cpu: Arc<Cpu>,
+    device: Device,
     cfg: Pi05Config,
     vision: SiglipVision,
     projector: Linear,
-    embed: Tensor,
+    embed: Weight,
     layers: Vec<DecoderLayer>,
     blocks: Vec<BlockDescriptor>,
     prompt: PromptBuilder,
@@ -105,10 +99,8 @@ pub struct Pi05Backbone {
     pub layout: PrefixLayout,
     description: String,
     ws: LayerWorkspace,
-    /// One SigLIP workspace per image run in parallel.
-    vws: Vec<SiglipWorkspace>,
-    /// A one-thread context on the same ISA, for the per-image vision passes.
-    solo: Cpu,
+    /// One SigLIP workspace and output per image run in parallel.
+    vision_parts: Vec<(SiglipWorkspace, Tensor)>,
     _keep: Option<tempfile::TempDir>,
 }
 
@@ -128,8 +120,9 @@ fn gemma_shape(g: &GemmaSize) -> LayerShape {
     }
 }
 
-/// The token embedding: `embed_tokens` when present, else the tied `lm_head` (§7.20).
-fn embedding(ckpt: &Checkpoint, cfg: &Pi05Config) -> Result<Tensor, Pi05Error> {
+/// The token embedding: `embed_tokens` when present, else the tied `lm_head`
+/// (`docs/checkpoints.md`).
+fn embedding(ckpt: &Checkpoint, cfg: &Pi05Config) -> Result<Weight, Pi05Error> {
     let embed = format!("{PALIGEMMA}.model.language_model.embed_tokens.weight");
     let head = format!("{PALIGEMMA}.lm_head.weight");
     let name = if ckpt.contains(&embed) {
@@ -142,13 +135,17 @@ fn embedding(ckpt: &Checkpoint, cfg: &Pi05Config) -> Result<Tensor, Pi05Error> {
             names: vec![format!("{embed} (or the tied {head})")],
         }));
     };
-    ckpt.weight(&name, &[cfg.vocab, cfg.prefix.width])?;
-    Ok(ckpt.get(&name)?.clone())
+    Ok(param::load(
+        ckpt,
+        &name,
+        &[cfg.vocab, cfg.prefix.width],
+        Role::Table,
+    )?)
 }
 
-/// Builds the backbone and the expert of a checkpoint.
+/// Builds the backbone and the expert of a checkpoint, prepared for `device`.
 pub fn build_model(
-    cpu: Arc<Cpu>,
+    device: &Device,
     ckpt: Pi05Checkpoint,
 ) -> Result<(Pi05Backbone, Pi05Expert), Pi05Error> {
     let cfg = ckpt.config.clone();
@@ -167,7 +164,7 @@ pub fn build_model(
     )?;
     let embed = embedding(m, &cfg)?;
     let lcfg = gemma_layer_cfg(&cfg.prefix);
-    let layers = (0..cfg.prefix.depth)
+    let mut layers = (0..cfg.prefix.depth)
         .map(|l| {
             DecoderLayer::load(
                 m,
@@ -177,11 +174,8 @@ pub fn build_model(
             )
         })
         .collect::<Result<Vec<_>, _>>()?;
-    let blocks = layers
-        .iter()
-        .flat_map(|l| [l.attn.descriptor().clone(), l.mlp.descriptor().clone()])
-        .collect();
-    let expert = Pi05Expert::load(cpu.clone(), m, &cfg, &ckpt.norm)?;
+    let blocks = enumerate_blocks(&mut layers)?;
+    let expert = Pi05Expert::load(device, m, &cfg, &ckpt.norm)?;
     let prompt = PromptBuilder::new(
         ckpt.tokenizer,
         ckpt.tokenizer_file.clone(),
@@ -202,10 +196,8 @@ pub fn build_model(
         expert.robot_dim,
         cfg.num_steps
     );
-    let solo = Cpu::with_isa(cpu.isa(), Some(1))
-        .map_err(ModelError::kernel("the one-thread vision context"))?;
-    let backbone = Pi05Backbone {
-        cpu,
+    let mut backbone = Pi05Backbone {
+        device: device.clone(),
         vision,
         projector,
         embed,
@@ -216,11 +208,13 @@ pub fn build_model(
         layout: PrefixLayout::Compact,
         description,
         ws: LayerWorkspace::default(),
-        vws: Vec::new(),
-        solo,
+        vision_parts: Vec::new(),
         _keep: ckpt._keep,
         cfg,
     };
+    // The prefix is pruned (kept rows gathered per call) and the vision tower runs once per
+    // camera per step: their weights are read in place.
+    prepare(&mut backbone, device, Packing::InPlace)?;
     Ok((backbone, expert))
 }
 
@@ -262,19 +256,17 @@ impl Pi05Backbone {
         s
     }
 
-    /// The prefix rows (`tokens × width`), their validity, from a prepared observation.
-    fn assemble(&self, p: &Pi05Prepared) -> Result<(Vec<f32>, Vec<bool>), ModelError> {
+    /// The prefix rows (`tokens × width`: image tokens, then text embeddings × √width) into
+    /// `x`, and their validity.
+    fn assemble(&self, p: &Pi05Prepared, x: &mut Tensor) -> Result<Vec<bool>, ModelError> {
         let w = self.cfg.prefix.width;
         let n = self.patches();
-        let mut x = p.projected.clone();
         let mut valid: Vec<bool> = p
             .computed_slots
             .iter()
             .flat_map(|&s| std::iter::repeat_n(p.camera_valid[s], n))
             .collect();
-        let scale = (w as f32).sqrt();
-        let view = self.embed.weight_view().expect("float checked at load");
-        let mut row = vec![0.0f32; w];
+        let mut ids = Vec::with_capacity(p.tokens.ids.len());
         for (&id, &v) in p.tokens.ids.iter().zip(&p.tokens.valid) {
             if !v && self.layout == PrefixLayout::Compact {
                 continue;
@@ -286,11 +278,24 @@ impl Pi05Backbone {
                     found: id.to_string(),
                 });
             }
-            view.read_into(id as usize * w, &mut row);
-            x.extend(row.iter().map(|v| v * scale));
+            ids.push(id);
             valid.push(v);
         }
-        Ok((x, valid))
+        let image_rows = p.projected.view().row_count();
+        let dev = &self.device;
+        x.resize(dev, &[image_rows + ids.len(), w])?;
+        ops::copy(dev, p.projected.view(), x.rows_mut(0..image_rows)?)
+            .map_err(ModelError::kernel("prefix.image_tokens"))?;
+        let scale = (w as f32).sqrt();
+        ops::embedding(
+            dev,
+            &self.embed,
+            &ids,
+            Some(scale),
+            x.rows_mut(image_rows..valid.len())?,
+        )
+        .map_err(ModelError::kernel("prefix.embed_tokens"))?;
+        Ok(valid)
     }
 
     /// Prompt tokens, SigLIP features and their projection for one observation.
@@ -341,52 +346,48 @@ impl Pi05Backbone {
             .collect();
         let size = self.cfg.image_size;
         let px = 3 * size * size;
-        let (n, dv, w) = (
-            self.patches(),
-            self.cfg.vision.hidden,
-            self.cfg.prefix.width,
-        );
+        let (n, dv) = (self.patches(), self.cfg.vision.hidden);
         let mut pixels = vec![-1.0f32; computed_slots.len() * px];
-        let mut features = vec![0.0f32; computed_slots.len() * n * dv];
         for (i, &s) in computed_slots.iter().enumerate() {
             if camera_valid[s] {
                 resize_with_pad_signed(&obs.images[s], size, &mut pixels[i * px..(i + 1) * px]);
             }
         }
-        // Several cameras on several threads: one image per thread, each on a one-thread
-        // context (SigLIP's GEMMs at M = 256 scale poorly across threads; whole images
-        // scale well). The kernels' results do not depend on the thread count.
+        // Several cameras: one image per part (on the CPU, one per thread on one-thread
+        // devices — SigLIP's M = 256 GEMMs scale poorly across threads, whole images well).
+        // The ops' results do not depend on the thread count.
         let images = computed_slots.len();
-        if images > 1 && self.cpu.threads() > 1 {
-            self.vws.resize_with(images, SiglipWorkspace::default);
-            let (vision, solo) = (&self.vision, &self.solo);
-            let results: Vec<Result<(), ModelError>> = self.cpu.pool().install(|| {
-                use rayon::prelude::*;
-                pixels
-                    .par_chunks(px)
-                    .zip(features.par_chunks_mut(n * dv))
-                    .zip(self.vws.par_iter_mut())
-                    .map(|((img, out), ws)| vision.forward(solo, img, ws, out))
-                    .collect()
-            });
-            results.into_iter().collect::<Result<(), _>>()?;
-        } else {
-            self.vws.resize_with(1, SiglipWorkspace::default);
-            for (img, out) in pixels.chunks(px).zip(features.chunks_mut(n * dv)) {
-                self.vision.forward(&self.cpu, img, &mut self.vws[0], out)?;
+        self.vision_parts.resize_with(images, Default::default);
+        let dev = &self.device;
+        let vision = &self.vision;
+        let parts: Vec<_> = pixels
+            .chunks(px)
+            .zip(self.vision_parts.iter_mut())
+            .collect();
+        let results: Vec<Result<(), ModelError>> = dev.map_parts(parts, |d, (img, (ws, out))| {
+            out.resize(d, &[n, dv])?;
+            vision.forward(d, View::host(img, size)?, ws, out.view_mut())
+        });
+        results.into_iter().collect::<Result<(), _>>()?;
+        let rows = images * n;
+        let mut features = Tensor::zeros(dev, &[rows, dv])?;
+        let valid_count = computed_slots.iter().filter(|&&s| camera_valid[s]).count();
+        let mut valid_features = Tensor::zeros(dev, &[valid_count * n, dv])?;
+        let mut v = 0;
+        for (i, &s) in computed_slots.iter().enumerate() {
+            let out = self.vision_parts[i].1.view();
+            ops::copy(dev, out, features.rows_mut(i * n..(i + 1) * n)?)
+                .map_err(ModelError::kernel("vision.features"))?;
+            if camera_valid[s] {
+                ops::copy(dev, out, valid_features.rows_mut(v * n..(v + 1) * n)?)
+                    .map_err(ModelError::kernel("vision.features"))?;
+                v += 1;
             }
         }
-        let rows = computed_slots.len() * n;
-        let mut projected = vec![0.0f32; rows * w];
+        let mut projected = Tensor::zeros(dev, &[rows, self.cfg.prefix.width])?;
         self.projector
-            .forward(&self.cpu, &features, rows, None, &mut projected)
+            .forward(dev, features.view(), None, projected.view_mut())
             .map_err(ModelError::kernel("multi_modal_projector"))?;
-        let valid_features = computed_slots
-            .iter()
-            .enumerate()
-            .filter(|(_, &s)| camera_valid[s])
-            .flat_map(|(i, _)| features[i * n * dv..(i + 1) * n * dv].iter().copied())
-            .collect();
         Ok(Pi05Prepared {
             tokens,
             normalized_state,
@@ -405,10 +406,12 @@ impl Pi05Backbone {
         p: &Pi05Prepared,
         mut pass: LlmPass<'_>,
     ) -> Result<PrefixCache, ModelError> {
-        let (mut x, valid) = self.assemble(p)?;
+        let mut x = Tensor::default();
+        let valid = self.assemble(p, &mut x)?;
         let s = valid.len();
         let positions = positions_from_mask(&valid);
-        let rope = RopeTable::new(&positions, self.cfg.prefix.head_dim, ROPE_THETA)
+        let dev = &self.device;
+        let rope = Rope::new(dev, &positions, self.cfg.prefix.head_dim, ROPE_THETA)
             .map_err(ModelError::kernel("prefix.rope"))?;
         let padded = self.layout == PrefixLayout::Padded;
         let mut ctx = AttentionContext::new(Some(&rope), Mask::Full);
@@ -416,9 +419,8 @@ impl Pi05Backbone {
             ctx.key_valid = Some(&valid);
         }
         let mut layers = Vec::with_capacity(self.layers.len());
-        for (l, layer) in self.layers.iter().enumerate() {
-            let (a, m) = pass.layer(2 * l);
-            layer.forward(&self.cpu, &mut x, s, &ctx, a, m, &mut self.ws)?;
+        for layer in &self.layers {
+            layer.forward(dev, &mut x, &ctx, &mut pass, &mut self.ws)?;
             layers.push((self.ws.attention.k.clone(), self.ws.attention.v.clone()));
         }
         Ok(PrefixCache {
@@ -430,23 +432,26 @@ impl Pi05Backbone {
     }
 }
 
+impl Module for Pi05Backbone {
+    fn visit(&mut self, v: &mut dyn ModuleVisitor) -> Result<(), ModelError> {
+        self.vision.visit(v)?;
+        self.projector.visit(v)?;
+        self.embed.visit(v)?;
+        self.layers.visit(v)
+    }
+}
+
 impl Backbone for Pi05Backbone {
     type Prepared = Pi05Prepared;
     type Output = PrefixCache;
 
     fn prepare(&mut self, obs: &Observation) -> Result<Pi05Prepared, ModelError> {
-        // On the pool, so the kernels' parallel loops do not cross threads (`Cpu::pool`).
-        let cpu = self.cpu.clone();
-        cpu.pool().install(|| self.encode(obs))
+        let device = self.device.clone();
+        device.install(|| self.encode(obs))
     }
 
-    fn vision_features<'a>(&self, p: &'a Pi05Prepared) -> FeatureView<'a> {
-        let dim = self.cfg.vision.hidden;
-        FeatureView {
-            data: &p.valid_features,
-            tokens: p.valid_features.len() / dim,
-            dim,
-        }
+    fn vision_features<'a>(&self, p: &'a Pi05Prepared) -> View<'a> {
+        p.valid_features.view()
     }
 
     fn prunable_blocks(&self) -> &[BlockDescriptor] {
@@ -454,9 +459,8 @@ impl Backbone for Pi05Backbone {
     }
 
     fn forward(&mut self, p: &Pi05Prepared, pass: LlmPass<'_>) -> Result<PrefixCache, ModelError> {
-        // On the pool, so the kernels' parallel loops do not cross threads (`Cpu::pool`).
-        let cpu = self.cpu.clone();
-        cpu.pool().install(|| self.prefix(p, pass))
+        let device = self.device.clone();
+        device.install(|| self.prefix(p, pass))
     }
 
     fn flops(&self, p: &Pi05Prepared, pattern: Option<&PruningPattern>) -> BackboneFlops {
@@ -464,11 +468,23 @@ impl Backbone for Pi05Backbone {
             PrefixLayout::Compact => p.tokens.n_valid(),
             PrefixLayout::Padded => p.tokens.ids.len(),
         };
-        let kept = |b: usize| pattern.and_then(|p| p.kept(b)).map(<[u32]>::len);
+        let kept = |b: &dyn PrunableBlock| {
+            pattern
+                .zip(b.id())
+                .and_then(|(p, id)| p.kept(id.index()))
+                .map(<[u32]>::len)
+        };
+        let kept_per_layer: Vec<(Option<usize>, Option<usize>)> = self
+            .layers
+            .iter()
+            .map(|l| (kept(&l.attn), kept(&l.mlp)))
+            .collect();
         let slots = p.computed_slots.len();
         BackboneFlops {
             vision: vision_flops(&self.cfg, slots),
-            llm: prefix_flops(&self.cfg.prefix, slots * self.patches(), text, kept),
+            llm: prefix_flops(&self.cfg.prefix, slots * self.patches(), text, |l| {
+                kept_per_layer[l]
+            }),
         }
     }
 
@@ -513,27 +529,13 @@ impl Backbone for Pi05Backbone {
             "tokens.ids",
             Tensor::from_i64(vec![n_tok], &p.tokens.ids[..n_tok]),
         );
-        let (dv, w) = (self.cfg.vision.hidden, self.cfg.prefix.width);
-        push(
-            "vision.features",
-            Tensor::from_f32(vec![p.features.len() / dv, dv], &p.features),
-        );
-        push(
-            "projector.out",
-            Tensor::from_f32(vec![p.projected.len() / w, w], &p.projected),
-        );
-        let hd = self.cfg.prefix.head_dim;
+        push("vision.features", Ok(p.features.clone()));
+        push("projector.out", Ok(p.projected.clone()));
         if let (Some(first), Some(last)) = (out.layers.first(), out.layers.last()) {
             let last_l = out.layers.len() - 1;
             for (l, (k, vv)) in [(0, first), (last_l, last)] {
-                push(
-                    &format!("prefix.kv.layer{l}.k"),
-                    Tensor::from_f32(vec![out.tokens, hd], k),
-                );
-                push(
-                    &format!("prefix.kv.layer{l}.v"),
-                    Tensor::from_f32(vec![out.tokens, hd], vv),
-                );
+                push(&format!("prefix.kv.layer{l}.k"), Ok(k.clone()));
+                push(&format!("prefix.kv.layer{l}.v"), Ok(vv.clone()));
             }
         }
         v
@@ -551,25 +553,26 @@ pub fn vision_flops(cfg: &Pi05Config, slots: usize) -> u64 {
         )
 }
 
-/// The Gemma prefix over `image_tokens + text` tokens: the embedding scale, each layer (its
-/// attention with `kept(2l)` query heads, its MLP with `kept(2l+1)` channels; `None`: all)
-/// and its two norms.
+/// The Gemma prefix over `image_tokens + text` tokens: the embedding scale, each layer
+/// `l` (its attention with `kept(l).0` query heads, its MLP with `kept(l).1` channels;
+/// `None`: all) and its two norms.
 pub fn prefix_flops(
     g: &GemmaSize,
     image_tokens: usize,
     text: usize,
-    kept: impl Fn(usize) -> Option<usize>,
+    kept: impl Fn(usize) -> (Option<usize>, Option<usize>),
 ) -> u64 {
     let shape = gemma_shape(g);
     let seq = image_tokens + text;
     (0..g.depth)
         .map(|l| {
+            let (heads, channels) = kept(l);
             layer_flops(
                 &shape,
                 seq,
                 seq,
-                kept(2 * l).unwrap_or(g.heads),
-                kept(2 * l + 1).unwrap_or(g.mlp),
+                heads.unwrap_or(g.heads),
+                channels.unwrap_or(g.mlp),
             ) + 2 * (seq * g.width) as u64
         })
         .sum::<u64>()
@@ -605,23 +608,36 @@ struct ExpertLayer {
     mlp: GatedMlpBlock,
 }
 
-/// Per Euler step: `[scale | shift | gate]` of every norm (2 per layer, then the final).
+impl Module for ExpertLayer {
+    fn visit(&mut self, v: &mut dyn ModuleVisitor) -> Result<(), ModelError> {
+        self.attn.visit(v)?;
+        self.mlp.visit(v)
+    }
+}
+
+/// Per Euler step: the `[scale; shift; gate]` rows (`3 × width`) of every norm (2 per
+/// layer, then the final), on the device.
 struct StepModulation {
     t: f32,
-    norms: Vec<Vec<f32>>,
+    norms: Vec<Tensor>,
+}
+
+/// `[scale; shift; gate]` of one adaRMS modulation (`3 × width`).
+fn modulation(m: &Tensor) -> Result<[View<'_>; 3], ModelError> {
+    Ok([m.rows(0..1)?, m.rows(1..2)?, m.rows(2..3)?])
 }
 
 /// The per-prediction state of the expert's Euler steps (see [`Pi05Expert::suffix_pass`]).
 struct SuffixPass {
-    rope: RopeTable,
-    /// Per layer, the prefix K/V cache packed for the attention kernel.
-    prefix_kv: Vec<PackedKv>,
+    rope: Rope,
+    /// Per layer, the prefix K/V cache packed for the attention op.
+    prefix_kv: Vec<KvCache>,
     key_valid: Option<Vec<bool>>,
-    hs: Vec<f32>,
-    normed: Vec<f32>,
-    branch: Vec<f32>,
+    hs: Tensor,
+    normed: Tensor,
+    branch: Tensor,
     attn: AttentionWorkspace,
-    scratch: Vec<f32>,
+    scratch: Tensor,
 }
 
 /// What one sampling run produced.
@@ -636,7 +652,7 @@ pub struct Sample {
 
 /// The flow-matching action expert.
 pub struct Pi05Expert {
-    cpu: Arc<Cpu>,
+    device: Device,
     size: GemmaSize,
     layers: Vec<ExpertLayer>,
     action_in: Linear,
@@ -689,7 +705,7 @@ fn splitmix(state: &mut u64) -> u64 {
 
 impl Pi05Expert {
     fn load(
-        cpu: Arc<Cpu>,
+        device: &Device,
         m: &Checkpoint,
         cfg: &Pi05Config,
         norm: &NormStats,
@@ -740,44 +756,51 @@ impl Pi05Expert {
         let mut action_out = Linear::load(m, "action_out_proj", model_dim, w, true)?;
         // The expert is never pruned and runs 10 × its layers per chunk at M = horizon
         // rows: its weights are packed once here instead of on every call.
-        let prepack = || ModelError::kernel("expert.prepack");
-        for layer in &mut layers {
-            layer.attn.prepack(&cpu).map_err(prepack())?;
-            layer.mlp.prepack(&cpu).map_err(prepack())?;
-        }
-        action_in.prepack(&cpu).map_err(prepack())?;
-        action_out.prepack(&cpu).map_err(prepack())?;
-        let time_in = Linear::load(m, "time_mlp_in", w, w, true)?;
-        let time_out = Linear::load(m, "time_mlp_out", w, w, true)?;
+        prepare(&mut layers, device, Packing::Pack)?;
+        prepare(&mut action_in, device, Packing::Pack)?;
+        prepare(&mut action_out, device, Packing::Pack)?;
+        // The time path runs at load only: its weights are read in place.
+        let mut time_in = Linear::load(m, "time_mlp_in", w, w, true)?;
+        let mut time_out = Linear::load(m, "time_mlp_out", w, w, true)?;
+        prepare(&mut time_in, device, Packing::InPlace)?;
+        prepare(&mut time_out, device, Packing::InPlace)?;
+        prepare(&mut norms, device, Packing::InPlace)?;
         let robot_dim = cfg
             .action_dim
             .unwrap_or(norm.actions.q01.len())
             .min(model_dim);
         let mut steps = Vec::new();
+        let kerr = |what: &'static str| ModelError::kernel(what);
         for t in euler_times(cfg.num_steps) {
             let te = time_embedding(t, w, cfg.min_period, cfg.max_period);
-            let mut h = vec![0.0f32; w];
+            let mut h = Tensor::zeros(device, &[1, w]).map_err(ModelError::from)?;
             time_in
-                .forward(&cpu, &te, 1, None, &mut h)
-                .map_err(ModelError::kernel("time_mlp_in"))?;
-            activate(&cpu, Activation::Silu, &mut h);
-            let mut c = vec![0.0f32; w];
+                .forward(
+                    device,
+                    View::host(&te, w).map_err(ModelError::from)?,
+                    None,
+                    h.view_mut(),
+                )
+                .map_err(kerr("time_mlp_in"))?;
+            ops::activate(device, Activation::Silu, h.view_mut()).map_err(kerr("time_mlp_in"))?;
+            let mut c = Tensor::zeros(device, &[1, w]).map_err(ModelError::from)?;
             time_out
-                .forward(&cpu, &h, 1, None, &mut c)
-                .map_err(ModelError::kernel("time_mlp_out"))?;
-            activate(&cpu, Activation::Silu, &mut c);
+                .forward(device, h.view(), None, c.view_mut())
+                .map_err(kerr("time_mlp_out"))?;
+            ops::activate(device, Activation::Silu, c.view_mut()).map_err(kerr("time_mlp_out"))?;
             let mods = norms
                 .iter()
                 .map(|d| {
-                    let mut o = vec![0.0f32; 3 * w];
-                    d.forward(&cpu, &c, 1, None, &mut o).map(|_| o)
+                    let mut o = Tensor::zeros(device, &[3, w])?;
+                    d.forward(device, c.view(), None, o.view_mut().reshape(1, 3 * w)?)
+                        .map_err(kerr("adarms.dense"))?;
+                    Ok(o)
                 })
-                .collect::<Result<Vec<_>, _>>()
-                .map_err(ModelError::kernel("adarms.dense"))?;
+                .collect::<Result<Vec<_>, ModelError>>()?;
             steps.push(StepModulation { t, norms: mods });
         }
         Ok(Self {
-            cpu,
+            device: device.clone(),
             size: e,
             layers,
             action_in,
@@ -827,11 +850,12 @@ impl Pi05Expert {
 
     /// What every Euler step of one prediction shares: the suffix positions' RoPE table
     /// (`n_valid_prefix + 0..H`, the same at every step), the prefix K/V cache packed for
-    /// the attention kernel (once, not at each of the steps), the key mask, the buffers.
+    /// the attention op (once, not at each of the steps), the key mask, the buffers.
     fn suffix_pass(&self, cache: &PrefixCache) -> Result<SuffixPass, ModelError> {
         let (h, w) = (self.horizon, self.size.width);
+        let dev = &self.device;
         let positions: Vec<i64> = (0..h as i64).map(|i| cache.n_valid as i64 + i).collect();
-        let rope = RopeTable::new(&positions, self.size.head_dim, ROPE_THETA)
+        let rope = Rope::new(dev, &positions, self.size.head_dim, ROPE_THETA)
             .map_err(ModelError::kernel("expert.rope"))?;
         let key_valid = cache.key_valid.as_ref().map(|kv| {
             let mut v = kv.clone();
@@ -841,18 +865,18 @@ impl Pi05Expert {
         let prefix_kv = cache
             .layers
             .iter()
-            .map(|(k, v)| PackedKv::pack(&self.cpu, 1, self.size.head_dim, k, v, cache.tokens))
+            .map(|(k, v)| KvCache::pack(dev, 1, self.size.head_dim, k.view(), v.view()))
             .collect::<Result<_, _>>()
             .map_err(ModelError::kernel("expert.prefix_kv"))?;
         Ok(SuffixPass {
             rope,
             prefix_kv,
             key_valid,
-            hs: vec![0.0; h * w],
-            normed: vec![0.0; h * w],
-            branch: vec![0.0; h * w],
+            hs: Tensor::zeros(dev, &[h, w])?,
+            normed: Tensor::zeros(dev, &[h, w])?,
+            branch: Tensor::zeros(dev, &[h, w])?,
             attn: AttentionWorkspace::default(),
-            scratch: Vec::new(),
+            scratch: Tensor::default(),
         })
     }
 
@@ -860,12 +884,11 @@ impl Pi05Expert {
     fn velocity(
         &self,
         k: usize,
-        x: &[f32],
+        x: &Tensor,
         pass: &mut SuffixPass,
-        v: &mut [f32],
+        v: &mut Tensor,
     ) -> Result<(), ModelError> {
-        let (h, w) = (self.horizon, self.size.width);
-        let cpu = &self.cpu;
+        let dev = &self.device;
         let step = &self.steps[k];
         let SuffixPass {
             rope,
@@ -878,7 +901,7 @@ impl Pi05Expert {
             scratch,
         } = pass;
         self.action_in
-            .forward(cpu, x, h, None, hs)
+            .forward(dev, x.view(), None, hs.view_mut())
             .map_err(ModelError::kernel("action_in_proj"))?;
         let err = |what: &'static str| ModelError::kernel(format!("expert.{what}"));
         for (l, layer) in self.layers.iter().enumerate() {
@@ -889,25 +912,38 @@ impl Pi05Expert {
                 prefix_kv: Some(&prefix_kv[l]),
                 scale: None,
             };
-            let m = &step.norms[2 * l];
-            ada_rms_norm(cpu, hs, w, &m[..w], &m[w..2 * w], RMS_EPS, normed)
+            let [scale, shift, gate] = modulation(&step.norms[2 * l])?;
+            ops::ada_rms_norm(dev, hs.view(), scale, shift, RMS_EPS, normed.view_mut())
                 .map_err(err("input_layernorm"))?;
-            layer
-                .attn
-                .forward(cpu, normed, h, &ctx, BlockPass::Dense, attn, branch)?;
-            gated_residual_add(cpu, hs, branch, &m[2 * w..], w).map_err(err("attn.gate"))?;
-            let m = &step.norms[2 * l + 1];
-            ada_rms_norm(cpu, hs, w, &m[..w], &m[w..2 * w], RMS_EPS, normed)
+            layer.attn.forward(
+                dev,
+                normed.view(),
+                &ctx,
+                BlockPass::Dense,
+                attn,
+                branch.view_mut(),
+            )?;
+            ops::gated_residual_add(dev, hs.view_mut(), branch.view(), gate)
+                .map_err(err("attn.gate"))?;
+            let [scale, shift, gate] = modulation(&step.norms[2 * l + 1])?;
+            ops::ada_rms_norm(dev, hs.view(), scale, shift, RMS_EPS, normed.view_mut())
                 .map_err(err("post_attention_layernorm"))?;
-            layer
-                .mlp
-                .forward(cpu, normed, h, BlockPass::Dense, scratch, branch)?;
-            gated_residual_add(cpu, hs, branch, &m[2 * w..], w).map_err(err("mlp.gate"))?;
+            layer.mlp.forward(
+                dev,
+                normed.view(),
+                BlockPass::Dense,
+                scratch,
+                branch.view_mut(),
+            )?;
+            ops::gated_residual_add(dev, hs.view_mut(), branch.view(), gate)
+                .map_err(err("mlp.gate"))?;
         }
         let m = step.norms.last().expect("final norm");
-        ada_rms_norm(cpu, hs, w, &m[..w], &m[w..2 * w], RMS_EPS, normed).map_err(err("norm"))?;
+        let [scale, shift, _] = modulation(m)?;
+        ops::ada_rms_norm(dev, hs.view(), scale, shift, RMS_EPS, normed.view_mut())
+            .map_err(err("norm"))?;
         self.action_out
-            .forward(cpu, normed, h, None, v)
+            .forward(dev, normed.view(), None, v.view_mut())
             .map_err(ModelError::kernel("action_out_proj"))
     }
 
@@ -918,19 +954,21 @@ impl Pi05Expert {
         noise: Vec<f32>,
     ) -> Result<Sample, ModelError> {
         let dt = (-1.0 / self.steps.len() as f64) as f32;
+        let dev = &self.device;
         let mut pass = self.suffix_pass(cache)?;
-        let mut x = noise.clone();
-        let mut v = vec![0.0f32; x.len()];
+        let shape = [self.horizon, self.model_dim];
+        let mut x = Tensor::from_f32(shape.to_vec(), &noise)?.to_device(dev);
+        let mut v = Tensor::zeros(dev, &shape)?;
         let mut velocity0 = Vec::new();
         for k in 0..self.steps.len() {
             self.velocity(k, &x, &mut pass, &mut v)?;
-            x.iter_mut().zip(&v).for_each(|(a, b)| *a += dt * b);
+            ops::axpy(dev, dt, v.view(), x.view_mut()).map_err(ModelError::kernel("euler"))?;
             if k == 0 {
-                velocity0 = v.clone();
+                velocity0 = v.to_f32_vec()?;
             }
         }
         Ok(Sample {
-            normalized: x,
+            normalized: x.to_f32_vec()?,
             velocity0,
             noise,
         })
@@ -964,10 +1002,8 @@ impl ActionExpert for Pi05Expert {
             Some(n) => n,
             None => self.draw_noise(),
         };
-        let cpu = self.cpu.clone();
-        let sample = cpu
-            .pool()
-            .install(|| self.sample_with_noise(cache, noise))?;
+        let device = self.device.clone();
+        let sample = device.install(|| self.sample_with_noise(cache, noise))?;
         let chunk = self.finish(&sample.normalized);
         self.last = Some(sample);
         Ok(chunk)
@@ -1005,7 +1041,7 @@ impl ActionExpert for Pi05Expert {
                 found: format!("{} {shape:?}", noise.dtype().name()),
             });
         }
-        self.set_next_noise(noise.to_f32_vec())
+        self.set_next_noise(noise.to_f32_vec()?)
     }
 
     fn intermediates(&self, _: &PrefixCache) -> Vec<(String, Tensor)> {
@@ -1025,5 +1061,13 @@ impl ActionExpert for Pi05Expert {
                 .map(|t| (n.to_string(), t))
         })
         .collect()
+    }
+}
+
+impl Module for Pi05Expert {
+    fn visit(&mut self, v: &mut dyn ModuleVisitor) -> Result<(), ModelError> {
+        self.layers.visit(v)?;
+        self.action_in.visit(v)?;
+        self.action_out.visit(v)
     }
 }

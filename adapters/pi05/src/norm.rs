@@ -17,6 +17,7 @@ use ecovla_checkpoint::Checkpoint;
 use serde_json::Value;
 
 use crate::error::Pi05Error;
+use ecovla_nn::LoadError;
 
 /// Which formula (the two differ only in the denominator's epsilon).
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -99,7 +100,7 @@ impl NormStats {
     /// openpi `norm_stats.json`.
     pub fn from_openpi_json(path: &Path) -> Result<Self, Pi05Error> {
         let text = std::fs::read_to_string(path).map_err(|e| Pi05Error::io(path, e))?;
-        let v: Value = serde_json::from_str(&text).map_err(|e| Pi05Error::Json {
+        let v: Value = serde_json::from_str(&text).map_err(|e| LoadError::Json {
             file: path.to_path_buf(),
             detail: e.to_string(),
         })?;
@@ -140,8 +141,8 @@ impl NormStats {
                     return Ok(None);
                 }
                 let q = Quantiles {
-                    q01: ckpt.get(&a)?.to_f32_vec(),
-                    q99: ckpt.get(&b)?.to_f32_vec(),
+                    q01: ckpt.get(&a)?.to_f32_vec()?,
+                    q99: ckpt.get(&b)?.to_f32_vec()?,
                     convention: QuantileConvention::LeRobot,
                 };
                 check_len(path, name, &q)?;

@@ -11,6 +11,7 @@
 use std::path::PathBuf;
 
 use crate::error::Pi05Error;
+use ecovla_nn::LoadError;
 
 /// The 256-bin index of one normalized state value: `np.digitize(x, bins) − 1` with
 /// `bins = linspace(−1, 1, 257)[:−1]` (exact binary fractions `−1 + j/128`).
@@ -64,7 +65,7 @@ impl PromptBuilder {
         let enc = self
             .tokenizer
             .encode(text, special)
-            .map_err(|e| Pi05Error::Tokenizer {
+            .map_err(|e| LoadError::Tokenizer {
                 file: self.file.clone(),
                 detail: format!("encoding {text:?}: {e}"),
             })?;

@@ -3,11 +3,10 @@
 //! same sequence (2 cameras at 224 px, the same prompt tokens, 50 actions, 10 steps).
 
 use std::path::Path;
-use std::sync::Arc;
 
 use ecovla_core::config::Config;
 use ecovla_episode::{SyntheticConfig, SyntheticEpisode};
-use ecovla_kernels::cpu::Cpu;
+use ecovla_kernels::Device;
 use ecovla_pi05::config::{GemmaSize, Pi05Config};
 use ecovla_pi05::model::{expert_flops, prefix_flops, vision_flops};
 
@@ -16,7 +15,7 @@ fn the_mini_bench_model_has_the_full_size_prefix_share() {
     let path = Path::new(env!("CARGO_MANIFEST_DIR")).join("../../configs/bench/pi05-mini.toml");
     let mut config = Config::load(&path).unwrap();
     config.pruning.method = ecovla_core::config::PruningMethod::None;
-    let mut policy = ecovla_pi05::build_policy(&config, Arc::new(Cpu::new(Some(2)))).unwrap();
+    let mut policy = ecovla_pi05::build_policy(&config, Device::cpu(Some(2))).unwrap();
     let frame = SyntheticEpisode::new(SyntheticConfig::standard(0)).frame(0);
     let f = policy.step(&frame).unwrap().report.flops_detail;
     let mini = f.llm as f64 / (f.vision + f.llm + f.expert) as f64;
@@ -42,11 +41,11 @@ fn the_mini_bench_model_has_the_full_size_prefix_share() {
         head_dim: llm.head_dim(),
     };
     let text = (1..=200)
-        .find(|&t| prefix_flops(&mini_prefix, image_tokens, t, |_| None) == f.llm)
+        .find(|&t| prefix_flops(&mini_prefix, image_tokens, t, |_| (None, None)) == f.llm)
         .expect("the prompt length is recoverable from the step's FLOPs");
     let (v, l, e) = (
         vision_flops(&full, 2),
-        prefix_flops(&full.prefix, image_tokens, text, |_| None),
+        prefix_flops(&full.prefix, image_tokens, text, |_| (None, None)),
         expert_flops(&full.expert, 50, image_tokens + text, 32, 10),
     );
     let full_share = l as f64 / (v + l + e) as f64;

@@ -2,13 +2,11 @@
 //! flow-matching expert (written from `vla-architectures.md` §2.3–§2.5, reading the tensors by
 //! their checkpoint names), plus layout equivalence, determinism, sparsity and snapshots.
 
-use std::sync::Arc;
-
 use ecovla_checkpoint::{Checkpoint, LoadOptions, NameRemap};
-use ecovla_core::eap::{GroupStructure, PruningPattern};
+use ecovla_core::eap::{DevicePattern, GroupStructure, PruningPattern};
 use ecovla_core::model::{ActionExpert, Backbone, LlmPass};
 use ecovla_core::observation::{Observation, RgbImage};
-use ecovla_kernels::cpu::Cpu;
+use ecovla_kernels::{Device, Tensor};
 use ecovla_pi05::demo::{write_demo, DEMO_DIMS};
 use ecovla_pi05::model::{euler_times, time_embedding};
 use ecovla_pi05::{build_model, Pi05Backbone, Pi05Checkpoint, Pi05Expert, PrefixLayout};
@@ -45,7 +43,7 @@ fn fixture(seed: u64) -> Fixture {
     let dir = tempfile::tempdir().unwrap();
     write_demo(dir.path(), seed, &DEMO_DIMS).unwrap();
     let ckpt = Pi05Checkpoint::open(dir.path(), None).unwrap();
-    let (backbone, expert) = build_model(Arc::new(Cpu::new(Some(2))), ckpt).unwrap();
+    let (backbone, expert) = build_model(&Device::cpu(Some(2)), ckpt).unwrap();
     let opts = LoadOptions::default().remap(NameRemap::new().strip_prefix("model."));
     let weights = Checkpoint::open_with(dir.path().join("model.safetensors"), &opts).unwrap();
     Fixture {
@@ -66,6 +64,7 @@ impl R<'_> {
             .get(n)
             .unwrap()
             .to_f32_vec()
+            .unwrap()
             .into_iter()
             .map(f64::from)
             .collect()
@@ -322,7 +321,13 @@ fn prefix_and_euler_loop_match_the_naive_f64_reference() {
     // Reference prefix input: the Rust projector output (SigLIP and the projector are
     // checked in ecovla-core) + the valid text tokens' embeddings × √width.
     let embed = r.w("paligemma_with_expert.paligemma.lm_head.weight");
-    let mut x: Vec<f64> = p.projected.iter().map(|v| *v as f64).collect();
+    let mut x: Vec<f64> = p
+        .projected
+        .to_f32_vec()
+        .unwrap()
+        .iter()
+        .map(|v| *v as f64)
+        .collect();
     let scale = (g.width as f32).sqrt() as f64;
     for (&id, &v) in p.tokens.ids.iter().zip(&p.tokens.valid) {
         if v {
@@ -336,8 +341,8 @@ fn prefix_and_euler_loop_match_the_naive_f64_reference() {
     assert_eq!(x.len() / g.width, cache.tokens);
     let kv = ref_prefix(&r, x, g.width, g.head_dim, g.depth);
     for l in [0, g.depth - 1] {
-        let ek = max_err(&cache.layers[l].0, &kv[l].0);
-        let ev = max_err(&cache.layers[l].1, &kv[l].1);
+        let ek = max_err(&cache.layers[l].0.to_f32_vec().unwrap(), &kv[l].0);
+        let ev = max_err(&cache.layers[l].1.to_f32_vec().unwrap(), &kv[l].1);
         assert!(ek < 2e-4 && ev < 2e-4, "layer {l}: K err {ek}, V err {ev}");
     }
     let noise = f.expert.draw_noise();
@@ -379,13 +384,15 @@ fn padded_layout_gives_the_same_cache_and_actions_as_compact() {
         let hd = DEMO_DIMS.prefix.head_dim;
         let pk: Vec<f32> = padded.layers[l]
             .0
+            .to_f32_vec()
+            .unwrap()
             .chunks(hd)
             .zip(&valid)
             .filter(|(_, v)| **v)
             .flat_map(|(r, _)| r.iter().copied())
             .collect();
         let e = max_err(
-            &compact.layers[l].0,
+            &compact.layers[l].0.to_f32_vec().unwrap(),
             &pk.iter().map(|v| *v as f64).collect::<Vec<_>>(),
         );
         assert!(e < 1e-5, "layer {l} K at valid positions: {e}");
@@ -443,10 +450,13 @@ fn sparse_prefix_changes_actions_and_costs_fewer_flops() {
             }
         }
     }
-    let sparse = f.backbone.forward(&p, LlmPass::Sparse(&pattern)).unwrap();
+    let mut on_device = DevicePattern::dense(&Device::cpu(Some(2)), &structures);
+    on_device.update(&pattern);
+    let sparse = f.backbone.forward(&p, LlmPass::Sparse(&on_device)).unwrap();
+    let host = |kv: &(Tensor, Tensor)| (kv.0.to_f32_vec().unwrap(), kv.1.to_f32_vec().unwrap());
     // The single K/V head stays whole: layer-0 K/V are those of the dense pass.
-    assert_eq!(sparse.layers[0], dense.layers[0]);
-    assert_ne!(sparse.layers[1], dense.layers[1]);
+    assert_eq!(host(&sparse.layers[0]), host(&dense.layers[0]));
+    assert_ne!(host(&sparse.layers[1]), host(&dense.layers[1]));
     let noise = f.expert.draw_noise();
     let a = f.expert.sample_with_noise(&dense, noise.clone()).unwrap();
     let b = f.expert.sample_with_noise(&sparse, noise).unwrap();

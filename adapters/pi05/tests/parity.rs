@@ -10,13 +10,12 @@
 //! was measured (≤ 3e-6 on K/V, ≤ 8e-7 on velocity and actions, AVX2 and AVX-512).
 
 use std::path::{Path, PathBuf};
-use std::sync::Arc;
 
 use ecovla_checkpoint::Checkpoint;
 use ecovla_core::config::Config;
 use ecovla_episode::read_observation;
-use ecovla_kernels::cpu::Cpu;
 use ecovla_kernels::tensor::Tensor;
+use ecovla_kernels::Device;
 
 fn fixtures() -> PathBuf {
     Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/fixtures")
@@ -41,7 +40,7 @@ fn max_err(got: &[f32], want: &[f32]) -> f32 {
 }
 
 fn check(name: &str, got: &Tensor, want: &Tensor, tol: f32, relative: bool) -> f32 {
-    let (g, w) = (got.to_f32_vec(), want.to_f32_vec());
+    let (g, w) = (got.to_f32_vec().unwrap(), want.to_f32_vec().unwrap());
     assert_eq!(
         got.shape(),
         want.shape(),
@@ -62,7 +61,7 @@ fn check(name: &str, got: &Tensor, want: &Tensor, tol: f32, relative: bool) -> f
 
 #[test]
 fn inspect_matches_lerobot_on_the_tiny_checkpoint() {
-    let cpu = Arc::new(Cpu::new(Some(2)));
+    let cpu = Device::cpu(Some(2));
     let mut policy = ecovla_pi05::build_policy(&config(), cpu).unwrap();
     for n in 0..2 {
         let obs = read_observation(&fixtures().join(format!("obs/obs{n}.json"))).unwrap();
@@ -123,7 +122,7 @@ fn inspect_matches_lerobot_on_the_tiny_checkpoint() {
 
 #[test]
 fn the_noise_must_fit_the_chunk() {
-    let cpu = Arc::new(Cpu::new(Some(1)));
+    let cpu = Device::cpu(Some(1));
     let mut policy = ecovla_pi05::build_policy(&config(), cpu).unwrap();
     let wrong = Tensor::from_f32(vec![1, 10, 32], &[0.0; 320]).unwrap();
     let e = policy.set_initial_noise(&wrong).unwrap_err().to_string();
@@ -151,6 +150,7 @@ fn rounded_fixture(dir: &Path, as_bf16: bool) {
             let t = ckpt.get(n).unwrap();
             let rounded: Vec<half::bf16> = t
                 .to_f32_vec()
+                .unwrap()
                 .into_iter()
                 .map(half::bf16::from_f32)
                 .collect();
@@ -192,7 +192,7 @@ fn bf16_weights_give_the_same_actions_as_their_f32_values() {
             dir.display()
         );
         let cfg = Config::parse(&text, Path::new("bf16.toml")).unwrap();
-        let mut policy = ecovla_pi05::build_policy(&cfg, Arc::new(Cpu::new(Some(2)))).unwrap();
+        let mut policy = ecovla_pi05::build_policy(&cfg, Device::cpu(Some(2))).unwrap();
         policy.set_initial_noise(&noise).unwrap();
         let out = policy.inspect(&obs).unwrap();
         let a = out
@@ -200,13 +200,17 @@ fn bf16_weights_give_the_same_actions_as_their_f32_values() {
             .find(|(n, _)| n == "actions")
             .unwrap()
             .1
-            .to_f32_vec();
+            .to_f32_vec()
+            .unwrap();
         actions.push(a);
     }
     assert_eq!(actions[0], actions[1]);
     // …and the rounding itself is visible against the f32 reference (the test can fail).
     let want = Checkpoint::open(fixtures().join("expected/obs0.safetensors")).unwrap();
-    let err = max_err(&actions[0], &want.get("actions").unwrap().to_f32_vec());
+    let err = max_err(
+        &actions[0],
+        &want.get("actions").unwrap().to_f32_vec().unwrap(),
+    );
     assert!(
         err > 1e-6 && err < 0.1,
         "bf16 rounding moved the actions by {err}"

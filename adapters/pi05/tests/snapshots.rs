@@ -4,11 +4,10 @@
 //! rounding does not depend on the machine's SIMD path.
 
 use std::path::Path;
-use std::sync::Arc;
 
 use ecovla_core::config::Config;
 use ecovla_episode::{Phase, PhaseKind, SyntheticConfig, SyntheticEpisode};
-use ecovla_kernels::cpu::Cpu;
+use ecovla_kernels::Device;
 use ecovla_kernels::Isa;
 
 fn round4(v: &[f32]) -> Vec<f64> {
@@ -27,7 +26,7 @@ fn pruning_pattern_and_actions_after_a_synthetic_episode() {
         fixture.display()
     );
     let cfg = Config::parse(&text, Path::new("snapshot.toml")).unwrap();
-    let cpu = Arc::new(Cpu::with_isa(Isa::Portable, Some(2)).unwrap());
+    let cpu = Device::cpu_with_isa(Isa::Portable, Some(2)).unwrap();
     let mut p = ecovla_pi05::build_policy(&cfg, cpu).unwrap();
 
     let mut c = SyntheticConfig::standard(3);

@@ -40,7 +40,7 @@ pub struct ModelConfig {
     #[serde(default)]
     pub unnorm_key: Option<String>,
     #[serde(default)]
-    pub device: Device,
+    pub device: DeviceKind,
     /// Seeds every random number generator of the run (iterative experts, demo weights).
     #[serde(default, deserialize_with = "bounded::seed")]
     pub seed: u64,
@@ -101,7 +101,7 @@ impl TransformerSize {
 /// Where the kernels run.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Deserialize, Serialize)]
 #[serde(rename_all = "lowercase")]
-pub enum Device {
+pub enum DeviceKind {
     #[default]
     Cpu,
     Wgpu,

@@ -55,7 +55,7 @@ fn full_file_parses_every_field() {
         c.model.unnorm_key.as_deref(),
         Some("libero_spatial_no_noops")
     );
-    assert_eq!(c.model.device, Device::Cpu);
+    assert_eq!(c.model.device, DeviceKind::Cpu);
     assert_eq!(c.model.seed, 7);
     assert_eq!(c.model.threads, 2);
     assert_eq!(c.pruning.method, PruningMethod::Eap);
@@ -77,7 +77,7 @@ fn full_file_parses_every_field() {
 fn minimal_file_takes_the_documented_defaults() {
     let c = parse("[model]\nadapter = \"pi05\"\n").unwrap();
     assert_eq!(c.model.path, None);
-    assert_eq!(c.model.device, Device::Cpu);
+    assert_eq!(c.model.device, DeviceKind::Cpu);
     assert_eq!(c.model.seed, 0);
     assert_eq!(c.pruning, PruningConfig::default());
     assert_eq!(c.pruning.method, PruningMethod::None);

@@ -73,6 +73,23 @@ impl FinalWeightStats {
     }
 }
 
+/// A prunable block's place in its model's block list — the index of its kept list in a
+/// [`PruningPattern`](super::PruningPattern) and of its energies in an
+/// [`EnergySet`](super::EnergySet). Assigned once, by walking the model
+/// (`model::enumerate_blocks`), never computed from a layer number.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, PartialOrd, Ord)]
+pub struct BlockId(usize);
+
+impl BlockId {
+    pub const fn new(index: usize) -> Self {
+        BlockId(index)
+    }
+
+    pub const fn index(self) -> usize {
+        self.0
+    }
+}
+
 /// One prunable block as the engine sees it.
 #[derive(Debug, Clone, PartialEq)]
 pub struct BlockDescriptor {

@@ -4,6 +4,7 @@
 //! same pattern type.
 
 pub mod block;
+pub mod device_pattern;
 pub mod pattern;
 pub mod pruner;
 mod quantile;
@@ -11,7 +12,8 @@ pub mod selection;
 pub mod temporal;
 pub mod trigger;
 
-pub use block::{BlockDescriptor, BlockKind, FinalWeightStats};
+pub use block::{BlockDescriptor, BlockId, BlockKind, FinalWeightStats};
+pub use device_pattern::{DevicePattern, KeptGroups};
 pub use pattern::{EnergySet, PruningPattern};
 pub use pruner::{wanda_sp_pattern, PruningAmount, TemporalConsistencyPruner};
 pub use quantile::quantile_sorted;

@@ -4,6 +4,8 @@
 //! buffers are sized once from the block structures; updating them never allocates, so
 //! they can travel between the inference stream and the pruning stream by move.
 
+use ecovla_kernels::ViewMut;
+
 use super::temporal::GroupStructure;
 
 /// Kept groups per block — channel indices for MLP blocks, query-head indices for
@@ -105,10 +107,12 @@ impl EnergySet {
         &mut self.energies[b]
     }
 
-    /// The buffers of blocks `b` and `b + 1` at once (the two halves of one layer).
-    pub fn blocks_mut_pair(&mut self, b: usize) -> (&mut [f32], &mut [f32]) {
-        let (lo, hi) = self.energies.split_at_mut(b + 1);
-        (&mut lo[b], &mut hi[0])
+    /// [`EnergySet::block_mut`] as the output an op accumulates into (one row of the
+    /// block's channels, in host memory: the pruning stream reads it on the CPU).
+    pub fn view_mut(&mut self, b: usize) -> ViewMut<'_> {
+        let e = &mut self.energies[b];
+        let cols = e.len().max(1);
+        ViewMut::host(e, cols).expect("one row of the block's channels")
     }
 
     /// Zeroes every block (before a dense pass accumulates).

@@ -17,15 +17,13 @@ mod settings;
 pub use dump::{write_calibration, write_pruning_dump};
 pub use settings::{calibration_tensor_name, load_calibration, EngineSettings};
 
-use std::sync::Arc;
 use std::time::Instant;
 
-use ecovla_kernels::cpu::{reduce::token_cosine, Cpu};
-use ecovla_kernels::Tensor;
+use ecovla_kernels::{ops, Device, Tensor};
 
 use crate::config::PruningMethod;
 use crate::eap::{
-    wanda_sp_pattern, BlockDescriptor, EnergySet, GroupStructure, PruningPattern,
+    wanda_sp_pattern, BlockDescriptor, DevicePattern, EnergySet, GroupStructure, PruningPattern,
     SimilarityTrigger, TemporalConsistencyPruner, TriggerDecision,
 };
 pub use crate::error::EngineError;
@@ -54,16 +52,20 @@ enum Strategy {
 pub struct EcoPolicy<B: Backbone, E: ActionExpert<Input = B::Output>> {
     backbone: B,
     expert: E,
-    cpu: Arc<Cpu>,
+    device: Device,
     settings: EngineSettings,
     blocks: Vec<BlockDescriptor>,
     structures: Vec<GroupStructure>,
     strategy: Strategy,
     trigger: SimilarityTrigger,
+    /// The pattern the next sparse step uses, and its kept lists on the device (rebuilt
+    /// whenever it changes).
     current: PruningPattern,
-    prev_features: Vec<f32>,
+    current_device: DevicePattern,
+    /// The previous frame's visual tokens, on the device.
+    prev_features: Tensor,
     prev_shape: Option<(usize, usize)>,
-    cosines: Vec<f32>,
+    cosines: Tensor,
     step: u64,
     records: Vec<(u64, UpdateRecord)>,
 }
@@ -72,7 +74,7 @@ impl<B: Backbone, E: ActionExpert<Input = B::Output>> EcoPolicy<B, E> {
     pub fn new(
         backbone: B,
         mut expert: E,
-        cpu: Arc<Cpu>,
+        device: Device,
         settings: EngineSettings,
     ) -> Result<Self, EngineError> {
         let blocks = backbone.prunable_blocks().to_vec();
@@ -81,20 +83,22 @@ impl<B: Backbone, E: ActionExpert<Input = B::Output>> EcoPolicy<B, E> {
         let mut policy = Self {
             backbone,
             expert,
-            cpu,
             trigger: SimilarityTrigger::new(settings.sensitivity, settings.window),
             current: PruningPattern::dense(&structures),
+            current_device: DevicePattern::dense(&device, &structures),
+            device,
             strategy: Strategy::Dense,
             blocks,
             structures,
             settings,
-            prev_features: Vec::new(),
+            prev_features: Tensor::default(),
             prev_shape: None,
-            cosines: Vec::new(),
+            cosines: Tensor::default(),
             step: 0,
             records: Vec::new(),
         };
         policy.strategy = policy.fresh_strategy()?;
+        policy.current_device.update(&policy.current);
         Ok(policy)
     }
 
@@ -146,10 +150,10 @@ impl<B: Backbone, E: ActionExpert<Input = B::Output>> EcoPolicy<B, E> {
     }
 
     /// `s_t` against the previous frame's features (`None` at the first frame), and keeps
-    /// this frame's features for the next step.
+    /// this frame's features for the next step (on the device: only `s_t` comes back).
     fn similarity(&mut self, prepared: &B::Prepared) -> Result<Option<f64>, EngineError> {
         let f = self.backbone.vision_features(prepared);
-        let shape = (f.tokens, f.dim);
+        let shape = f.shape();
         let s = match self.prev_shape {
             None => None,
             Some(prev) if prev != shape => {
@@ -159,20 +163,20 @@ impl<B: Backbone, E: ActionExpert<Input = B::Output>> EcoPolicy<B, E> {
                 })
             }
             Some(_) => {
-                self.cosines.resize(f.tokens, 0.0);
-                let mean = token_cosine(
-                    &self.cpu,
-                    f.data,
-                    &self.prev_features,
-                    f.dim,
+                let mean = ops::token_cosine(
+                    &self.device,
+                    f,
+                    self.prev_features.view(),
                     &mut self.cosines,
                 )
                 .map_err(ModelError::kernel("similarity trigger (token cosine)"))?;
                 Some(mean as f64)
             }
         };
-        self.prev_features.clear();
-        self.prev_features.extend_from_slice(f.data);
+        self.prev_features
+            .resize(&self.device, &[shape.0, shape.1])?;
+        ops::copy(&self.device, f, self.prev_features.view_mut())
+            .map_err(ModelError::kernel("similarity trigger (previous features)"))?;
         self.prev_shape = Some(shape);
         Ok(s)
     }
@@ -227,7 +231,7 @@ impl<B: Backbone, E: ActionExpert<Input = B::Output>> Policy for EcoPolicy<B, E>
             }
             Strategy::Wanda { ready: true, .. } => self
                 .backbone
-                .forward(&prepared, LlmPass::Sparse(&self.current))?,
+                .forward(&prepared, LlmPass::Sparse(&self.current_device))?,
             Strategy::Eap { spare, .. } if dense => {
                 let mut j = spare.take().expect("a spare job between updates");
                 j.energies.clear();
@@ -239,7 +243,7 @@ impl<B: Backbone, E: ActionExpert<Input = B::Output>> Policy for EcoPolicy<B, E>
             }
             Strategy::Eap { .. } => self
                 .backbone
-                .forward(&prepared, LlmPass::Sparse(&self.current))?,
+                .forward(&prepared, LlmPass::Sparse(&self.current_device))?,
         };
         let sparse_pattern = (!dense).then_some(&self.current);
         let backbone_flops = self.backbone.flops(&prepared, sparse_pattern);
@@ -271,6 +275,7 @@ impl<B: Backbone, E: ActionExpert<Input = B::Output>> Policy for EcoPolicy<B, E>
                 prune_ms = ms(done.prune_time);
                 let mut j = done.job;
                 std::mem::swap(&mut self.current, &mut j.pattern);
+                self.current_device.update(&self.current);
                 if let Some(rec) = &j.record {
                     self.records.push((step, (**rec).clone()));
                 }
@@ -279,6 +284,7 @@ impl<B: Backbone, E: ActionExpert<Input = B::Output>> Policy for EcoPolicy<B, E>
             Strategy::Wanda { ready, energies } if !*ready => {
                 let t0 = Instant::now();
                 self.current = wanda_sp_pattern(&self.blocks, &self.settings.amount, energies);
+                self.current_device.update(&self.current);
                 prune_ms = ms(t0.elapsed());
                 *ready = true;
             }
@@ -330,7 +336,6 @@ impl<B: Backbone, E: ActionExpert<Input = B::Output>> Policy for EcoPolicy<B, E>
     fn reset(&mut self) {
         self.trigger = SimilarityTrigger::new(self.settings.sensitivity, self.settings.window);
         self.prev_shape = None;
-        self.prev_features.clear();
         self.step = 0;
         self.records.clear();
         self.expert.reset(self.settings.seed);
@@ -341,6 +346,7 @@ impl<B: Backbone, E: ActionExpert<Input = B::Output>> Policy for EcoPolicy<B, E>
             if let Ok(s) = self.fresh_strategy() {
                 self.strategy = s;
             }
+            self.current_device.update(&self.current);
         }
     }
 

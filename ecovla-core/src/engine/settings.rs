@@ -85,7 +85,7 @@ pub fn load_calibration(path: &Path, blocks: &[BlockDescriptor]) -> Result<Energ
     for (b, name) in names.iter().enumerate() {
         let channels = blocks[b].structure.channels();
         let t = ckpt.get_with_shape(name, &[channels])?;
-        let values = t.to_f32_vec();
+        let values = t.to_f32_vec()?;
         if let Some(bad) = values.iter().find(|v| !v.is_finite() || **v < 0.0) {
             return Err(EngineError::Calibration {
                 path: path.to_path_buf(),

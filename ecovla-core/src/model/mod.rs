@@ -17,11 +17,16 @@
 //!
 //! What the engine *does* need from the backbone is the same for all three:
 //! - the visual tokens the similarity trigger compares between steps
-//!   ([`Backbone::vision_features`]; all cameras' tokens, concatenated);
+//!   ([`Backbone::vision_features`]; all cameras' tokens, concatenated, on the device);
 //! - the list of prunable blocks ([`Backbone::prunable_blocks`]: for each decoder layer its
-//!   attention half and its MLP half, with group structure and final-weight statistics);
+//!   attention half and its MLP half, with group structure and final-weight statistics —
+//!   listed by walking the model once, [`enumerate_blocks`]);
 //! - one LLM pass in one of three modes ([`LlmPass`]): dense, dense while accumulating every
-//!   block's channel energies into buffers the engine owns, or sparse with a pattern.
+//!   block's channel energies into buffers the engine owns, or sparse with a pattern on the
+//!   device. A block asks the pass for its own mode ([`LlmPass::block`]) by its id.
+//!
+//! Models compute through the device-neutral ops of `ecovla-kernels` on a `Device`, over
+//! tensors that live on it; parameters are prepared once per device ([`prepare`]).
 //!
 //! Pruning touches the LLM backbone only. π0.5's expert has its own decoder layers, but its
 //! K/V must stay consistent with the prefix cache (§7.32), so its expert runs dense; the
@@ -35,20 +40,16 @@
 //! The engine's generic `EcoPolicy<B, E>` implements it for any backbone/expert pair.
 
 mod block;
+mod module;
 
 pub use crate::error::ModelError;
 pub use block::{BlockPass, PrunableBlock};
+pub use module::{enumerate_blocks, parameters, prepare, Module, ModuleVisitor};
 
-use crate::eap::{BlockDescriptor, EnergySet, PruningPattern};
+use ecovla_kernels::{Tensor, View};
+
+use crate::eap::{BlockDescriptor, DevicePattern, EnergySet, PruningPattern};
 use crate::observation::Observation;
-
-/// Visual tokens as the trigger sees them: `tokens × dim`, row-major f32.
-#[derive(Debug, Clone, Copy)]
-pub struct FeatureView<'a> {
-    pub data: &'a [f32],
-    pub tokens: usize,
-    pub dim: usize,
-}
 
 /// How the LLM pass of one step runs.
 pub enum LlmPass<'a> {
@@ -57,41 +58,27 @@ pub enum LlmPass<'a> {
     /// Every block dense; block `b` accumulates `ε_k = Σ_j X_int[j,k]²` into
     /// `energies.block_mut(b)` (a trigger step, or calibration).
     Collect(&'a mut EnergySet),
-    /// Every block runs with `pattern.kept(b)` (dense where `None`).
-    Sparse(&'a PruningPattern),
+    /// Every block runs with its kept groups on the device (dense where it has none).
+    Sparse(&'a DevicePattern),
 }
 
 impl LlmPass<'_> {
-    /// The pass of block `b`.
-    pub fn block(&mut self, b: usize) -> BlockPass<'_> {
+    /// How `block` runs in this pass (a block without an id — not listed — runs dense).
+    pub fn block(&mut self, block: &dyn PrunableBlock) -> BlockPass<'_> {
+        let Some(id) = block.id() else {
+            return BlockPass::Dense;
+        };
         match self {
             LlmPass::Dense => BlockPass::Dense,
-            LlmPass::Collect(e) => BlockPass::Collect(e.block_mut(b)),
-            LlmPass::Sparse(p) => match p.kept(b) {
-                Some(kept) => BlockPass::Sparse(kept),
-                None => BlockPass::Dense,
-            },
+            LlmPass::Collect(e) => BlockPass::Collect(e.view_mut(id.index())),
+            LlmPass::Sparse(p) => p
+                .kept(id.index())
+                .map_or(BlockPass::Dense, BlockPass::Sparse),
         }
     }
 
     pub fn is_sparse(&self) -> bool {
         matches!(self, LlmPass::Sparse(p) if p.is_sparse())
-    }
-
-    /// The passes of blocks `b` and `b + 1` at once — the attention and MLP halves of one
-    /// decoder layer when a backbone lists its blocks as `[attn₀, mlp₀, attn₁, mlp₁, …]`.
-    pub fn layer(&mut self, b: usize) -> (BlockPass<'_>, BlockPass<'_>) {
-        match self {
-            LlmPass::Dense => (BlockPass::Dense, BlockPass::Dense),
-            LlmPass::Sparse(p) => {
-                let f = |i| p.kept(i).map_or(BlockPass::Dense, BlockPass::Sparse);
-                (f(b), f(b + 1))
-            }
-            LlmPass::Collect(e) => {
-                let (lo, hi) = e.blocks_mut_pair(b);
-                (BlockPass::Collect(lo), BlockPass::Collect(hi))
-            }
-        }
     }
 }
 
@@ -113,8 +100,9 @@ pub trait Backbone: Send {
     /// normalize, tokenize) and runs the vision encoder.
     fn prepare(&mut self, obs: &Observation) -> Result<Self::Prepared, ModelError>;
 
-    /// The visual tokens of a prepared observation, for the similarity trigger.
-    fn vision_features<'a>(&self, prepared: &'a Self::Prepared) -> FeatureView<'a>;
+    /// The visual tokens of a prepared observation, for the similarity trigger:
+    /// `tokens × dim`, f32, on the model's device.
+    fn vision_features<'a>(&self, prepared: &'a Self::Prepared) -> View<'a>;
 
     /// The prunable blocks, in the order [`LlmPass`] indexes them.
     fn prunable_blocks(&self) -> &[BlockDescriptor];
@@ -138,7 +126,7 @@ pub trait Backbone: Send {
         &self,
         prepared: &Self::Prepared,
         output: &Self::Output,
-    ) -> Vec<(String, ecovla_kernels::Tensor)> {
+    ) -> Vec<(String, Tensor)> {
         let _ = (prepared, output);
         Vec::new()
     }
@@ -174,7 +162,7 @@ pub trait ActionExpert: Send {
     fn reset(&mut self, seed: u64);
 
     /// Named intermediate tensors of the last [`ActionExpert::predict`] (e.g. `head.input`).
-    fn intermediates(&self, input: &Self::Input) -> Vec<(String, ecovla_kernels::Tensor)> {
+    fn intermediates(&self, input: &Self::Input) -> Vec<(String, Tensor)> {
         let _ = input;
         Vec::new()
     }
@@ -182,7 +170,7 @@ pub trait ActionExpert: Send {
     /// Uses `noise` as the initial sample of the next [`ActionExpert::predict`] instead of
     /// drawing it — what makes a sampling expert comparable with its reference run. Experts
     /// that draw no noise (a regression head) refuse it.
-    fn set_initial_noise(&mut self, noise: &ecovla_kernels::Tensor) -> Result<(), ModelError> {
+    fn set_initial_noise(&mut self, noise: &Tensor) -> Result<(), ModelError> {
         let _ = noise;
         Err(ModelError::Unsupported {
             what: "initial noise".into(),
@@ -214,10 +202,7 @@ pub trait Policy: Send {
 
     /// Uses `noise` as the initial sample of the next prediction (`step` or `inspect`), for
     /// sampling experts such as flow matching; others answer an `Unsupported` error.
-    fn set_initial_noise(
-        &mut self,
-        noise: &ecovla_kernels::Tensor,
-    ) -> Result<(), crate::error::EngineError> {
+    fn set_initial_noise(&mut self, noise: &Tensor) -> Result<(), crate::error::EngineError> {
         let _ = noise;
         Err(ModelError::Unsupported {
             what: "initial noise".into(),
@@ -232,7 +217,7 @@ pub trait Policy: Send {
     fn inspect(
         &mut self,
         obs: &Observation,
-    ) -> Result<Vec<(String, ecovla_kernels::Tensor)>, crate::error::EngineError>;
+    ) -> Result<Vec<(String, Tensor)>, crate::error::EngineError>;
 
     /// The prunable blocks, in pattern order.
     fn blocks(&self) -> &[BlockDescriptor];

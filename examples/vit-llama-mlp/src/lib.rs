@@ -25,13 +25,11 @@
 pub mod demo;
 pub mod model;
 
-use std::sync::Arc;
-
 use ecovla_core::config::Config;
 use ecovla_core::engine::{EcoPolicy, EngineError, EngineSettings};
 use ecovla_core::model::{Backbone, Policy};
 use ecovla_core::registry::{AdapterDescriptor, AdapterEntry, AdapterInfo, AdapterOrigin};
-use ecovla_kernels::cpu::Cpu;
+use ecovla_kernels::Device;
 
 pub use model::{ExampleBackbone, ExampleConfig, MlpHead};
 
@@ -75,24 +73,24 @@ pub fn entry() -> AdapterEntry {
 
 /// The typed policy of `config`.
 #[allow(clippy::result_large_err)] // EngineError is the registry's signature
-pub fn build_example_policy(config: &Config, cpu: Arc<Cpu>) -> Result<ExamplePolicy, EngineError> {
+pub fn build_example_policy(config: &Config, device: Device) -> Result<ExamplePolicy, EngineError> {
     let (backbone, head) = match &config.model.path {
-        Some(path) => model::load(path, cpu.clone())?,
+        Some(path) => model::load(path, &device)?,
         None => {
             let dir = demo::write_demo(config.model.seed)?;
-            let (mut b, h) = model::load(dir.path(), cpu.clone())?;
+            let (mut b, h) = model::load(dir.path(), &device)?;
             b.keep_alive(dir);
             (b, h)
         }
     };
     let settings = EngineSettings::from_config(config, backbone.prunable_blocks())?;
-    EcoPolicy::new(backbone, head, cpu, settings)
+    EcoPolicy::new(backbone, head, device, settings)
 }
 
 /// The registry's [`ecovla_core::registry::PolicyFactory`].
 #[allow(clippy::result_large_err)] // EngineError is the registry's signature
-pub fn build_policy(config: &Config, cpu: Arc<Cpu>) -> Result<Box<dyn Policy>, EngineError> {
-    Ok(Box::new(build_example_policy(config, cpu)?))
+pub fn build_policy(config: &Config, device: Device) -> Result<Box<dyn Policy>, EngineError> {
+    Ok(Box::new(build_example_policy(config, device)?))
 }
 
 // The plugin entry point `ecovla_plugin_entry_v1` (used when built as a cdylib).

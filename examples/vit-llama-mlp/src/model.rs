@@ -22,25 +22,20 @@
 //! | `action_stats.scale`, `action_stats.offset` | `[action_dim]` (un-normalization) |
 
 use std::path::Path;
-use std::sync::Arc;
 
-use ecovla_checkpoint::{Checkpoint, CheckpointError};
+use ecovla_checkpoint::Checkpoint;
 use ecovla_core::eap::{BlockDescriptor, PruningPattern};
 use ecovla_core::flops::{layer_flops, linear_flops, LayerShape, MlpKind};
 use ecovla_core::model::{
-    ActionChunk, ActionExpert, Backbone, BackboneFlops, BlockPass, FeatureView, LlmPass,
-    ModelError, ModelSummary, PrunableBlock,
+    enumerate_blocks, prepare, ActionChunk, ActionExpert, Backbone, BackboneFlops, LlmPass,
+    ModelError, ModelSummary, Module, ModuleVisitor, PrunableBlock,
 };
 use ecovla_core::observation::Observation;
-use ecovla_kernels::cpu::activation::{activate, Activation};
-use ecovla_kernels::cpu::attention::Mask;
-use ecovla_kernels::cpu::norm::{rms_norm, RmsWeight};
-use ecovla_kernels::cpu::patch_embed::{patch_embed, PatchGrid};
-use ecovla_kernels::cpu::rope::RopeTable;
-use ecovla_kernels::cpu::Cpu;
-use ecovla_kernels::tensor::Tensor;
-use ecovla_kernels::MatRef;
-use ecovla_nn::{AttentionContext, DecoderLayer, DecoderLayerConfig, LayerWorkspace, Linear};
+use ecovla_kernels::ops::{self, Activation, Gain, Mask, PatchGrid, Rope};
+use ecovla_kernels::{Device, Packing, Role, Tensor, View, Weight};
+use ecovla_nn::{
+    param, AttentionContext, DecoderLayer, DecoderLayerConfig, LayerWorkspace, Linear,
+};
 use serde::{Deserialize, Serialize};
 
 /// `config.json` of a checkpoint (mirrors the file; unknown keys are errors).
@@ -105,8 +100,8 @@ fn input_error(what: &str, expected: impl ToString, found: impl ToString) -> Mod
     }
 }
 
-/// Loads the backbone and head from a checkpoint directory.
-pub fn load(dir: &Path, cpu: Arc<Cpu>) -> Result<(ExampleBackbone, MlpHead), ModelError> {
+/// Loads the backbone and head from a checkpoint directory, prepared for `device`.
+pub fn load(dir: &Path, device: &Device) -> Result<(ExampleBackbone, MlpHead), ModelError> {
     // Opening the weights first gives the checkpoint loader's error (naming the path) for
     // a missing or empty directory.
     let ckpt = Checkpoint::open(dir)?;
@@ -132,25 +127,29 @@ pub fn load(dir: &Path, cpu: Arc<Cpu>) -> Result<(ExampleBackbone, MlpHead), Mod
             format!("{cfg:?}"),
         ));
     }
-    let backbone = ExampleBackbone::load(&ckpt, cfg, cpu.clone())?;
-    let head = MlpHead::load(&ckpt, cfg, cpu)?;
+    let mut backbone = ExampleBackbone::load(&ckpt, cfg, device)?;
+    let mut head = MlpHead::load(&ckpt, cfg, device)?;
+    // Every weight is read in place: the LLM layers are pruned (kept rows gathered per
+    // call) and the rest runs once per step.
+    prepare(&mut backbone, device, Packing::InPlace)?;
+    prepare(&mut head, device, Packing::InPlace)?;
     Ok((backbone, head))
 }
 
 /// Vision encoder + LLM.
 pub struct ExampleBackbone {
     cfg: ExampleConfig,
-    cpu: Arc<Cpu>,
-    patch_weight: Tensor,
-    patch_bias: Vec<f32>,
-    pos_embed: Vec<f32>,
+    device: Device,
+    /// The patch-embedding conv `[V, 3, P, P]` read as `[V, 3P²]`, with its bias.
+    patch: Linear,
+    pos_embed: Weight,
     encoder: DecoderLayer,
     projector: Linear,
     state_proj: Linear,
-    embed_tokens: Vec<f32>,
-    action_query: Vec<f32>,
+    embed_tokens: Weight,
+    action_query: Weight,
     layers: Vec<DecoderLayer>,
-    final_norm: Tensor,
+    final_norm: Weight,
     blocks: Vec<BlockDescriptor>,
     ws: LayerWorkspace,
     description: String,
@@ -161,20 +160,37 @@ pub struct ExampleBackbone {
 /// A preprocessed observation with its visual tokens.
 pub struct ExamplePrepared {
     /// `tokens × hidden`: projected visual tokens (what the trigger compares).
-    visual: Vec<f32>,
-    tokens: usize,
+    visual: Tensor,
     state: Vec<f32>,
     prompt: Vec<u8>,
 }
 
-/// The LLM's final hidden state at the action-query position.
-pub struct ExampleHidden(pub Vec<f32>);
+impl ExamplePrepared {
+    fn tokens(&self) -> usize {
+        self.visual.view().row_count()
+    }
+}
+
+/// The LLM's final hidden state at the action-query position (`1 × hidden`).
+pub struct ExampleHidden(pub Tensor);
 
 impl ExampleBackbone {
-    fn load(ckpt: &Checkpoint, cfg: ExampleConfig, cpu: Arc<Cpu>) -> Result<Self, CheckpointError> {
+    fn load(ckpt: &Checkpoint, cfg: ExampleConfig, device: &Device) -> Result<Self, ModelError> {
         let (v, d, p) = (cfg.vision_hidden, cfg.hidden, cfg.patch_size);
         let t = cfg.tokens_per_camera();
         ckpt.weight("vision.patch_embed.weight", &[v, 3, p, p])?;
+        let patch_w = ckpt
+            .get("vision.patch_embed.weight")?
+            .reshape(vec![v, 3 * p * p])?;
+        let patch = Linear::from_weights(
+            param::from_tensor("vision.patch_embed.weight", patch_w, Role::Linear)?,
+            Some(param::load(
+                ckpt,
+                "vision.patch_embed.bias",
+                &[v],
+                Role::Values,
+            )?),
+        );
         let enc_cfg = DecoderLayerConfig::llama(
             v,
             cfg.vision_heads,
@@ -184,30 +200,20 @@ impl ExampleBackbone {
         );
         let llm_cfg =
             DecoderLayerConfig::llama(d, cfg.heads, cfg.heads, cfg.intermediate, cfg.rms_eps);
-        let layers = (0..cfg.layers)
+        let mut layers = (0..cfg.layers)
             .map(|l| DecoderLayer::load(ckpt, &format!("llm.layers.{l}"), l, llm_cfg))
             .collect::<Result<Vec<_>, _>>()?;
-        let blocks = layers
-            .iter()
-            .flat_map(|l| [l.attn.descriptor().clone(), l.mlp.descriptor().clone()])
-            .collect();
-        ckpt.weight("llm.norm.weight", &[d])?;
+        // Only the LLM's layers are listed: the vision encoder's layer is never pruned.
+        let blocks = enumerate_blocks(&mut layers)?;
         Ok(Self {
-            patch_weight: ckpt.get("vision.patch_embed.weight")?.clone(),
-            patch_bias: ckpt
-                .get_with_shape("vision.patch_embed.bias", &[v])?
-                .to_f32_vec(),
-            pos_embed: ckpt
-                .get_with_shape("vision.pos_embed", &[1, t, v])?
-                .to_f32_vec(),
+            patch,
+            pos_embed: param::load(ckpt, "vision.pos_embed", &[1, t, v], Role::Values)?,
             encoder: DecoderLayer::load(ckpt, "vision.encoder.layers.0", 0, enc_cfg)?,
             projector: Linear::load(ckpt, "projector", d, v, true)?,
             state_proj: Linear::load(ckpt, "state_proj", d, cfg.state_dim, true)?,
-            embed_tokens: ckpt
-                .get_with_shape("llm.embed_tokens.weight", &[256, d])?
-                .to_f32_vec(),
-            action_query: ckpt.get_with_shape("llm.action_query", &[d])?.to_f32_vec(),
-            final_norm: ckpt.get("llm.norm.weight")?.clone(),
+            embed_tokens: param::load(ckpt, "llm.embed_tokens.weight", &[256, d], Role::Table)?,
+            action_query: param::load(ckpt, "llm.action_query", &[d], Role::Values)?,
+            final_norm: param::load(ckpt, "llm.norm.weight", &[d], Role::Values)?,
             layers,
             blocks,
             ws: LayerWorkspace::default(),
@@ -216,7 +222,7 @@ impl ExampleBackbone {
                 ckpt.path().display()
             ),
             cfg,
-            cpu,
+            device: device.clone(),
             _keep: None,
         })
     }
@@ -293,60 +299,51 @@ impl Backbone for ExampleBackbone {
             width: cfg.image_size,
             patch: cfg.patch_size,
         };
-        let weight = MatRef {
-            data: self
-                .patch_weight
-                .weight_view()
-                .map_err(|e| input_error("vision.patch_embed.weight", "a float tensor", e))?,
-            rows: v,
-            cols: 3 * cfg.patch_size * cfg.patch_size,
-        };
+        let dev = &self.device;
         let enc_ctx = AttentionContext::new(None, Mask::Full);
-        let mut visual = vec![0.0f32; cfg.cameras * t * d];
-        let mut patches = vec![0.0f32; t * v];
+        let mut visual = Tensor::zeros(dev, &[cfg.cameras * t, d])?;
+        let mut patches = Tensor::zeros(dev, &[t, v])?;
         for (c, img) in obs.images.iter().enumerate() {
             let chw = Self::resize_normalize(img, cfg.image_size);
-            let bias = ecovla_kernels::WeightView::from_f32(&self.patch_bias);
-            patch_embed(&self.cpu, &chw, &grid, weight, Some(bias), &mut patches)
-                .map_err(ModelError::kernel("vision.patch_embed"))?;
-            for (x, p) in patches.iter_mut().zip(&self.pos_embed) {
-                *x += p;
-            }
+            let (w, b) = self.patch.weights();
+            ops::patch_embed(
+                dev,
+                View::host(&chw, cfg.image_size)?,
+                &grid,
+                w,
+                b,
+                patches.view_mut(),
+            )
+            .map_err(ModelError::kernel("vision.patch_embed"))?;
+            ops::add_values(dev, patches.view_mut(), &self.pos_embed)
+                .map_err(ModelError::kernel("vision.pos_embed"))?;
             self.encoder.forward(
-                &self.cpu,
+                dev,
                 &mut patches,
-                t,
                 &enc_ctx,
-                BlockPass::Dense,
-                BlockPass::Dense,
+                &mut LlmPass::Dense,
                 &mut self.ws,
             )?;
             self.projector
                 .forward(
-                    &self.cpu,
-                    &patches,
-                    t,
+                    dev,
+                    patches.view(),
                     None,
-                    &mut visual[c * t * d..(c + 1) * t * d],
+                    visual.rows_mut(c * t..(c + 1) * t)?,
                 )
                 .map_err(ModelError::kernel("projector"))?;
         }
         let mut prompt = obs.prompt.as_bytes().to_vec();
         prompt.truncate(cfg.max_prompt_bytes);
         Ok(ExamplePrepared {
-            tokens: cfg.cameras * t,
             visual,
             state: obs.state.clone(),
             prompt,
         })
     }
 
-    fn vision_features<'a>(&self, p: &'a ExamplePrepared) -> FeatureView<'a> {
-        FeatureView {
-            data: &p.visual,
-            tokens: p.tokens,
-            dim: self.cfg.hidden,
-        }
+    fn vision_features<'a>(&self, p: &'a ExamplePrepared) -> View<'a> {
+        p.visual.view()
     }
 
     fn prunable_blocks(&self) -> &[BlockDescriptor] {
@@ -359,38 +356,41 @@ impl Backbone for ExampleBackbone {
         mut pass: LlmPass<'_>,
     ) -> Result<ExampleHidden, ModelError> {
         let d = self.cfg.hidden;
-        let s = p.tokens + 1 + p.prompt.len() + 1;
-        let mut x = Vec::with_capacity(s * d);
-        x.extend_from_slice(&p.visual);
-        x.resize((p.tokens + 1) * d, 0.0);
+        let tokens = p.tokens();
+        let s = tokens + 1 + p.prompt.len() + 1;
+        let dev = &self.device;
+        let err = |w: &'static str| ModelError::kernel(format!("llm.input.{w}"));
+        let mut x = Tensor::zeros(dev, &[s, d])?;
+        ops::copy(dev, p.visual.view(), x.rows_mut(0..tokens)?).map_err(err("visual"))?;
+        let state = View::host(&p.state, self.cfg.state_dim)?;
         self.state_proj
-            .forward(&self.cpu, &p.state, 1, None, &mut x[p.tokens * d..])
+            .forward(dev, state, None, x.rows_mut(tokens..tokens + 1)?)
             .map_err(ModelError::kernel("state_proj"))?;
-        for &b in &p.prompt {
-            x.extend_from_slice(&self.embed_tokens[b as usize * d..(b as usize + 1) * d]);
-        }
-        x.extend_from_slice(&self.action_query);
+        let ids: Vec<i64> = p.prompt.iter().map(|&b| b as i64).collect();
+        ops::embedding(
+            dev,
+            &self.embed_tokens,
+            &ids,
+            None,
+            x.rows_mut(tokens + 1..s - 1)?,
+        )
+        .map_err(err("embed_tokens"))?;
+        ops::copy_values(dev, &self.action_query, x.rows_mut(s - 1..s)?)
+            .map_err(err("action_query"))?;
         let positions: Vec<i64> = (0..s as i64).collect();
-        let rope = RopeTable::new(&positions, d / self.cfg.heads, self.cfg.rope_theta)
+        let rope = Rope::new(dev, &positions, d / self.cfg.heads, self.cfg.rope_theta)
             .map_err(ModelError::kernel("rope"))?;
         let ctx = AttentionContext::new(Some(&rope), Mask::Causal { offset: 0 });
-        for (l, layer) in self.layers.iter().enumerate() {
-            let (attn, mlp) = pass.layer(2 * l);
-            layer.forward(&self.cpu, &mut x, s, &ctx, attn, mlp, &mut self.ws)?;
+        for layer in &self.layers {
+            layer.forward(dev, &mut x, &ctx, &mut pass, &mut self.ws)?;
         }
-        let last = &x[(s - 1) * d..];
-        let mut out = vec![0.0f32; d];
-        let w = self
-            .final_norm
-            .weight_view()
-            .map_err(|e| input_error("llm.norm.weight", "a float tensor", e))?;
-        rms_norm(
-            &self.cpu,
-            last,
-            d,
-            RmsWeight::Mul(w),
+        let mut out = Tensor::zeros(dev, &[1, d])?;
+        ops::rms_norm(
+            dev,
+            x.rows(s - 1..s)?,
+            Gain::Mul(&self.final_norm),
             self.cfg.rms_eps,
-            &mut out,
+            out.view_mut(),
         )
         .map_err(ModelError::kernel("llm.norm"))?;
         Ok(ExampleHidden(out))
@@ -408,10 +408,17 @@ impl Backbone for ExampleBackbone {
                 cfg.vision_intermediate,
             )
             + linear_flops(t, cfg.vision_hidden, cfg.hidden);
-        let s = p.tokens + 1 + p.prompt.len() + 1;
-        let kept = |b: usize, all: usize| pattern.and_then(|p| p.kept(b)).map_or(all, <[u32]>::len);
+        let s = p.tokens() + 1 + p.prompt.len() + 1;
+        let kept = |b: &dyn PrunableBlock, all: usize| {
+            pattern
+                .zip(b.id())
+                .and_then(|(p, id)| p.kept(id.index()))
+                .map_or(all, <[u32]>::len)
+        };
         let llm = linear_flops(1, cfg.state_dim, cfg.hidden)
-            + (0..cfg.layers)
+            + self
+                .layers
+                .iter()
                 .map(|l| {
                     // Causal attention: FLOPs counted over the full key range (an upper
                     // bound, the same for dense and sparse passes).
@@ -419,8 +426,8 @@ impl Backbone for ExampleBackbone {
                         &cfg.llm_shape(),
                         s,
                         s,
-                        kept(2 * l, cfg.heads),
-                        kept(2 * l + 1, cfg.intermediate),
+                        kept(&l.attn, cfg.heads),
+                        kept(&l.mlp, cfg.intermediate),
                     )
                 })
                 .sum::<u64>();
@@ -452,26 +459,36 @@ impl Backbone for ExampleBackbone {
     }
 
     fn intermediates(&self, p: &ExamplePrepared, out: &ExampleHidden) -> Vec<(String, Tensor)> {
-        let d = self.cfg.hidden;
-        let mut v = Vec::new();
-        if let Ok(t) = Tensor::from_f32(vec![p.tokens, d], &p.visual) {
-            v.push(("vision.features".into(), t));
-        }
+        let mut v = vec![("vision.features".to_string(), p.visual.clone())];
         let ids: Vec<i64> = p.prompt.iter().map(|&b| b as i64).collect();
         if let Ok(t) = Tensor::from_i64(vec![ids.len()], &ids) {
             v.push(("tokens.ids".into(), t));
         }
-        if let Ok(t) = Tensor::from_f32(vec![d], &out.0) {
+        if let Ok(t) = out.0.reshape(vec![self.cfg.hidden]) {
             v.push(("llm.hidden_last".into(), t));
         }
         v
     }
 }
 
+impl Module for ExampleBackbone {
+    fn visit(&mut self, v: &mut dyn ModuleVisitor) -> Result<(), ModelError> {
+        self.patch.visit(v)?;
+        self.pos_embed.visit(v)?;
+        self.encoder.visit(v)?;
+        self.projector.visit(v)?;
+        self.state_proj.visit(v)?;
+        self.embed_tokens.visit(v)?;
+        self.action_query.visit(v)?;
+        self.layers.visit(v)?;
+        self.final_norm.visit(v)
+    }
+}
+
 /// `fc2(GELU(fc1(h)))` → normalized actions; `× scale + offset` → robot units.
 pub struct MlpHead {
     cfg: ExampleConfig,
-    cpu: Arc<Cpu>,
+    device: Device,
     fc1: Linear,
     fc2: Linear,
     scale: Vec<f32>,
@@ -479,19 +496,20 @@ pub struct MlpHead {
 }
 
 impl MlpHead {
-    fn load(ckpt: &Checkpoint, cfg: ExampleConfig, cpu: Arc<Cpu>) -> Result<Self, CheckpointError> {
+    fn load(ckpt: &Checkpoint, cfg: ExampleConfig, device: &Device) -> Result<Self, ModelError> {
         let out = cfg.horizon * cfg.action_dim;
         Ok(Self {
             fc1: Linear::load(ckpt, "action_head.fc1", cfg.head_hidden, cfg.hidden, true)?,
             fc2: Linear::load(ckpt, "action_head.fc2", out, cfg.head_hidden, true)?,
+            // Un-normalization runs on the host, on the actions that came down.
             scale: ckpt
                 .get_with_shape("action_stats.scale", &[cfg.action_dim])?
-                .to_f32_vec(),
+                .to_f32_vec()?,
             offset: ckpt
                 .get_with_shape("action_stats.offset", &[cfg.action_dim])?
-                .to_f32_vec(),
+                .to_f32_vec()?,
             cfg,
-            cpu,
+            device: device.clone(),
         })
     }
 }
@@ -501,15 +519,18 @@ impl ActionExpert for MlpHead {
 
     fn predict(&mut self, h: &ExampleHidden) -> Result<ActionChunk, ModelError> {
         let c = &self.cfg;
-        let mut hidden = vec![0.0f32; c.head_hidden];
+        let dev = &self.device;
+        let mut hidden = Tensor::zeros(dev, &[1, c.head_hidden])?;
         self.fc1
-            .forward(&self.cpu, &h.0, 1, None, &mut hidden)
+            .forward(dev, h.0.view(), None, hidden.view_mut())
             .map_err(ModelError::kernel("action_head.fc1"))?;
-        activate(&self.cpu, Activation::GeluErf, &mut hidden);
-        let mut normalized = vec![0.0f32; c.horizon * c.action_dim];
+        ops::activate(dev, Activation::GeluErf, hidden.view_mut())
+            .map_err(ModelError::kernel("action_head.act"))?;
+        let mut out = Tensor::zeros(dev, &[1, c.horizon * c.action_dim])?;
         self.fc2
-            .forward(&self.cpu, &hidden, 1, None, &mut normalized)
+            .forward(dev, hidden.view(), None, out.view_mut())
             .map_err(ModelError::kernel("action_head.fc2"))?;
+        let normalized = out.to_f32_vec()?;
         let actions = normalized
             .chunks_exact(c.action_dim)
             .flat_map(|a| {
@@ -535,4 +556,11 @@ impl ActionExpert for MlpHead {
 
     /// One-shot head: nothing to re-seed.
     fn reset(&mut self, _seed: u64) {}
+}
+
+impl Module for MlpHead {
+    fn visit(&mut self, v: &mut dyn ModuleVisitor) -> Result<(), ModelError> {
+        self.fc1.visit(v)?;
+        self.fc2.visit(v)
+    }
 }

@@ -4,14 +4,13 @@
 //! ecovla-example-vit-llama-mlp` rewrites them; with `CI=true` insta never writes.
 
 use std::path::Path;
-use std::sync::Arc;
 
 use ecovla_core::config::Config;
 use ecovla_core::model::Policy;
 use ecovla_core::registry::AdapterRegistry;
 use ecovla_episode::{SyntheticConfig, SyntheticEpisode};
 use ecovla_example_vit_llama_mlp as example;
-use ecovla_kernels::cpu::Cpu;
+use ecovla_kernels::Device;
 
 fn config(method: &str) -> Config {
     let text = format!(
@@ -30,7 +29,7 @@ fn policy(cfg: &Config) -> Box<dyn Policy> {
     let build = registry.get(&cfg.model.adapter).unwrap().build.unwrap();
     build(
         cfg,
-        Arc::new(Cpu::with_isa(ecovla_kernels::Isa::Portable, Some(2)).unwrap()),
+        Device::cpu_with_isa(ecovla_kernels::Isa::Portable, Some(2)).unwrap(),
     )
     .unwrap()
 }
@@ -99,7 +98,7 @@ fn the_shipped_config_shows_the_defaults() {
 fn a_missing_checkpoint_names_the_path() {
     let mut cfg = config("none");
     cfg.model.path = Some("/no/such/example-checkpoint".into());
-    let err = example::build_policy(&cfg, Arc::new(Cpu::new(Some(1))))
+    let err = example::build_policy(&cfg, Device::cpu(Some(1)))
         .err()
         .expect("must fail")
         .to_string();

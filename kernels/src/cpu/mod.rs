@@ -6,6 +6,7 @@
 pub mod activation;
 pub mod attention;
 mod context;
+pub mod elementwise;
 pub mod gemm;
 pub mod norm;
 pub mod patch_embed;

@@ -5,14 +5,15 @@
 //! `preprocess::prismatic`); each ViT reads its 3 and yields `[patches × D]`; the features are
 //! `concat([dino, siglip], dim=channels)`, and images follow one another along tokens.
 
-use ecovla_kernels::cpu::activation::{activate, Activation};
-use ecovla_kernels::cpu::Cpu;
+use ecovla_checkpoint::Checkpoint;
+use ecovla_core::flops::linear_flops;
+use ecovla_core::model::{Module, ModuleVisitor};
+use ecovla_core::ModelError;
+use ecovla_kernels::ops::{self, Activation};
+use ecovla_kernels::{Device, Tensor, View};
 
 use super::vit::{VitConfig, VitEncoder, VitWorkspace};
 use crate::linear::Linear;
-use ecovla_checkpoint::{Checkpoint, CheckpointError};
-use ecovla_core::flops::linear_flops;
-use ecovla_core::model::ModelError;
 
 /// The two towers and the LLM width the projector maps to.
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -55,19 +56,19 @@ impl PrismaticVisionConfig {
 }
 
 /// `fc3(GELU(fc2(GELU(fc1(x)))))`, exact GELU, all with bias.
-#[derive(Clone)]
+#[derive(Clone, Debug)]
 struct Projector {
     fc: [Linear; 3],
 }
 
 impl Projector {
     /// `{prefix}.fc{1,2,3}` (HF) or, when `fc1` is absent and `0` present, `{prefix}.{0,2,4}`
-    /// (native Prismatic `nn.Sequential`, `vla-architectures.md` §0.2, §3.5).
+    /// (native Prismatic `nn.Sequential`, `docs/architectures.md`).
     fn load(
         ckpt: &Checkpoint,
         prefix: &str,
         cfg: &PrismaticVisionConfig,
-    ) -> Result<Self, CheckpointError> {
+    ) -> Result<Self, ModelError> {
         let native = !ckpt.contains(&format!("{prefix}.fc1.weight"))
             && ckpt.contains(&format!("{prefix}.0.weight"));
         let names = if native {
@@ -77,37 +78,33 @@ impl Projector {
         };
         let (v, h, l) = (cfg.vision_dim(), cfg.projector_hidden(), cfg.llm_hidden);
         let dims = [(h, v), (l, h), (l, l)];
-        let mut layers = Vec::with_capacity(3);
-        for (n, (out, inp)) in names.iter().zip(dims) {
-            layers.push(Linear::load(
-                ckpt,
-                &format!("{prefix}.{n}"),
-                out,
-                inp,
-                true,
-            )?);
-        }
-        let [fc1, fc2, fc3]: [Linear; 3] = layers.try_into().ok().expect("three layers");
+        let layer = |i: usize| {
+            let (out, inp) = dims[i];
+            Linear::load(ckpt, &format!("{prefix}.{}", names[i]), out, inp, true)
+        };
         Ok(Self {
-            fc: [fc1, fc2, fc3],
+            fc: [layer(0)?, layer(1)?, layer(2)?],
         })
     }
 
-    fn forward(&self, cpu: &Cpu, x: &[f32], m: usize, y: &mut Vec<f32>) -> Result<(), ModelError> {
-        let mut a = vec![0.0; m * self.fc[0].out_features()];
-        let mut b = vec![0.0; m * self.fc[1].out_features()];
+    /// `y = projector(x)` (`y` resized to `m × llm_hidden`).
+    fn forward(&self, device: &Device, x: View<'_>, y: &mut Tensor) -> Result<(), ModelError> {
+        let m = x.row_count();
+        let mut a = Tensor::zeros(device, &[m, self.fc[0].out_features()])?;
+        let mut b = Tensor::zeros(device, &[m, self.fc[1].out_features()])?;
+        let err = |w: &'static str| ModelError::kernel(format!("projector.{w}"));
         self.fc[0]
-            .forward(cpu, x, m, None, &mut a)
-            .map_err(ModelError::kernel("projector.fc1"))?;
-        activate(cpu, Activation::GeluErf, &mut a);
+            .forward(device, x, None, a.view_mut())
+            .map_err(err("fc1"))?;
+        ops::activate(device, Activation::GeluErf, a.view_mut()).map_err(err("fc1.act"))?;
         self.fc[1]
-            .forward(cpu, &a, m, None, &mut b)
-            .map_err(ModelError::kernel("projector.fc2"))?;
-        activate(cpu, Activation::GeluErf, &mut b);
-        y.resize(m * self.fc[2].out_features(), 0.0);
+            .forward(device, a.view(), None, b.view_mut())
+            .map_err(err("fc2"))?;
+        ops::activate(device, Activation::GeluErf, b.view_mut()).map_err(err("fc2.act"))?;
+        y.resize(device, &[m, self.fc[2].out_features()])?;
         self.fc[2]
-            .forward(cpu, &b, m, None, y)
-            .map_err(ModelError::kernel("projector.fc3"))
+            .forward(device, b.view(), None, y.view_mut())
+            .map_err(err("fc3"))
     }
 
     fn flops(&self, m: usize) -> u64 {
@@ -121,7 +118,7 @@ impl Projector {
 }
 
 /// DINOv2 + SigLIP + projector over checkpoint weights.
-#[derive(Clone)]
+#[derive(Clone, Debug)]
 pub struct PrismaticVision {
     cfg: PrismaticVisionConfig,
     dino: VitEncoder,
@@ -131,8 +128,8 @@ pub struct PrismaticVision {
 
 impl PrismaticVision {
     /// HF / OFT names: `vision_backbone.featurizer` (DINOv2), `vision_backbone.fused_featurizer`
-    /// (SigLIP), `projector.fc{1,2,3}` (`vla-architectures.md` §0.4).
-    pub fn load(ckpt: &Checkpoint, cfg: PrismaticVisionConfig) -> Result<Self, CheckpointError> {
+    /// (SigLIP), `projector.fc{1,2,3}` (`docs/architectures.md`).
+    pub fn load(ckpt: &Checkpoint, cfg: PrismaticVisionConfig) -> Result<Self, ModelError> {
         Self::load_with_prefixes(
             ckpt,
             "vision_backbone.featurizer",
@@ -143,17 +140,15 @@ impl PrismaticVision {
     }
 
     /// Explicit prefixes (CogACT: `…dino_featurizer`, `…siglip_featurizer`, `projector` with
-    /// `0/2/4`, §3.5). Panics if `cfg` fails [`PrismaticVisionConfig::validate`].
+    /// `0/2/4`). A `cfg` that fails [`PrismaticVisionConfig::validate`] is an error.
     pub fn load_with_prefixes(
         ckpt: &Checkpoint,
         dino_prefix: &str,
         siglip_prefix: &str,
         projector_prefix: &str,
         cfg: PrismaticVisionConfig,
-    ) -> Result<Self, CheckpointError> {
-        if let Err(e) = cfg.validate() {
-            panic!("PrismaticVision::load: {e}");
-        }
+    ) -> Result<Self, ModelError> {
+        cfg.validate()?;
         Ok(Self {
             dino: VitEncoder::load(ckpt, dino_prefix, cfg.dino)?,
             siglip: VitEncoder::load(ckpt, siglip_prefix, cfg.siglip)?,
@@ -176,19 +171,19 @@ impl PrismaticVision {
     /// `[(n_images·patches) × llm_hidden]`. Both are resized to fit.
     pub fn forward(
         &self,
-        cpu: &Cpu,
-        pixel_values: &[f32],
+        device: &Device,
+        pixel_values: &Tensor,
         n_images: usize,
-        features: &mut Vec<f32>,
-        projected: &mut Vec<f32>,
+        features: &mut Tensor,
+        projected: &mut Tensor,
     ) -> Result<(), ModelError> {
         let img = self.cfg.dino.img_size;
         let plane3 = 3 * img * img;
-        if pixel_values.len() != n_images * 2 * plane3 || n_images == 0 {
+        if pixel_values.numel() != n_images * 2 * plane3 || n_images == 0 {
             return Err(ModelError::Input {
                 what: "pixel_values".into(),
                 expected: format!("{n_images} (≥ 1) image(s) × 6 × {img} × {img} values"),
-                found: format!("{}", pixel_values.len()),
+                found: format!("{}", pixel_values.numel()),
             });
         }
         let (np, dd, ds) = (
@@ -196,31 +191,26 @@ impl PrismaticVision {
             self.cfg.dino.embed_dim,
             self.cfg.siglip.embed_dim,
         );
-        let fd = dd + ds;
-        features.resize(n_images * np * fd, 0.0);
+        features.resize(device, &[n_images * np, dd + ds])?;
         let mut ws = VitWorkspace::default();
-        let mut dino = vec![0.0; np * dd];
-        let mut siglip = vec![0.0; np * ds];
-        for (image, feats) in pixel_values
-            .chunks_exact(2 * plane3)
-            .zip(features.chunks_exact_mut(np * fd))
-        {
-            let (dino_px, siglip_px) = image.split_at(plane3);
+        let mut dino = Tensor::zeros(device, &[np, dd])?;
+        let mut siglip = Tensor::zeros(device, &[np, ds])?;
+        // One image is 6 channel planes of `img` rows: DINO's 3, then SigLIP's 3.
+        let pixels = pixel_values.view().reshape(n_images * 6 * img, img)?;
+        for i in 0..n_images {
+            let plane = |c: usize| pixels.rows((6 * i + c) * img..(6 * i + c + 3) * img);
             self.dino
-                .forward_features_with(cpu, dino_px, &mut ws, &mut dino)?;
+                .forward_features(device, plane(0)?, &mut ws, dino.view_mut())?;
             self.siglip
-                .forward_features_with(cpu, siglip_px, &mut ws, &mut siglip)?;
-            for ((row, a), b) in feats
-                .chunks_exact_mut(fd)
-                .zip(dino.chunks_exact(dd))
-                .zip(siglip.chunks_exact(ds))
-            {
-                row[..dd].copy_from_slice(a);
-                row[dd..].copy_from_slice(b);
-            }
+                .forward_features(device, plane(3)?, &mut ws, siglip.view_mut())?;
+            ops::concat_cols(
+                device,
+                &[dino.view(), siglip.view()],
+                features.rows_mut(i * np..(i + 1) * np)?,
+            )
+            .map_err(ModelError::kernel("vision.features"))?;
         }
-        self.projector
-            .forward(cpu, features, n_images * np, projected)
+        self.projector.forward(device, features.view(), projected)
     }
 
     /// FLOPs of `n_images` images through both towers and the projector.
@@ -228,5 +218,13 @@ impl PrismaticVision {
         let n = n_images as u64;
         n * (self.dino.flops() + self.siglip.flops())
             + self.projector.flops(n_images * self.patches_per_image())
+    }
+}
+
+impl Module for PrismaticVision {
+    fn visit(&mut self, v: &mut dyn ModuleVisitor) -> Result<(), ModelError> {
+        self.dino.visit(v)?;
+        self.siglip.visit(v)?;
+        self.projector.fc.visit(v)
     }
 }

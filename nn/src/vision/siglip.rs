@@ -14,20 +14,17 @@
 //! Unlike Prismatic's timm SigLIP (block `depth − 2`, no norm), every layer and the
 //! post-LayerNorm are used; there is no MAP head (`vision_use_head=False`).
 
-use ecovla_kernels::cpu::activation::{activate, Activation};
-use ecovla_kernels::cpu::attention::Mask;
-
-use ecovla_kernels::cpu::patch_embed::{patch_embed, PatchGrid};
-use ecovla_kernels::cpu::Cpu;
-use ecovla_kernels::MatRef;
+use ecovla_checkpoint::Checkpoint;
+use ecovla_core::flops::{layer_flops, linear_flops, LayerShape, MlpKind};
+use ecovla_core::model::{BlockPass, Module, ModuleVisitor};
+use ecovla_core::ModelError;
+use ecovla_kernels::ops::{self, Activation, Mask, PatchGrid};
+use ecovla_kernels::{Device, Role, Tensor, View, ViewMut, Weight};
 
 use crate::attention::{AttentionBlock, AttentionConfig, AttentionContext, AttentionWorkspace};
 use crate::layer_norm::LayerNorm;
 use crate::linear::Linear;
-use ecovla_checkpoint::{Checkpoint, CheckpointError};
-use ecovla_core::flops::{layer_flops, linear_flops, LayerShape, MlpKind};
-use ecovla_core::model::{BlockPass, ModelError};
-use ecovla_kernels::tensor::Tensor;
+use crate::param;
 
 /// Dimensions of a SigLIP vision tower.
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -106,7 +103,7 @@ impl SiglipVisionConfig {
     }
 }
 
-#[derive(Clone)]
+#[derive(Clone, Debug)]
 struct SiglipLayer {
     norm1: LayerNorm,
     attn: AttentionBlock,
@@ -115,51 +112,67 @@ struct SiglipLayer {
     fc2: Linear,
 }
 
+impl Module for SiglipLayer {
+    fn visit(&mut self, v: &mut dyn ModuleVisitor) -> Result<(), ModelError> {
+        self.norm1.visit(v)?;
+        self.attn.visit(v)?;
+        self.norm2.visit(v)?;
+        self.fc1.visit(v)?;
+        self.fc2.visit(v)
+    }
+}
+
 /// Scratch of one tower call.
 #[derive(Debug, Default, Clone)]
 pub struct SiglipWorkspace {
-    x: Vec<f32>,
-    normed: Vec<f32>,
-    branch: Vec<f32>,
-    hidden: Vec<f32>,
+    x: Tensor,
+    normed: Tensor,
+    branch: Tensor,
+    hidden: Tensor,
     attn: AttentionWorkspace,
 }
 
 /// The SigLIP vision tower over checkpoint weights.
-#[derive(Clone)]
+#[derive(Clone, Debug)]
 pub struct SiglipVision {
     cfg: SiglipVisionConfig,
-    patch_weight: Tensor,
-    patch_bias: Tensor,
-    pos_embed: Vec<f32>,
+    /// Conv2d weight `[D, 3, p, p]` read as `[D × 3p²]`, and its bias.
+    patch: Linear,
+    pos_embed: Weight,
     layers: Vec<SiglipLayer>,
     post_norm: LayerNorm,
 }
 
 impl SiglipVision {
-    /// Loads the tower under `prefix` (see the module docs for the names).
-    ///
-    /// Panics if `cfg` fails [`SiglipVisionConfig::validate`].
+    /// Loads the tower under `prefix` (see the module docs for the names). A `cfg` that
+    /// fails [`SiglipVisionConfig::validate`] is an error.
     pub fn load(
         ckpt: &Checkpoint,
         prefix: &str,
         cfg: SiglipVisionConfig,
-    ) -> Result<Self, CheckpointError> {
-        if let Err(e) = cfg.validate() {
-            panic!("SiglipVision::load({prefix}): {e}");
-        }
+    ) -> Result<Self, ModelError> {
+        cfg.validate()?;
         let (d, p) = (cfg.hidden, cfg.patch_size);
         let name = |n: &str| format!("{prefix}.{n}");
         let pw = name("embeddings.patch_embedding.weight");
-        let pb = name("embeddings.patch_embedding.bias");
         ckpt.weight(&pw, &[d, 3, p, p])?;
-        ckpt.weight(&pb, &[d])?;
-        let pos_embed = ckpt
-            .get_with_shape(
-                &name("embeddings.position_embedding.weight"),
-                &[cfg.num_patches(), d],
-            )?
-            .to_f32_vec();
+        let patch_w = param::from_tensor(
+            &pw,
+            ckpt.get(&pw)?.reshape(vec![d, 3 * p * p])?,
+            Role::Linear,
+        )?;
+        let patch_b = param::load(
+            ckpt,
+            &name("embeddings.patch_embedding.bias"),
+            &[d],
+            Role::Values,
+        )?;
+        let pos_embed = param::load(
+            ckpt,
+            &name("embeddings.position_embedding.weight"),
+            &[cfg.num_patches(), d],
+            Role::Values,
+        )?;
         let acfg = AttentionConfig {
             hidden: d,
             heads: cfg.heads,
@@ -168,27 +181,27 @@ impl SiglipVision {
             qkv_bias: true,
             o_bias: true,
         };
+        let eps = cfg.ln_eps;
         let layers = (0..cfg.layers)
             .map(|i| {
                 let l = name(&format!("encoder.layers.{i}"));
                 Ok(SiglipLayer {
-                    norm1: LayerNorm::load(ckpt, &format!("{l}.layer_norm1"), d)?,
+                    norm1: LayerNorm::load(ckpt, &format!("{l}.layer_norm1"), d, eps)?,
                     attn: AttentionBlock::load_named(ckpt, i, acfg, |x| {
                         let x = if x == "o" { "out" } else { x };
                         format!("{l}.self_attn.{x}_proj")
                     })?,
-                    norm2: LayerNorm::load(ckpt, &format!("{l}.layer_norm2"), d)?,
+                    norm2: LayerNorm::load(ckpt, &format!("{l}.layer_norm2"), d, eps)?,
                     fc1: Linear::load(ckpt, &format!("{l}.mlp.fc1"), cfg.intermediate, d, true)?,
                     fc2: Linear::load(ckpt, &format!("{l}.mlp.fc2"), d, cfg.intermediate, true)?,
                 })
             })
-            .collect::<Result<Vec<_>, CheckpointError>>()?;
+            .collect::<Result<Vec<_>, ModelError>>()?;
         Ok(Self {
-            patch_weight: ckpt.get(&pw)?.clone(),
-            patch_bias: ckpt.get(&pb)?.clone(),
+            patch: Linear::from_weights(patch_w, Some(patch_b)),
             pos_embed,
             layers,
-            post_norm: LayerNorm::load(ckpt, &name("post_layernorm"), d)?,
+            post_norm: LayerNorm::load(ckpt, &name("post_layernorm"), d, eps)?,
             cfg,
         })
     }
@@ -201,10 +214,10 @@ impl SiglipVision {
     /// the post-LayerNorm output of the last layer.
     pub fn forward(
         &self,
-        cpu: &Cpu,
-        image: &[f32],
+        device: &Device,
+        image: View<'_>,
         ws: &mut SiglipWorkspace,
-        out: &mut [f32],
+        out: ViewMut<'_>,
     ) -> Result<(), ModelError> {
         let cfg = &self.cfg;
         let (d, n, s) = (cfg.hidden, cfg.num_patches(), cfg.image_size);
@@ -220,73 +233,70 @@ impl SiglipVision {
                 });
             }
         }
-        ws.x.resize(n * d, 0.0);
-        ws.normed.resize(n * d, 0.0);
-        ws.branch.resize(n * d, 0.0);
-        ws.hidden.resize(n * cfg.intermediate, 0.0);
+        ws.x.resize(device, &[n, d])?;
+        ws.normed.resize(device, &[n, d])?;
+        ws.branch.resize(device, &[n, d])?;
+        ws.hidden.resize(device, &[n, cfg.intermediate])?;
         let grid = PatchGrid {
             channels: 3,
             height: s,
             width: s,
             patch: cfg.patch_size,
         };
-        let weight = MatRef {
-            data: self
-                .patch_weight
-                .weight_view()
-                .expect("float dtype checked at load"),
-            rows: d,
-            cols: grid.patch_len(),
-        };
-        let bias = self
-            .patch_bias
-            .weight_view()
-            .expect("float dtype checked at load");
-        patch_embed(cpu, image, &grid, weight, Some(bias), &mut ws.x)
+        let (weight, bias) = self.patch.weights();
+        ops::patch_embed(device, image, &grid, weight, bias, ws.x.view_mut())
             .map_err(ModelError::kernel("siglip.patch_embedding"))?;
-        ws.x.iter_mut()
-            .zip(&self.pos_embed)
-            .for_each(|(v, p)| *v += p);
+        ops::add_values(device, ws.x.view_mut(), &self.pos_embed)
+            .map_err(ModelError::kernel("siglip.position_embedding"))?;
         let ctx = AttentionContext::new(None, Mask::Full);
         for (i, layer) in self.layers.iter().enumerate() {
             let err = |w: &str| ModelError::kernel(format!("siglip.layers.{i}.{w}"));
             layer
                 .norm1
-                .apply(cpu, &ws.x, d, cfg.ln_eps, &mut ws.normed)
-                .map_err(ModelError::kernel("siglip.layer_norm1"))?;
+                .forward(device, ws.x.view(), ws.normed.view_mut())
+                .map_err(err("layer_norm1"))?;
             layer.attn.forward(
-                cpu,
-                &ws.normed,
-                n,
+                device,
+                ws.normed.view(),
                 &ctx,
                 BlockPass::Dense,
                 &mut ws.attn,
-                &mut ws.branch,
+                ws.branch.view_mut(),
             )?;
-            ws.x.iter_mut().zip(&ws.branch).for_each(|(a, b)| *a += b);
+            ops::add(device, ws.x.view_mut(), ws.branch.view()).map_err(err("residual"))?;
             layer
                 .norm2
-                .apply(cpu, &ws.x, d, cfg.ln_eps, &mut ws.normed)
-                .map_err(ModelError::kernel("siglip.layer_norm2"))?;
+                .forward(device, ws.x.view(), ws.normed.view_mut())
+                .map_err(err("layer_norm2"))?;
             layer
                 .fc1
-                .forward(cpu, &ws.normed, n, None, &mut ws.hidden)
+                .forward(device, ws.normed.view(), None, ws.hidden.view_mut())
                 .map_err(err("mlp.fc1"))?;
-            activate(cpu, Activation::GeluTanh, &mut ws.hidden);
+            ops::activate(device, Activation::GeluTanh, ws.hidden.view_mut())
+                .map_err(err("mlp.act"))?;
             layer
                 .fc2
-                .forward(cpu, &ws.hidden, n, None, &mut ws.branch)
+                .forward(device, ws.hidden.view(), None, ws.branch.view_mut())
                 .map_err(err("mlp.fc2"))?;
-            ws.x.iter_mut().zip(&ws.branch).for_each(|(a, b)| *a += b);
+            ops::add(device, ws.x.view_mut(), ws.branch.view()).map_err(err("residual"))?;
         }
         self.post_norm
-            .apply(cpu, &ws.x, d, cfg.ln_eps, out)
+            .forward(device, ws.x.view(), out)
             .map_err(ModelError::kernel("siglip.post_layernorm"))
     }
 
     /// FLOPs of one image: patch embedding, the layers, residual adds, post-LN.
     pub fn flops(&self) -> u64 {
         self.cfg.flops()
+    }
+}
+
+impl Module for SiglipVision {
+    fn visit(&mut self, v: &mut dyn ModuleVisitor) -> Result<(), ModelError> {
+        self.patch.visit(v)?;
+        self.pos_embed.visit(v)?;
+        self.layers.visit(v)?;
+        self.post_norm.visit(v)
     }
 }
 
@@ -514,12 +524,18 @@ mod tests {
                 .collect();
         write_safetensors(&path, &tensors, HashMap::new()).unwrap();
         let ckpt = Checkpoint::open(&path).unwrap();
-        let tower = SiglipVision::load(&ckpt, P, cfg).unwrap();
+        let mut tower = SiglipVision::load(&ckpt, P, cfg).unwrap();
         let img = values(3 * 16 * 16, 99, 1.0, 0.0);
         let mut out = vec![0.0; cfg.num_patches() * cfg.hidden];
-        let cpu = Cpu::new(Some(1));
+        let dev = Device::cpu(Some(1));
+        ecovla_core::model::prepare(&mut tower, &dev, ecovla_kernels::Packing::InPlace).unwrap();
         tower
-            .forward(&cpu, &img, &mut SiglipWorkspace::default(), &mut out)
+            .forward(
+                &dev,
+                View::host(&img, 16).unwrap(),
+                &mut SiglipWorkspace::default(),
+                ViewMut::host(&mut out, cfg.hidden).unwrap(),
+            )
             .unwrap();
         let want = reference(&w, &cfg, &img);
         let err = out
@@ -537,8 +553,7 @@ mod tests {
         let p2 = dir.path().join("missing.safetensors");
         write_safetensors(&p2, &names, HashMap::new()).unwrap();
         let err = SiglipVision::load(&Checkpoint::open(&p2).unwrap(), P, cfg)
-            .err()
-            .expect("missing post_layernorm.bias");
+            .expect_err("missing post_layernorm.bias");
         assert!(err.to_string().contains("vt.post_layernorm.bias"), "{err}");
     }
 }

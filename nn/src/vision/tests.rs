@@ -8,12 +8,32 @@
 use std::collections::HashMap;
 use std::path::Path;
 
-use ecovla_kernels::cpu::Cpu;
+use ecovla_core::model::prepare;
+use ecovla_core::ModelError;
+use ecovla_kernels::{Device, Packing, Tensor, View, ViewMut};
 use serde_json::json;
 
 use super::prismatic::{PrismaticVision, PrismaticVisionConfig};
 use super::vit::{GeluKind, VitConfig, VitEncoder};
 use ecovla_checkpoint::{Checkpoint, CheckpointError};
+
+/// The encoder's features for one image, on a prepared CPU device of `threads` workers.
+fn encode(enc: &mut VitEncoder, threads: usize, img: &[f32]) -> Vec<f32> {
+    let dev = Device::cpu(Some(threads));
+    prepare(enc, &dev, Packing::InPlace).unwrap();
+    let cfg = *enc.config();
+    let mut out = vec![0.0; cfg.num_patches() * cfg.embed_dim];
+    let image = View::host(img, cfg.img_size).unwrap();
+    let mut ws = super::vit::VitWorkspace::default();
+    enc.forward_features(
+        &dev,
+        image,
+        &mut ws,
+        ViewMut::host(&mut out, cfg.embed_dim).unwrap(),
+    )
+    .unwrap();
+    out
+}
 
 const TOL: f64 = 2e-5;
 
@@ -373,11 +393,9 @@ fn check_encoder(cfg: VitConfig, store: Store) {
     let mut w = Weights::default();
     add_vit(&mut w, "vit", &cfg, store);
     let ckpt = w.write(dir.path(), store, &[]);
-    let enc = VitEncoder::load(&ckpt, "vit", cfg).unwrap();
-    let cpu = Cpu::new(Some(2));
+    let mut enc = VitEncoder::load(&ckpt, "vit", cfg).unwrap();
     let img = image(&cfg, "image");
-    let mut out = vec![0.0; cfg.num_patches() * cfg.embed_dim];
-    enc.forward_features(&cpu, &img, &mut out).unwrap();
+    let out = encode(&mut enc, 2, &img);
     assert_close("features", &out, &reference_vit(&w, "vit", &cfg, &img));
 }
 
@@ -468,11 +486,9 @@ fn dead_tensors_are_not_required_and_readout_skips_the_last_block() {
             .collect();
     let dead: Vec<&str> = dead.iter().map(String::as_str).collect();
     let ckpt = w.write(dir.path(), Store::F32, &dead);
-    let enc = VitEncoder::load(&ckpt, "vit", cfg).unwrap();
+    let mut enc = VitEncoder::load(&ckpt, "vit", cfg).unwrap();
     let img = image(&cfg, "image");
-    let mut out = vec![0.0; cfg.num_patches() * cfg.embed_dim];
-    enc.forward_features(&Cpu::new(Some(1)), &img, &mut out)
-        .unwrap();
+    let out = encode(&mut enc, 1, &img);
     assert_close("features", &out, &reference_vit(&w, "vit", &cfg, &img));
 }
 
@@ -498,11 +514,9 @@ fn layer_scale_may_be_named_gamma() {
         let v = w.w[to].clone();
         w.w.insert(from.clone(), v);
     }
-    let enc = VitEncoder::load(&ckpt, "vit", cfg).unwrap();
+    let mut enc = VitEncoder::load(&ckpt, "vit", cfg).unwrap();
     let img = image(&cfg, "image");
-    let mut out = vec![0.0; cfg.num_patches() * cfg.embed_dim];
-    enc.forward_features(&Cpu::new(Some(1)), &img, &mut out)
-        .unwrap();
+    let out = encode(&mut enc, 1, &img);
     assert_close("features", &out, &reference_vit(&w, "vit", &cfg, &img));
 }
 
@@ -516,7 +530,13 @@ fn loader_errors_name_the_tensor_and_shapes() {
     let Err(e) = VitEncoder::load(&ckpt, "vit", cfg) else {
         panic!("loaded without a block tensor")
     };
-    assert!(matches!(e, CheckpointError::MissingTensors { .. }), "{e}");
+    assert!(
+        matches!(
+            e,
+            ModelError::Checkpoint(CheckpointError::MissingTensors { .. })
+        ),
+        "{e}"
+    );
     assert!(e.to_string().contains("vit.blocks.1.mlp.fc1.bias"), "{e}");
 
     let mut wrong = cfg;
@@ -544,7 +564,7 @@ fn fused_backbone_is_concat_of_both_towers_then_projector() {
     };
     let (v, h, l) = (cfg.vision_dim(), cfg.projector_hidden(), cfg.llm_hidden);
     assert_eq!((v, h), (60, 240));
-    let cpu = Cpu::new(Some(2));
+    let dev = Device::cpu(Some(2));
     let n_images = 2;
     let plane = 3 * 42 * 42;
     let pixels = values(n_images * 2 * plane, "pixels", 2.0);
@@ -573,17 +593,23 @@ fn fused_backbone_is_concat_of_both_towers_then_projector() {
         w.linear(names[1], l, h, Store::F32);
         w.linear(names[2], l, l, Store::F32);
         let ckpt = w.write(dir.path(), Store::F32, &[]);
-        let model = if native {
+        let mut model = if native {
             PrismaticVision::load_with_prefixes(&ckpt, dp, sp, pp, cfg).unwrap()
         } else {
             PrismaticVision::load(&ckpt, cfg).unwrap()
         };
         assert_eq!(model.patches_per_image(), 9);
 
-        let (mut features, mut projected) = (Vec::new(), Vec::new());
+        prepare(&mut model, &dev, Packing::InPlace).unwrap();
+        let (mut features, mut projected) = (Tensor::default(), Tensor::default());
+        let pixel_values = Tensor::from_f32(vec![n_images * 6, 42, 42], &pixels).unwrap();
         model
-            .forward(&cpu, &pixels, n_images, &mut features, &mut projected)
+            .forward(&dev, &pixel_values, n_images, &mut features, &mut projected)
             .unwrap();
+        let (features, projected) = (
+            features.to_f32_vec().unwrap(),
+            projected.to_f32_vec().unwrap(),
+        );
         let mut want = Vec::new();
         for image in pixels.chunks_exact(2 * plane) {
             let a = reference_vit(&w, dp, &cfg.dino, &image[..plane]);

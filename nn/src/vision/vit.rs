@@ -7,20 +7,17 @@
 //! Layouts: the residual stream is `[tokens × D]` row-major, prefix tokens first
 //! (cls, then registers), then patches in row-major grid order.
 
-use ecovla_kernels::cpu::activation::{activate, Activation};
-use ecovla_kernels::cpu::attention::{attention, AttentionParams, HeadLayout, Mask};
-
-use ecovla_kernels::cpu::patch_embed::{patch_embed, PatchGrid};
-use ecovla_kernels::cpu::{gemm, Cpu, WeightOperand};
-use ecovla_kernels::{MatRef, WeightView};
+use ecovla_checkpoint::Checkpoint;
+use ecovla_core::flops::{layer_flops, linear_flops, LayerShape, MlpKind};
+use ecovla_core::model::{Module, ModuleVisitor};
+use ecovla_core::ModelError;
+use ecovla_kernels::ops::{self, Activation, AttentionParams, Heads, Mask, PatchGrid};
+use ecovla_kernels::{Device, Role, Tensor, View, ViewMut, Weight};
 use serde_json::Value;
 
 use crate::layer_norm::LayerNorm;
 use crate::linear::Linear;
-use ecovla_checkpoint::{Checkpoint, CheckpointError};
-use ecovla_core::flops::{layer_flops, linear_flops, LayerShape, MlpKind};
-use ecovla_core::model::ModelError;
-use ecovla_kernels::tensor::Tensor;
+use crate::param;
 
 /// The MLP's GELU form.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -277,23 +274,19 @@ impl VitConfig {
 /// Scratch of one encoder call, reused across calls (buffers grow, never shrink).
 #[derive(Debug, Default, Clone)]
 pub struct VitWorkspace {
-    x: Vec<f32>,
-    normed: Vec<f32>,
-    q: Vec<f32>,
-    k: Vec<f32>,
-    v: Vec<f32>,
-    attn: Vec<f32>,
-    branch: Vec<f32>,
-    hidden: Vec<f32>,
+    x: Tensor,
+    normed: Tensor,
+    q: Tensor,
+    k: Tensor,
+    v: Tensor,
+    attn: Tensor,
+    branch: Tensor,
+    hidden: Tensor,
 }
 
 /// LayerScale `{prefix}.scale_factor` (HF naming) or `{prefix}.gamma` (timm / native
-/// Prismatic, `vla-architectures.md` §0.4, §3.5); a missing one is reported by the HF name.
-fn load_layer_scale(
-    ckpt: &Checkpoint,
-    prefix: &str,
-    d: usize,
-) -> Result<Vec<f32>, CheckpointError> {
+/// Prismatic, `docs/architectures.md`); a missing one is reported by the HF name.
+fn load_layer_scale(ckpt: &Checkpoint, prefix: &str, d: usize) -> Result<Weight, ModelError> {
     let hf = format!("{prefix}.scale_factor");
     let timm = format!("{prefix}.gamma");
     let name = if !ckpt.contains(&hf) && ckpt.contains(&timm) {
@@ -301,40 +294,37 @@ fn load_layer_scale(
     } else {
         hf
     };
-    ckpt.weight(&name, &[d])?;
-    Ok(ckpt.get(&name)?.to_f32_vec())
+    param::load(ckpt, &name, &[d], Role::Values)
 }
 
 /// `x += scale ⊙ branch` per channel (`scale = None`: plain residual add).
-fn residual_add(x: &mut [f32], branch: &[f32], scale: Option<&[f32]>, d: usize) {
+fn residual_add(
+    device: &Device,
+    x: &mut Tensor,
+    branch: &Tensor,
+    scale: Option<&Weight>,
+) -> Result<(), ecovla_kernels::KernelError> {
     match scale {
-        Some(s) => x
-            .chunks_exact_mut(d)
-            .zip(branch.chunks_exact(d))
-            .for_each(|(xr, br)| {
-                for ((xv, &bv), &sv) in xr.iter_mut().zip(br).zip(s) {
-                    *xv += sv * bv;
-                }
-            }),
-        None => x.iter_mut().zip(branch).for_each(|(xv, &bv)| *xv += bv),
+        Some(s) => ops::add_scaled(device, x.view_mut(), branch.view(), s),
+        None => ops::add(device, x.view_mut(), branch.view()),
     }
 }
 
 /// One timm ViT block (`{prefix}.{norm1, attn.qkv, attn.proj, ls1, norm2, mlp.fc1,
 /// mlp.fc2, ls2}`).
-#[derive(Clone)]
+#[derive(Clone, Debug)]
 pub struct VitBlock {
     index: usize,
     norm1: LayerNorm,
-    /// `[3D × D]`, rows `[q | k | v]`, head `h` at rows `h·hd ..` inside each third.
-    qkv: Tensor,
-    qkv_bias: Vec<f32>,
+    /// q, k and v: zero-copy row thirds `[q | k | v]` of the fused `attn.qkv` weight and
+    /// bias (head `h` at rows `h·hd ..` inside each third).
+    qkv: [Linear; 3],
     proj: Linear,
-    ls1: Option<Vec<f32>>,
+    ls1: Option<Weight>,
     norm2: LayerNorm,
     fc1: Linear,
     fc2: Linear,
-    ls2: Option<Vec<f32>>,
+    ls2: Option<Weight>,
 }
 
 impl VitBlock {
@@ -344,57 +334,51 @@ impl VitBlock {
         prefix: &str,
         index: usize,
         cfg: &VitConfig,
-    ) -> Result<Self, CheckpointError> {
+    ) -> Result<Self, ModelError> {
         let (d, c) = (cfg.embed_dim, cfg.mlp_hidden);
         let qkv_name = format!("{prefix}.attn.qkv.weight");
+        let bias_name = format!("{prefix}.attn.qkv.bias");
         ckpt.weight(&qkv_name, &[3 * d, d])?;
-        let ls = |name: &str| -> Result<Option<Vec<f32>>, CheckpointError> {
+        ckpt.weight(&bias_name, &[3 * d])?;
+        let (qkv_w, qkv_b) = (ckpt.get(&qkv_name)?, ckpt.get(&bias_name)?);
+        let third = |i: usize| -> Result<Linear, ModelError> {
+            let rows = i * d..(i + 1) * d;
+            let w = param::from_tensor(&qkv_name, qkv_w.narrow_rows(rows.clone())?, Role::Linear)?;
+            let b = param::from_tensor(&bias_name, qkv_b.narrow_rows(rows)?, Role::Values)?;
+            Ok(Linear::from_weights(w, Some(b)))
+        };
+        let ls = |name: &str| -> Result<Option<Weight>, ModelError> {
             cfg.layer_scale
                 .then(|| load_layer_scale(ckpt, &format!("{prefix}.{name}"), d))
                 .transpose()
         };
         Ok(Self {
             index,
-            norm1: LayerNorm::load(ckpt, &format!("{prefix}.norm1"), d)?,
-            qkv: ckpt.get(&qkv_name)?.clone(),
-            qkv_bias: ckpt
-                .get_with_shape(&format!("{prefix}.attn.qkv.bias"), &[3 * d])?
-                .to_f32_vec(),
+            norm1: LayerNorm::load(ckpt, &format!("{prefix}.norm1"), d, cfg.ln_eps)?,
+            qkv: [third(0)?, third(1)?, third(2)?],
             proj: Linear::load(ckpt, &format!("{prefix}.attn.proj"), d, d, true)?,
             ls1: ls("ls1")?,
-            norm2: LayerNorm::load(ckpt, &format!("{prefix}.norm2"), d)?,
+            norm2: LayerNorm::load(ckpt, &format!("{prefix}.norm2"), d, cfg.ln_eps)?,
             fc1: Linear::load(ckpt, &format!("{prefix}.mlp.fc1"), c, d, true)?,
             fc2: Linear::load(ckpt, &format!("{prefix}.mlp.fc2"), d, c, true)?,
             ls2: ls("ls2")?,
         })
     }
 
-    /// Third `i` (0 q, 1 k, 2 v) of the fused qkv weight: a zero-copy `[D × D]` view.
-    fn qkv_part(&self, i: usize, d: usize) -> MatRef<'_> {
-        let full = self.qkv.weight_view().expect("float dtype checked at load");
-        let part = d * d * full.dtype().size_bytes();
-        let bytes = &full.bytes()[i * part..(i + 1) * part];
-        MatRef {
-            data: WeightView::new(bytes, full.dtype()).expect("whole elements"),
-            rows: d,
-            cols: d,
-        }
-    }
-
     /// Runs the block on the residual stream `x` (`[t × D]`) in place.
     ///
     /// q, k and v are three GEMMs over zero-copy row thirds of the fused weight, each
-    /// writing the contiguous `[t × D]` buffer the attention kernel takes — no
-    /// de-interleave pass, no kept-row index lists.
+    /// writing the contiguous `[t × D]` buffer the attention op takes — no de-interleave
+    /// pass, no kept-row index lists.
     pub fn forward(
         &self,
-        cpu: &Cpu,
+        device: &Device,
         cfg: &VitConfig,
-        x: &mut [f32],
-        t: usize,
+        x: &mut Tensor,
         ws: &mut VitWorkspace,
     ) -> Result<(), ModelError> {
         let (d, c) = (cfg.embed_dim, cfg.mlp_hidden);
+        let t = x.view().row_count();
         let err = |what: &str| ModelError::kernel(format!("vit.blocks.{}.{what}", self.index));
         for buf in [
             &mut ws.normed,
@@ -404,105 +388,121 @@ impl VitBlock {
             &mut ws.attn,
             &mut ws.branch,
         ] {
-            buf.resize(t * d, 0.0);
+            buf.resize(device, &[t, d])?;
         }
-        ws.hidden.resize(t * c, 0.0);
+        ws.hidden.resize(device, &[t, c])?;
 
         self.norm1
-            .apply(cpu, x, d, cfg.ln_eps, &mut ws.normed)
+            .forward(device, x.view(), ws.normed.view_mut())
             .map_err(err("norm1"))?;
-        for (i, out) in [&mut ws.q, &mut ws.k, &mut ws.v].into_iter().enumerate() {
-            let op = WeightOperand::row_major(self.qkv_part(i, d));
-            gemm(
-                cpu,
-                &ws.normed,
-                t,
-                op,
-                Some(&self.qkv_bias[i * d..(i + 1) * d]),
-                out,
-            )
-            .map_err(err("attn.qkv"))?;
+        for (lin, out) in self.qkv.iter().zip([&mut ws.q, &mut ws.k, &mut ws.v]) {
+            lin.forward(device, ws.normed.view(), None, out.view_mut())
+                .map_err(err("attn.qkv"))?;
         }
         let params = AttentionParams::new(
-            HeadLayout::dense(cfg.num_heads, cfg.num_heads, cfg.head_dim()),
+            Heads::dense(cfg.num_heads, cfg.num_heads, cfg.head_dim()),
             Mask::Full,
         );
-        attention(cpu, &params, &ws.q, &ws.k, &ws.v, t, t, &mut ws.attn, None)
-            .map_err(err("attn"))?;
+        ops::attention(
+            device,
+            &params,
+            ws.q.view(),
+            ws.k.view(),
+            ws.v.view(),
+            ws.attn.view_mut(),
+            None,
+        )
+        .map_err(err("attn"))?;
         self.proj
-            .forward(cpu, &ws.attn, t, None, &mut ws.branch)
+            .forward(device, ws.attn.view(), None, ws.branch.view_mut())
             .map_err(err("attn.proj"))?;
-        residual_add(x, &ws.branch, self.ls1.as_deref(), d);
+        residual_add(device, x, &ws.branch, self.ls1.as_ref()).map_err(err("ls1"))?;
 
         self.norm2
-            .apply(cpu, x, d, cfg.ln_eps, &mut ws.normed)
+            .forward(device, x.view(), ws.normed.view_mut())
             .map_err(err("norm2"))?;
         self.fc1
-            .forward(cpu, &ws.normed, t, None, &mut ws.hidden)
+            .forward(device, ws.normed.view(), None, ws.hidden.view_mut())
             .map_err(err("mlp.fc1"))?;
-        activate(cpu, cfg.act.activation(), &mut ws.hidden);
+        ops::activate(device, cfg.act.activation(), ws.hidden.view_mut())
+            .map_err(err("mlp.act"))?;
         self.fc2
-            .forward(cpu, &ws.hidden, t, None, &mut ws.branch)
+            .forward(device, ws.hidden.view(), None, ws.branch.view_mut())
             .map_err(err("mlp.fc2"))?;
-        residual_add(x, &ws.branch, self.ls2.as_deref(), d);
+        residual_add(device, x, &ws.branch, self.ls2.as_ref()).map_err(err("ls2"))?;
         Ok(())
     }
 }
 
+impl Module for VitBlock {
+    fn visit(&mut self, v: &mut dyn ModuleVisitor) -> Result<(), ModelError> {
+        self.norm1.visit(v)?;
+        self.qkv.visit(v)?;
+        self.proj.visit(v)?;
+        self.ls1.visit(v)?;
+        self.norm2.visit(v)?;
+        self.fc1.visit(v)?;
+        self.fc2.visit(v)?;
+        self.ls2.visit(v)
+    }
+}
+
 /// A timm ViT up to block `depth − 2` (the Prismatic readout).
-#[derive(Clone)]
+#[derive(Clone, Debug)]
 pub struct VitEncoder {
     cfg: VitConfig,
     /// Conv2d weight `[D, 3, p, p]`, read as `[D × 3p²]`.
-    patch_weight: Tensor,
-    patch_bias: Tensor,
+    patch: Linear,
     /// `[pos_len × D]`.
-    pos_embed: Vec<f32>,
+    pos_embed: Weight,
     /// `[D]` when `class_token`.
-    cls_token: Option<Vec<f32>>,
-    /// `[reg_tokens × D]`.
-    reg_token: Vec<f32>,
+    cls_token: Option<Weight>,
+    /// `[reg_tokens × D]`, when there are register tokens.
+    reg_token: Option<Weight>,
     blocks: Vec<VitBlock>,
 }
 
 impl VitEncoder {
     /// Loads `{prefix}.{patch_embed.proj, pos_embed, cls_token, reg_token}` and blocks
-    /// `0 ..= depth − 2`. Later blocks, `norm` and `attn_pool` are neither required nor read.
-    ///
-    /// Panics if `cfg` fails [`VitConfig::validate`] (configs from
-    /// [`VitConfig::from_timm_args`] are validated).
-    pub fn load(ckpt: &Checkpoint, prefix: &str, cfg: VitConfig) -> Result<Self, CheckpointError> {
-        if let Err(e) = cfg.validate() {
-            panic!("VitEncoder::load({prefix}): {e}");
-        }
+    /// `0 ..= depth − 2`. Later blocks, `norm` and `attn_pool` are neither required nor
+    /// read. A `cfg` that fails [`VitConfig::validate`] is an error.
+    pub fn load(ckpt: &Checkpoint, prefix: &str, cfg: VitConfig) -> Result<Self, ModelError> {
+        cfg.validate()?;
         let (d, p) = (cfg.embed_dim, cfg.patch_size);
         let name = |n: &str| format!("{prefix}.{n}");
-        ckpt.weight(&name("patch_embed.proj.weight"), &[d, 3, p, p])?;
-        ckpt.weight(&name("patch_embed.proj.bias"), &[d])?;
+        let pw = name("patch_embed.proj.weight");
+        ckpt.weight(&pw, &[d, 3, p, p])?;
+        let patch_w = param::from_tensor(
+            &pw,
+            ckpt.get(&pw)?.reshape(vec![d, 3 * p * p])?,
+            Role::Linear,
+        )?;
+        let patch_b = param::load(ckpt, &name("patch_embed.proj.bias"), &[d], Role::Values)?;
         let cls_token = cfg
             .class_token
+            .then(|| param::load(ckpt, &name("cls_token"), &[1, 1, d], Role::Values))
+            .transpose()?;
+        let reg_token = (cfg.reg_tokens > 0)
             .then(|| {
-                Ok::<_, CheckpointError>(
-                    ckpt.get_with_shape(&name("cls_token"), &[1, 1, d])?
-                        .to_f32_vec(),
+                param::load(
+                    ckpt,
+                    &name("reg_token"),
+                    &[1, cfg.reg_tokens, d],
+                    Role::Values,
                 )
             })
             .transpose()?;
-        let reg_token = if cfg.reg_tokens > 0 {
-            ckpt.get_with_shape(&name("reg_token"), &[1, cfg.reg_tokens, d])?
-                .to_f32_vec()
-        } else {
-            Vec::new()
-        };
         let blocks = (0..cfg.depth - 1)
             .map(|i| VitBlock::load(ckpt, &name(&format!("blocks.{i}")), i, &cfg))
             .collect::<Result<_, _>>()?;
         Ok(Self {
-            patch_weight: ckpt.get(&name("patch_embed.proj.weight"))?.clone(),
-            patch_bias: ckpt.get(&name("patch_embed.proj.bias"))?.clone(),
-            pos_embed: ckpt
-                .get_with_shape(&name("pos_embed"), &[1, cfg.pos_len(), d])?
-                .to_f32_vec(),
+            patch: Linear::from_weights(patch_w, Some(patch_b)),
+            pos_embed: param::load(
+                ckpt,
+                &name("pos_embed"),
+                &[1, cfg.pos_len(), d],
+                Role::Values,
+            )?,
             cls_token,
             reg_token,
             blocks,
@@ -514,24 +514,14 @@ impl VitEncoder {
         &self.cfg
     }
 
-    /// [`Self::forward_features_with`] with a fresh workspace.
-    pub fn forward_features(
-        &self,
-        cpu: &Cpu,
-        image: &[f32],
-        out: &mut [f32],
-    ) -> Result<(), ModelError> {
-        self.forward_features_with(cpu, image, &mut VitWorkspace::default(), out)
-    }
-
     /// `image`: CHW f32 `[3 × img × img]`, normalized. `out`: `[num_patches × D]`, the
     /// output of block `depth − 2`, no final norm, prefix tokens stripped.
-    pub fn forward_features_with(
+    pub fn forward_features(
         &self,
-        cpu: &Cpu,
-        image: &[f32],
+        device: &Device,
+        image: View<'_>,
         ws: &mut VitWorkspace,
-        out: &mut [f32],
+        out: ViewMut<'_>,
     ) -> Result<(), ModelError> {
         let cfg = &self.cfg;
         let (d, np, pre) = (cfg.embed_dim, cfg.num_patches(), cfg.prefix_tokens());
@@ -550,50 +540,53 @@ impl VitEncoder {
         }
         let t = cfg.tokens();
         let mut x = std::mem::take(&mut ws.x);
-        x.resize(t * d, 0.0);
+        let result = self.embed_and_run(device, image, &mut x, ws, t);
+        let result = result.and_then(|()| {
+            ops::copy(device, x.rows(pre..t)?, out).map_err(ModelError::kernel("vit.readout"))
+        });
+        ws.x = x;
+        result
+    }
 
+    /// Patch embedding, prefix tokens, position embedding and the blocks, into `x`.
+    fn embed_and_run(
+        &self,
+        device: &Device,
+        image: View<'_>,
+        x: &mut Tensor,
+        ws: &mut VitWorkspace,
+        t: usize,
+    ) -> Result<(), ModelError> {
+        let cfg = &self.cfg;
+        let (d, pre) = (cfg.embed_dim, cfg.prefix_tokens());
+        let img = cfg.img_size;
+        x.resize(device, &[t, d])?;
         let grid = PatchGrid {
             channels: 3,
             height: img,
             width: img,
             patch: cfg.patch_size,
         };
-        let weight = MatRef {
-            data: self
-                .patch_weight
-                .weight_view()
-                .expect("float dtype checked at load"),
-            rows: d,
-            cols: grid.patch_len(),
-        };
-        let bias = self
-            .patch_bias
-            .weight_view()
-            .expect("float dtype checked at load");
-        patch_embed(cpu, image, &grid, weight, Some(bias), &mut x[pre * d..])
+        let (weight, bias) = self.patch.weights();
+        ops::patch_embed(device, image, &grid, weight, bias, x.rows_mut(pre..t)?)
             .map_err(ModelError::kernel("vit.patch_embed"))?;
         // timm `_pos_embed`: no_embed_class adds pos to the patches before the prefix
         // tokens are prepended; otherwise pos covers prefix + patches.
+        let reg_start = usize::from(cfg.class_token);
         if let Some(cls) = &self.cls_token {
-            x[..d].copy_from_slice(cls);
+            ops::copy_values(device, cls, x.rows_mut(0..1)?)
+                .map_err(ModelError::kernel("vit.cls_token"))?;
         }
-        let reg_start = usize::from(cfg.class_token) * d;
-        x[reg_start..pre * d].copy_from_slice(&self.reg_token);
-        let pos_start = if cfg.no_embed_class { pre * d } else { 0 };
-        x[pos_start..]
-            .iter_mut()
-            .zip(&self.pos_embed)
-            .for_each(|(v, p)| *v += p);
-
-        let result = self
-            .blocks
+        if let Some(reg) = &self.reg_token {
+            ops::copy_values(device, reg, x.rows_mut(reg_start..pre)?)
+                .map_err(ModelError::kernel("vit.reg_token"))?;
+        }
+        let pos_start = if cfg.no_embed_class { pre } else { 0 };
+        ops::add_values(device, x.rows_mut(pos_start..t)?, &self.pos_embed)
+            .map_err(ModelError::kernel("vit.pos_embed"))?;
+        self.blocks
             .iter()
-            .try_for_each(|b| b.forward(cpu, cfg, &mut x, t, ws));
-        if result.is_ok() {
-            out.copy_from_slice(&x[pre * d..]);
-        }
-        ws.x = x;
-        result
+            .try_for_each(|b| b.forward(device, cfg, x, ws))
     }
 
     /// FLOPs of one image (patch embedding and the blocks actually run).
@@ -606,5 +599,15 @@ impl VitEncoder {
         let block = layer_flops(&shape, t, t, cfg.num_heads, cfg.mlp_hidden)
             + (layer_scale + 2 * t * d) as u64; // LayerScale and residual adds
         patch + block * self.blocks.len() as u64
+    }
+}
+
+impl Module for VitEncoder {
+    fn visit(&mut self, v: &mut dyn ModuleVisitor) -> Result<(), ModelError> {
+        self.patch.visit(v)?;
+        self.pos_embed.visit(v)?;
+        self.cls_token.visit(v)?;
+        self.reg_token.visit(v)?;
+        self.blocks.visit(v)
     }
 }

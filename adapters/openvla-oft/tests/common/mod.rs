@@ -3,28 +3,25 @@
 #![allow(dead_code)]
 
 use std::path::{Path, PathBuf};
-use std::sync::Arc;
 
 use ecovla_core::config::Config;
 use ecovla_core::observation::Observation;
-use ecovla_kernels::cpu::Cpu;
+use ecovla_kernels::Device;
 
 pub fn fixtures() -> PathBuf {
     Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/fixtures")
 }
 
-pub fn cpu() -> Arc<Cpu> {
-    Arc::new(Cpu::new(Some(2)))
+pub fn cpu() -> Device {
+    Device::cpu(Some(2))
 }
 
 /// The portable kernels at 2 threads: for snapshots of rounded numbers, which must not depend
 /// on the SIMD path of the machine (AVX2 and AVX-512 sum in different orders, so a value near
 /// a rounding boundary can flip its last digit).
-pub fn portable_cpu() -> Arc<Cpu> {
-    Arc::new(
-        Cpu::with_isa(ecovla_kernels::Isa::Portable, Some(2))
-            .expect("portable is always supported"),
-    )
+pub fn portable_cpu() -> Device {
+    Device::cpu_with_isa(ecovla_kernels::Isa::Portable, Some(2))
+        .expect("portable is always supported")
 }
 
 /// An observation file of the fixtures (the format `ecovla forward --obs` reads).

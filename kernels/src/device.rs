@@ -1,0 +1,144 @@
+//! [`Device`]: where tensors live and ops run.
+//!
+//! A device is a cheap handle (clone it freely). Today there is one backend, the CPU
+//! ([`crate::cpu`]: runtime SIMD dispatch and a thread pool); a GPU backend is one more
+//! variant of the private `Backend` enum, dispatched to in the same `match` of every op.
+//!
+//! **Why an enum and not a trait.** The set of backends is closed and compiled into this
+//! crate, and everything above it — blocks, adapters, the engine, the plugin ABI — must stay
+//! non-generic: `Policy` is a trait object that crosses a C ABI, and a `B: Backend`
+//! parameter would spread into every block, adapter and policy type (one monomorphized copy
+//! per backend, no `dyn Policy` over a generic backbone). One `match` per op call costs
+//! nothing next to the op itself; a new backend changes this crate and nothing above it.
+
+use std::sync::{Arc, OnceLock};
+
+use crate::cpu::Cpu;
+use crate::{Isa, KernelError};
+
+/// Where tensors live and ops run; see the module docs.
+#[derive(Clone)]
+pub struct Device {
+    backend: Backend,
+}
+
+#[derive(Clone)]
+pub(crate) enum Backend {
+    Cpu(Arc<CpuDevice>),
+}
+
+/// The CPU backend: the kernel context, and a one-thread context of the same ISA for work
+/// split into independent parts ([`Device::map_parts`]), made on first use.
+pub(crate) struct CpuDevice {
+    pub(crate) cpu: Cpu,
+    single: OnceLock<Device>,
+}
+
+impl std::fmt::Debug for Device {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str(&self.describe())
+    }
+}
+
+impl Device {
+    /// The CPU with its best instruction set and `threads` workers (`None` or 0: one per
+    /// logical CPU, or `ECOVLA_THREADS`).
+    pub fn cpu(threads: Option<usize>) -> Device {
+        Self::from_cpu(Cpu::new(threads))
+    }
+
+    /// The CPU with a forced instruction set (tests cover every path the machine has); an
+    /// error if this CPU cannot run it.
+    pub fn cpu_with_isa(isa: Isa, threads: Option<usize>) -> Result<Device, KernelError> {
+        Ok(Self::from_cpu(Cpu::with_isa(isa, threads)?))
+    }
+
+    /// A device over an existing CPU kernel context.
+    pub fn from_cpu(cpu: Cpu) -> Device {
+        Device {
+            backend: Backend::Cpu(Arc::new(CpuDevice {
+                cpu,
+                single: OnceLock::new(),
+            })),
+        }
+    }
+
+    pub(crate) fn backend(&self) -> &Backend {
+        &self.backend
+    }
+
+    /// The CPU kernel context, when this is the CPU (benchmarks and kernel tests).
+    pub fn as_cpu(&self) -> Option<&Cpu> {
+        match &self.backend {
+            Backend::Cpu(c) => Some(&c.cpu),
+        }
+    }
+
+    /// Whether tensors of this device live in host memory (no transfers needed).
+    pub fn is_host(&self) -> bool {
+        matches!(self.backend, Backend::Cpu(_))
+    }
+
+    /// One line for logs and reports: `cpu (avx512f, 2 threads)`.
+    pub fn describe(&self) -> String {
+        match &self.backend {
+            Backend::Cpu(c) => format!(
+                "cpu ({}, {} thread{})",
+                c.cpu.isa(),
+                c.cpu.threads(),
+                if c.cpu.threads() == 1 { "" } else { "s" }
+            ),
+        }
+    }
+
+    /// How many workers run the ops in parallel (CPU threads).
+    pub fn threads(&self) -> usize {
+        match &self.backend {
+            Backend::Cpu(c) => c.cpu.threads(),
+        }
+    }
+
+    /// Whether `self` and `other` are the same device (one handle cloned).
+    pub fn same_as(&self, other: &Device) -> bool {
+        match (&self.backend, &other.backend) {
+            (Backend::Cpu(a), Backend::Cpu(b)) => Arc::ptr_eq(a, b),
+        }
+    }
+
+    /// Runs a whole stage of ops. On the CPU, inside the kernel thread pool: a kernel
+    /// called from outside the pool hands its work over and sleeps until it comes back
+    /// (about 400 such calls per π0.5 action chunk), while calls from one of its workers
+    /// split the work between the workers directly.
+    pub fn install<R: Send>(&self, stage: impl FnOnce() -> R + Send) -> R {
+        match &self.backend {
+            Backend::Cpu(c) => c.cpu.pool().install(stage),
+        }
+    }
+
+    /// Runs `f(device, part)` for every part and returns the results in order. On the CPU
+    /// with several threads and parts, the parts run in parallel, one per worker, each on a
+    /// one-thread device of the same ISA — independent whole parts (one camera image through
+    /// a vision tower) scale across threads better than each of their kernels does. The
+    /// kernels' results do not depend on the thread count, so neither do the parts'.
+    pub fn map_parts<T, R, F>(&self, parts: Vec<T>, f: F) -> Vec<R>
+    where
+        T: Send,
+        R: Send,
+        F: Fn(&Device, T) -> R + Sync + Send,
+    {
+        match &self.backend {
+            Backend::Cpu(c) if parts.len() > 1 && c.cpu.threads() > 1 => {
+                let single = c.single.get_or_init(|| {
+                    let cpu = Cpu::with_isa(c.cpu.isa(), Some(1))
+                        .expect("the ISA of a running context is supported");
+                    Device::from_cpu(cpu)
+                });
+                use rayon::prelude::*;
+                c.cpu
+                    .pool()
+                    .install(|| parts.into_par_iter().map(|p| f(single, p)).collect())
+            }
+            Backend::Cpu(_) => parts.into_iter().map(|p| f(self, p)).collect(),
+        }
+    }
+}

@@ -1,0 +1,182 @@
+//! Scaled dot-product attention over one device: heads (MHA/GQA/MQA, pruned query heads),
+//! masks, padding, a prefix K/V cache packed once ([`KvCache`]), and the optional energy
+//! output of the o_proj input.
+
+use super::host_indices;
+use crate::cpu::attention::{
+    attention as cpu_attention, attention_with_prefix as cpu_attention_with_prefix,
+    AttentionParams as CpuParams, HeadLayout, KvHeads, Mask, PackedKv,
+};
+use crate::device::{Backend, Device};
+use crate::indices::Indices;
+use crate::tensor::{View, ViewMut};
+use crate::KernelError;
+
+/// The head structure of one call: the unpruned model's heads, the present query heads
+/// (original indices, ascending; all when `None`), and which k/v heads the buffers hold.
+#[derive(Clone, Copy, Debug)]
+pub struct Heads<'a> {
+    pub n_q_heads: usize,
+    pub n_kv_heads: usize,
+    pub head_dim: usize,
+    pub q_heads: Option<&'a Indices>,
+    pub kv: KvHeads,
+}
+
+impl Heads<'_> {
+    /// All heads present; `n_kv_heads` = `n_q_heads` (MHA), a divisor (GQA) or 1 (MQA).
+    pub fn dense(n_q_heads: usize, n_kv_heads: usize, head_dim: usize) -> Self {
+        Heads {
+            n_q_heads,
+            n_kv_heads,
+            head_dim,
+            q_heads: None,
+            kv: KvHeads::All,
+        }
+    }
+
+    fn cpu(&self) -> HeadLayout<'_> {
+        HeadLayout {
+            n_q_heads: self.n_q_heads,
+            n_kv_heads: self.n_kv_heads,
+            head_dim: self.head_dim,
+            q_heads: host_indices(self.q_heads),
+            kv: self.kv,
+        }
+    }
+}
+
+/// Everything but the tensors. Layouts: `q`, `out` are `[Sq × (Hq_present · d)]`, `k`, `v`
+/// `[Sk × (Hkv_present · d)]` (token-major, the projections' natural output). A query row
+/// with no admissible key produces an all-zero output row.
+#[derive(Clone, Copy, Debug)]
+pub struct AttentionParams<'a> {
+    pub heads: Heads<'a>,
+    pub mask: Mask<'a>,
+    /// Per-key validity (`false`: padding, never attended), over all keys.
+    pub key_valid: Option<&'a [bool]>,
+    /// Softmax scale; `None`: `1/sqrt(head_dim)`.
+    pub scale: Option<f32>,
+}
+
+impl<'a> AttentionParams<'a> {
+    /// No padding, default scale.
+    pub fn new(heads: Heads<'a>, mask: Mask<'a>) -> Self {
+        AttentionParams {
+            heads,
+            mask,
+            key_valid: None,
+            scale: None,
+        }
+    }
+}
+
+/// Keys and values packed once for every call that attends them (a prefix K/V cache that
+/// each Euler step of a flow-matching expert reads).
+#[derive(Clone, Debug)]
+pub struct KvCache {
+    cpu: PackedKv,
+}
+
+impl KvCache {
+    /// Packs `k`, `v` (`[Sk × (n_kv_heads · head_dim)]` each) for `device`.
+    pub fn pack(
+        device: &Device,
+        n_kv_heads: usize,
+        head_dim: usize,
+        k: View<'_>,
+        v: View<'_>,
+    ) -> Result<KvCache, KernelError> {
+        const OP: &str = "KvCache::pack";
+        match device.backend() {
+            Backend::Cpu(c) => {
+                let sk = k.row_count();
+                let (ks, vs) = (k.host_f32(OP, "k")?, v.host_f32(OP, "v")?);
+                Ok(KvCache {
+                    cpu: PackedKv::pack(&c.cpu, n_kv_heads, head_dim, ks, vs, sk)?,
+                })
+            }
+        }
+    }
+
+    /// Keys held.
+    pub fn tokens(&self) -> usize {
+        self.cpu.tokens()
+    }
+}
+
+fn cpu_params<'a>(p: &'a AttentionParams<'a>) -> CpuParams<'a> {
+    CpuParams {
+        layout: p.heads.cpu(),
+        mask: p.mask,
+        key_valid: p.key_valid,
+        scale: p.scale,
+    }
+}
+
+/// `out = softmax(scale · q kᵀ + mask) v` per present head (`Sq` = rows of `q`, `Sk` = rows
+/// of `k`); with `energy` (`Hq_present · d` values), also `energy[c] += Σ_i out[i, c]²`.
+pub fn attention(
+    device: &Device,
+    params: &AttentionParams<'_>,
+    q: View<'_>,
+    k: View<'_>,
+    v: View<'_>,
+    out: ViewMut<'_>,
+    energy: Option<ViewMut<'_>>,
+) -> Result<(), KernelError> {
+    const OP: &str = "attention";
+    match device.backend() {
+        Backend::Cpu(c) => {
+            let (sq, sk) = (q.row_count(), k.row_count());
+            let (qs, ks, vs) = (
+                q.host_f32(OP, "q")?,
+                k.host_f32(OP, "k")?,
+                v.host_f32(OP, "v")?,
+            );
+            let os = out.host_f32(OP, "out")?;
+            let e = energy.map(|e| e.host_f32(OP, "energy")).transpose()?;
+            cpu_attention(&c.cpu, &cpu_params(params), qs, ks, vs, sq, sk, os, e)
+        }
+    }
+}
+
+/// [`attention`] over the keys of `prefix` followed by the block's own keys `k`, `v`; masks,
+/// `key_valid` and causal offsets index the `prefix.tokens() + Sk` keys in that order.
+#[allow(clippy::too_many_arguments)]
+pub fn attention_with_prefix(
+    device: &Device,
+    params: &AttentionParams<'_>,
+    q: View<'_>,
+    prefix: &KvCache,
+    k: View<'_>,
+    v: View<'_>,
+    out: ViewMut<'_>,
+    energy: Option<ViewMut<'_>>,
+) -> Result<(), KernelError> {
+    const OP: &str = "attention_with_prefix";
+    match device.backend() {
+        Backend::Cpu(c) => {
+            let (sq, sk) = (q.row_count(), k.row_count());
+            let (qs, ks, vs) = (
+                q.host_f32(OP, "q")?,
+                k.host_f32(OP, "k")?,
+                v.host_f32(OP, "v")?,
+            );
+            let os = out.host_f32(OP, "out")?;
+            let e = energy.map(|e| e.host_f32(OP, "energy")).transpose()?;
+            cpu_attention_with_prefix(
+                &c.cpu,
+                &cpu_params(params),
+                qs,
+                &prefix.cpu,
+                ks,
+                vs,
+                sq,
+                sk,
+                os,
+                e,
+            )
+        }
+    }
+}

@@ -1,0 +1,101 @@
+//! GEMM ops: `y = x·Wᵀ (+ b)` with kept rows or channels, and the fused gated MLP.
+
+use super::host_indices;
+use crate::cpu::gemm::{gated_mlp as cpu_gated_mlp, gated_mlp_packed, gemm, gemm_packed};
+use crate::cpu::gemm::{GateActivation, WeightOperand};
+use crate::device::{Backend, Device};
+use crate::indices::Indices;
+use crate::tensor::{View, ViewMut};
+use crate::weight::{GateUp, Role, Weight};
+use crate::KernelError;
+
+/// `y[m × n] = x[m × k] · Wᵀ (+ bias)`, overwriting `y` (`m` = rows of `x`).
+///
+/// For a [`Role::Linear`] weight `[N, K]`, `kept` selects output rows: `y` has one column
+/// per kept row, in list order, and the bias (`N` values) is gathered with them. For a
+/// [`Role::LinearTransposed`] weight (`[K, N]` as stored), `kept` selects input channels:
+/// `x` holds only those, in list order. A weight packed for this device runs from its
+/// panels when nothing is kept.
+pub fn linear(
+    device: &Device,
+    x: View<'_>,
+    w: &Weight,
+    bias: Option<&Weight>,
+    kept: Option<&Indices>,
+    y: ViewMut<'_>,
+) -> Result<(), KernelError> {
+    const OP: &str = "linear";
+    match device.backend() {
+        Backend::Cpu(c) => {
+            let cpu = &c.cpu;
+            let m = x.row_count();
+            let xs = x.host_f32(OP, "x")?;
+            let ys = y.host_f32(OP, "y")?;
+            let bias = bias.map(|b| b.cpu_f32(OP)).transpose()?;
+            let kept = host_indices(kept);
+            if let (Some(p), None) = (w.cpu_packed(), kept) {
+                if p.isa() == cpu.isa() {
+                    return gemm_packed(cpu, xs, m, p, bias, ys);
+                }
+            }
+            let mat = w.cpu_mat(OP)?;
+            let operand = match w.role() {
+                Role::Linear => WeightOperand::RowMajor {
+                    w: mat,
+                    kept_rows: kept,
+                },
+                Role::LinearTransposed => WeightOperand::Transposed {
+                    wt: mat,
+                    kept_cols: kept,
+                },
+                role => {
+                    return Err(KernelError::Weight {
+                        name: crate::weight::Param::name(w).to_string(),
+                        detail: format!("a {role:?} weight is not a GEMM operand"),
+                    })
+                }
+            };
+            gemm(cpu, xs, m, operand, bias, ys)
+        }
+    }
+}
+
+/// `h[m × c'] = act(x · gateᵀ) ⊙ (x · upᵀ)` on the kept channels (all when `None`),
+/// overwriting `h`; with `energy` (`c'` values), also `energy[c] += Σ_j h[j, c]²`.
+pub fn gated_mlp(
+    device: &Device,
+    x: View<'_>,
+    w: &GateUp,
+    act: GateActivation,
+    kept: Option<&Indices>,
+    h: ViewMut<'_>,
+    energy: Option<ViewMut<'_>>,
+) -> Result<(), KernelError> {
+    const OP: &str = "gated_mlp";
+    match device.backend() {
+        Backend::Cpu(c) => {
+            let cpu = &c.cpu;
+            let m = x.row_count();
+            let xs = x.host_f32(OP, "x")?;
+            let hs = h.host_f32(OP, "h")?;
+            let e = energy.map(|e| e.host_f32(OP, "energy")).transpose()?;
+            let kept = host_indices(kept);
+            match (w.cpu_packed(), kept) {
+                (Some(p), None) if p.isa() == cpu.isa() => {
+                    gated_mlp_packed(cpu, xs, m, p, act, hs, e)
+                }
+                _ => cpu_gated_mlp(
+                    cpu,
+                    xs,
+                    m,
+                    w.gate().cpu_mat(OP)?,
+                    w.up().cpu_mat(OP)?,
+                    kept,
+                    act,
+                    hs,
+                    e,
+                ),
+            }
+        }
+    }
+}
