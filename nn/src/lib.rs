@@ -24,6 +24,7 @@ pub mod mlp;
 pub mod openvla;
 pub mod param;
 pub mod preprocess;
+pub mod sampling;
 pub mod vision;
 
 pub use attention::{AttentionBlock, AttentionConfig, AttentionContext, AttentionWorkspace};

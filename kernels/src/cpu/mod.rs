@@ -12,6 +12,7 @@ pub mod norm;
 pub mod patch_embed;
 pub mod reduce;
 pub mod rope;
+pub mod sampler;
 pub mod softmax;
 
 pub use context::Cpu;

@@ -28,6 +28,7 @@ mod norm;
 mod patch;
 mod reduce;
 mod rope;
+mod sampler;
 
 pub use attention::{attention, attention_with_prefix, AttentionParams, Heads, KvCache};
 pub use elementwise::{
@@ -39,6 +40,7 @@ pub use norm::{ada_rms_norm, gated_residual_add, layer_norm, modulate, rms_norm,
 pub use patch::patch_embed;
 pub use reduce::{channel_energy, token_cosine};
 pub use rope::{apply_rope, Rope};
+pub use sampler::{cfg_combine, ddim_step, DdimCoefficients};
 
 pub use crate::cpu::activation::Activation;
 pub use crate::cpu::attention::{KvHeads, Mask};
