@@ -33,7 +33,7 @@ How the reference is computed (everything in float32, one thread):
 
 - images: PIL -> torchvision ``TVF.resize((224,224), BICUBIC, antialias=True)`` on the PIL
   image (= PIL ``Image.resize``), ``center_crop`` (no-op), ``to_tensor``, ``normalize``
-  with the bf16-rounded ``tvf_normalize_params`` (reference doc §0.3, §7.3); per image
+  with the bf16-rounded ``tvf_normalize_params`` (docs/architectures.md#prismatic-vision); per image
   ``[dino3 | siglip3]``, images concatenated along channels, third_person first;
 - vision: timm ``VisionTransformer``s from the two real ids with the tiny kwargs,
   ``get_intermediate_layers(n={depth-2})``, through the upstream ``PrismaticVisionBackbone``
@@ -129,7 +129,7 @@ SUBWORDS = [("i", "n"), ("e", "r"), ("e", "k"), ("in", "g"), ("o", "n"), ("a", "
 
 
 def build_tokenizer():
-    """A small Llama-2-style (SentencePiece-converted) tokenizer.json, reference doc §7.34."""
+    """A small Llama-2-style (SentencePiece-converted) tokenizer.json."""
     vocab = {"<unk>": 0, "<s>": 1, "</s>": 2}
     for b in range(256):
         vocab[f"<0x{b:02X}>"] = len(vocab)  # ids 3..258 as in Llama ("\n" = <0x0A> = 13)
@@ -214,7 +214,7 @@ def dataset_statistics():
 
 
 def config_norm_stats():
-    # What a fine-tuned OFT config.json still carries: the base model's OXE stats (doc §7.6).
+    # What a fine-tuned OFT config.json still carries: the base model's OXE stats (docs/architectures.md, OpenVLA-OFT).
     return {"bridge_orig": {
         "action": dict(mean=[0.0002, 0.0001, -0.0001, -0.0002, -0.0003, 0.0002, 0.5764],
                        std=[0.0097, 0.0136, 0.0126, 0.0283, 0.0306, 0.0769, 0.4974],
@@ -278,14 +278,14 @@ def seeded_uniform(name, shape, lo, hi):
 
 # Gains above 1 on the layers that feed an attention softmax or a GELU: sharper attention
 # and GELU inputs of a few units make the erf/tanh GELU and similar small convention
-# differences visible in the actions (reference doc §7.34, "avoid tiny std everywhere").
+# differences visible in the actions (docs/architectures.md#reference-fixtures).
 GAINS = [("attn.qkv.weight", 1.5), ("mlp.fc1.weight", 2.0),
          ("q_proj.weight", 2.0), ("k_proj.weight", 2.0),
          ("gate_proj.weight", 1.5), ("up_proj.weight", 1.5), ("proprio_projector.fc1.weight", 2.5)]
 
 
 def init_module(module, prefix, round_bf16=False):
-    """Unit-gain init (reference doc §7.34) so that convention mistakes are visible."""
+    """Unit-gain init (docs/architectures.md#reference-fixtures) so that convention mistakes are visible."""
     norm_params = set()
     for mname, m in module.named_modules():
         if isinstance(m, (nn.LayerNorm, LlamaRMSNorm)):
@@ -317,7 +317,7 @@ def init_module(module, prefix, round_bf16=False):
 
 
 class TinyOpenVLA(nn.Module):
-    """Container whose state_dict keys are the HF OpenVLA names (doc §0.4, §1.1)."""
+    """Container whose state_dict keys are the HF OpenVLA names (docs/checkpoints.md)."""
 
     def __init__(self, llm_config):
         super().__init__()
@@ -614,7 +614,8 @@ TOLERANCES_F32 = {"pixel_values": 1e-6, "vision.features": 1e-4, "projector.out"
 # (label, model variant, pipeline variant, tensor that must show it). A check passes when
 # that tensor moves by more than 1e-3 ("actions") or by more than 10x its f32 tolerance
 # (an intermediate tensor: the erf/tanh GELU difference is at most ~1e-4 relative, so it
-# is only guaranteed visible where it enters, as in reference doc §7.34's GELU row).
+# is only guaranteed visible where it enters, as a wrong GELU variant shows: ~4e-5 on the actions, 1e-3 on
+# the features).
 SELF_CHECKS = [
     ("causal attention instead of bidirectional", None, {"causal": True}, "actions"),
     ("no one-position shift of the action slice", None, {"shift": 1}, "actions"),

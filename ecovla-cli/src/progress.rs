@@ -1,4 +1,4 @@
-//! Progress bars for long work, hidden when stdout is not a terminal (DESIGN §10).
+//! Progress bars for long work, hidden when stdout is not a terminal.
 
 use std::io::IsTerminal;
 

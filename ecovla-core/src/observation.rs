@@ -1,4 +1,4 @@
-//! What a policy sees at one control step (DESIGN §3): camera images, the robot state and
+//! What a policy sees at one control step: camera images, the robot state and
 //! the instruction.
 
 /// An 8-bit RGB image, row-major, `height × width × 3` (HWC), as cameras deliver it.

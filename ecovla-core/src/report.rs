@@ -1,4 +1,4 @@
-//! Step reports and run summaries — a contract (DESIGN §10): field names are stable once
+//! Step reports and run summaries — a contract: field names are stable once
 //! published; tests and downstream scripts read them.
 
 use serde::Serialize;

@@ -1,5 +1,5 @@
-//! A pre-norm transformer decoder layer covering Llama-2 and Gemma (`vla-architectures.md`
-//! §0.5, §2.4):
+//! A pre-norm transformer decoder layer covering Llama-2 and Gemma (`docs/architectures.md`:
+//! Llama-2 in the OpenVLA family, π0.5):
 //!
 //! ```text
 //! x ← x + attn(RMSNorm₁(x))        Llama: w·x̂, SwiGLU, MHA, RoPE

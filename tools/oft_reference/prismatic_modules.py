@@ -21,7 +21,7 @@ Chelsea Finn, Percy Liang):
 Changes against the original, all marked ``# ecovla:``:
 
 1. ``unpack_tuple`` also unpacks a *list*: timm >= 1.0 returns a list from
-   ``get_intermediate_layers`` (reference doc §7.4). timm 1.0.31 is otherwise
+   ``get_intermediate_layers``: 0.9.10 returns a tuple, 1.0 a list. timm 1.0.31 is otherwise
    bit-identical to the pinned 0.9.10 for these two ViTs.
 2. ``PrismaticVisionBackbone`` takes ``timm_model_args`` (the documented tiny-checkpoint
    extension: extra kwargs for ``timm.create_model``) and has no timm version gate.
@@ -32,7 +32,7 @@ Changes against the original, all marked ``# ecovla:``:
 5. The language model call: the forked transformers (moojink/transformers-openvla-oft
    bc339d9a) makes SDPA attention non-causal. Here transformers' stock ``LlamaModel``
    with ``attn_implementation="eager"`` gets an all-zero 4-D additive mask, which is the
-   same bidirectional attention (reference doc §7.34).
+   same bidirectional attention (docs/architectures.md).
 """
 
 from functools import partial
@@ -57,7 +57,7 @@ LIBERO_PROPRIO_DIM = 8
 def unpack_tuple(fn: Callable[[Any], Tuple[Any]]) -> Callable[[Any], Any]:
     def wrapper(*args: Any, **kwargs: Any) -> Any:
         result = fn(*args, **kwargs)
-        # ecovla: timm >= 1.0 returns a list (reference doc §7.4)
+        # ecovla: timm >= 1.0 returns a list, 0.9.10 a tuple
         return result[0] if isinstance(result, (tuple, list)) else result
 
     return wrapper

@@ -1,4 +1,4 @@
-//! [`OftBackbone`]: one OFT step up to the action head (`vla-architectures.md` §1.3–§1.4).
+//! [`OftBackbone`]: one OFT step up to the action head (`docs/architectures.md`, OpenVLA-OFT).
 //!
 //! `prepare` runs the image processor (per image `[dino 3ch | siglip 3ch]`, images stacked
 //! along channels → `6·n_img × 224 × 224`), the fused vision backbone (DINOv2 and SigLIP
@@ -172,7 +172,7 @@ pub fn build_model(
         action_bounds,
     )?;
     let proprio = match (&ckpt.proprio_projector, proprio_bounds) {
-        (Some(p), Some(b)) => Some(ProprioProjector::load(device, p, text.hidden_size, b)?),
+        (Some(p), Some(b)) => Some(ProprioProjector::load(p, text.hidden_size, b)?),
         _ => None,
     };
 

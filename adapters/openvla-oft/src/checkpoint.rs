@@ -1,4 +1,4 @@
-//! The OpenVLA-OFT checkpoint directory (`vla-architectures.md` §1.1):
+//! The OpenVLA-OFT checkpoint directory (`docs/checkpoints.md`):
 //!
 //! ```text
 //! config.json                                 OpenVLAConfig (text_config, timm ids, …)
@@ -15,12 +15,11 @@
 use std::path::{Path, PathBuf};
 
 use ecovla_checkpoint::{Checkpoint, LoadOptions, NameRemap};
-
 use ecovla_nn::openvla::DatasetStatistics;
+use ecovla_nn::LoadError;
 
 use crate::config::OpenVlaConfig;
 use crate::error::OftError;
-use ecovla_nn::LoadError;
 
 pub const CONFIG_FILE: &str = "config.json";
 pub const PREPROCESSOR_FILE: &str = "preprocessor_config.json";

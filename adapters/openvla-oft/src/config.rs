@@ -22,7 +22,7 @@ use serde::Deserialize;
 
 /// `config.json` of an OFT checkpoint (`OpenVLAConfig`, `model_type "openvla"`). Keys this
 /// adapter does not read (`norm_stats`, `n_action_bins`, `auto_map`, …) are ignored; the
-/// `norm_stats` in it are the base model's and never used (§7.6).
+/// `norm_stats` in it are the base model's and never used.
 #[derive(Debug, Clone, PartialEq, Deserialize)]
 pub struct OpenVlaConfig {
     #[serde(default)]
@@ -121,7 +121,7 @@ impl OpenVlaConfig {
 }
 
 /// The platform constants OFT picks by matching "libero"/"aloha"/"bridge"
-/// (`prismatic/vla/constants.py`, §1.2). Upstream matches the command line; we match the
+/// (`moojink/openvla-oft: prismatic/vla/constants.py`). Upstream matches the command line; we match the
 /// `unnorm_key`, then the checkpoint path, with the same order and the same default
 /// (LIBERO). Only the chunk length and the normalization type are taken from here: the
 /// action and proprio dimensions are read from the head and projector shapes and checked

@@ -9,7 +9,7 @@
 //! written as safetensors with the `module.` prefix already stripped, since nothing here
 //! writes pickles. Small towers are described with the `timm_model_args` extension key.
 //!
-//! Weights use unit-gain initialization (`vla-architectures.md` §7.34): linear/conv
+//! Weights use unit-gain initialization (`docs/architectures.md#reference-fixtures`): linear/conv
 //! `N(0,1)/√fan_in`, norm weights `1 + 0.1·N`, biases `0.02·N`, LayerScale `U(0.2, 1)`,
 //! embedding-like tables `0.02·N` (token embeddings `N(0,1)`, so prompt tokens are not
 //! drowned by the RMSNorm of the first layer); every tensor is seeded by
@@ -18,17 +18,17 @@
 use std::collections::HashMap;
 use std::path::Path;
 
+use ecovla_nn::openvla::DatasetStatistics;
+use ecovla_nn::sampling::SplitMix64;
+use ecovla_nn::LoadError;
 use serde_json::json;
 
 use crate::checkpoint::{
     load_tokenizer, OftCheckpoint, OftFiles, CONFIG_FILE, PREPROCESSOR_FILE, STATISTICS_FILE,
     TOKENIZER_FILE,
 };
-use ecovla_nn::openvla::DatasetStatistics;
-
 use crate::config::OpenVlaConfig;
 use crate::error::OftError;
-use ecovla_nn::LoadError;
 
 pub const DINO_ID: &str = "vit_large_patch14_reg4_dinov2.lvd142m";
 pub const SIGLIP_ID: &str = "vit_so400m_patch14_siglip_224";
@@ -77,27 +77,6 @@ pub const DEMO_DIMS: DemoDims = DemoDims {
 const PATCH: usize = 14;
 const GRID_TOKENS: usize = 256;
 
-/// A counter-based generator: splitmix64.
-struct Rng(u64);
-
-impl Rng {
-    fn next_u64(&mut self) -> u64 {
-        self.0 = self.0.wrapping_add(0x9E37_79B9_7F4A_7C15);
-        let mut z = self.0;
-        z = (z ^ (z >> 30)).wrapping_mul(0xBF58_476D_1CE4_E5B9);
-        z = (z ^ (z >> 27)).wrapping_mul(0x94D0_49BB_1331_11EB);
-        z ^ (z >> 31)
-    }
-    fn uniform(&mut self) -> f64 {
-        (self.next_u64() >> 11) as f64 / (1u64 << 53) as f64
-    }
-    fn normal(&mut self) -> f64 {
-        let u1 = self.uniform().max(1e-300);
-        let u2 = self.uniform();
-        (-2.0 * u1.ln()).sqrt() * (2.0 * std::f64::consts::PI * u2).cos()
-    }
-}
-
 fn name_seed(seed: u64, name: &str) -> u64 {
     // FNV-1a.
     let mut h = 0xcbf2_9ce4_8422_2325u64;
@@ -131,14 +110,14 @@ struct TensorSet {
 impl TensorSet {
     fn add(&mut self, seed: u64, name: &str, shape: &[usize], init: Init) {
         let n: usize = shape.iter().product();
-        let mut rng = Rng(name_seed(seed, name));
+        let mut rng = SplitMix64(name_seed(seed, name));
         let v = (0..n)
             .map(|_| {
                 let x = match init {
-                    Init::Linear(fan_in) => rng.normal() / (fan_in as f64).sqrt(),
-                    Init::NormWeight => 1.0 + 0.1 * rng.normal(),
-                    Init::Small => 0.02 * rng.normal(),
-                    Init::Unit => rng.normal(),
+                    Init::Linear(fan_in) => rng.standard_normal() / (fan_in as f64).sqrt(),
+                    Init::NormWeight => 1.0 + 0.1 * rng.standard_normal(),
+                    Init::Small => 0.02 * rng.standard_normal(),
+                    Init::Unit => rng.standard_normal(),
                     Init::Uniform(lo, hi) => lo + (hi - lo) * rng.uniform(),
                 };
                 // bf16-representable, as the real checkpoint is.
@@ -276,7 +255,7 @@ const DEMO_WORDS: &[&str] = &[
     "box", "basket", "alphabet", "soup", "cream", "cheese", "butter",
 ];
 
-/// A Llama-style `tokenizer.json` (mimicking SentencePiece, §7.34): `<unk>`, `<s>`, `</s>`,
+/// A Llama-style `tokenizer.json` (mimicking SentencePiece): `<unk>`, `<s>`, `</s>`,
 /// the 256 byte-fallback tokens, `▁`, the printable ASCII characters and whole-word merges
 /// for a small instruction vocabulary, `▁`
 /// prepended and spaces replaced by `▁`, BOS added by the post-processor. Returns the JSON
@@ -433,7 +412,7 @@ pub fn write_demo(dir: &Path, seed: u64, d: &DemoDims) -> Result<OftCheckpoint, 
     });
     let chunk = crate::config::LIBERO.num_actions_chunk;
     let _ = chunk;
-    let mut arng = Rng(name_seed(seed, "dataset_statistics"));
+    let mut arng = SplitMix64(name_seed(seed, "dataset_statistics"));
     let mut bounds = |n: usize| -> (Vec<f64>, Vec<f64>) {
         let lo: Vec<f64> = (0..n).map(|_| -0.5 - arng.uniform()).collect();
         let hi: Vec<f64> = lo.iter().map(|l| l + 1.0 + arng.uniform()).collect();

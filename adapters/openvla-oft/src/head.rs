@@ -1,5 +1,5 @@
-//! The L1 regression action head (`L1RegressionActionHead`, `prismatic/models/action_heads.py`;
-//! `vla-architectures.md` §1.4 steps 6–7) and action un-normalization.
+//! The L1 regression action head (`L1RegressionActionHead`, `moojink/openvla-oft:
+//! prismatic/models/action_heads.py`) and action un-normalization.
 //!
 //! ```text
 //! hidden (A·K × D) → reshape (K, A·D)          row c = hidden rows A·c … A·c+A−1
@@ -10,7 +10,7 @@
 //! ```
 //! Keys are read from the `.pt` file after stripping `module.` (a DDP state dict). The
 //! action dimension is fc2's row count, the inner width fc1's, the block count is counted
-//! in the file; the chunk length K is the platform constant (§1.2).
+//! in the file; the chunk length K is the platform constant (`config::PlatformConstants`).
 
 use ecovla_checkpoint::{Checkpoint, CheckpointError};
 use ecovla_core::flops::linear_flops;

@@ -1,4 +1,4 @@
-//! OpenVLA-OFT for ecovla (`vla-architectures.md` §0, §1): the Prismatic fused
+//! OpenVLA-OFT for ecovla (`docs/architectures.md`): the Prismatic fused
 //! DINOv2 + SigLIP vision backbone and projector, a bidirectional Llama-2, the proprio
 //! token and the L1 regression MLPResNet head, loaded from the published checkpoint layout
 //! (or, without `model.path`, the built-in random-weight demo of the same structure).

@@ -24,13 +24,7 @@ pub struct ProprioProjector {
 impl ProprioProjector {
     /// Loads the projector for an LLM of width `hidden`; `fc1`'s column count is the proprio
     /// dimension and must match the statistics.
-    pub fn load(
-        device: &Device,
-        ckpt: &Checkpoint,
-        hidden: usize,
-        bounds: Bounds,
-    ) -> Result<Self, OftError> {
-        let _ = device;
+    pub fn load(ckpt: &Checkpoint, hidden: usize, bounds: Bounds) -> Result<Self, OftError> {
         let w = ckpt.get("fc1.weight")?;
         let proprio_dim = match w.shape() {
             [h, p] if *h == hidden => *p,

@@ -77,7 +77,7 @@ fn the_shipped_demo_config_builds() {
 }
 
 /// The bench model's LLM share of the step FLOPs is within ±3 points of the full-size
-/// model's at the same sequence layout (8.0 of 8.8 TFLOP, `vla-architectures.md` §1.7).
+/// model's at the same sequence layout (8.0 of 8.8 TFLOP, the full-size model's counted below).
 #[test]
 fn the_bench_mini_model_has_the_full_size_llm_share() {
     use ecovla_core::model::Backbone;

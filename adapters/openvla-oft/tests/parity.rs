@@ -16,8 +16,8 @@
 //! safetensors weights as bf16 and the reference computes in f32 on those same rounded
 //! values), and this port keeps bf16 weights bf16 while computing in f32 — so both fixtures
 //! differ from the reference only by summation order (≈1e-6 relative) and share one set of
-//! limits, an order of magnitude above that, not more. (Upstream OFT runs pure bf16,
-//! §7.5; matching that rounding op by op is not attempted here.)
+//! limits, an order of magnitude above that, not more. (Upstream OFT runs pure bf16;
+//! matching that rounding op by op is not attempted here.)
 
 mod common;
 

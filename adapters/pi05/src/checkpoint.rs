@@ -1,4 +1,4 @@
-//! The files of a π0.5 checkpoint directory (`vla-architectures.md` §2.6, §7.20, §7.22):
+//! The files of a π0.5 checkpoint directory (`docs/checkpoints.md`):
 //! `model.safetensors` (openpi-PyTorch / LeRobot naming, an optional `model.` prefix is
 //! stripped), `config.json`, `tokenizer.json` (PaliGemma), and the normalization statistics:
 //! openpi `norm_stats.json` (top level or `assets/<asset_id>/`, the asset chosen by
@@ -7,11 +7,11 @@
 use std::path::{Path, PathBuf};
 
 use ecovla_checkpoint::{Checkpoint, LoadOptions, NameRemap};
+use ecovla_nn::LoadError;
 
 use crate::config::Pi05Config;
 use crate::error::Pi05Error;
 use crate::norm::NormStats;
-use ecovla_nn::LoadError;
 
 pub const MODEL_FILE: &str = "model.safetensors";
 pub const CONFIG_FILE: &str = "config.json";

@@ -1,5 +1,5 @@
-//! The checkpoint's `config.json` (LeRobot `PI05Config` keys, `vla-architectures.md` §2.1,
-//! §7.21) and the model sizes it implies.
+//! The checkpoint's `config.json` (LeRobot `PI05Config` keys, `huggingface/lerobot:
+//! src/lerobot/policies/pi05/configuration_pi05.py`) and the model sizes it implies.
 //!
 //! Read keys: `type` (must be `pi05` when present), `paligemma_variant` (`gemma_2b`),
 //! `action_expert_variant` (`gemma_300m`), `chunk_size`, `num_inference_steps`,
@@ -8,7 +8,7 @@
 //! (the robot's action dimension), and `discrete_state_input` (openpi's switch; LeRobot
 //! always puts the state in the prompt, so the default is `true`).
 //!
-//! The variant names fix the sizes (LeRobot rejects any other, §7.21). A small model of the
+//! The variant names fix the sizes (LeRobot rejects any other). A small model of the
 //! same structure states its sizes in the extension key `ecovla_sizes` (`vision`, `prefix`,
 //! `expert`: objects with `hidden`, `layers`, `heads`, `intermediate` and, for the Gemma
 //! towers, `head_dim`; `vocab`), which overrides the variants' sizes. Sizes are checked
@@ -16,10 +16,10 @@
 
 use std::path::{Path, PathBuf};
 
+use ecovla_nn::LoadError;
 use serde_json::Value;
 
 use crate::error::Pi05Error;
-use ecovla_nn::LoadError;
 
 /// One Gemma tower (MQA: one K/V head).
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]

@@ -2,13 +2,13 @@
 //! generated from `model.seed` in the real layout — `model.safetensors` with the
 //! openpi / LeRobot tensor names (only the tied `lm_head`, as `lerobot/pi05_base`; the unused
 //! expert `lm_head` included), a LeRobot-style `config.json` with the `ecovla_sizes`
-//! extension, a PaliGemma-shaped `tokenizer.json` (§7.34) and an openpi `norm_stats.json`.
+//! extension, a PaliGemma-shaped `tokenizer.json` and an openpi `norm_stats.json`.
 //!
 //! `[model.demo]` sizes: `vision` the SigLIP tower (`head_dim` ignored), `llm` the Gemma prefix,
 //! `expert` the Gemma expert (one K/V head each; the two Gemma towers must share layers,
 //! heads and head_dim, as the real model's joint attention requires).
 //!
-//! Initialization (§7.34, "avoid tiny std"): linear weights `N(0,1)/√fan_in` with std 0.25
+//! Initialization (`docs/architectures.md#reference-fixtures`): linear weights `N(0,1)/√fan_in` with std 0.25
 //! for `time_mlp_in/out` and every adaRMS `dense`; Gemma norm weights 1.0 (gain 2);
 //! LayerNorm weights `1 + 0.1·N`, biases `0.02·N`; position embeddings `0.02·N`; token
 //! embeddings `N(0,1)/√width` (unit scale after the √width factor). Each tensor is seeded by
@@ -20,6 +20,7 @@ use std::path::Path;
 use ecovla_checkpoint::write_safetensors;
 use ecovla_core::config::DemoConfig;
 use ecovla_kernels::tensor::Tensor;
+use ecovla_nn::sampling::SplitMix64;
 use serde_json::json;
 
 use crate::checkpoint::{
@@ -42,7 +43,7 @@ pub struct DemoDims {
     pub cameras: usize,
 }
 
-/// §7.34's working example (SigLIP 32×2, prefix 64×2, expert 32×2, 8/1 heads of 16).
+/// A small LeRobot-compatible size (SigLIP 32×2, prefix 64×2, expert 32×2, 8/1 heads of 16).
 pub const DEMO_DIMS: DemoDims = DemoDims {
     vision: VisionSize {
         hidden: 32,
@@ -84,23 +85,6 @@ fn fnv(seed: u64, name: &str) -> u64 {
     seed ^ h
 }
 
-struct Rng(u64);
-
-impl Rng {
-    fn uniform(&mut self) -> f64 {
-        self.0 = self.0.wrapping_add(0x9E37_79B9_7F4A_7C15);
-        let mut z = self.0;
-        z = (z ^ (z >> 30)).wrapping_mul(0xBF58_476D_1CE4_E5B9);
-        z = (z ^ (z >> 27)).wrapping_mul(0x94D0_49BB_1331_11EB);
-        ((z ^ (z >> 31)) >> 11) as f64 / (1u64 << 53) as f64
-    }
-    fn normal(&mut self) -> f64 {
-        let u1 = self.uniform().max(1e-300);
-        let u2 = self.uniform();
-        (-2.0 * u1.ln()).sqrt() * (2.0 * std::f64::consts::PI * u2).cos()
-    }
-}
-
 struct Set {
     seed: u64,
     t: Vec<(String, Tensor)>,
@@ -109,9 +93,9 @@ struct Set {
 impl Set {
     /// `offset + std·N(0,1)`, bf16-rounded.
     fn add(&mut self, name: &str, shape: &[usize], std: f64, offset: f64) {
-        let mut r = Rng(fnv(self.seed, name));
+        let mut r = SplitMix64(fnv(self.seed, name));
         let v: Vec<f32> = (0..shape.iter().product::<usize>())
-            .map(|_| half::bf16::from_f64(offset + std * r.normal()).to_f32())
+            .map(|_| half::bf16::from_f64(offset + std * r.standard_normal()).to_f32())
             .collect();
         self.t.push((
             name.to_string(),
@@ -149,7 +133,7 @@ const WORDS: &[&str] = &[
     "red", "block",
 ];
 
-/// A PaliGemma-shaped `tokenizer.json` (§7.34): `<pad>`=0, `<eos>`=1, `<bos>`=2, `<unk>`=3,
+/// A PaliGemma-shaped `tokenizer.json`: `<pad>`=0, `<eos>`=1, `<bos>`=2, `<unk>`=3,
 /// `<mask>`=4, the 256 byte tokens, `▁`, printable ASCII (digits never merged), whole-word
 /// merges with `▁` as a word prefix, filler up to `vocab`; normalizer `" "→"▁"`, BPE with
 /// byte fallback, `<bos> $A`.
@@ -374,7 +358,7 @@ pub fn write_demo(dir: &Path, seed: u64, d: &DemoDims) -> Result<(), Pi05Error> 
                                     "heads": d.vision.heads, "intermediate": d.vision.intermediate},
                          "prefix": tower(&d.prefix), "expert": tower(&d.expert), "vocab": d.vocab}
     });
-    let mut r = Rng(fnv(seed, "norm_stats"));
+    let mut r = SplitMix64(fnv(seed, "norm_stats"));
     let mut q = |n: usize| {
         let lo: Vec<f64> = (0..n).map(|_| -0.5 - r.uniform()).collect();
         let hi: Vec<f64> = lo.iter().map(|l| l + 1.0 + r.uniform()).collect();

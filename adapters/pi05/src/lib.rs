@@ -1,4 +1,4 @@
-//! π0.5 for ecovla (`vla-architectures.md` §2): SigLIP + `multi_modal_projector`, the Gemma
+//! π0.5 for ecovla (`docs/architectures.md`, π0.5): SigLIP + `multi_modal_projector`, the Gemma
 //! prefix whose per-layer K/V cache is the backbone's output, and the flow-matching Gemma
 //! expert with adaRMSNorm (10 Euler steps), loaded from the openpi-PyTorch / LeRobot
 //! `model.safetensors` layout — or, without `model.path`, the built-in random-weight demo.

@@ -1,15 +1,15 @@
-//! The π0.5 model (`vla-architectures.md` §2.2–§2.5, §4.3, §7.12–§7.19):
+//! The π0.5 model (`docs/architectures.md`, π0.5):
 //!
 //! - [`Pi05Backbone`]: per camera slot `resize_with_pad` → SigLIP → `multi_modal_projector`
 //!   (raw output, no scaling), the prompt tokens, and the Gemma prefix pass (embeddings
 //!   × √width, bidirectional over valid tokens, positions `cumsum(valid) − 1`). Its output is
 //!   the per-layer post-RoPE K/V cache ([`PrefixCache`]).
 //! - [`Pi05Expert`]: flow matching, 10 Euler steps t = f32(1 + k·dt), dt = −0.1 (LeRobot's
-//!   sequence, §7.19: 1.0, 0.9, …, 0.1 as f32), `x ← x + dt·v`; each step runs the Gemma
+//!   sequence: 1.0, 0.9, …, 0.1 as f32), `x ← x + dt·v`; each step runs the Gemma
 //!   expert with adaRMSNorm over `action_in_proj(x_t)`, attending to `[prefix K/V ; own k/v]`
 //!   with positions `n_valid_prefix + 0..H`. The modulations (scale, shift, gate per norm) are
 //!   precomputed per step at load: the time embedding (sin half first, periods
-//!   `4e-3·(4/4e-3)^linspace(0,1,D/2)`, in f64 from the f32 t, §7.17) → `time_mlp_in` → SiLU →
+//!   `4e-3·(4/4e-3)^linspace(0,1,D/2)`, in f64 from the f32 t) → `time_mlp_in` → SiLU →
 //!   `time_mlp_out` → SiLU → each norm's `dense`.
 //!
 //! Layout ([`PrefixLayout`]): `Compact` (the default) runs only the valid prefix tokens — no
@@ -28,8 +28,10 @@ use ecovla_core::model::{
 };
 use ecovla_core::observation::Observation;
 use ecovla_kernels::ops::{self, Activation, GateActivation, KvCache, Mask, Rope};
-use ecovla_kernels::{Device, Packing, Role, Tensor, View, Weight};
+use ecovla_kernels::{Device, Packing, Role, Tensor, View, ViewMut, Weight};
 use ecovla_nn::preprocess::resize_with_pad_signed;
+use ecovla_nn::sampling::flow::euler_times;
+use ecovla_nn::sampling::{EulerSampler, NoiseSource};
 use ecovla_nn::vision::siglip::SiglipWorkspace;
 use ecovla_nn::{
     param, AttentionBlock, AttentionConfig, AttentionContext, AttentionWorkspace, DecoderLayer,
@@ -615,11 +617,14 @@ impl Module for ExpertLayer {
     }
 }
 
-/// Per Euler step: the `[scale; shift; gate]` rows (`3 × width`) of every norm (2 per
-/// layer, then the final), on the device.
+/// Per Euler step: the `[scale; shift; gate]` rows (`3 × width`) of every adaRMS norm, on
+/// the device.
 struct StepModulation {
     t: f32,
-    norms: Vec<Tensor>,
+    /// Per layer: `input_layernorm`, `post_attention_layernorm`.
+    layers: Vec<[Tensor; 2]>,
+    /// The expert's final `norm` (its gate is unused).
+    last: Tensor,
 }
 
 /// `[scale; shift; gate]` of one adaRMS modulation (`3 × width`).
@@ -664,13 +669,12 @@ pub struct Pi05Expert {
     /// The robot's action dimension (output sliced to it).
     pub robot_dim: usize,
     actions: Quantiles,
-    rng: u64,
-    next_noise: Option<Vec<f32>>,
+    noise: NoiseSource,
     last: Option<Sample>,
 }
 
 /// `[sin(2π t/p_i) …, cos(2π t/p_i) …]`, `p_i = min·(max/min)^(i/(D/2−1))`, in f64 from the f32
-/// `t`, rounded to f32 (§2.5, §7.17).
+/// `t`, rounded to f32.
 pub fn time_embedding(t: f32, dim: usize, min_period: f64, max_period: f64) -> Vec<f32> {
     let half = dim / 2;
     let t = t as f64;
@@ -689,19 +693,8 @@ pub fn time_embedding(t: f32, dim: usize, min_period: f64, max_period: f64) -> V
     out
 }
 
-/// LeRobot's Euler times: `f32(1 + k·dt)`, `dt = −1/steps` in f64 (§7.19).
-pub fn euler_times(steps: usize) -> Vec<f32> {
-    let dt = -1.0 / steps as f64;
-    (0..steps).map(|k| (1.0 + k as f64 * dt) as f32).collect()
-}
-
-fn splitmix(state: &mut u64) -> u64 {
-    *state = state.wrapping_add(0x9E37_79B9_7F4A_7C15);
-    let mut z = *state;
-    z = (z ^ (z >> 30)).wrapping_mul(0xBF58_476D_1CE4_E5B9);
-    z = (z ^ (z >> 27)).wrapping_mul(0x94D0_49BB_1331_11EB);
-    z ^ (z >> 31)
-}
+/// The noise stream of π0.5's expert: its generator starts at `seed ^ NOISE_STREAM`.
+pub const NOISE_STREAM: u64 = 0x5049_3035;
 
 impl Pi05Expert {
     fn load(
@@ -722,7 +715,7 @@ impl Pi05Expert {
         };
         let dense = |p: &str| Linear::load(m, &format!("{p}.dense"), 3 * w, w, true);
         let mut layers = Vec::new();
-        let mut norms = Vec::new();
+        let mut layer_norms = Vec::new();
         for l in 0..e.depth {
             let p = format!("{EXPERT}.layers.{l}");
             layers.push(ExpertLayer {
@@ -736,10 +729,12 @@ impl Pi05Expert {
                     GateActivation::GeluTanh,
                 )?,
             });
-            norms.push(dense(&format!("{p}.input_layernorm"))?);
-            norms.push(dense(&format!("{p}.post_attention_layernorm"))?);
+            layer_norms.push([
+                dense(&format!("{p}.input_layernorm"))?,
+                dense(&format!("{p}.post_attention_layernorm"))?,
+            ]);
         }
-        norms.push(dense(&format!("{EXPERT}.norm"))?);
+        let mut final_norm = dense(&format!("{EXPERT}.norm"))?;
         let in_name = "action_in_proj.weight";
         let model_dim = match m.get(in_name)?.shape() {
             [rows, cols] if *rows == w => *cols,
@@ -764,7 +759,8 @@ impl Pi05Expert {
         let mut time_out = Linear::load(m, "time_mlp_out", w, w, true)?;
         prepare(&mut time_in, device, Packing::InPlace)?;
         prepare(&mut time_out, device, Packing::InPlace)?;
-        prepare(&mut norms, device, Packing::InPlace)?;
+        prepare(&mut layer_norms, device, Packing::InPlace)?;
+        prepare(&mut final_norm, device, Packing::InPlace)?;
         let robot_dim = cfg
             .action_dim
             .unwrap_or(norm.actions.q01.len())
@@ -788,16 +784,18 @@ impl Pi05Expert {
                 .forward(device, h.view(), None, c.view_mut())
                 .map_err(kerr("time_mlp_out"))?;
             ops::activate(device, Activation::Silu, c.view_mut()).map_err(kerr("time_mlp_out"))?;
-            let mods = norms
+            let modulate = |d: &Linear| -> Result<Tensor, ModelError> {
+                let mut o = Tensor::zeros(device, &[3, w])?;
+                d.forward(device, c.view(), None, o.view_mut().reshape(1, 3 * w)?)
+                    .map_err(kerr("adarms.dense"))?;
+                Ok(o)
+            };
+            let layers = layer_norms
                 .iter()
-                .map(|d| {
-                    let mut o = Tensor::zeros(device, &[3, w])?;
-                    d.forward(device, c.view(), None, o.view_mut().reshape(1, 3 * w)?)
-                        .map_err(kerr("adarms.dense"))?;
-                    Ok(o)
-                })
+                .map(|[a, b]| Ok([modulate(a)?, modulate(b)?]))
                 .collect::<Result<Vec<_>, ModelError>>()?;
-            steps.push(StepModulation { t, norms: mods });
+            let last = modulate(&final_norm)?;
+            steps.push(StepModulation { t, layers, last });
         }
         Ok(Self {
             device: device.clone(),
@@ -810,8 +808,7 @@ impl Pi05Expert {
             model_dim,
             robot_dim,
             actions: norm.actions.clone(),
-            rng: 0,
-            next_noise: None,
+            noise: NoiseSource::new(0, NOISE_STREAM),
             last: None,
         })
     }
@@ -824,28 +821,12 @@ impl Pi05Expert {
     /// Uses `noise` (`horizon × model_dim`) as the initial `x_1` of the next prediction
     /// instead of drawing it.
     pub fn set_next_noise(&mut self, noise: Vec<f32>) -> Result<(), ModelError> {
-        let want = self.horizon * self.model_dim;
-        if noise.len() != want {
-            return Err(ModelError::Input {
-                what: "initial noise".into(),
-                expected: format!("{want} values ({} × {})", self.horizon, self.model_dim),
-                found: noise.len().to_string(),
-            });
-        }
-        self.next_noise = Some(noise);
-        Ok(())
+        self.noise.set_override(noise, self.horizon, self.model_dim)
     }
 
-    /// Standard normal noise from the expert's generator (splitmix64, Box–Muller).
+    /// Standard normal noise from the expert's generator (`ecovla_nn::sampling::noise`).
     pub fn draw_noise(&mut self) -> Vec<f32> {
-        let n = self.horizon * self.model_dim;
-        (0..n)
-            .map(|_| {
-                let u1 = ((splitmix(&mut self.rng) >> 11) as f64 / (1u64 << 53) as f64).max(1e-300);
-                let u2 = (splitmix(&mut self.rng) >> 11) as f64 / (1u64 << 53) as f64;
-                ((-2.0 * u1.ln()).sqrt() * (2.0 * std::f64::consts::PI * u2).cos()) as f32
-            })
-            .collect()
+        self.noise.draw(self.horizon * self.model_dim)
     }
 
     /// What every Euler step of one prediction shares: the suffix positions' RoPE table
@@ -884,9 +865,9 @@ impl Pi05Expert {
     fn velocity(
         &self,
         k: usize,
-        x: &Tensor,
+        x: View<'_>,
         pass: &mut SuffixPass,
-        v: &mut Tensor,
+        v: ViewMut<'_>,
     ) -> Result<(), ModelError> {
         let dev = &self.device;
         let step = &self.steps[k];
@@ -901,10 +882,12 @@ impl Pi05Expert {
             scratch,
         } = pass;
         self.action_in
-            .forward(dev, x.view(), None, hs.view_mut())
+            .forward(dev, x, None, hs.view_mut())
             .map_err(ModelError::kernel("action_in_proj"))?;
         let err = |what: &'static str| ModelError::kernel(format!("expert.{what}"));
-        for (l, layer) in self.layers.iter().enumerate() {
+        for (l, (layer, [input_norm, post_norm])) in
+            self.layers.iter().zip(&step.layers).enumerate()
+        {
             let ctx = AttentionContext {
                 rope: Some(rope),
                 mask: Mask::Full,
@@ -912,7 +895,7 @@ impl Pi05Expert {
                 prefix_kv: Some(&prefix_kv[l]),
                 scale: None,
             };
-            let [scale, shift, gate] = modulation(&step.norms[2 * l])?;
+            let [scale, shift, gate] = modulation(input_norm)?;
             ops::ada_rms_norm(dev, hs.view(), scale, shift, RMS_EPS, normed.view_mut())
                 .map_err(err("input_layernorm"))?;
             layer.attn.forward(
@@ -925,7 +908,7 @@ impl Pi05Expert {
             )?;
             ops::gated_residual_add(dev, hs.view_mut(), branch.view(), gate)
                 .map_err(err("attn.gate"))?;
-            let [scale, shift, gate] = modulation(&step.norms[2 * l + 1])?;
+            let [scale, shift, gate] = modulation(post_norm)?;
             ops::ada_rms_norm(dev, hs.view(), scale, shift, RMS_EPS, normed.view_mut())
                 .map_err(err("post_attention_layernorm"))?;
             layer.mlp.forward(
@@ -938,35 +921,34 @@ impl Pi05Expert {
             ops::gated_residual_add(dev, hs.view_mut(), branch.view(), gate)
                 .map_err(err("mlp.gate"))?;
         }
-        let m = step.norms.last().expect("final norm");
-        let [scale, shift, _] = modulation(m)?;
+        let [scale, shift, _] = modulation(&step.last)?;
         ops::ada_rms_norm(dev, hs.view(), scale, shift, RMS_EPS, normed.view_mut())
             .map_err(err("norm"))?;
         self.action_out
-            .forward(dev, normed.view(), None, v.view_mut())
+            .forward(dev, normed.view(), None, v)
             .map_err(ModelError::kernel("action_out_proj"))
     }
 
-    /// Integrates from `noise` (t = 1) to t = 0: `x ← x + dt·v`, dt = −1/steps (f32).
+    /// Integrates from `noise` (t = 1) to t = 0 by LeRobot's Euler steps
+    /// (`ecovla_nn::sampling::flow`).
     pub fn sample_with_noise(
         &self,
         cache: &PrefixCache,
         noise: Vec<f32>,
     ) -> Result<Sample, ModelError> {
-        let dt = (-1.0 / self.steps.len() as f64) as f32;
         let dev = &self.device;
         let mut pass = self.suffix_pass(cache)?;
-        let shape = [self.horizon, self.model_dim];
-        let mut x = Tensor::from_f32(shape.to_vec(), &noise)?.to_device(dev);
-        let mut v = Tensor::zeros(dev, &shape)?;
-        let mut velocity0 = Vec::new();
-        for k in 0..self.steps.len() {
-            self.velocity(k, &x, &mut pass, &mut v)?;
-            ops::axpy(dev, dt, v.view(), x.view_mut()).map_err(ModelError::kernel("euler"))?;
+        let mut x = Tensor::from_f32(vec![self.horizon, self.model_dim], &noise)?.to_device(dev);
+        let mut velocity0 = vec![0.0f32; noise.len()];
+        let mut sampler = EulerSampler::new(self.steps.len())?;
+        sampler.sample(dev, &mut x, |k, _t, x, mut v| {
+            self.velocity(k, x, &mut pass, v.reborrow())?;
             if k == 0 {
-                velocity0 = v.to_f32_vec()?;
+                let host = ViewMut::host(&mut velocity0, self.model_dim)?;
+                ops::copy(dev, v.as_view(), host).map_err(ModelError::kernel("velocity"))?;
             }
-        }
+            Ok(())
+        })?;
         Ok(Sample {
             normalized: x.to_f32_vec()?,
             velocity0,
@@ -998,10 +980,7 @@ impl ActionExpert for Pi05Expert {
     type Input = PrefixCache;
 
     fn predict(&mut self, cache: &PrefixCache) -> Result<ActionChunk, ModelError> {
-        let noise = match self.next_noise.take() {
-            Some(n) => n,
-            None => self.draw_noise(),
-        };
+        let noise = self.noise.next(self.horizon, self.model_dim)?;
         let device = self.device.clone();
         let sample = device.install(|| self.sample_with_noise(cache, noise))?;
         let chunk = self.finish(&sample.normalized);
@@ -1020,8 +999,7 @@ impl ActionExpert for Pi05Expert {
     }
 
     fn reset(&mut self, seed: u64) {
-        self.rng = seed ^ 0x5049_3035;
-        self.next_noise = None;
+        self.noise.reseed(seed);
     }
 
     /// `noise`: `[H, D]` or `[1, H, D]` (LeRobot's `noise` argument), `D` the model's action

@@ -1,4 +1,4 @@
-//! Quantile normalization statistics (`vla-architectures.md` §2.5, §7.22), from either
+//! Quantile normalization statistics (`docs/architectures.md`, π0.5), from either
 //! source a checkpoint carries:
 //!
 //! - openpi `norm_stats.json` (`{"norm_stats": {"state": {q01, q99, …}, "actions": {…}}}`,
@@ -14,10 +14,10 @@
 use std::path::{Path, PathBuf};
 
 use ecovla_checkpoint::Checkpoint;
+use ecovla_nn::LoadError;
 use serde_json::Value;
 
 use crate::error::Pi05Error;
-use ecovla_nn::LoadError;
 
 /// Which formula (the two differ only in the denominator's epsilon).
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]

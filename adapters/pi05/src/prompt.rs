@@ -1,4 +1,4 @@
-//! The π0.5 prompt (`vla-architectures.md` §2.3, §7.22, §7.23):
+//! The π0.5 prompt (`docs/architectures.md`, π0.5):
 //!
 //! - `cleaned = prompt.strip().replace("_", " ").replace("\n", " ")`;
 //! - with discrete state (LeRobot always; openpi when `discrete_state_input`):
@@ -10,8 +10,9 @@
 
 use std::path::PathBuf;
 
-use crate::error::Pi05Error;
 use ecovla_nn::LoadError;
+
+use crate::error::Pi05Error;
 
 /// The 256-bin index of one normalized state value: `np.digitize(x, bins) − 1` with
 /// `bins = linspace(−1, 1, 257)[:−1]` (exact binary fractions `−1 + j/128`).

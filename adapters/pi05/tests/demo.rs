@@ -1,5 +1,5 @@
 //! The tiny demo π0.5 against an independent naive f64 reference of the Gemma prefix and the
-//! flow-matching expert (written from `vla-architectures.md` §2.3–§2.5, reading the tensors by
+//! flow-matching expert (written from `docs/architectures.md`, reading the tensors by
 //! their checkpoint names), plus layout equivalence, determinism, sparsity and snapshots.
 
 use ecovla_checkpoint::{Checkpoint, LoadOptions, NameRemap};
@@ -7,8 +7,9 @@ use ecovla_core::eap::{DevicePattern, GroupStructure, PruningPattern};
 use ecovla_core::model::{ActionExpert, Backbone, LlmPass};
 use ecovla_core::observation::{Observation, RgbImage};
 use ecovla_kernels::{Device, Tensor};
+use ecovla_nn::sampling::flow::euler_times;
 use ecovla_pi05::demo::{write_demo, DEMO_DIMS};
-use ecovla_pi05::model::{euler_times, time_embedding};
+use ecovla_pi05::model::time_embedding;
 use ecovla_pi05::{build_model, Pi05Backbone, Pi05Checkpoint, Pi05Expert, PrefixLayout};
 
 const P: &str = "paligemma_with_expert.paligemma.model.language_model";

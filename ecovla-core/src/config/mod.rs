@@ -1,4 +1,4 @@
-//! The TOML configuration of DESIGN §9 as serde types.
+//! The TOML configuration as serde types (the README's Config section shows a whole file).
 //!
 //! One file picks the model and everything that changes its behaviour. Unknown keys and
 //! out-of-range values are errors naming the key and the line ([`ConfigError`]). Relative
@@ -151,7 +151,7 @@ pub enum PruningMethod {
     /// Dense every step.
     #[default]
     None,
-    /// Environment-aware Adaptive Pruning (paper §4.1).
+    /// Environment-aware Adaptive Pruning (`docs/pruning.md`).
     Eap,
     /// Wanda-sp structured scores from calibration, one fixed pattern.
     Wanda,
@@ -167,7 +167,7 @@ impl PruningMethod {
     }
 }
 
-/// `[pruning.eap]`: trigger and temporal-consistency parameters (DESIGN §5).
+/// `[pruning.eap]`: trigger and temporal-consistency parameters (`docs/pruning.md`).
 #[derive(Debug, Clone, PartialEq, Deserialize, Serialize)]
 #[serde(deny_unknown_fields)]
 pub struct EapConfig {
@@ -213,7 +213,8 @@ pub struct WandaConfig {
     pub calibration: Option<PathBuf>,
 }
 
-/// `[orchestration]`: how pruning work is scheduled against inference (DESIGN §6).
+/// `[orchestration]`: how pruning work is scheduled against inference
+/// (`docs/pruning.md#interleaved-inference-orchestration-orchestration`).
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Deserialize, Serialize)]
 #[serde(deny_unknown_fields)]
 pub struct OrchestrationConfig {

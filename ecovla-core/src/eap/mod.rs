@@ -1,4 +1,4 @@
-//! Environment-aware Adaptive Pruning (paper §4.1, DESIGN §5): the similarity trigger that
+//! Environment-aware Adaptive Pruning (`docs/pruning.md`): the similarity trigger that
 //! decides *when* the pattern changes, and temporal-consistency pruning that decides *which*
 //! MLP channels and attention heads a block keeps; plus the Wanda-sp baseline behind the
 //! same pattern type.

@@ -110,7 +110,7 @@ impl TemporalConsistencyPruner {
     }
 }
 
-/// Wanda-sp (structured Wanda, `pruning-methods.md` §3.2): per input channel of the final
+/// Wanda-sp (structured Wanda, `docs/pruning.md`): per input channel of the final
 /// projection `S_k = mean_i |W[i,k]| · sqrt(E_k)` with `E` the calibration energies; heads
 /// sum their channels' scores. One fixed pattern, no history, no trigger.
 pub fn wanda_sp_pattern(

@@ -1,4 +1,4 @@
-//! The linear-interpolation quantile of the trigger (`Quantile(H_t, p)`, paper §4.1).
+//! The linear-interpolation quantile of the trigger (`Quantile(H_t, p)`, `docs/pruning.md`).
 //!
 //! For `n` sorted values `v₀ ≤ … ≤ v_{n−1}` and `q ∈ [0, 1]`: `h = q·(n−1)`,
 //! `Quantile = v_⌊h⌋ + (h − ⌊h⌋)·(v_⌊h⌋+1 − v_⌊h⌋)` — numpy's default (`method="linear"`).

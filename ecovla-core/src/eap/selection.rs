@@ -1,4 +1,4 @@
-//! How many groups a pruned block keeps, and which (DESIGN §5).
+//! How many groups a pruned block keeps, and which (`docs/pruning.md`).
 //!
 //! With ratio r and C groups: MLP blocks prune ⌊r·C⌋ channels, then the kept count is
 //! rounded *up* to a multiple of `channel_multiple` (never above C); attention blocks prune

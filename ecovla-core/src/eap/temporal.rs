@@ -1,4 +1,4 @@
-//! Temporal-consistency pruning of one prunable block (paper §4.1, DESIGN §5).
+//! Temporal-consistency pruning of one prunable block (`docs/pruning.md`).
 //!
 //! Per block `l` and input channel `k` of its final projection (MLP: the down_proj input,
 //! C channels; attention: the o_proj input, H heads × head_dim channels):
@@ -63,7 +63,7 @@ pub struct ChannelCountMismatch {
     pub found: usize,
 }
 
-/// The fusion parameters of DESIGN §5.
+/// The fusion parameters (`docs/pruning.md`).
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct TemporalParams {
     /// α

@@ -1,4 +1,4 @@
-//! The temporal-context-conditioned sparsity trigger (paper §4.1, DESIGN §5).
+//! The temporal-context-conditioned sparsity trigger (`docs/pruning.md#the-trigger-eaptriggerrs`).
 //!
 //! `s_t` is the mean token-wise cosine similarity of the vision features at `t` and `t−1`.
 //! The window `H_t = {s_{t−T}, …, s_{t−1}}` holds the last `T` similarities *before* `s_t`;

@@ -1,4 +1,5 @@
-//! The engine: one control step as data (DESIGN §3), for any backbone/expert pair.
+//! The engine: one control step as data (`docs/pruning.md#one-control-step`), for any
+//! backbone/expert pair.
 //!
 //! ```text
 //! prepare + vision ──► s_t, u_t ──► LLM pass ─────────► action expert ──► chunk

@@ -8,7 +8,7 @@ use ecovla_checkpoint::Checkpoint;
 
 use super::EngineError;
 
-/// Everything the engine needs to run a method (DESIGN §5, §6).
+/// Everything the engine needs to run a method (`docs/pruning.md`).
 #[derive(Debug, Clone, PartialEq)]
 pub struct EngineSettings {
     pub method: PruningMethod,

@@ -1,8 +1,8 @@
-//! The traits every architecture implements (DESIGN §4), and why they have this shape.
+//! The traits every architecture implements, and why they have this shape.
 //!
 //! One control step is `Observation → preprocessing → vision features → LLM pass → action
 //! expert → action chunk`. The three seed architectures differ in what crosses from the
-//! LLM to the expert (`vla-architectures.md` §1.4, §2.5, §3.1):
+//! LLM to the expert (`docs/architectures.md`):
 //!
 //! - OpenVLA-OFT: the last-layer hidden states of the 56 positions *before* each action
 //!   token, fed once through an MLP-ResNet L1 head;
@@ -29,7 +29,8 @@
 //! tensors that live on it; parameters are prepared once per device ([`prepare`]).
 //!
 //! Pruning touches the LLM backbone only. π0.5's expert has its own decoder layers, but its
-//! K/V must stay consistent with the prefix cache (§7.32), so its expert runs dense; the
+//! K/V must stay consistent with the prefix cache (`docs/pruning.md#what-a-pruner-may-touch`),
+//! so its expert runs dense; the
 //! trait does not forbid an expert from exposing blocks later.
 //!
 //! [`ActionExpert`]s that sample (flow matching, diffusion) own their RNG, seeded from the

@@ -1,4 +1,4 @@
-//! Interleaved Inference Orchestration (paper §4.2, DESIGN §6).
+//! Interleaved Inference Orchestration (`docs/pruning.md`).
 //!
 //! Two streams. The inference stream runs the step; on a trigger its dense pass leaves the
 //! per-block energies in an [`EnergySet`]. The pruning stream fuses, scores and selects —

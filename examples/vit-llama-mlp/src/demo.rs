@@ -11,6 +11,7 @@ use std::collections::HashMap;
 use std::path::Path;
 
 use ecovla_core::model::ModelError;
+use ecovla_nn::sampling::SplitMix64;
 
 use crate::model::ExampleConfig;
 
@@ -41,16 +42,9 @@ fn uniform(seed: u64, name: &str, n: usize) -> Vec<f32> {
     for b in name.bytes() {
         h = (h ^ b as u64).wrapping_mul(0x0100_0000_01b3);
     }
-    let mut s = seed ^ h;
+    let mut rng = SplitMix64(seed ^ h);
     (0..n)
-        .map(|_| {
-            s = s.wrapping_add(0x9E37_79B9_7F4A_7C15);
-            let mut z = s;
-            z = (z ^ (z >> 30)).wrapping_mul(0xBF58_476D_1CE4_E5B9);
-            z = (z ^ (z >> 27)).wrapping_mul(0x94D0_49BB_1331_11EB);
-            z ^= z >> 31;
-            ((z >> 40) as f32 / (1u64 << 24) as f32) * 2.0 - 1.0
-        })
+        .map(|_| ((rng.next_u64() >> 40) as f32 / (1u64 << 24) as f32) * 2.0 - 1.0)
         .collect()
 }
 

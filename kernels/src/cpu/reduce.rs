@@ -1,4 +1,4 @@
-//! Reductions EAP needs (DESIGN §5):
+//! Reductions EAP needs (`docs/pruning.md`):
 //! - channel energy `ε_k += Σ_j X[j,k]²` over the rows of a row-major `rows × cols` buffer;
 //! - token-wise cosine similarity between two `N × D` feature sets (the similarity trigger).
 

@@ -159,7 +159,7 @@ impl Bounds {
 
     /// `normalize_proprio`: `clip(where(mask, 2·(x−lo)/(hi−lo+1e-8) − 1, x), −1, 1)` —
     /// the clip applies to every dimension, and constant dimensions are not special-cased
-    /// (inference, §7.10).
+    /// (inference; `docs/architectures.md`, OpenVLA-OFT).
     pub fn normalize(&self, x: &[f32], out: &mut [f32]) {
         for (i, (o, &v)) in out.iter_mut().zip(x).enumerate() {
             let v = v as f64;

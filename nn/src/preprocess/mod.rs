@@ -1,4 +1,4 @@
-//! Image preprocessing exactly as the original processors do it (DESIGN §3): Pillow's
+//! Image preprocessing exactly as the original processors do it (`docs/architectures.md`): Pillow's
 //! bicubic resize, torchvision's to-tensor + normalize, and the Prismatic channel stacking.
 
 pub mod normalize;

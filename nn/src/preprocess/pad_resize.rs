@@ -1,7 +1,7 @@
 //! π0.5's `resize_with_pad` to a square and the `[-1, 1]` pixel scaling
-//! (`vla-architectures.md` §2.2, §7.15).
+//! (`docs/architectures.md`, π0.5).
 //!
-//! "Bilinear" is three different operations across the π0.5 code bases (§7.15). This is the
+//! "Bilinear" is three different operations across the π0.5 code bases. This is the
 //! **LeRobot** variant (`lerobot/policies/common/vla_utils.py: resize_with_pad_torch`), the
 //! one LeRobot's parity path runs:
 //!
@@ -150,7 +150,7 @@ mod tests {
                 .fold(0.0, f64::max);
             // torch forms the source coordinate in f32: up to half an ulp of ~320 (1.5e-5
             // pixels) times the steepest slope of noise pixels (2 per source pixel in
-            // [-1, 1]); §7.15 quotes 1.2e-5 on camera images.
+            // [-1, 1]).
             assert!(err <= 4e-5, "{w}×{h}: max abs err {err}");
         }
         // 240×320 → 168 rows, 28 pad rows on top and bottom, value exactly −1.

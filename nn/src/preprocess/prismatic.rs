@@ -1,5 +1,5 @@
 //! The Prismatic "resize-naive" image transform of the fused DINO+SigLIP backbone
-//! (`vla-architectures.md` §0.3): Pillow bicubic resize to `size × size` (the center crop
+//! (`docs/architectures.md#prismatic-vision`): Pillow bicubic resize to `size × size` (the center crop
 //! that follows is then a no-op), to-tensor, and two normalized copies channel-stacked as
 //! `[dino (3), siglip (3)]`. Several images stack per image: `[img0: dino, siglip, img1: …]`
 //! (OFT concatenates the wrist image's 6 channels after the primary's).
@@ -62,8 +62,8 @@ fn square_size(v: &Value, what: &str) -> Result<usize, ModelError> {
 }
 
 impl PrismaticImageTransform {
-    /// Full-precision timm constants (native Prismatic, e.g. CogACT: `vla-architectures.md`
-    /// §7.3): DINO ImageNet mean/std, SigLIP 0.5/0.5.
+    /// Full-precision timm constants (native Prismatic, e.g. CogACT;
+    /// `docs/architectures.md#prismatic-vision`): DINO ImageNet mean/std, SigLIP 0.5/0.5.
     pub fn full_precision(size: usize) -> Self {
         Self {
             size,
@@ -76,7 +76,7 @@ impl PrismaticImageTransform {
 
     /// Reads an HF `preprocessor_config.json` (PrismaticImageProcessor). The normalization
     /// comes from `tvf_normalize_params` — the stored, bf16-rounded values that override
-    /// `means`/`stds` (`vla-architectures.md` §7.3). The size comes from
+    /// `means`/`stds` (`docs/architectures.md#prismatic-vision`). The size comes from
     /// `tvf_resize_params[i].size`, else `input_sizes[i]`, else 224. Letterboxing, a crop
     /// other than the resize size, an interpolation other than bicubic, or a non-fused
     /// backbone are refused.

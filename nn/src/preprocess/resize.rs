@@ -3,7 +3,7 @@
 //!
 //! Pillow resamples separably — horizontal pass into an 8-bit intermediate holding only the
 //! source rows the vertical pass reads, then the vertical pass — each with:
-//! - Keys' cubic with `a = −0.5` (torch and OpenCV use −0.75, `vla-architectures.md` §7.31),
+//! - Keys' cubic with `a = −0.5` (torch and OpenCV use −0.75),
 //!   support 2 scaled by the downscale factor (antialiased when shrinking, plain cubic
 //!   interpolation when enlarging);
 //! - per output pixel, taps `xmin .. xmin+count` around `center = (i + 0.5)·scale`, weights

@@ -36,7 +36,7 @@ fn normalize_table() -> Vec<f32> {
     table
 }
 
-/// What OFT's `preprocessor_config.json` holds (bf16-rounded tvf params, §0.3 / §7.3).
+/// What OFT's `preprocessor_config.json` holds (bf16-rounded tvf params, `docs/architectures.md#prismatic-vision`).
 fn oft_preprocessor_config() -> serde_json::Value {
     json!({
         "auto_map": {"AutoImageProcessor": "processing_prismatic.PrismaticImageProcessor"},

@@ -1,5 +1,5 @@
 //! The Prismatic "DinoSigLIP-224px" fused vision backbone and its 3-layer GELU projector
-//! (`vla-architectures.md` §0.1, §0.2), shared by OpenVLA-OFT and CogACT.
+//! (`docs/architectures.md#prismatic-vision`), shared by OpenVLA-OFT and CogACT.
 //!
 //! Per image, `pixel_values` holds 6 channels `[dino (3), siglip (3)]` (see
 //! `preprocess::prismatic`); each ViT reads its 3 and yields `[patches × D]`; the features are

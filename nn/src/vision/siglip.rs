@@ -1,4 +1,4 @@
-//! HF `SiglipVisionModel` as PaliGemma / π0.5 runs it (`vla-architectures.md` §2.2, §7.13):
+//! HF `SiglipVisionModel` as PaliGemma / π0.5 runs it (`docs/architectures.md`, π0.5):
 //!
 //! ```text
 //! x = patch_embedding(img) + position_embedding          (conv p×p stride p, bias; no cls)

@@ -66,7 +66,7 @@ struct Weights {
 }
 
 impl Weights {
-    /// Adds a tensor with unit-gain values (`vla-architectures.md` §7.34): `scale` is the
+    /// Adds a tensor with unit-gain values (`docs/architectures.md#reference-fixtures`): `scale` is the
     /// half-width of the uniform distribution; bf16 storage rounds them.
     fn add(&mut self, name: &str, shape: &[usize], scale: f32, offset: f32, store: Store) {
         let n = shape.iter().product();
@@ -409,7 +409,7 @@ fn timm_args_override_the_real_ids() {
     assert!(d.class_token && d.no_embed_class && d.layer_scale);
     assert_eq!((d.reg_tokens, d.tokens(), d.act), (2, 7, GeluKind::Erf));
     let s = siglip_cfg();
-    // int(36 · 3.7362) = 134; §7.34: 48 → 179, 32 → 119.
+    // int(36 · 3.7362) = 134; timm's rule also gives 48 → 179, 32 → 119.
     assert_eq!((s.mlp_hidden, s.tokens(), s.layer_scale), (134, 9, false));
     for (dim, want) in [(48, 179), (32, 119)] {
         let c = VitConfig::from_timm_args(

@@ -1,4 +1,4 @@
-//! timm `VisionTransformer` as Prismatic reads it (`vla-architectures.md` §0.1): patch
+//! timm `VisionTransformer` as Prismatic reads it (`docs/architectures.md#prismatic-vision`): patch
 //! embedding, prefix tokens and position embedding, pre-norm blocks
 //! `x += ls1 ⊙ attn(norm1(x)); x += ls2 ⊙ mlp(norm2(x))`, and the readout of block
 //! `depth − 2` without the final norm, prefix tokens stripped. The last block, the final
