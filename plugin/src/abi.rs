@@ -14,7 +14,11 @@ use std::ffi::{c_char, c_void};
 
 /// The plugin ABI version: the layout of every type in this module and the protocol of
 /// every vtable function. Compared exactly (there is no "compatible" range).
-pub const ECOVLA_PLUGIN_ABI_VERSION: u32 = 1;
+///
+/// - 1: the first vtable.
+/// - 2: [`PluginVTable::set_initial_noise`] added (after `summary`, in the order of the
+///   `Policy` trait's methods), so every `Policy` method crosses.
+pub const ECOVLA_PLUGIN_ABI_VERSION: u32 = 2;
 
 /// The ecovla version both sides must have been built from, compared exactly: the JSON
 /// messages (config, summary, blocks) follow the serde types of that version.
@@ -60,7 +64,7 @@ pub const STATUS_PANIC: Status = 2;
 pub const STATUS_POISONED: Status = 3;
 
 /// Bytes borrowed from the caller for the duration of one call (UTF-8 text, a JSON or
-/// TOML document). `ptr` may be null only when `len` is 0.
+/// TOML document, a tensor container). `ptr` may be null only when `len` is 0.
 #[repr(C)]
 #[derive(Clone, Copy)]
 pub struct BytesRef {
@@ -177,9 +181,12 @@ pub const NEXT_FAILED: u32 = 2;
 /// An opaque policy owned by the plugin.
 pub type PolicyHandle = *mut c_void;
 
-/// The plugin's functions. Every function catches panics before returning; `err` (when
-/// given) receives a UTF-8 message on a non-OK status. All JSON documents are UTF-8 and
-/// described in [`super::wire`].
+/// The plugin's functions: `describe`, `create` and `destroy`, then one entry per method
+/// of [`ecovla_core::model::Policy`] in the trait's order (`step`, `reset`, `summary`,
+/// `set_initial_noise`, `inspect`, `blocks`, `pattern`, `set_recording`,
+/// `write_pruning_dump`, `calibrate`), then `free_bytes`. Every function catches panics
+/// before returning; `err` (when given) receives a UTF-8 message on a non-OK status. All
+/// JSON documents are UTF-8 and described in [`super::wire`].
 #[repr(C)]
 pub struct PluginVTable {
     /// The adapter this plugin exports ([`super::wire::AdapterWire`] as JSON).
@@ -205,6 +212,13 @@ pub struct PluginVTable {
         out: *mut OwnedBytes,
         err: *mut OwnedBytes,
     ) -> Status,
+    /// `Policy::set_initial_noise`: `noise` is a tensor container
+    /// ([`super::wire::encode_noise`]: exactly one tensor, named
+    /// [`super::wire::NOISE_TENSOR`]) borrowed for the call. A malformed container is
+    /// [`STATUS_ERROR`] with a message naming what is wrong; so is a noise the policy
+    /// refuses (its own error, e.g. a deterministic expert's `Unsupported`).
+    pub set_initial_noise:
+        unsafe extern "C" fn(policy: PolicyHandle, noise: BytesRef, err: *mut OwnedBytes) -> Status,
     /// The named tensors of `Policy::inspect` ([`super::wire::encode_tensors`]).
     pub inspect: unsafe extern "C" fn(
         policy: PolicyHandle,

@@ -14,7 +14,9 @@ use std::panic::{catch_unwind, AssertUnwindSafe};
 use std::path::Path;
 
 use super::abi::*;
-use super::wire::{encode_tensors, AdapterWire, BlockWire, EnergiesWire, PatternWire, SummaryWire};
+use super::wire::{
+    decode_noise, encode_tensors, AdapterWire, BlockWire, EnergiesWire, PatternWire, SummaryWire,
+};
 use ecovla_core::config::Config;
 use ecovla_core::model::Policy;
 use ecovla_core::observation::{Observation, RgbImage};
@@ -36,6 +38,7 @@ pub const fn vtable<P: PluginExport>() -> PluginVTable {
         step,
         reset,
         summary,
+        set_initial_noise,
         inspect,
         blocks,
         pattern,
@@ -368,6 +371,20 @@ unsafe extern "C" fn summary(
 ) -> Status {
     with_policy(handle, err, |p| {
         set_out(out, json(&SummaryWire::from(&p.summary()))?)
+    })
+}
+
+unsafe extern "C" fn set_initial_noise(
+    handle: PolicyHandle,
+    noise: BytesRef,
+    err: *mut OwnedBytes,
+) -> Status {
+    with_policy(handle, err, |p| {
+        if noise.len > 0 && noise.ptr.is_null() {
+            return Err("initial noise container: null pointer".into());
+        }
+        let tensor = decode_noise(noise.as_slice())?;
+        p.set_initial_noise(&tensor).map_err(|e| error_chain(&e))
     })
 }
 

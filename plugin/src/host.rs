@@ -10,7 +10,9 @@ use std::sync::Arc;
 use thiserror::Error;
 
 use super::abi::*;
-use super::wire::{decode_tensors, AdapterWire, BlockWire, EnergiesWire, PatternWire, SummaryWire};
+use super::wire::{
+    decode_tensors, encode_noise, AdapterWire, BlockWire, EnergiesWire, PatternWire, SummaryWire,
+};
 use ecovla_core::config::Config;
 use ecovla_core::eap::{BlockDescriptor, EnergySet, PruningPattern};
 use ecovla_core::engine::EngineError;
@@ -251,6 +253,21 @@ impl PluginLibrary {
             // SAFETY: the entry point only returns a pointer to static data.
             unsafe { entry() }
         };
+        // SAFETY: what the library's entry point returned; the library is kept loaded.
+        unsafe { Self::open(library, header, path) }
+    }
+
+    /// Checks the header `library`'s entry point returned — both versions before anything
+    /// else, the vtable only when they match — and reads the adapter it exports.
+    ///
+    /// # Safety
+    /// `header` is null or points to a header (of any ABI version: only its first two
+    /// fields are read before the versions matched) in the static data of `library`.
+    unsafe fn open(
+        library: libloading::Library,
+        header: *const PluginHeader,
+        path: PathBuf,
+    ) -> Result<Self, PluginError> {
         let bad = |detail: &str| PluginError::BadHeader {
             path: path.clone(),
             detail: detail.into(),
@@ -376,6 +393,23 @@ impl PluginLibrary {
             .map_err(|e| lib.protocol("blocks", e))?;
         policy.refresh_pattern()?;
         Ok(policy)
+    }
+}
+
+#[cfg(test)]
+impl PluginLibrary {
+    /// An [`export_plugin!`](crate::export_plugin) entry point linked into this test
+    /// binary, checked and driven exactly as [`PluginLibrary::load`] does a shared
+    /// library's; the "library" it keeps is the running program.
+    pub(crate) fn in_process(entry: EntryFn) -> Result<Self, PluginError> {
+        #[cfg(unix)]
+        let this: libloading::Library = libloading::os::unix::Library::this().into();
+        #[cfg(windows)]
+        let this: libloading::Library = libloading::os::windows::Library::this()
+            .expect("a handle to the running program")
+            .into();
+        // SAFETY: the entry point returns a pointer to a static header of this program.
+        unsafe { Self::open(this, entry(), PathBuf::from("<in-process>")) }
     }
 }
 
@@ -535,18 +569,23 @@ impl Policy for PluginPolicy {
         let mut err = OwnedBytes::EMPTY;
         // SAFETY: vtable call; `r` borrows `obs` and `images`, both alive for the call.
         let status = unsafe { (self.lib.vt().step)(self.handle, &r, &mut out, &mut err) };
-        let actions = f32s(&self.lib.take(out.actions));
-        let normalized = f32s(&self.lib.take(out.normalized));
+        let actions = self.lib.take(out.actions);
+        let normalized = self.lib.take(out.normalized);
         self.lib.check("step", status, err)?;
         let report = report_from(&out.report).map_err(|e| self.lib.protocol("step", e))?;
-        let n = out.horizon.checked_mul(out.dim);
+        // Whole f32s only: a byte count that is not 4 × horizon × dim is malformed (not
+        // truncated to the floats it holds).
+        let n = out
+            .horizon
+            .checked_mul(out.dim)
+            .and_then(|n| n.checked_mul(4));
         if n != Some(actions.len()) || n != Some(normalized.len()) {
             return Err(self
                 .lib
                 .protocol(
                     "step",
                     format!(
-                        "a {}×{} chunk with {} actions and {} normalized values",
+                        "a {}×{} chunk with {} bytes of actions and {} of normalized values",
                         out.horizon,
                         out.dim,
                         actions.len(),
@@ -555,6 +594,7 @@ impl Policy for PluginPolicy {
                 )
                 .into());
         }
+        let (actions, normalized) = (f32s(&actions), f32s(&normalized));
         if out.current_pattern_generation != self.pattern.generation() {
             self.refresh_pattern()?;
         }
@@ -581,6 +621,20 @@ impl Policy for PluginPolicy {
 
     fn summary(&self) -> ModelSummary {
         self.summary.clone()
+    }
+
+    fn set_initial_noise(&mut self, noise: &Tensor) -> Result<(), EngineError> {
+        let bytes = encode_noise(noise).map_err(|e| PluginError::Failed {
+            adapter: self.lib.adapter.name.clone(),
+            path: self.lib.path.clone(),
+            op: "set_initial_noise",
+            message: format!("the noise cannot be sent: {e}"),
+        })?;
+        let (f, h) = (self.lib.vt().set_initial_noise, self.handle);
+        // SAFETY: vtable call; `bytes` outlives it.
+        Ok(self.simple_call("set_initial_noise", |e| unsafe {
+            f(h, BytesRef::new(&bytes), e)
+        })?)
     }
 
     fn inspect(&mut self, obs: &Observation) -> Result<Vec<(String, Tensor)>, EngineError> {

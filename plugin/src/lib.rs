@@ -11,7 +11,15 @@
 //!   HEADER.vtable->describe ───────────────────►  AdapterWire as JSON
 //! PluginLibrary::create(config) ── TOML text ──►  Config::parse → descriptor.build
 //! PluginPolicy::step(obs) ── ObservationRef ───►  Policy::step → StepResultC
+//! PluginPolicy::set_initial_noise(noise)
+//!   ── tensor container (BytesRef) ────────────►  decode_noise → Policy::set_initial_noise
 //! ```
+//!
+//! Every [`Policy`](ecovla_core::model::Policy) method crosses: `step`, `reset`,
+//! `set_initial_noise`, `inspect`, `set_recording`, `write_pruning_dump` and `calibrate`
+//! call their vtable entry ([`abi::PluginVTable`]); `summary` and `blocks` (static facts)
+//! are read through theirs once at creation and `pattern` whenever the plugin's pattern
+//! generation changed.
 //!
 //! # Why this is sound (Rust has no stable ABI)
 //!
@@ -34,7 +42,8 @@
 //! - **Structured values travel as bytes with a schema**: the config as TOML text (parsed
 //!   by the plugin's `Config::parse`, the same validation as a file), summaries, blocks,
 //!   patterns and energies as JSON ([`wire`]; floats as IEEE bit patterns so they arrive
-//!   bit-identical), tensors in a length-prefixed container. The schema is the serde types
+//!   bit-identical), tensors (`inspect`'s, the initial noise) in a length-prefixed
+//!   container. The schema is the serde types
 //!   of one ecovla version, which is why the ecovla version is compared exactly.
 //! - **Policies are opaque handles** (`*mut c_void` to a plugin-side `Box`), used by one
 //!   thread at a time (`&mut self`), destroyed exactly once by `Drop`.
@@ -188,5 +197,419 @@ path = "/libx.so"
         }
         assert!(decode_tensors(&bytes[..bytes.len() - 1]).is_err());
         assert!(decode_tensors(&bytes[..4]).is_err());
+    }
+
+    fn bits_of(t: &Tensor) -> (ecovla_kernels::tensor::DType, Vec<usize>, Vec<u8>) {
+        (t.dtype(), t.shape().to_vec(), t.bytes().unwrap().to_vec())
+    }
+
+    /// A container with a hand-written header (what a broken or hostile host could send).
+    fn container(header: &str, data: &[u8]) -> Vec<u8> {
+        let mut out = (header.len() as u64).to_le_bytes().to_vec();
+        out.extend_from_slice(header.as_bytes());
+        out.extend_from_slice(data);
+        out
+    }
+
+    #[test]
+    fn the_noise_container_round_trips_and_names_what_is_wrong() {
+        use ecovla_kernels::tensor::DType;
+        let f32_noise = Tensor::from_f32(
+            vec![1, 2, 3],
+            &[
+                1.0,
+                -0.0,
+                f32::MIN_POSITIVE,
+                1e-30,
+                f32::from_bits(0x7fc0_0001),
+                -3.5,
+            ],
+        )
+        .unwrap();
+        let bf16_noise =
+            Tensor::from_bytes(vec![2], DType::BF16, vec![0x80, 0x3f, 0x01, 0xc0]).unwrap();
+        for noise in [&f32_noise, &bf16_noise] {
+            let bytes = encode_noise(noise).unwrap();
+            let named = decode_tensors(&bytes).unwrap();
+            assert_eq!(named.len(), 1);
+            assert_eq!(named[0].0, NOISE_TENSOR);
+            assert_eq!(bits_of(&decode_noise(&bytes).unwrap()), bits_of(noise));
+        }
+
+        let bad = |bytes: &[u8], want: &str| {
+            let e = decode_noise(bytes).unwrap_err();
+            assert!(
+                e.starts_with("initial noise container: ") && e.contains(want),
+                "{e} (wanted: {want})"
+            );
+        };
+        let good = encode_noise(&f32_noise).unwrap();
+        bad(&[], "shorter than its header length");
+        bad(
+            &good[..good.len() - 1],
+            "tensor noise past the end of the data",
+        );
+        bad(&good[..12], "header past the end");
+        bad(&u64::MAX.to_le_bytes(), "header past the end");
+        bad(&container("not json", &[]), "tensor header");
+        bad(
+            &encode_tensors(&[]).unwrap(),
+            "exactly one tensor named `noise`, found 0 []",
+        );
+        let two = [
+            ("noise".to_string(), f32_noise.clone()),
+            ("extra".to_string(), bf16_noise.clone()),
+        ];
+        bad(&encode_tensors(&two).unwrap(), "found 2 [`noise`, `extra`]");
+        bad(
+            &encode_tensors(&[("eps".to_string(), f32_noise.clone())]).unwrap(),
+            "found 1 [`eps`]",
+        );
+        bad(
+            &container(
+                r#"[{"name":"noise","dtype":"F4","shape":[1],"offset":0,"len":1}]"#,
+                &[0],
+            ),
+            "tensor noise: unknown dtype F4",
+        );
+        bad(
+            &container(
+                r#"[{"name":"noise","dtype":"F32","shape":[2,3],"offset":0,"len":4}]"#,
+                &[0; 4],
+            ),
+            "tensor noise: ",
+        );
+        bad(
+            &container(
+                r#"[{"name":"noise","dtype":"F32","shape":[18446744073709551615,2],"offset":0,"len":0}]"#,
+                &[],
+            ),
+            "tensor noise: ",
+        );
+    }
+
+    /// The guest shim and the host side of `set_initial_noise` together, in process: a
+    /// miniature sampling policy exported with `export_plugin!` into this test binary and
+    /// driven through its vtable exactly as a loaded library's (no sampling expert is built
+    /// as a plugin cdylib; the example and OpenVLA-OFT plugins are deterministic, and their
+    /// refusal is checked in tests/tests/plugins.rs).
+    mod in_process {
+        use std::path::Path;
+
+        use crate::abi::*;
+        use crate::wire::{encode_noise, encode_tensors};
+        use crate::{PluginError, PluginLibrary};
+        use ecovla_core::config::Config;
+        use ecovla_core::eap::{BlockDescriptor, EnergySet, PruningPattern};
+        use ecovla_core::engine::EngineError;
+        use ecovla_core::model::{ActionChunk, ModelError, ModelSummary, Policy, StepOutput};
+        use ecovla_core::observation::Observation;
+        use ecovla_core::registry::{AdapterDescriptor, AdapterOrigin};
+        use ecovla_core::report::{PassMode, StepReport};
+        use ecovla_kernels::tensor::{DType, Tensor};
+        use ecovla_kernels::Device;
+
+        const HORIZON: usize = 2;
+        const DIM: usize = 3;
+
+        /// Takes a float `[HORIZON, DIM]` noise for its next prediction (what π0.5's flow
+        /// expert takes, adapters/pi05/src/model.rs) and hands back exactly what it got:
+        /// `step` as the actions, `inspect` as `expert.noise`.
+        struct Sampler {
+            noise: Option<Tensor>,
+            blocks: Vec<BlockDescriptor>,
+            pattern: PruningPattern,
+        }
+
+        impl Sampler {
+            fn new() -> Self {
+                Self {
+                    noise: None,
+                    blocks: Vec::new(),
+                    pattern: PruningPattern::dense(&[]),
+                }
+            }
+        }
+
+        #[allow(clippy::result_large_err)] // EngineError is the registry's signature
+        fn build(_: &Config, _: Device) -> Result<Box<dyn Policy>, EngineError> {
+            Ok(Box::new(Sampler::new()))
+        }
+
+        fn descriptor() -> AdapterDescriptor {
+            AdapterDescriptor {
+                name: "sampler".into(),
+                description: "a test sampling policy".into(),
+                origin: AdapterOrigin::Static,
+                build: Some(build),
+            }
+        }
+
+        crate::export_plugin!(descriptor);
+
+        impl Policy for Sampler {
+            fn step(&mut self, _: &Observation) -> Result<StepOutput, EngineError> {
+                let noise = self
+                    .noise
+                    .take()
+                    .map_or(Ok(vec![0.0; HORIZON * DIM]), |t| t.to_f32_vec())?;
+                Ok(StepOutput {
+                    actions: ActionChunk {
+                        horizon: HORIZON,
+                        dim: DIM,
+                        actions: noise.clone(),
+                        normalized: noise,
+                    },
+                    report: StepReport {
+                        step: 0,
+                        similarity: None,
+                        threshold: None,
+                        triggered: false,
+                        mode: PassMode::Dense,
+                        latency_ms: Default::default(),
+                        flops: 0,
+                        flops_detail: Default::default(),
+                        kept_fraction: 1.0,
+                        pattern_generation: 0,
+                    },
+                })
+            }
+
+            fn reset(&mut self) {
+                self.noise = None;
+            }
+
+            fn summary(&self) -> ModelSummary {
+                ModelSummary {
+                    adapter: "sampler".into(),
+                    description: String::new(),
+                    dims: vec![("horizon".into(), HORIZON), ("dim".into(), DIM)],
+                    prunable_blocks: 0,
+                    prunable_groups: 0,
+                }
+            }
+
+            fn set_initial_noise(&mut self, noise: &Tensor) -> Result<(), EngineError> {
+                if noise.shape() != [HORIZON, DIM] || !noise.dtype().is_float() {
+                    return Err(ModelError::Input {
+                        what: "initial noise".into(),
+                        expected: format!("a float tensor of shape [{HORIZON}, {DIM}]"),
+                        found: format!("{} {:?}", noise.dtype().name(), noise.shape()),
+                    }
+                    .into());
+                }
+                self.noise = Some(noise.clone());
+                Ok(())
+            }
+
+            fn inspect(&mut self, _: &Observation) -> Result<Vec<(String, Tensor)>, EngineError> {
+                Ok(self
+                    .noise
+                    .take()
+                    .map(|t| ("expert.noise".to_string(), t))
+                    .into_iter()
+                    .collect())
+            }
+
+            fn blocks(&self) -> &[BlockDescriptor] {
+                &self.blocks
+            }
+
+            fn pattern(&self) -> &PruningPattern {
+                &self.pattern
+            }
+
+            fn set_recording(&mut self, _: bool) {}
+
+            fn write_pruning_dump(&self, _: &Path) -> Result<(), EngineError> {
+                Ok(())
+            }
+
+            fn calibrate(
+                &mut self,
+                observations: &mut dyn Iterator<Item = Observation>,
+            ) -> Result<(EnergySet, usize), EngineError> {
+                Ok((EnergySet::new(&[]), observations.count()))
+            }
+        }
+
+        fn config() -> Config {
+            Config::parse("[model]\nadapter = \"sampler\"\n", Path::new("t.toml")).unwrap()
+        }
+
+        fn obs() -> Observation {
+            Observation {
+                images: Vec::new(),
+                state: Vec::new(),
+                prompt: String::new(),
+            }
+        }
+
+        fn noise() -> Tensor {
+            Tensor::from_f32(
+                vec![HORIZON, DIM],
+                &[
+                    0.5,
+                    -0.0,
+                    f32::MIN_POSITIVE,
+                    1e-30,
+                    f32::from_bits(0x7fc0_0001),
+                    -2.25,
+                ],
+            )
+            .unwrap()
+        }
+
+        fn bits(v: &[f32]) -> Vec<u32> {
+            v.iter().map(|x| x.to_bits()).collect()
+        }
+
+        #[test]
+        fn initial_noise_reaches_a_sampling_policy_bit_exactly() {
+            let lib = PluginLibrary::in_process(ecovla_plugin_entry_v1).unwrap();
+            assert_eq!(lib.adapter_name(), "sampler");
+            let mut plug = lib.create(&config()).unwrap();
+            let n = noise();
+
+            // inspect hands back the tensor the policy received: dtype, shape, bytes.
+            plug.set_initial_noise(&n).unwrap();
+            let got = plug.inspect(&obs()).unwrap();
+            assert_eq!(got.len(), 1);
+            assert_eq!(got[0].0, "expert.noise");
+            assert_eq!(
+                (
+                    got[0].1.dtype(),
+                    got[0].1.shape(),
+                    got[0].1.bytes().unwrap()
+                ),
+                (n.dtype(), n.shape(), n.bytes().unwrap())
+            );
+            let bf16 =
+                Tensor::from_bytes(vec![HORIZON, DIM], DType::BF16, (0..12).collect()).unwrap();
+            plug.set_initial_noise(&bf16).unwrap();
+            let got = plug.inspect(&obs()).unwrap();
+            assert_eq!(
+                (
+                    got[0].1.dtype(),
+                    got[0].1.shape(),
+                    got[0].1.bytes().unwrap()
+                ),
+                (DType::BF16, &[HORIZON, DIM][..], bf16.bytes().unwrap())
+            );
+
+            // And the next step samples from it, as the static policy does.
+            plug.set_initial_noise(&n).unwrap();
+            let mut stat = Sampler::new();
+            stat.set_initial_noise(&n).unwrap();
+            let (a, b) = (stat.step(&obs()).unwrap(), plug.step(&obs()).unwrap());
+            assert_eq!(bits(&a.actions.actions), bits(&b.actions.actions));
+            assert_eq!(bits(&b.actions.actions), bits(&n.to_f32_vec().unwrap()));
+            // Consumed: the step after draws its own (here: zeros).
+            assert_eq!(plug.step(&obs()).unwrap().actions.actions, vec![0.0; 6]);
+        }
+
+        #[test]
+        fn a_noise_the_policy_refuses_is_its_error_message_and_the_policy_lives_on() {
+            let lib = PluginLibrary::in_process(ecovla_plugin_entry_v1).unwrap();
+            let mut plug = lib.create(&config()).unwrap();
+            let wrong = Tensor::from_f32(vec![DIM, HORIZON], &[0.0; 6]).unwrap();
+            let want = Sampler::new()
+                .set_initial_noise(&wrong)
+                .unwrap_err()
+                .to_string();
+            let e = plug.set_initial_noise(&wrong).unwrap_err();
+            let EngineError::Plugin(inner) = &e else {
+                panic!("{e:?}")
+            };
+            match inner.downcast_ref::<PluginError>() {
+                Some(PluginError::Failed { op, message, .. }) => {
+                    assert_eq!(
+                        (*op, message.as_str()),
+                        ("set_initial_noise", want.as_str())
+                    );
+                }
+                other => panic!("{other:?}"),
+            }
+            assert_eq!(
+                e.to_string(),
+                format!("plugin `sampler` (<in-process>): set_initial_noise failed: {want}")
+            );
+            let ints = Tensor::from_i64(vec![HORIZON, DIM], &[0; 6]).unwrap();
+            assert!(plug
+                .set_initial_noise(&ints)
+                .unwrap_err()
+                .to_string()
+                .contains("I64"));
+            // Not poisoned: an error is not a panic.
+            plug.set_initial_noise(&noise()).unwrap();
+            assert_eq!(plug.inspect(&obs()).unwrap().len(), 1);
+        }
+
+        /// Takes the plugin's bytes and gives them back through its `free_bytes`.
+        fn take(vt: &PluginVTable, b: OwnedBytes) -> String {
+            if b.ptr.is_null() {
+                return String::new();
+            }
+            // SAFETY: the plugin handed over `len` initialized bytes at `ptr`.
+            let s = String::from_utf8_lossy(unsafe { std::slice::from_raw_parts(b.ptr, b.len) })
+                .into_owned();
+            unsafe { (vt.free_bytes)(b) };
+            s
+        }
+
+        /// Malformed containers straight into the guest shim (the host never sends them):
+        /// each is `STATUS_ERROR` with a message naming what is wrong — never a panic, and
+        /// the policy stays usable.
+        #[test]
+        fn a_malformed_noise_container_is_an_error_from_the_guest_shim_not_a_panic() {
+            // SAFETY: this test binary's own entry point: a static header of this ABI.
+            let vt = unsafe { &*(*ecovla_plugin_entry_v1()).vtable };
+            let toml = toml::to_string(&config()).unwrap();
+            let mut handle: PolicyHandle = std::ptr::null_mut();
+            let mut err = OwnedBytes::EMPTY;
+            let status =
+                unsafe { (vt.create)(BytesRef::new(toml.as_bytes()), &mut handle, &mut err) };
+            assert_eq!(status, STATUS_OK, "{}", take(vt, err));
+
+            let call = |noise: BytesRef| {
+                let mut err = OwnedBytes::EMPTY;
+                // SAFETY: a live handle; `noise` borrows bytes alive for the call.
+                let status = unsafe { (vt.set_initial_noise)(handle, noise, &mut err) };
+                (status, take(vt, err))
+            };
+            let good = encode_noise(&noise()).unwrap();
+            let two = encode_tensors(&[
+                ("noise".to_string(), noise()),
+                ("noise".to_string(), noise()),
+            ])
+            .unwrap();
+            let null = BytesRef {
+                ptr: std::ptr::null(),
+                len: 4,
+            };
+            let cases: [(BytesRef, &str); 6] = [
+                (BytesRef::new(&[]), "shorter than its header length"),
+                (
+                    BytesRef::new(&good[..good.len() - 3]),
+                    "tensor noise past the end",
+                ),
+                (BytesRef::new(&good[..9]), "header past the end"),
+                (BytesRef::new(&two), "found 2 [`noise`, `noise`]"),
+                (BytesRef::new(&[0xff; 16]), "header past the end"),
+                (null, "null pointer"),
+            ];
+            for (bytes, want) in cases {
+                let (status, msg) = call(bytes);
+                assert_eq!(status, STATUS_ERROR, "{msg}");
+                assert!(
+                    msg.starts_with("initial noise container: ") && msg.contains(want),
+                    "{msg} (wanted: {want})"
+                );
+            }
+            // The policy was not poisoned.
+            assert_eq!(call(BytesRef::new(&good)), (STATUS_OK, String::new()));
+            // SAFETY: our handle, destroyed once.
+            unsafe { (vt.destroy)(handle) };
+        }
     }
 }

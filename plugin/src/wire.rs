@@ -248,12 +248,19 @@ fn dtype_from(name: &str) -> Option<DType> {
 /// dtype, shape and the byte range of each tensor in the data, in order. A tensor whose
 /// bytes cannot be read on the host is an error naming it.
 pub fn encode_tensors(tensors: &[(String, Tensor)]) -> Result<Vec<u8>, String> {
+    encode(tensors.iter().map(|(n, t)| (n.as_str(), t)))
+}
+
+/// [`encode_tensors`] over borrowed names and tensors.
+fn encode<'a>(
+    tensors: impl ExactSizeIterator<Item = (&'a str, &'a Tensor)>,
+) -> Result<Vec<u8>, String> {
     let mut data = Vec::new();
     let mut entries = Vec::with_capacity(tensors.len());
     for (name, t) in tensors {
         let bytes = t.bytes().map_err(|e| format!("tensor `{name}`: {e}"))?;
         entries.push(TensorEntry {
-            name: name.clone(),
+            name: name.to_string(),
             dtype: t.dtype().name().to_string(),
             shape: t.shape().to_vec(),
             offset: data.len(),
@@ -284,7 +291,8 @@ pub fn decode_tensors(bytes: &[u8]) -> Result<Vec<(String, Tensor)>, String> {
     entries
         .into_iter()
         .map(|e| {
-            let dtype = dtype_from(&e.dtype).ok_or_else(|| format!("unknown dtype {}", e.dtype))?;
+            let dtype = dtype_from(&e.dtype)
+                .ok_or_else(|| format!("tensor {}: unknown dtype {}", e.name, e.dtype))?;
             let raw = data
                 .get(e.offset..e.offset.saturating_add(e.len))
                 .ok_or_else(|| format!("tensor {} past the end of the data", e.name))?;
@@ -293,4 +301,31 @@ pub fn decode_tensors(bytes: &[u8]) -> Result<Vec<(String, Tensor)>, String> {
             Ok((e.name, t))
         })
         .collect()
+}
+
+/// The name of the one tensor in the container `set_initial_noise` sends.
+pub const NOISE_TENSOR: &str = "noise";
+
+/// What `set_initial_noise` sends: a container ([`encode_tensors`]) holding exactly one
+/// tensor, `noise` as given (dtype, shape and bytes), named [`NOISE_TENSOR`].
+pub fn encode_noise(noise: &Tensor) -> Result<Vec<u8>, String> {
+    encode(std::iter::once((NOISE_TENSOR, noise)))
+}
+
+/// The inverse of [`encode_noise`]: a container that does not decode, or that holds anything
+/// but exactly one tensor named [`NOISE_TENSOR`], is an error saying so.
+pub fn decode_noise(bytes: &[u8]) -> Result<Tensor, String> {
+    let mut tensors = decode_tensors(bytes).map_err(|e| format!("initial noise container: {e}"))?;
+    match tensors.as_slice() {
+        [(name, _)] if name == NOISE_TENSOR => Ok(tensors.remove(0).1),
+        _ => Err(format!(
+            "initial noise container: expected exactly one tensor named `{NOISE_TENSOR}`, found {} [{}]",
+            tensors.len(),
+            tensors
+                .iter()
+                .map(|(n, _)| format!("`{n}`"))
+                .collect::<Vec<_>>()
+                .join(", ")
+        )),
+    }
 }

@@ -19,6 +19,7 @@ pub const PLUGIN_PACKAGES: &[&str] = &[
     "ecovla-test-plugin-bad-abi",
     "ecovla-test-plugin-bad-version",
     "ecovla-openvla-oft-plugin",
+    "ecovla-pi05-plugin",
 ];
 
 /// The command [`plugin_dir`] runs (also what `docs/adding-an-architecture.md` shows), with
