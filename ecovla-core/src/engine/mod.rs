@@ -34,7 +34,9 @@ use crate::observation::Observation;
 use crate::orchestration::{Orchestrator, PruningJob, UpdateRecord};
 use crate::report::{PassMode, StepFlops, StepLatency, StepReport};
 
-/// How patterns are produced.
+/// How patterns are produced. One per policy, built at construction and on reset, so the
+/// size of the `Eap` variant (its spare job's buffers inline) costs nothing per step.
+#[allow(clippy::large_enum_variant)]
 enum Strategy {
     Dense,
     Wanda {
@@ -59,8 +61,9 @@ pub struct EcoPolicy<B: Backbone, E: ActionExpert<Input = B::Output>> {
     structures: Vec<GroupStructure>,
     strategy: Strategy,
     trigger: SimilarityTrigger,
-    /// The pattern the next sparse step uses, and its kept lists on the device (rebuilt
-    /// whenever it changes).
+    /// The pattern the next sparse step uses, and its kept lists on the device (EAP: both
+    /// swapped in from the pruning stream, which built them; Wanda and reset: rebuilt
+    /// here).
     current: PruningPattern,
     current_device: DevicePattern,
     /// The previous frame's visual tokens, on the device.
@@ -132,6 +135,7 @@ impl<B: Backbone, E: ActionExpert<Input = B::Output>> EcoPolicy<B, E> {
                     spare: Some(PruningJob {
                         energies: EnergySet::new(&self.structures),
                         pattern: PruningPattern::dense(&self.structures),
+                        device_pattern: DevicePattern::dense(&self.device, &self.structures),
                         record: s
                             .record
                             .then(|| Box::new(UpdateRecord::new(&self.structures))),
@@ -276,7 +280,7 @@ impl<B: Backbone, E: ActionExpert<Input = B::Output>> Policy for EcoPolicy<B, E>
                 prune_ms = ms(done.prune_time);
                 let mut j = done.job;
                 std::mem::swap(&mut self.current, &mut j.pattern);
-                self.current_device.update(&self.current);
+                std::mem::swap(&mut self.current_device, &mut j.device_pattern);
                 if let Some(rec) = &j.record {
                     self.records.push((step, (**rec).clone()));
                 }

@@ -6,8 +6,9 @@
 //! `sync` mode inline after the step — and the new pattern becomes current for step t+1
 //! by one swap.
 //!
-//! Buffers, decided once here: the energy set, a spare pattern and (when recording) an
-//! update record travel to the pruning stream *by move* inside a [`PruningJob`] and come
+//! Buffers, decided once here: the energy set, a spare pattern with its device form
+//! ([`DevicePattern`], rebuilt on the pruning stream too) and (when recording) an update
+//! record travel to the pruning stream *by move* inside a [`PruningJob`] and come
 //! back inside the result; `sync_channel(1)` queues hold at most one message and do not
 //! allocate per message. So neither stream allocates per step, and the inference stream
 //! can never observe a half-written pattern: it owns the current pattern exclusively and
@@ -26,7 +27,7 @@ use std::time::{Duration, Instant};
 use thiserror::Error;
 
 use crate::config::OrchestrationMode;
-use crate::eap::{EnergySet, PruningPattern, TemporalConsistencyPruner};
+use crate::eap::{DevicePattern, EnergySet, PruningPattern, TemporalConsistencyPruner};
 use worker::PruningWorker;
 
 /// What travels to the pruning stream and back.
@@ -35,6 +36,9 @@ pub struct PruningJob {
     pub energies: EnergySet,
     /// Receives the new pattern.
     pub pattern: PruningPattern,
+    /// Receives the new pattern's kept lists on the model's device, built here so that
+    /// the inference stream's part of an update is the swap alone.
+    pub device_pattern: DevicePattern,
     /// Receives the update's intermediate quantities when recording.
     pub record: Option<Box<UpdateRecord>>,
 }
@@ -43,7 +47,8 @@ pub struct PruningJob {
 #[derive(Debug)]
 pub struct PruningDone {
     pub job: PruningJob,
-    /// Wall time of fusion, scoring and selection on the pruning stream (`T_prune`).
+    /// Wall time of fusion, scoring, selection and building the device pattern on the
+    /// pruning stream (`T_prune`).
     pub prune_time: Duration,
 }
 
@@ -140,6 +145,7 @@ impl Orchestrator {
 /// The pruning stream's work, identical in both modes.
 fn run_update(pruner: &mut TemporalConsistencyPruner, job: &mut PruningJob) {
     pruner.update(&job.energies, &mut job.pattern);
+    job.device_pattern.update(&job.pattern);
     if let Some(record) = job.record.as_mut() {
         record.fill(pruner, &job.energies);
     }

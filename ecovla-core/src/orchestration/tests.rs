@@ -2,6 +2,7 @@ use super::*;
 use crate::eap::{
     BlockDescriptor, BlockKind, FinalWeightStats, GroupStructure, PruningAmount, TemporalParams,
 };
+use ecovla_kernels::Device;
 
 fn blocks() -> Vec<BlockDescriptor> {
     let mut out = Vec::new();
@@ -65,6 +66,7 @@ fn run(mode: OrchestrationMode, updates: u64) -> Vec<(PruningPattern, UpdateReco
     let mut job = Some(PruningJob {
         energies: EnergySet::new(&structures),
         pattern: PruningPattern::dense(&structures),
+        device_pattern: DevicePattern::dense(&Device::cpu(Some(1)), &structures),
         record: Some(Box::new(UpdateRecord::new(&structures))),
     });
     let mut out = Vec::new();
@@ -75,10 +77,37 @@ fn run(mode: OrchestrationMode, updates: u64) -> Vec<(PruningPattern, UpdateReco
         let done = orch.finish().unwrap();
         let mut j = done.job;
         std::mem::swap(&mut current, &mut j.pattern);
+        assert_device_form(&j.device_pattern, &current);
         out.push((current.clone(), (**j.record.as_ref().unwrap()).clone()));
         job = Some(j);
     }
     out
+}
+
+/// The pruning stream built `device` from `pattern`: same generation, and per block the
+/// same kept groups (attention heads expanded to their channel rows).
+fn assert_device_form(device: &DevicePattern, pattern: &PruningPattern) {
+    assert_eq!(device.generation(), pattern.generation());
+    for (b, block) in blocks().iter().enumerate() {
+        match (device.kept(b), pattern.kept(b)) {
+            (None, None) => {}
+            (Some(d), Some(p)) => {
+                assert_eq!(d.groups().to_vec(), p, "block {b}");
+                let rows: Vec<u32> = match block.structure {
+                    GroupStructure::Heads { head_dim, .. } => p
+                        .iter()
+                        .flat_map(|&h| h * head_dim as u32..(h + 1) * head_dim as u32)
+                        .collect(),
+                    GroupStructure::Channels { .. } => p.to_vec(),
+                };
+                assert_eq!(d.channels().to_vec(), rows, "block {b}");
+            }
+            (d, p) => panic!(
+                "block {b}: device {:?} vs pattern {p:?}",
+                d.map(|d| d.len())
+            ),
+        }
+    }
 }
 
 #[test]
@@ -126,6 +155,7 @@ fn a_step_never_sees_a_half_written_pattern() {
     let mut job = Some(PruningJob {
         energies: EnergySet::new(&structures),
         pattern: PruningPattern::dense(&structures),
+        device_pattern: DevicePattern::dense(&Device::cpu(Some(1)), &structures),
         record: None,
     });
     for t in 0..updates {
@@ -141,6 +171,7 @@ fn a_step_never_sees_a_half_written_pattern() {
         }
         let mut j = orch.finish().unwrap().job;
         std::mem::swap(&mut current, &mut j.pattern);
+        assert_device_form(&j.device_pattern, &current);
         assert_eq!(current.generation(), t + 1);
         assert_eq!(&current, &reference[t as usize].0);
         job = Some(j);
@@ -161,6 +192,7 @@ fn finish_without_start_and_double_start_are_errors() {
         let job = || PruningJob {
             energies: EnergySet::new(&structures),
             pattern: PruningPattern::dense(&structures),
+            device_pattern: DevicePattern::dense(&Device::cpu(Some(1)), &structures),
             record: None,
         };
         orch.start(job()).unwrap();
