@@ -48,6 +48,26 @@ impl Linear {
         })
     }
 
+    /// A patch-embedding convolution (stride = kernel = `patch`, RGB input) as the
+    /// `[out, 3·patch²]` layer it is: `{prefix}.weight` (`[out, 3, patch, patch]`, read in
+    /// its row-major order, so input feature `c·patch² + y·patch + x`) and `{prefix}.bias`.
+    pub fn load_patch_embedding(
+        ckpt: &Checkpoint,
+        prefix: &str,
+        out_features: usize,
+        patch: usize,
+    ) -> Result<Self, ModelError> {
+        let name = format!("{prefix}.weight");
+        ckpt.weight(&name, &[out_features, 3, patch, patch])?;
+        let flat = ckpt
+            .get(&name)?
+            .reshape(vec![out_features, 3 * patch * patch])?;
+        Ok(Self::from_weights(
+            param::from_tensor(&name, flat, Role::Linear)?,
+            load_bias(ckpt, prefix, out_features, true)?,
+        ))
+    }
+
     /// A layer from weights already in hand (`weight` a [`Role::Linear`] `[out, in]`).
     pub fn from_weights(weight: Weight, bias: Option<Weight>) -> Self {
         let (out_features, in_features) = weight.dims();

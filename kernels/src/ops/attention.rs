@@ -125,18 +125,11 @@ pub fn attention(
     out: ViewMut<'_>,
     energy: Option<ViewMut<'_>>,
 ) -> Result<(), KernelError> {
-    const OP: &str = "attention";
     match device.backend() {
         Backend::Cpu(c) => {
-            let (sq, sk) = (q.row_count(), k.row_count());
-            let (qs, ks, vs) = (
-                q.host_f32(OP, "q")?,
-                k.host_f32(OP, "k")?,
-                v.host_f32(OP, "v")?,
-            );
-            let os = out.host_f32(OP, "out")?;
-            let e = energy.map(|e| e.host_f32(OP, "energy")).transpose()?;
-            cpu_attention(&c.cpu, &cpu_params(params), qs, ks, vs, sq, sk, os, e)
+            let h = HostOperands::of("attention", q, k, v, out, energy)?;
+            let p = cpu_params(params);
+            cpu_attention(&c.cpu, &p, h.q, h.k, h.v, h.sq, h.sk, h.out, h.energy)
         }
     }
 }
@@ -154,29 +147,45 @@ pub fn attention_with_prefix(
     out: ViewMut<'_>,
     energy: Option<ViewMut<'_>>,
 ) -> Result<(), KernelError> {
-    const OP: &str = "attention_with_prefix";
     match device.backend() {
         Backend::Cpu(c) => {
-            let (sq, sk) = (q.row_count(), k.row_count());
-            let (qs, ks, vs) = (
-                q.host_f32(OP, "q")?,
-                k.host_f32(OP, "k")?,
-                v.host_f32(OP, "v")?,
-            );
-            let os = out.host_f32(OP, "out")?;
-            let e = energy.map(|e| e.host_f32(OP, "energy")).transpose()?;
-            cpu_attention_with_prefix(
-                &c.cpu,
-                &cpu_params(params),
-                qs,
-                &prefix.cpu,
-                ks,
-                vs,
-                sq,
-                sk,
-                os,
-                e,
-            )
+            let h = HostOperands::of("attention_with_prefix", q, k, v, out, energy)?;
+            let p = cpu_params(params);
+            let kv = &prefix.cpu;
+            cpu_attention_with_prefix(&c.cpu, &p, h.q, kv, h.k, h.v, h.sq, h.sk, h.out, h.energy)
         }
+    }
+}
+
+/// One attention call's operands as host slices (the CPU backend's view of them), with
+/// the query and key row counts.
+struct HostOperands<'a> {
+    q: &'a [f32],
+    k: &'a [f32],
+    v: &'a [f32],
+    out: &'a mut [f32],
+    energy: Option<&'a mut [f32]>,
+    sq: usize,
+    sk: usize,
+}
+
+impl<'a> HostOperands<'a> {
+    fn of(
+        op: &'static str,
+        q: View<'a>,
+        k: View<'a>,
+        v: View<'a>,
+        out: ViewMut<'a>,
+        energy: Option<ViewMut<'a>>,
+    ) -> Result<Self, KernelError> {
+        Ok(HostOperands {
+            sq: q.row_count(),
+            sk: k.row_count(),
+            q: q.host_f32(op, "q")?,
+            k: k.host_f32(op, "k")?,
+            v: v.host_f32(op, "v")?,
+            out: out.host_f32(op, "out")?,
+            energy: energy.map(|e| e.host_f32(op, "energy")).transpose()?,
+        })
     }
 }

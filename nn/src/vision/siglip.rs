@@ -154,19 +154,7 @@ impl SiglipVision {
         cfg.validate()?;
         let (d, p) = (cfg.hidden, cfg.patch_size);
         let name = |n: &str| format!("{prefix}.{n}");
-        let pw = name("embeddings.patch_embedding.weight");
-        ckpt.weight(&pw, &[d, 3, p, p])?;
-        let patch_w = param::from_tensor(
-            &pw,
-            ckpt.get(&pw)?.reshape(vec![d, 3 * p * p])?,
-            Role::Linear,
-        )?;
-        let patch_b = param::load(
-            ckpt,
-            &name("embeddings.patch_embedding.bias"),
-            &[d],
-            Role::Values,
-        )?;
+        let patch = Linear::load_patch_embedding(ckpt, &name("embeddings.patch_embedding"), d, p)?;
         let pos_embed = param::load(
             ckpt,
             &name("embeddings.position_embedding.weight"),
@@ -198,7 +186,7 @@ impl SiglipVision {
             })
             .collect::<Result<Vec<_>, ModelError>>()?;
         Ok(Self {
-            patch: Linear::from_weights(patch_w, Some(patch_b)),
+            patch,
             pos_embed,
             layers,
             post_norm: LayerNorm::load(ckpt, &name("post_layernorm"), d, eps)?,

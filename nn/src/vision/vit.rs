@@ -470,14 +470,7 @@ impl VitEncoder {
         cfg.validate()?;
         let (d, p) = (cfg.embed_dim, cfg.patch_size);
         let name = |n: &str| format!("{prefix}.{n}");
-        let pw = name("patch_embed.proj.weight");
-        ckpt.weight(&pw, &[d, 3, p, p])?;
-        let patch_w = param::from_tensor(
-            &pw,
-            ckpt.get(&pw)?.reshape(vec![d, 3 * p * p])?,
-            Role::Linear,
-        )?;
-        let patch_b = param::load(ckpt, &name("patch_embed.proj.bias"), &[d], Role::Values)?;
+        let patch = Linear::load_patch_embedding(ckpt, &name("patch_embed.proj"), d, p)?;
         let cls_token = cfg
             .class_token
             .then(|| param::load(ckpt, &name("cls_token"), &[1, 1, d], Role::Values))
@@ -496,7 +489,7 @@ impl VitEncoder {
             .map(|i| VitBlock::load(ckpt, &name(&format!("blocks.{i}")), i, &cfg))
             .collect::<Result<_, _>>()?;
         Ok(Self {
-            patch: Linear::from_weights(patch_w, Some(patch_b)),
+            patch,
             pos_embed: param::load(
                 ckpt,
                 &name("pos_embed"),
