@@ -5,8 +5,8 @@ use std::path::PathBuf;
 
 use anyhow::Context;
 use ecovla_core::config::{Config, OrchestrationMode, PruningMethod};
+use ecovla_core::record::{BenchRecord, BenchRow};
 use ecovla_core::report::{median_f64, RunSummary, StepReport};
-use serde::Serialize;
 
 use crate::episode_source::EpisodeSource;
 use crate::policy_loader::build_policy;
@@ -38,41 +38,6 @@ pub struct BenchPolicyArgs {
     /// Write the results as JSON.
     #[arg(long)]
     pub json: Option<PathBuf>,
-}
-
-/// One row: a method at a ratio.
-#[derive(Debug, Clone, Serialize)]
-pub struct BenchRow {
-    pub method: String,
-    pub ratio: f64,
-    pub orchestration: String,
-    pub dense_step_ms: Option<f64>,
-    pub sparse_step_ms: Option<f64>,
-    pub all_steps_ms: Option<f64>,
-    pub dense_flops: u64,
-    pub sparse_flops: Option<u64>,
-    /// `none`'s all-steps median over this row's sparse-step median.
-    pub speedup_sparse: Option<f64>,
-    /// `none`'s all-steps median over this row's all-steps median.
-    pub speedup_all: Option<f64>,
-    /// dense FLOPs / sparse FLOPs.
-    pub flops_ratio: Option<f64>,
-    /// `speedup_sparse` of each round.
-    pub speedup_sparse_rounds: Vec<f64>,
-    pub trigger_rate: f64,
-    /// Median over trigger steps of total − (vision + backbone + expert): the pruning cost
-    /// the control loop paid (δ for `interleaved`, ≈ T_prune for `sync`).
-    pub i2o_delta_ms: Option<f64>,
-    pub prune_ms: Option<f64>,
-}
-
-#[derive(Serialize)]
-struct BenchJson<'a> {
-    adapter: &'a str,
-    threads: usize,
-    steps: usize,
-    rounds: u32,
-    results: &'a [BenchRow],
 }
 
 fn parse_method(s: &str) -> anyhow::Result<PruningMethod> {
@@ -220,12 +185,12 @@ pub fn run(args: &BenchPolicyArgs) -> anyhow::Result<()> {
     if let Some(path) = &args.json {
         write_json(
             path,
-            &BenchJson {
-                adapter: &base.model.adapter,
+            &BenchRecord {
+                adapter: base.model.adapter.clone(),
                 threads,
                 steps: args.steps,
                 rounds: args.rounds,
-                results: &results,
+                results,
             },
         )?;
     }

@@ -4,6 +4,7 @@ use std::path::Path;
 
 use anyhow::Context;
 use ecovla_core::observation::Observation;
+use ecovla_core::record::PhaseSpan;
 use ecovla_episode::{FolderEpisode, SyntheticConfig, SyntheticEpisode};
 
 /// A synthetic scene stream or a recorded folder.
@@ -46,6 +47,28 @@ impl EpisodeSource {
             Self::Synthetic(e) => e.frame(t),
             Self::Folder(e) => e.frame(t)?,
         })
+    }
+
+    /// The scene phases of a synthetic episode's first `steps` frames; none for a folder.
+    pub fn phases(&self, steps: usize) -> Vec<PhaseSpan> {
+        let Self::Synthetic(e) = self else {
+            return Vec::new();
+        };
+        let end = steps.min(e.len());
+        let mut start = 0;
+        let mut out = Vec::new();
+        for p in &e.config().phases {
+            if start >= end {
+                break;
+            }
+            out.push(PhaseSpan {
+                kind: p.kind.name().into(),
+                start,
+                steps: p.steps.min(end - start),
+            });
+            start += p.steps;
+        }
+        out
     }
 
     pub fn describe(&self) -> String {

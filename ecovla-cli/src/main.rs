@@ -8,6 +8,7 @@ mod forward;
 mod models;
 mod policy_loader;
 mod progress;
+mod report;
 mod run;
 
 use clap::{Parser, Subcommand};
@@ -37,6 +38,9 @@ enum Command {
     Bench(BenchArgs),
     /// List the model adapters this build can run.
     Models(models::ModelsArgs),
+    /// A run's JSON (and its pruning dump, a benchmark) as one self-contained HTML page:
+    /// trigger timeline, stage latencies, kept-group maps, pattern overlap, speedups.
+    Report(report::ReportArgs),
 }
 
 #[derive(clap::Args, Debug)]
@@ -68,6 +72,7 @@ fn main() -> std::process::ExitCode {
         }) => bench_kernels::run(args),
         Command::Bench(BenchArgs { policy, .. }) => bench_policy::run(policy),
         Command::Models(args) => models::run(args),
+        Command::Report(args) => report::run(args),
     };
     match result {
         Ok(()) => std::process::ExitCode::SUCCESS,

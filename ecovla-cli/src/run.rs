@@ -4,7 +4,9 @@
 use std::path::PathBuf;
 
 use anyhow::Context;
-use ecovla_core::report::{RunSummary, StepReport};
+use ecovla_core::record::RunRecord;
+use ecovla_core::report::RunSummary;
+use ecovla_report::{write_atomically, PatternHistory, ReportInputs};
 use serde::Serialize;
 
 use crate::episode_source::EpisodeSource;
@@ -29,18 +31,10 @@ pub struct RunArgs {
     /// groups as safetensors.
     #[arg(long)]
     pub dump_pruning: Option<PathBuf>,
-}
-
-#[derive(Serialize)]
-struct RunJson<'a> {
-    adapter: &'a str,
-    method: &'a str,
-    orchestration: &'a str,
-    threads: usize,
-    episode: String,
-    model: &'a ecovla_core::model::ModelSummary,
-    steps: &'a [StepReport],
-    summary: &'a RunSummary,
+    /// Write the run's report (`ecovla report`: trigger timeline, stage latencies, pattern
+    /// maps) as one self-contained HTML page.
+    #[arg(long)]
+    pub report: Option<PathBuf>,
 }
 
 pub fn run(args: &RunArgs) -> anyhow::Result<()> {
@@ -65,7 +59,7 @@ pub fn run(args: &RunArgs) -> anyhow::Result<()> {
         loaded.device.threads()
     );
     println!("episode: {}", episode.describe());
-    if args.dump_pruning.is_some() {
+    if args.dump_pruning.is_some() || args.report.is_some() {
         loaded.policy.set_recording(true);
     }
     let bar = progress::bar(steps, "steps");
@@ -86,18 +80,40 @@ pub fn run(args: &RunArgs) -> anyhow::Result<()> {
         loaded.policy.write_pruning_dump(path)?;
         println!("pruning dump: {}", path.display());
     }
+    let record = RunRecord {
+        adapter: cfg.model.adapter.clone(),
+        method: cfg.pruning.method.name().into(),
+        orchestration: orchestration_name(cfg).into(),
+        threads: loaded.device.threads(),
+        episode: episode.describe(),
+        episode_phases: episode.phases(steps),
+        config: Some(serde_json::to_value(cfg)?),
+        model: summary_model,
+        steps: reports,
+        summary,
+    };
     if let Some(path) = &args.json {
-        let json = RunJson {
-            adapter: &cfg.model.adapter,
-            method: cfg.pruning.method.name(),
-            orchestration: orchestration_name(cfg),
-            threads: loaded.device.threads(),
-            episode: episode.describe(),
-            model: &summary_model,
-            steps: &reports,
-            summary: &summary,
+        write_json(path, &record)?;
+    }
+    if let Some(path) = &args.report {
+        // A run without a trigger (method `none`) made no pattern to draw.
+        let patterns = match &args.dump_pruning {
+            _ if record.summary.triggers == 0 => None,
+            Some(dump) => Some(PatternHistory::read(dump)?),
+            None => {
+                let dir = tempfile::tempdir().context("a temporary folder for the dump")?;
+                let dump = dir.path().join("pruning.safetensors");
+                loaded.policy.write_pruning_dump(&dump)?;
+                Some(PatternHistory::read(&dump)?)
+            }
         };
-        write_json(path, &json)?;
+        let inputs = ReportInputs {
+            run: record,
+            patterns,
+            bench: None,
+        };
+        write_atomically(path, &inputs.render()?)?;
+        println!("report: {}", path.display());
     }
     Ok(())
 }

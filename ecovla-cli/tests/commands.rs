@@ -2,45 +2,16 @@
 //! PyTorch reference, `run` / `calibrate` / `bench` on the built-in demo with their JSON and
 //! safetensors outputs, and the errors a user sees for bad input.
 
+mod common;
+
 use std::path::{Path, PathBuf};
-use std::process::Command;
+
+use common::{ecovla, fails, ok, repo};
 
 use ecovla_checkpoint::Checkpoint;
 
-fn ecovla() -> Command {
-    Command::new(env!("CARGO_BIN_EXE_ecovla"))
-}
-
-fn repo() -> PathBuf {
-    Path::new(env!("CARGO_MANIFEST_DIR")).join("..")
-}
-
 fn fixtures() -> PathBuf {
     repo().join("adapters/openvla-oft/tests/fixtures")
-}
-
-/// Runs `cmd`, asserting success; returns stdout.
-fn ok(cmd: &mut Command) -> String {
-    let out = cmd.output().expect("running ecovla");
-    assert!(
-        out.status.success(),
-        "{cmd:?} failed:\nstdout: {}\nstderr: {}",
-        String::from_utf8_lossy(&out.stdout),
-        String::from_utf8_lossy(&out.stderr)
-    );
-    String::from_utf8_lossy(&out.stdout).into_owned()
-}
-
-/// Runs `cmd`, asserting failure; returns stderr.
-fn fails(cmd: &mut Command) -> String {
-    let out = cmd.output().expect("running ecovla");
-    assert!(!out.status.success(), "{cmd:?} unexpectedly succeeded");
-    let err = String::from_utf8_lossy(&out.stderr).into_owned();
-    assert!(
-        !err.contains("panicked"),
-        "a panic is not an error message: {err}"
-    );
-    err
 }
 
 fn write_config(dir: &Path, text: &str) -> PathBuf {

@@ -16,6 +16,7 @@ pub mod flops;
 pub mod model;
 pub mod observation;
 pub mod orchestration;
+pub mod record;
 pub mod registry;
 pub mod report;
 

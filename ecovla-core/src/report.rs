@@ -1,10 +1,10 @@
 //! Step reports and run summaries — a contract: field names are stable once
 //! published; tests and downstream scripts read them.
 
-use serde::Serialize;
+use serde::{Deserialize, Serialize};
 
 /// Whether a step's LLM pass ran dense or with a pattern.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
 #[serde(rename_all = "lowercase")]
 pub enum PassMode {
     Dense,
@@ -12,7 +12,7 @@ pub enum PassMode {
 }
 
 /// Wall times of one step's stages, in milliseconds.
-#[derive(Debug, Clone, Copy, PartialEq, Default, Serialize)]
+#[derive(Debug, Clone, Copy, PartialEq, Default, Serialize, Deserialize)]
 pub struct StepLatency {
     /// Preprocessing and vision encoder.
     pub vision: f64,
@@ -28,7 +28,7 @@ pub struct StepLatency {
 }
 
 /// Analytic FLOPs of one step.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
 pub struct StepFlops {
     pub vision: u64,
     pub llm: u64,
@@ -38,7 +38,7 @@ pub struct StepFlops {
 }
 
 /// One control step.
-#[derive(Debug, Clone, PartialEq, Serialize)]
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct StepReport {
     pub step: u64,
     /// `s_t`; `None` at step 0.
@@ -59,7 +59,7 @@ pub struct StepReport {
 }
 
 /// Medians of a run's latencies, in milliseconds.
-#[derive(Debug, Clone, Copy, PartialEq, Default, Serialize)]
+#[derive(Debug, Clone, Copy, PartialEq, Default, Serialize, Deserialize)]
 pub struct SummaryLatency {
     /// Over dense steps (trigger steps for EAP, every step for `none`).
     pub dense_median: Option<f64>,
@@ -74,7 +74,7 @@ pub struct SummaryLatency {
 }
 
 /// Medians of a run's FLOPs.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
 pub struct SummaryFlops {
     /// A dense step.
     pub dense: u64,
@@ -83,7 +83,7 @@ pub struct SummaryFlops {
 }
 
 /// A whole run.
-#[derive(Debug, Clone, PartialEq, Serialize)]
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct RunSummary {
     pub steps: usize,
     pub triggers: usize,

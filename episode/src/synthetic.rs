@@ -29,6 +29,19 @@ pub enum PhaseKind {
     Flicker,
 }
 
+impl PhaseKind {
+    /// The kind's name as it is serialized (`slow_drift`, …).
+    pub fn name(self) -> &'static str {
+        match self {
+            Self::Still => "still",
+            Self::SlowDrift => "slow_drift",
+            Self::FastMotion => "fast_motion",
+            Self::Cut => "cut",
+            Self::Flicker => "flicker",
+        }
+    }
+}
+
 /// A phase of `steps` frames.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub struct Phase {
@@ -339,6 +352,14 @@ fn hash01(seed: u64, a: u64, b: u64) -> f32 {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn phase_names_are_their_serialized_form() {
+        use PhaseKind::*;
+        for k in [Still, SlowDrift, FastMotion, Cut, Flicker] {
+            assert_eq!(serde_json::to_value(k).unwrap(), k.name());
+        }
+    }
 
     fn small(seed: u64) -> SyntheticEpisode {
         let mut c = SyntheticConfig::standard(seed);

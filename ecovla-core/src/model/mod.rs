@@ -181,7 +181,7 @@ pub trait ActionExpert: Send {
 }
 
 /// Static facts about a loaded model, for `ecovla models`/`run` summaries and snapshots.
-#[derive(Debug, Clone, PartialEq, serde::Serialize)]
+#[derive(Debug, Clone, PartialEq, serde::Serialize, serde::Deserialize)]
 pub struct ModelSummary {
     pub adapter: String,
     pub description: String,
