@@ -44,6 +44,27 @@ pub enum CheckpointError {
     #[error("{}: corrupt header: {detail}", file.display())]
     CorruptHeader { file: PathBuf, detail: String },
 
+    #[error(
+        "{}: {what} needs {requested} bytes of memory, which would take this load over its \
+         {cap}-byte cap ({used} bytes already taken); if the file is genuine, raise the cap \
+         with {}",
+        file.display(),
+        crate::budget::MEMORY_CAP_ENV
+    )]
+    MemoryCap {
+        file: PathBuf,
+        what: String,
+        requested: u64,
+        used: u64,
+        cap: u64,
+    },
+
+    #[error(
+        "{} = `{value}` is not a memory size (bytes, or a number with K, M, G or T)",
+        crate::budget::MEMORY_CAP_ENV
+    )]
+    BadMemoryCap { value: String },
+
     /// A tensor file could not be written.
     #[error("cannot write {}: {detail}", file.display())]
     Write { file: PathBuf, detail: String },

@@ -17,6 +17,8 @@
 //! while packing, [`Tensor::to_f32_vec`] for small tensors). [`DTypePolicy::UpcastSmall`]
 //! converts small float tensors (norms, biases) to owned f32 at load instead.
 
+mod atomic;
+mod budget;
 mod error;
 mod pickle;
 mod remap;
@@ -33,12 +35,25 @@ use std::sync::Arc;
 use ecovla_kernels::WeightView;
 use memmap2::Mmap;
 
+pub use atomic::{write_atomically, write_file_atomically};
+pub use budget::{default_memory_cap, parse_memory_size, MEMORY_CAP_ENV};
 pub use error::{CheckpointError, TensorOrigin};
 pub use remap::NameRemap;
 pub use sharded::INDEX_FILE_NAME;
 pub use writer::write_safetensors;
 
 use ecovla_kernels::tensor::{Buffer, DType, Tensor};
+
+/// The restricted pickle reader on its own, for the fuzz targets under `fuzz/` (a
+/// `.pt` file's pickle sits behind the zip's checksums, which a fuzzer rarely gets past).
+/// Not a stable API.
+#[cfg(feature = "fuzzing")]
+#[doc(hidden)]
+pub fn parse_pickle_for_fuzzing(data: &[u8]) -> Result<(), String> {
+    pickle::parse(data)
+        .map(|_| ())
+        .map_err(|e| format!("{e:?}"))
+}
 
 /// Whether float tensors keep their stored dtype.
 #[derive(Debug, Clone, Copy, Default, PartialEq, Eq)]
@@ -51,11 +66,14 @@ pub enum DTypePolicy {
     UpcastSmall { max_numel: usize },
 }
 
-/// How to load: name remapping and dtype policy.
+/// How to load: name remapping, dtype policy, and how much memory the load may allocate.
 #[derive(Debug, Clone, Default, PartialEq, Eq)]
 pub struct LoadOptions {
     pub remap: NameRemap,
     pub dtype_policy: DTypePolicy,
+    /// The most bytes the load may allocate (beyond its memory maps); `None`:
+    /// [`default_memory_cap`].
+    pub memory_cap: Option<u64>,
 }
 
 impl LoadOptions {
@@ -66,6 +84,11 @@ impl LoadOptions {
 
     pub fn dtype_policy(mut self, policy: DTypePolicy) -> Self {
         self.dtype_policy = policy;
+        self
+    }
+
+    pub fn memory_cap(mut self, bytes: u64) -> Self {
+        self.memory_cap = Some(bytes);
         self
     }
 }
@@ -165,6 +188,11 @@ impl Checkpoint {
             ));
         };
 
+        let cap = match options.memory_cap {
+            Some(cap) => cap,
+            None => default_memory_cap()?,
+        };
+        let mut budget = budget::AllocationBudget::new(cap);
         let mut checkpoint = Checkpoint {
             path: path.to_path_buf(),
             files: Vec::new(),
@@ -178,14 +206,14 @@ impl Checkpoint {
             if is_index {
                 checkpoint.files.push(file.clone());
                 for shard in sharded::read_index(&file)? {
-                    checkpoint.insert_all(&shard.path, shard.tensors, options)?;
+                    checkpoint.insert_all(&shard.path, shard.tensors, options, &mut budget)?;
                 }
             } else if is_torch_zip(&file)? {
-                let tensors = torch_pt::read_file(&file)?;
-                checkpoint.insert_all(&file, tensors, options)?;
+                let tensors = torch_pt::read_file(&file, &mut budget)?;
+                checkpoint.insert_all(&file, tensors, options, &mut budget)?;
             } else {
                 let tensors = safetensors::read_file(&file)?;
-                checkpoint.insert_all(&file, tensors, options)?;
+                checkpoint.insert_all(&file, tensors, options, &mut budget)?;
             }
         }
         Ok(checkpoint)
@@ -196,6 +224,7 @@ impl Checkpoint {
         file: &Path,
         tensors: Vec<(String, Tensor)>,
         options: &LoadOptions,
+        budget: &mut budget::AllocationBudget,
     ) -> Result<(), CheckpointError> {
         if !self.files.iter().any(|f| f == file) {
             self.files.push(file.to_path_buf());
@@ -219,6 +248,8 @@ impl Checkpoint {
                         && tensor.dtype() != DType::F32
                         && tensor.numel() <= max_numel =>
                 {
+                    let bytes = tensor.numel() as u64 * 4;
+                    budget.reserve(file, || format!("the f32 copy of `{name}`"), bytes)?;
                     tensor
                         .to_f32()
                         .map_err(|source| CheckpointError::BadTensor {

@@ -152,6 +152,7 @@ pub(crate) fn parse(data: &[u8]) -> Result<Pickle, PickleError> {
         memo: HashMap::new(),
         lists: Vec::new(),
         dicts: Vec::new(),
+        pushed: 0,
     };
     loop {
         machine.op_start = machine.pos;
@@ -262,6 +263,11 @@ fn resolve_global(module: &str, name: &str) -> Option<Callable> {
 
 /// Deepest MARK nesting accepted; real state dicts nest a handful of levels.
 const MAX_MARKS: usize = 10_000;
+/// Most values a pickle may create (every push onto the stack counts). A state dict needs
+/// about 30 per tensor — CogACT's whole-model file, with some 1,100 tensors, needs ~40,000 —
+/// while a crafted stream of one-byte opcodes could otherwise make ~100 bytes of values per
+/// byte of input.
+const MAX_VALUES: usize = 1 << 21;
 
 struct Machine<'a> {
     data: &'a [u8],
@@ -272,6 +278,8 @@ struct Machine<'a> {
     memo: HashMap<u32, Value>,
     lists: Vec<Vec<Value>>,
     dicts: Vec<Dict>,
+    /// Values pushed or memoized so far (see [`MAX_VALUES`]).
+    pushed: usize,
 }
 
 impl Machine<'_> {
@@ -346,8 +354,21 @@ impl Machine<'_> {
         Ok(Value::Int(((raw << shift) as i64) >> shift))
     }
 
-    fn push(&mut self, v: Value) {
+    /// Counts one more value made (pushed, or memoized) against [`MAX_VALUES`].
+    fn count_value(&mut self) -> Result<(), PickleError> {
+        self.pushed += 1;
+        if self.pushed > MAX_VALUES {
+            return Err(self.malformed(format!(
+                "more than {MAX_VALUES} values, far more than a state dict holds"
+            )));
+        }
+        Ok(())
+    }
+
+    fn push(&mut self, v: Value) -> Result<(), PickleError> {
+        self.count_value()?;
         self.stack.push(v);
+        Ok(())
     }
 
     /// The bottom of the part of the stack the current opcode may consume.
@@ -409,6 +430,7 @@ impl Machine<'_> {
     }
 
     fn memo_put(&mut self, key: u32) -> Result<(), PickleError> {
+        self.count_value()?;
         let v = self.top()?.clone();
         self.memo.insert(key, v);
         Ok(())
@@ -420,14 +442,14 @@ impl Machine<'_> {
             .get(&key)
             .cloned()
             .ok_or_else(|| self.malformed(format!("memo entry {key} was never stored")))?;
-        self.push(v);
+        self.push(v)?;
         Ok(())
     }
 
     fn global(&mut self, module: &str, name: &str) -> Result<(), PickleError> {
         match resolve_global(module, name) {
             Some(c) => {
-                self.push(Value::Callable(c));
+                self.push(Value::Callable(c))?;
                 Ok(())
             }
             None => Err(self.error(PickleErrorKind::DisallowedGlobal {
@@ -552,84 +574,84 @@ impl Machine<'_> {
             }
             b'}' => {
                 let v = self.new_dict();
-                self.push(v);
+                self.push(v)?;
             }
             b']' => {
                 let v = self.new_list();
-                self.push(v);
+                self.push(v)?;
             }
-            b')' => self.push(Value::Tuple(Rc::from(Vec::new()))),
+            b')' => self.push(Value::Tuple(Rc::from(Vec::new())))?,
             b'(' => {
                 if self.marks.len() >= MAX_MARKS {
-                    return Err(self.malformed("MARKs nested too deeply"));
+                    return Err(self.malformed("MARKs nested too deeply"))?;
                 }
                 self.marks.push(self.stack.len());
             }
             b'X' => {
                 let len = self.le_u64(4)?;
                 let v = self.string(len)?;
-                self.push(v);
+                self.push(v)?;
             }
             0x8c => {
                 let len = u64::from(self.u8()?);
                 let v = self.string(len)?;
-                self.push(v);
+                self.push(v)?;
             }
             0x8d => {
                 let len = self.le_u64(8)?;
                 let v = self.string(len)?;
-                self.push(v);
+                self.push(v)?;
             }
             b'B' => {
                 let len = self.le_u64(4)?;
                 let v = self.bytes(len)?;
-                self.push(v);
+                self.push(v)?;
             }
             b'C' => {
                 let len = u64::from(self.u8()?);
                 let v = self.bytes(len)?;
-                self.push(v);
+                self.push(v)?;
             }
             0x8e => {
                 let len = self.le_u64(8)?;
                 let v = self.bytes(len)?;
-                self.push(v);
+                self.push(v)?;
             }
             b'J' => {
                 let v = self.le_u64(4)? as u32 as i32;
-                self.push(Value::Int(i64::from(v)));
+                self.push(Value::Int(i64::from(v)))?;
             }
             b'K' => {
                 let v = self.u8()?;
-                self.push(Value::Int(i64::from(v)));
+                self.push(Value::Int(i64::from(v)))?;
             }
             b'M' => {
                 let v = self.le_u64(2)?;
-                self.push(Value::Int(v as i64));
+                self.push(Value::Int(v as i64))?;
             }
             0x8a => {
                 let len = u64::from(self.u8()?);
                 let v = self.long(len)?;
-                self.push(v);
+                self.push(v)?;
             }
             0x8b => {
                 let len = self.le_u64(4)?;
                 let v = self.long(len)?;
-                self.push(v);
+                self.push(v)?;
             }
             b'G' => {
                 self.take(8)?;
-                self.push(Value::Float);
+                self.push(Value::Float)?;
             }
-            0x88 | 0x89 => self.push(Value::Bool),
-            b'N' => self.push(Value::None),
+            0x88 | 0x89 => self.push(Value::Bool)?,
+            b'N' => self.push(Value::None)?,
             0x85..=0x87 => {
                 let items = self.pop_n(usize::from(op - 0x84))?;
-                self.push(Value::Tuple(Rc::from(items)));
+                self.push(Value::Tuple(Rc::from(items)))?;
             }
             b't' => {
                 let items = self.pop_mark()?;
-                self.push(Value::Tuple(Rc::from(items)));
+                self.push(Value::Tuple(Rc::from(items)))?;
             }
             b's' => {
                 let value = self.pop()?;
@@ -704,7 +726,7 @@ impl Machine<'_> {
                     )));
                 };
                 let v = self.reduce(*c, args)?;
-                self.push(v);
+                self.push(v)?;
             }
             b'b' => {
                 // `OrderedDict.__setstate__`: torch stores the state dict's `_metadata`
@@ -725,7 +747,7 @@ impl Machine<'_> {
             b'Q' => {
                 let pid = self.pop()?;
                 let v = self.persistent_load(&pid)?;
-                self.push(v);
+                self.push(v)?;
             }
             b'0' => {
                 self.pop()?;
@@ -735,7 +757,7 @@ impl Machine<'_> {
             }
             b'2' => {
                 let v = self.top()?.clone();
-                self.push(v);
+                self.push(v)?;
             }
             b'.' => {
                 let root = self.pop()?;
@@ -846,6 +868,26 @@ mod tests {
                 "{p:?}"
             );
         }
+    }
+
+    #[test]
+    fn a_flood_of_values_is_refused_at_the_value_limit() {
+        // `]` (EMPTY_LIST) is one byte that makes a list: MAX_VALUES + 1 of them.
+        let mut p = vec![0x80, 2];
+        p.resize(2 + MAX_VALUES + 1, b']');
+        let e = err(&p);
+        assert_eq!(e.offset, 2 + MAX_VALUES as u64, "{e:?}");
+        assert!(
+            matches!(&e.kind, PickleErrorKind::Malformed(d) if d.contains("2097152 values")),
+            "{e:?}"
+        );
+        // Memoizing counts too: one value, then BINPUT into ever new slots.
+        let mut p = vec![0x80, 2, b'N'];
+        for i in 0..MAX_VALUES as u32 {
+            p.push(b'r');
+            p.extend(i.to_le_bytes());
+        }
+        assert!(matches!(err(&p).kind, PickleErrorKind::Malformed(_)));
     }
 
     #[test]

@@ -21,6 +21,7 @@ use std::sync::Arc;
 use zip::result::ZipError;
 use zip::{CompressionMethod, ZipArchive};
 
+use super::budget::AllocationBudget;
 use super::error::CheckpointError;
 use super::mmap_file;
 use super::pickle::{self, Pickle, PickleErrorKind, TensorRef, Value};
@@ -46,7 +47,10 @@ struct StorageBytes {
 }
 
 /// Reads every tensor of the state dict in `path`, with `.`-joined names.
-pub(crate) fn read_file(path: &Path) -> Result<Vec<(String, Tensor)>, CheckpointError> {
+pub(crate) fn read_file(
+    path: &Path,
+    budget: &mut AllocationBudget,
+) -> Result<Vec<(String, Tensor)>, CheckpointError> {
     let buffer = mmap_file(path)?;
     let bytes = buffer.as_slice();
     let archive_error = |detail: String| CheckpointError::CorruptArchive {
@@ -100,7 +104,7 @@ pub(crate) fn read_file(path: &Path) -> Result<Vec<(String, Tensor)>, Checkpoint
         }
     }
 
-    let pkl = read_record(&mut zip, &pkl_name, MAX_PICKLE_BYTES)
+    let pkl = read_record(&mut zip, &pkl_name, MAX_PICKLE_BYTES, path, budget)?
         .map_err(|e| archive_error(format!("{pkl_name}: {e}")))?;
     let pickle = pickle::parse(&pkl).map_err(|e| {
         let (file, entry, offset) = (path.to_path_buf(), pkl_name.clone(), e.offset);
@@ -147,28 +151,48 @@ pub(crate) fn read_file(path: &Path) -> Result<Vec<(String, Tensor)>, Checkpoint
         let storage = match storages.get(&tref.storage.key) {
             Some(s) => Rc::clone(s),
             None => {
-                let s = Rc::new(load_storage(path, &buffer, &mut zip, prefix, &name, &tref)?);
+                let s = Rc::new(load_storage(
+                    path, &buffer, &mut zip, prefix, &name, &tref, budget,
+                )?);
                 storages.insert(tref.storage.key.clone(), Rc::clone(&s));
                 s
             }
         };
-        let tensor = build_tensor(path, &name, &tref, &storage)?;
+        let tensor = build_tensor(path, &name, &tref, &storage, budget)?;
         tensors.push((name, tensor));
     }
     Ok(tensors)
 }
 
-/// Reads a whole record (decompressing if needed), refusing more than `limit` bytes.
+/// Reads a whole record (decompressing if needed), refusing more than `limit` bytes and
+/// reserving what it declares in `budget` first. The outer error is the budget's, the inner
+/// one a problem of the record.
 fn read_record(
     zip: &mut ZipArchive<Cursor<&[u8]>>,
     name: &str,
     limit: u64,
-) -> Result<Vec<u8>, String> {
-    let entry = zip.by_name(name).map_err(|e| e.to_string())?;
+    file: &Path,
+    budget: &mut AllocationBudget,
+) -> Result<Result<Vec<u8>, String>, CheckpointError> {
+    let entry = match zip.by_name(name) {
+        Ok(entry) => entry,
+        Err(e) => return Ok(Err(e.to_string())),
+    };
     let declared = entry.size();
     if declared > limit {
-        return Err(format!("{declared} bytes exceeds the {limit}-byte limit"));
+        return Ok(Err(format!(
+            "{declared} bytes exceeds the {limit}-byte limit"
+        )));
     }
+    budget.reserve(file, || format!("record {name}"), declared)?;
+    Ok(read_entry(entry, declared, limit))
+}
+
+fn read_entry(
+    entry: zip::read::ZipFile<'_, Cursor<&[u8]>>,
+    declared: u64,
+    limit: u64,
+) -> Result<Vec<u8>, String> {
     let mut out = Vec::with_capacity(declared as usize);
     entry
         .take(limit + 1)
@@ -227,6 +251,7 @@ fn load_storage(
     prefix: &str,
     tensor: &str,
     tref: &TensorRef,
+    budget: &mut AllocationBudget,
 ) -> Result<StorageBytes, CheckpointError> {
     let record = format!("{prefix}data/{}", tref.storage.key);
     let archive_error = |detail: String| CheckpointError::CorruptArchive {
@@ -275,7 +300,7 @@ fn load_storage(
             len: needed as usize,
         });
     }
-    let data = read_record(zip, &record, needed).map_err(archive_error)?;
+    let data = read_record(zip, &record, needed, path, budget)?.map_err(archive_error)?;
     let len = data.len();
     Ok(StorageBytes {
         buffer: Arc::new(Buffer::Owned(data)),
@@ -290,6 +315,7 @@ fn build_tensor(
     name: &str,
     tref: &TensorRef,
     storage: &StorageBytes,
+    budget: &mut AllocationBudget,
 ) -> Result<Tensor, CheckpointError> {
     let dtype = tref.storage.dtype;
     let elem = dtype.size_bytes();
@@ -352,6 +378,11 @@ fn build_tensor(
             ),
         });
     }
+    budget.reserve(
+        path,
+        || format!("the row-major copy of `{name}`"),
+        (numel * elem) as u64,
+    )?;
     let src = &storage.buffer.as_slice()[storage.start..storage.start + storage.len];
     let bytes = gather_strided(src, elem, tref.offset as usize, &tref.shape, &tref.stride);
     Tensor::from_bytes(tref.shape.clone(), dtype, bytes).map_err(bad)

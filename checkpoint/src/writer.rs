@@ -24,7 +24,8 @@ fn safetensors_dtype(dtype: DType) -> Dtype {
     }
 }
 
-/// Writes `tensors` (names unique) with `metadata` to `path`, replacing it.
+/// Writes `tensors` (names unique) with `metadata` to `path`, replacing it all or nothing
+/// ([`crate::write_atomically`]).
 pub fn write_safetensors(
     path: &Path,
     tensors: &[(String, Tensor)],
@@ -45,12 +46,14 @@ pub fn write_safetensors(
                 .map_err(|e| corrupt(format!("tensor `{name}`: {e}")))
         })
         .collect::<Result<Vec<_>, _>>()?;
-    safetensors::tensor::serialize_to_file(views, Some(metadata), path).map_err(|e| match e {
-        safetensors::SafeTensorError::IoError(source) => CheckpointError::Io {
-            path: path.to_path_buf(),
-            source,
-        },
-        other => corrupt(other.to_string()),
+    crate::write_atomically(path, |tmp, _| {
+        safetensors::tensor::serialize_to_file(views, Some(metadata), tmp).map_err(|e| match e {
+            safetensors::SafeTensorError::IoError(source) => CheckpointError::Io {
+                path: path.to_path_buf(),
+                source,
+            },
+            other => corrupt(other.to_string()),
+        })
     })
 }
 

@@ -598,8 +598,7 @@ pub fn run(args: &BenchKernelsArgs) -> Result<()> {
         cases: done,
     };
     if let Some(path) = &args.json {
-        let text = serde_json::to_string_pretty(&report)?;
-        std::fs::write(path, text + "\n").with_context(|| format!("writing {}", path.display()))?;
+        crate::run::write_json(path, &report)?;
         println!("wrote {}", path.display());
     }
     Ok(())

@@ -2,7 +2,6 @@
 
 use std::path::PathBuf;
 
-use anyhow::Context;
 use ecovla_core::config::Config;
 use ecovla_core::registry::AdapterRegistry;
 use serde::Serialize;
@@ -40,6 +39,14 @@ pub fn run(args: &ModelsArgs) -> anyhow::Result<()> {
     let adapters = adapters(config_plugin.as_deref())?;
     let registry = &adapters.registry;
     print!("{}", render_table(registry));
+    if registry.iter().any(|a| {
+        matches!(
+            a.origin,
+            ecovla_core::registry::AdapterOrigin::Plugin { .. }
+        )
+    }) {
+        println!("{PLUGIN_NOTE}");
+    }
     if let Some(path) = &args.json {
         let entries: Vec<_> = registry
             .entries()
@@ -63,11 +70,15 @@ pub fn run(args: &ModelsArgs) -> anyhow::Result<()> {
                 }
             })
             .collect();
-        let text = serde_json::to_string_pretty(&serde_json::json!({ "adapters": entries }))?;
-        std::fs::write(path, text + "\n").with_context(|| format!("writing {}", path.display()))?;
+        crate::run::write_json(path, &serde_json::json!({ "adapters": entries }))?;
     }
     Ok(())
 }
+
+/// Said wherever plugins are listed: what loading one means.
+pub const PLUGIN_NOTE: &str = "note: a plugin is native code: loading it runs it with your \
+user's rights, like any program you start. Load only libraries you trust; each is opened \
+exactly at the path given, never searched for.";
 
 fn render_table(registry: &AdapterRegistry) -> String {
     if registry.is_empty() {

@@ -3,7 +3,8 @@
 
 use std::path::PathBuf;
 
-use ecovla_report::{write_atomically, ReportInputs};
+use ecovla_checkpoint::write_file_atomically;
+use ecovla_report::ReportInputs;
 
 #[derive(clap::Args, Debug)]
 pub struct ReportArgs {
@@ -23,7 +24,7 @@ pub struct ReportArgs {
 
 pub fn run(args: &ReportArgs) -> anyhow::Result<()> {
     let inputs = ReportInputs::read(&args.run, args.dump.as_deref(), args.bench.as_deref())?;
-    write_atomically(&args.out, &inputs.render()?)?;
+    write_file_atomically(&args.out, inputs.render()?.as_bytes())?;
     println!("report: {}", args.out.display());
     Ok(())
 }

@@ -4,9 +4,10 @@
 use std::path::PathBuf;
 
 use anyhow::Context;
+use ecovla_checkpoint::write_file_atomically;
 use ecovla_core::record::RunRecord;
 use ecovla_core::report::RunSummary;
-use ecovla_report::{write_atomically, PatternHistory, ReportInputs};
+use ecovla_report::{PatternHistory, ReportInputs};
 use serde::Serialize;
 
 use crate::episode_source::EpisodeSource;
@@ -112,7 +113,7 @@ pub fn run(args: &RunArgs) -> anyhow::Result<()> {
             patterns,
             bench: None,
         };
-        write_atomically(path, &inputs.render()?)?;
+        write_file_atomically(path, inputs.render()?.as_bytes())?;
         println!("report: {}", path.display());
     }
     Ok(())
@@ -125,10 +126,10 @@ pub fn orchestration_name(cfg: &ecovla_core::config::Config) -> &'static str {
     }
 }
 
-/// Writes `value` as pretty JSON.
+/// Writes `value` as pretty JSON, replacing `path` all or nothing.
 pub fn write_json(path: &std::path::Path, value: &impl Serialize) -> anyhow::Result<()> {
-    let text = serde_json::to_string_pretty(value)?;
-    std::fs::write(path, text + "\n").with_context(|| format!("writing {}", path.display()))
+    let text = serde_json::to_string_pretty(value)? + "\n";
+    Ok(write_file_atomically(path, text.as_bytes())?)
 }
 
 fn ms(v: Option<f64>) -> String {

@@ -31,7 +31,32 @@ pub enum EpisodeError {
     Invalid { path: PathBuf, detail: String },
     #[error("cannot decode image {}: {detail}", path.display())]
     Image { path: PathBuf, detail: String },
+    #[error(
+        "image {} declares {width}×{height} pixels, more than ecovla reads ({MAX_IMAGE_SIDE} \
+         a side, {MAX_IMAGE_PIXELS} in all)",
+        path.display()
+    )]
+    ImageTooLarge {
+        path: PathBuf,
+        width: u32,
+        height: u32,
+    },
+    #[error(
+        "image {} is {bytes} bytes, more than ecovla reads ({MAX_IMAGE_FILE_BYTES})",
+        path.display()
+    )]
+    ImageFileTooLarge { path: PathBuf, bytes: u64 },
 }
+
+/// The largest image a frame or an observation may declare, checked from its header before
+/// anything is decoded: 16384 pixels a side, 64 Mi pixels in all (a 4K camera frame has
+/// 8.3 M).
+pub const MAX_IMAGE_SIDE: u32 = 16_384;
+pub const MAX_IMAGE_PIXELS: u64 = 64 << 20;
+/// The largest image file read into memory (an uncompressed 64 Mi-pixel RGBA frame).
+pub const MAX_IMAGE_FILE_BYTES: u64 = 256 << 20;
+/// What a decoder may allocate: 64 Mi pixels of 16-bit RGBA.
+const MAX_DECODE_ALLOC: u64 = MAX_IMAGE_PIXELS * 8;
 
 #[derive(Debug, Deserialize)]
 #[serde(deny_unknown_fields)]
@@ -188,16 +213,46 @@ fn read_jsonl_states(path: &Path) -> Result<Vec<Vec<f32>>, EpisodeError> {
 
 /// Decodes a PNG or JPEG file to 8-bit RGB.
 pub fn read_rgb(path: &Path) -> Result<RgbImage, EpisodeError> {
-    let img = image::ImageReader::open(path)
-        .map_err(io(path))?
-        .with_guessed_format()
-        .map_err(io(path))?
-        .decode()
-        .map_err(|e| EpisodeError::Image {
+    let bytes = std::fs::metadata(path).map_err(io(path))?.len();
+    if bytes > MAX_IMAGE_FILE_BYTES {
+        return Err(EpisodeError::ImageFileTooLarge {
             path: path.to_path_buf(),
-            detail: e.to_string(),
-        })?
-        .to_rgb8();
+            bytes,
+        });
+    }
+    decode_rgb(&std::fs::read(path).map_err(io(path))?, path)
+}
+
+/// Decodes PNG or JPEG bytes (read from `path`, which errors name) to 8-bit RGB, refusing
+/// an image larger than [`MAX_IMAGE_SIDE`] / [`MAX_IMAGE_PIXELS`] before decoding it.
+pub fn decode_rgb(bytes: &[u8], path: &Path) -> Result<RgbImage, EpisodeError> {
+    let image_error = |e: image::ImageError| EpisodeError::Image {
+        path: path.to_path_buf(),
+        detail: e.to_string(),
+    };
+    let reader = || {
+        image::ImageReader::new(std::io::Cursor::new(bytes))
+            .with_guessed_format()
+            .map_err(io(path))
+    };
+    let (width, height) = reader()?.into_dimensions().map_err(image_error)?;
+    if width > MAX_IMAGE_SIDE
+        || height > MAX_IMAGE_SIDE
+        || width as u64 * height as u64 > MAX_IMAGE_PIXELS
+    {
+        return Err(EpisodeError::ImageTooLarge {
+            path: path.to_path_buf(),
+            width,
+            height,
+        });
+    }
+    let mut decoder = reader()?;
+    let mut limits = image::Limits::default();
+    limits.max_image_width = Some(MAX_IMAGE_SIDE);
+    limits.max_image_height = Some(MAX_IMAGE_SIDE);
+    limits.max_alloc = Some(MAX_DECODE_ALLOC);
+    decoder.limits(limits);
+    let img = decoder.decode().map_err(image_error)?.to_rgb8();
     let (w, h) = img.dimensions();
     Ok(RgbImage {
         width: w as usize,
@@ -225,6 +280,78 @@ pub fn write_png(path: &Path, img: &RgbImage) -> Result<(), EpisodeError> {
 mod tests {
     use super::*;
     use crate::{Phase, PhaseKind, SyntheticConfig, SyntheticEpisode};
+
+    fn crc32(bytes: &[u8]) -> u32 {
+        let mut crc = !0u32;
+        for &b in bytes {
+            crc ^= b as u32;
+            for _ in 0..8 {
+                crc = if crc & 1 == 1 {
+                    (crc >> 1) ^ 0xEDB8_8320
+                } else {
+                    crc >> 1
+                };
+            }
+        }
+        !crc
+    }
+
+    /// A PNG that is only a signature and a header chunk declaring `w`×`h` RGB pixels, and
+    /// an image-data chunk of a few bytes.
+    fn png_header(w: u32, h: u32) -> Vec<u8> {
+        let mut out = b"\x89PNG\r\n\x1a\n".to_vec();
+        let mut chunk = |kind: &[u8], data: &[u8]| {
+            out.extend((data.len() as u32).to_be_bytes());
+            let mut body = kind.to_vec();
+            body.extend(data);
+            out.extend(&body);
+            out.extend(crc32(&body).to_be_bytes());
+        };
+        let mut ihdr = w.to_be_bytes().to_vec();
+        ihdr.extend(h.to_be_bytes());
+        ihdr.extend([8, 2, 0, 0, 0]);
+        chunk(b"IHDR", &ihdr);
+        chunk(b"IDAT", &[0x78, 0x9c, 0x03, 0x00]);
+        chunk(b"IEND", &[]);
+        out
+    }
+
+    #[test]
+    fn an_absurd_declared_image_size_is_refused_before_decoding() {
+        let dir = tempfile::tempdir().unwrap();
+        for (w, h) in [(100_000, 100_000), (16_384, 16_384), (20_000, 10)] {
+            let path = dir.path().join(format!("{w}x{h}.png"));
+            std::fs::write(&path, png_header(w, h)).unwrap();
+            let err = read_rgb(&path).unwrap_err();
+            assert!(
+                matches!(err, EpisodeError::ImageTooLarge { width, height, .. }
+                    if (width, height) == (w, h)),
+                "{err}"
+            );
+            let text = err.to_string();
+            assert!(
+                text.contains(&format!("{w}x{h}.png")) && text.contains("16384"),
+                "{text}"
+            );
+        }
+        // Refused from the header: this process never held such an image (its whole peak
+        // resident set, every test of this binary included, stays small).
+        let status = std::fs::read_to_string("/proc/self/status").unwrap();
+        let peak_kib: u64 = status
+            .lines()
+            .find_map(|l| l.strip_prefix("VmHWM:"))
+            .and_then(|v| v.split_whitespace().next()?.parse().ok())
+            .unwrap();
+        assert!(peak_kib < 96 << 10, "peak RSS {peak_kib} KiB");
+        // Within the limits, the same crafted file reaches the decoder, which refuses its
+        // missing pixel data.
+        let path = dir.path().join("small.png");
+        std::fs::write(&path, png_header(64, 64)).unwrap();
+        assert!(matches!(
+            read_rgb(&path).unwrap_err(),
+            EpisodeError::Image { .. }
+        ));
+    }
 
     /// Writes `steps` synthetic frames as a folder episode.
     fn write_episode(dir: &Path, steps: usize, states_jsonl: bool) -> SyntheticEpisode {

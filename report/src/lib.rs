@@ -15,7 +15,6 @@ pub mod page;
 pub mod palette;
 pub mod pattern;
 
-use std::io::Write as _;
 use std::path::Path;
 
 use ecovla_core::record::{BenchRecord, RunRecord};
@@ -201,28 +200,4 @@ pub fn trigger_steps(run: &RunRecord) -> Vec<u64> {
         .filter(|s| s.triggered)
         .map(|s| s.step)
         .collect()
-}
-
-/// Writes `text` to `path` through a temporary file in the same folder, renamed over `path`
-/// once complete: an interrupted write never leaves a truncated report where one was.
-pub fn write_atomically(path: &Path, text: &str) -> Result<(), ReportError> {
-    let write_err = |source| ReportError::Write {
-        path: path.to_path_buf(),
-        source,
-    };
-    let dir = match path.parent() {
-        Some(p) if !p.as_os_str().is_empty() => p,
-        _ => Path::new("."),
-    };
-    let mut tmp = tempfile::NamedTempFile::new_in(dir).map_err(write_err)?;
-    tmp.write_all(text.as_bytes()).map_err(write_err)?;
-    // A temporary file is private (0600); a report is for reading.
-    #[cfg(unix)]
-    {
-        use std::os::unix::fs::PermissionsExt;
-        let perms = std::fs::Permissions::from_mode(0o644);
-        tmp.as_file().set_permissions(perms).map_err(write_err)?;
-    }
-    tmp.persist(path).map_err(|e| write_err(e.error))?;
-    Ok(())
 }

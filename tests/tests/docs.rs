@@ -142,6 +142,12 @@ fn every_build_and_run_command_in_the_guide_succeeds() {
                     && stdout.contains("static"),
                 "{stdout}"
             );
+            // Listing a plugin says what loading one means.
+            assert!(
+                stdout.contains("a plugin is native code")
+                    && stdout.contains("with your user's rights"),
+                "{stdout}"
+            );
         }
         if cmd.contains(" run --config ") {
             assert!(
