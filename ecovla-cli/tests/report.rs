@@ -287,7 +287,8 @@ fn headless_chromium_draws_the_demo_report() {
     let run = demo_run(64);
     let shot = run.dir.path().join("shot.png");
     let profile = run.dir.path().join("profile");
-    let out = Command::new(&browser)
+    let log = run.dir.path().join("chromium.log");
+    let mut child = Command::new(&browser)
         .args([
             "--headless",
             "--no-sandbox",
@@ -302,12 +303,26 @@ fn headless_chromium_draws_the_demo_report() {
         .arg(format!("--user-data-dir={}", profile.display()))
         .arg(format!("--screenshot={}", shot.display()))
         .arg(format!("file://{}", run.report.display()))
-        .output()
+        .stdout(std::process::Stdio::null())
+        .stderr(std::fs::File::create(&log).unwrap())
+        .spawn()
         .expect("starting chromium");
+    // A browser that hangs fails the test instead of the whole CI run.
+    let start = std::time::Instant::now();
+    let status = loop {
+        if let Some(status) = child.try_wait().unwrap() {
+            break status;
+        }
+        if start.elapsed() > std::time::Duration::from_secs(120) {
+            child.kill().unwrap();
+            panic!("chromium took over 120 s to screenshot the report");
+        }
+        std::thread::sleep(std::time::Duration::from_millis(100));
+    };
+    let stderr = std::fs::read_to_string(&log).unwrap_or_default();
     assert!(
-        out.status.success() && shot.exists(),
-        "chromium failed: {}",
-        String::from_utf8_lossy(&out.stderr)
+        status.success() && shot.exists(),
+        "chromium failed ({status}): {stderr}"
     );
     let img = image::open(&shot).unwrap().to_rgb8();
     let total = (img.width() * img.height()) as usize;
