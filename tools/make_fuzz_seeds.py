@@ -60,5 +60,21 @@ put("model_config_json", "dataset_statistics.json", b"\x02" + read(*oft, "datase
 put("image", "2x2.png", png(2, 2, (200, 30, 40)))
 put("image", "small100x60.png", read("nn", "tests", "fixtures", "preprocess", "small100x60.png"))
 put("observation", "obs.json", b'{"images": ["a.png", null], "state": [0.5, -1.0], "prompt": "pick up the cup"}')
+def wire(tensors):
+    """The plugin wire container: u64 LE header length, JSON header, data."""
+    import json
+    entries, data = [], b""
+    for name, dtype, shape, raw in tensors:
+        entries.append({"name": name, "dtype": dtype, "shape": shape, "offset": len(data), "len": len(raw)})
+        data += raw
+    header = json.dumps(entries, separators=(",", ":")).encode()
+    return struct.pack("<Q", len(header)) + header + data
+
+
+put("plugin_wire", "noise.bin", wire([("noise", "F32", [1, 2, 2], struct.pack("<4f", 0.5, -1.0, 2.0, 0.0))]))
+put("plugin_wire", "two-tensors.bin", wire([
+    ("layer0.mlp.energy", "F32", [3], struct.pack("<3f", 1.0, 2.0, 3.0)),
+    ("layer0.mlp.kept", "I64", [2], struct.pack("<2q", 0, 2)),
+]))
 put("episode_folder", "episode.json",
     b'{"prompt": "put the bowl on the plate", "cameras": ["third_person"]}\x00[1, 2]\n[3, 4]\n')
