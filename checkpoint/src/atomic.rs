@@ -17,7 +17,14 @@ pub fn write_atomically(
     path: &Path,
     fill: impl FnOnce(&Path, &mut File) -> Result<(), CheckpointError>,
 ) -> Result<(), CheckpointError> {
-    let io = |e: std::io::Error| CheckpointError::io(path, e);
+    // tempfile's errors name the temporary file, whose name is random; the destination is
+    // what the user asked for, so errors name it and say only what went wrong.
+    let io = |e: std::io::Error| {
+        let e = e
+            .raw_os_error()
+            .map_or(e, std::io::Error::from_raw_os_error);
+        CheckpointError::io(path, e)
+    };
     let name = path.file_name().ok_or_else(|| {
         io(std::io::Error::new(
             std::io::ErrorKind::InvalidInput,
