@@ -19,12 +19,7 @@ pub fn write_atomically(
 ) -> Result<(), CheckpointError> {
     // tempfile's errors name the temporary file, whose name is random; the destination is
     // what the user asked for, so errors name it and say only what went wrong.
-    let io = |e: std::io::Error| {
-        let e = e
-            .raw_os_error()
-            .map_or(e, std::io::Error::from_raw_os_error);
-        CheckpointError::io(path, e)
-    };
+    let io = |e: std::io::Error| CheckpointError::io(path, without_temp_name(e));
     let name = path.file_name().ok_or_else(|| {
         io(std::io::Error::new(
             std::io::ErrorKind::InvalidInput,
@@ -53,6 +48,23 @@ pub fn write_atomically(
     file.sync_all().map_err(io)?;
     tmp.persist(path).map_err(|e| io(e.error))?;
     Ok(())
+}
+
+/// The OS error under `e` (tempfile wraps it with the temporary file's name), else `e`'s
+/// kind alone.
+fn without_temp_name(e: std::io::Error) -> std::io::Error {
+    if e.raw_os_error().is_some() {
+        return e;
+    }
+    let os = e
+        .get_ref()
+        .and_then(|inner| inner.source())
+        .and_then(|s| s.downcast_ref::<std::io::Error>())
+        .and_then(std::io::Error::raw_os_error);
+    match os {
+        Some(code) => std::io::Error::from_raw_os_error(code),
+        None => std::io::Error::new(e.kind(), e.kind().to_string()),
+    }
 }
 
 /// Replaces `path` with `contents`.
@@ -104,7 +116,10 @@ mod tests {
         assert_eq!(std::fs::read_to_string(&path).unwrap(), "old");
         assert!(partial_files(dir.path()).is_empty());
         let err = write_file_atomically(&dir.path().join("missing/x.json"), b"x").unwrap_err();
-        assert!(err.to_string().contains("missing/x.json"), "{err}");
+        let text = err.to_string();
+        assert!(text.contains("missing/x.json"), "{text}");
+        // The same failure reads the same every time: no random temporary name in it.
+        assert!(!text.contains(".partial"), "{text}");
     }
 
     const CHILD_ENV: &str = "ECOVLA_ATOMIC_WRITE_CHILD";
