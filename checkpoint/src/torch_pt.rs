@@ -104,8 +104,9 @@ pub(crate) fn read_file(
         }
     }
 
-    let pkl = read_record(&mut zip, &pkl_name, MAX_PICKLE_BYTES, path, budget)?
-        .map_err(|e| archive_error(format!("{pkl_name}: {e}")))?;
+    let pkl = read_record(&mut zip, &pkl_name, MAX_PICKLE_BYTES, path, budget, |e| {
+        archive_error(format!("{pkl_name}: {e}"))
+    })?;
     let pickle = pickle::parse(&pkl).map_err(|e| {
         let (file, entry, offset) = (path.to_path_buf(), pkl_name.clone(), e.offset);
         match e.kind {
@@ -165,44 +166,34 @@ pub(crate) fn read_file(
 }
 
 /// Reads a whole record (decompressing if needed), refusing more than `limit` bytes and
-/// reserving what it declares in `budget` first. The outer error is the budget's, the inner
-/// one a problem of the record.
+/// reserving what it declares in `budget` first. A problem of the record itself goes
+/// through `corrupt`, which names the record the way the caller wants.
 fn read_record(
     zip: &mut ZipArchive<Cursor<&[u8]>>,
     name: &str,
     limit: u64,
     file: &Path,
     budget: &mut AllocationBudget,
-) -> Result<Result<Vec<u8>, String>, CheckpointError> {
-    let entry = match zip.by_name(name) {
-        Ok(entry) => entry,
-        Err(e) => return Ok(Err(e.to_string())),
-    };
+    corrupt: impl Fn(String) -> CheckpointError,
+) -> Result<Vec<u8>, CheckpointError> {
+    let entry = zip.by_name(name).map_err(|e| corrupt(e.to_string()))?;
     let declared = entry.size();
     if declared > limit {
-        return Ok(Err(format!(
+        return Err(corrupt(format!(
             "{declared} bytes exceeds the {limit}-byte limit"
         )));
     }
     budget.reserve(file, || format!("record {name}"), declared)?;
-    Ok(read_entry(entry, declared, limit))
-}
-
-fn read_entry(
-    entry: zip::read::ZipFile<'_, Cursor<&[u8]>>,
-    declared: u64,
-    limit: u64,
-) -> Result<Vec<u8>, String> {
     let mut out = Vec::with_capacity(declared as usize);
     entry
         .take(limit + 1)
         .read_to_end(&mut out)
-        .map_err(|e| e.to_string())?;
+        .map_err(|e| corrupt(e.to_string()))?;
     if out.len() as u64 != declared {
-        return Err(format!(
+        return Err(corrupt(format!(
             "declared {declared} bytes, decompressed {}",
             out.len()
-        ));
+        )));
     }
     Ok(out)
 }
@@ -300,7 +291,7 @@ fn load_storage(
             len: needed as usize,
         });
     }
-    let data = read_record(zip, &record, needed, path, budget)?.map_err(archive_error)?;
+    let data = read_record(zip, &record, needed, path, budget, archive_error)?;
     let len = data.len();
     Ok(StorageBytes {
         buffer: Arc::new(Buffer::Owned(data)),
