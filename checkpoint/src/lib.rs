@@ -109,6 +109,8 @@ pub struct Checkpoint {
     path: PathBuf,
     files: Vec<PathBuf>,
     entries: BTreeMap<String, Entry>,
+    /// `.pt` dict entries that are neither tensors nor dicts: (file, stored name, kind).
+    other_entries: Vec<(PathBuf, String, &'static str)>,
 }
 
 /// Memory-maps `path` read-only.
@@ -197,6 +199,7 @@ impl Checkpoint {
             path: path.to_path_buf(),
             files: Vec::new(),
             entries: BTreeMap::new(),
+            other_entries: Vec::new(),
         };
         for file in files {
             let is_index = file
@@ -209,8 +212,14 @@ impl Checkpoint {
                     checkpoint.insert_all(&shard.path, shard.tensors, options, &mut budget)?;
                 }
             } else if is_torch_zip(&file)? {
-                let tensors = torch_pt::read_file(&file, &mut budget)?;
-                checkpoint.insert_all(&file, tensors, options, &mut budget)?;
+                let contents = torch_pt::read_file(&file, &mut budget)?;
+                checkpoint.insert_all(&file, contents.tensors, options, &mut budget)?;
+                checkpoint.other_entries.extend(
+                    contents
+                        .other
+                        .into_iter()
+                        .map(|(name, kind)| (file.clone(), name, kind)),
+                );
             } else {
                 let tensors = safetensors::read_file(&file)?;
                 checkpoint.insert_all(&file, tensors, options, &mut budget)?;
@@ -291,6 +300,13 @@ impl Checkpoint {
 
     pub fn is_empty(&self) -> bool {
         self.entries.is_empty()
+    }
+
+    /// The entries of `.pt` dicts that hold neither a tensor nor a dict (an `int` epoch, a
+    /// list, a string), which are not loaded: `(file, stored name, kind)`. A loader whose
+    /// format has only tensors and dicts refuses them by name.
+    pub fn other_entries(&self) -> &[(PathBuf, String, &'static str)] {
+        &self.other_entries
     }
 
     pub fn contains(&self, name: &str) -> bool {

@@ -47,10 +47,17 @@ struct StorageBytes {
 }
 
 /// Reads every tensor of the state dict in `path`, with `.`-joined names.
+/// The tensors of a `torch.save` file, and the dict entries that hold neither a tensor nor
+/// a dict (name, kind), which are skipped.
+pub(crate) struct PtContents {
+    pub tensors: Vec<(String, Tensor)>,
+    pub other: Vec<(String, &'static str)>,
+}
+
 pub(crate) fn read_file(
     path: &Path,
     budget: &mut AllocationBudget,
-) -> Result<Vec<(String, Tensor)>, CheckpointError> {
+) -> Result<PtContents, CheckpointError> {
     let buffer = mmap_file(path)?;
     let bytes = buffer.as_slice();
     let archive_error = |detail: String| CheckpointError::CorruptArchive {
@@ -138,13 +145,14 @@ pub(crate) fn read_file(
     })?;
 
     let mut refs = Vec::new();
+    let mut other = Vec::new();
     if pickle.dict_items(&pickle.root).is_none() {
         return Err(CheckpointError::UnsupportedFormat {
             file: path.to_path_buf(),
             detail: "the saved object is not a dict (state dict)".into(),
         });
     }
-    flatten(&pickle, &pickle.root, "", 0, &mut refs).map_err(archive_error)?;
+    flatten(&pickle, &pickle.root, "", 0, &mut refs, &mut other).map_err(archive_error)?;
 
     let mut storages: HashMap<String, Rc<StorageBytes>> = HashMap::new();
     let mut tensors = Vec::with_capacity(refs.len());
@@ -162,7 +170,7 @@ pub(crate) fn read_file(
         let tensor = build_tensor(path, &name, &tref, &storage, budget)?;
         tensors.push((name, tensor));
     }
-    Ok(tensors)
+    Ok(PtContents { tensors, other })
 }
 
 /// Reads a whole record (decompressing if needed), refusing more than `limit` bytes and
@@ -198,13 +206,15 @@ fn read_record(
     Ok(out)
 }
 
-/// Collects `(name, tensor)` pairs from nested dicts, in pickle order.
+/// Collects `(name, tensor)` pairs from nested dicts, in pickle order, and the names and
+/// kinds of the entries that are neither.
 fn flatten(
     pickle: &Pickle,
     value: &Value,
     prefix: &str,
     depth: usize,
     out: &mut Vec<(String, Rc<TensorRef>)>,
+    other: &mut Vec<(String, &'static str)>,
 ) -> Result<(), String> {
     let Some(items) = pickle.dict_items(value) else {
         return Ok(());
@@ -227,8 +237,8 @@ fn flatten(
         };
         match v {
             Value::Tensor(t) => out.push((name, Rc::clone(t))),
-            Value::Dict(_) => flatten(pickle, v, &name, depth + 1, out)?,
-            _ => {}
+            Value::Dict(_) => flatten(pickle, v, &name, depth + 1, out, other)?,
+            _ => other.push((name, v.kind())),
         }
     }
     Ok(())

@@ -8,7 +8,7 @@ use ecovla_core::config::{Config, OrchestrationMode, PruningMethod};
 use ecovla_core::record::{BenchRecord, BenchRow};
 use ecovla_core::report::{median_f64, RunSummary, StepReport};
 
-use crate::episode_source::EpisodeSource;
+use crate::episode_source::{cameras_of, EpisodeSource};
 use crate::policy_loader::build_policy;
 use crate::progress;
 use crate::run::write_json;
@@ -87,10 +87,6 @@ pub fn run(args: &BenchPolicyArgs) -> anyhow::Result<()> {
         .context("`ecovla bench` needs --config PATH (or use `ecovla bench kernels`)")?;
     let base = Config::load(path)?;
     let rows = plan(args)?;
-    let episode = EpisodeSource::synthetic_with_steps(base.model.seed, args.steps);
-    let frames: Vec<_> = (0..args.steps)
-        .map(|t| episode.frame(t))
-        .collect::<anyhow::Result<_>>()?;
     let mut policies = Vec::with_capacity(rows.len());
     for &(method, ratio, mode) in &rows {
         let mut cfg = base.clone();
@@ -99,6 +95,13 @@ pub fn run(args: &BenchPolicyArgs) -> anyhow::Result<()> {
         cfg.orchestration.mode = mode;
         policies.push(build_policy(cfg)?);
     }
+    let cameras = policies
+        .first()
+        .map_or(2, |p| cameras_of(&p.policy.summary()));
+    let episode = EpisodeSource::synthetic_with_steps(base.model.seed, args.steps, cameras);
+    let frames: Vec<_> = (0..args.steps)
+        .map(|t| episode.frame(t))
+        .collect::<anyhow::Result<_>>()?;
     let threads = policies.first().map_or(0, |p| p.device.threads());
     // Each round resets every policy and steps them in lockstep over the same frames (frame
     // t through every row, then frame t + 1): the rows' latencies are measured seconds

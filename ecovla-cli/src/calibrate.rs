@@ -6,7 +6,7 @@ use std::path::PathBuf;
 
 use ecovla_core::engine::write_calibration;
 
-use crate::episode_source::EpisodeSource;
+use crate::episode_source::{cameras_of, EpisodeSource};
 use crate::policy_loader::load_policy;
 use crate::progress;
 
@@ -30,13 +30,14 @@ pub struct CalibrateArgs {
 pub fn run(args: &CalibrateArgs) -> anyhow::Result<()> {
     let mut loaded = load_policy(&args.config)?;
     let seed = loaded.config.model.seed;
+    let cameras = cameras_of(&loaded.policy.summary());
     let (episode, frames) = match (&args.episode, args.synthetic) {
         (Some(dir), _) => {
-            let e = EpisodeSource::open(Some(dir), seed)?;
+            let e = EpisodeSource::open(Some(dir), seed, cameras)?;
             let n = e.len();
             (e, n)
         }
-        (None, Some(n)) => (EpisodeSource::synthetic_with_steps(seed, n), n),
+        (None, Some(n)) => (EpisodeSource::synthetic_with_steps(seed, n, cameras), n),
         (None, None) => unreachable!("clap requires --episode or --synthetic"),
     };
     if frames == 0 {

@@ -3,6 +3,7 @@
 use std::path::Path;
 
 use anyhow::Context;
+use ecovla_core::model::ModelSummary;
 use ecovla_core::observation::Observation;
 use ecovla_core::record::PhaseSpan;
 use ecovla_episode::{FolderEpisode, SyntheticConfig, SyntheticEpisode};
@@ -13,21 +14,38 @@ pub enum EpisodeSource {
     Folder(FolderEpisode),
 }
 
+/// The cameras a model reads, as its summary states them (dimension `cameras`); a model
+/// that does not say gets the standard synthetic episode's two (third-person, wrist).
+pub fn cameras_of(summary: &ModelSummary) -> usize {
+    summary
+        .dims
+        .iter()
+        .find(|(name, _)| name == "cameras")
+        .map_or(SyntheticConfig::standard(0).cameras, |&(_, n)| n)
+}
+
 impl EpisodeSource {
-    /// The folder at `dir`, or else the standard synthetic episode seeded by `seed`.
-    pub fn open(dir: Option<&Path>, seed: u64) -> anyhow::Result<Self> {
+    /// The folder at `dir`, or else the standard synthetic episode seeded by `seed`, with
+    /// `cameras` views.
+    pub fn open(dir: Option<&Path>, seed: u64, cameras: usize) -> anyhow::Result<Self> {
         Ok(match dir {
             Some(d) => Self::Folder(
                 FolderEpisode::open(d)
                     .with_context(|| format!("opening episode {}", d.display()))?,
             ),
-            None => Self::Synthetic(SyntheticEpisode::new(SyntheticConfig::standard(seed))),
+            None => {
+                let mut c = SyntheticConfig::standard(seed);
+                c.cameras = cameras;
+                Self::Synthetic(SyntheticEpisode::new(c))
+            }
         })
     }
 
-    /// A synthetic episode of at least `steps` frames (the standard phases, repeated).
-    pub fn synthetic_with_steps(seed: u64, steps: usize) -> Self {
+    /// A synthetic episode of at least `steps` frames (the standard phases, repeated) with
+    /// `cameras` views.
+    pub fn synthetic_with_steps(seed: u64, steps: usize, cameras: usize) -> Self {
         let mut c = SyntheticConfig::standard(seed);
+        c.cameras = cameras;
         let base = c.phases.clone();
         while c.steps() < steps {
             c.phases.extend(base.iter().copied());

@@ -19,7 +19,11 @@ use ecovla_plugin::PluginLibrary;
 /// The adapters compiled into this binary.
 pub fn static_registry() -> AdapterRegistry {
     let mut registry = AdapterRegistry::new();
-    let statics: Vec<AdapterEntry> = vec![ecovla_openvla_oft::entry(), ecovla_pi05::entry()];
+    let statics: Vec<AdapterEntry> = vec![
+        ecovla_openvla_oft::entry(),
+        ecovla_pi05::entry(),
+        ecovla_cogact::entry(),
+    ];
     for adapter in statics {
         registry
             .register(adapter)

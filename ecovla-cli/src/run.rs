@@ -10,7 +10,7 @@ use ecovla_core::report::RunSummary;
 use ecovla_report::{PatternHistory, ReportInputs};
 use serde::Serialize;
 
-use crate::episode_source::EpisodeSource;
+use crate::episode_source::{cameras_of, EpisodeSource};
 use crate::policy_loader::load_policy;
 use crate::progress;
 
@@ -40,9 +40,12 @@ pub struct RunArgs {
 
 pub fn run(args: &RunArgs) -> anyhow::Result<()> {
     let mut loaded = load_policy(&args.config)?;
+    let cameras = cameras_of(&loaded.policy.summary());
     let episode = match (&args.episode, args.steps) {
-        (None, Some(n)) => EpisodeSource::synthetic_with_steps(loaded.config.model.seed, n),
-        (dir, _) => EpisodeSource::open(dir.as_deref(), loaded.config.model.seed)?,
+        (None, Some(n)) => {
+            EpisodeSource::synthetic_with_steps(loaded.config.model.seed, n, cameras)
+        }
+        (dir, _) => EpisodeSource::open(dir.as_deref(), loaded.config.model.seed, cameras)?,
     };
     let steps = args.steps.unwrap_or(episode.len()).min(episode.len());
     let summary_model = loaded.policy.summary();

@@ -54,6 +54,8 @@ pub enum EngineError {
     Orchestration(#[from] OrchestrationError),
     #[error(transparent)]
     Checkpoint(#[from] CheckpointError),
+    #[error(transparent)]
+    Config(#[from] crate::config::ConfigError),
     #[error("calibration {}: {detail}", path.display())]
     Calibration { path: PathBuf, detail: String },
     #[error("calibration does not fit the model: {0}")]

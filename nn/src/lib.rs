@@ -16,6 +16,7 @@
 
 pub mod attention;
 pub mod decoder;
+pub mod demo;
 pub mod files;
 pub mod layer_norm;
 pub mod linear;

@@ -92,6 +92,7 @@ pub fn load_model(config: &Config, device: &Device) -> Result<(OftBackbone, L1He
 /// The typed policy.
 #[allow(clippy::result_large_err)] // EngineError is the registry's signature
 pub fn build_oft_policy(config: &Config, device: Device) -> Result<OftPolicy, EngineError> {
+    config.model.refuse_unused_keys(ADAPTER_NAME, &[])?;
     let (backbone, head) = load_model(config, &device)?;
     let settings = EngineSettings::from_config(config, backbone.prunable_blocks())?;
     EcoPolicy::new(backbone, head, device, settings)

@@ -91,6 +91,7 @@ pub fn load_model(
 /// The typed policy.
 #[allow(clippy::result_large_err)] // EngineError is the registry's signature
 pub fn build_pi05_policy(config: &Config, device: Device) -> Result<Pi05Policy, EngineError> {
+    config.model.refuse_unused_keys(ADAPTER_NAME, &[])?;
     let (backbone, expert) = load_model(config, &device)?;
     let settings = EngineSettings::from_config(config, backbone.prunable_blocks())?;
     EcoPolicy::new(backbone, expert, device, settings)

@@ -131,3 +131,25 @@ pub fn positive<'de, D: Deserializer<'de>>(de: D) -> Result<usize, D::Error> {
 pub fn positive_opt<'de, D: Deserializer<'de>>(de: D) -> Result<Option<usize>, D::Error> {
     positive(de).map(Some)
 }
+
+/// `model.cfg_scale` ∈ [1, 100] (1: no guidance).
+pub fn cfg_scale<'de, D: Deserializer<'de>>(de: D) -> Result<Option<f64>, D::Error> {
+    check_f64(de, "model.cfg_scale", 1.0, Upper::Closed(100.0)).map(Some)
+}
+
+/// `model.ddim_steps` ∈ [1, 100] (the base diffusion has 100 steps).
+pub fn ddim_steps<'de, D: Deserializer<'de>>(de: D) -> Result<Option<usize>, D::Error> {
+    let v = check_min_usize(de, "model.ddim_steps", 1)?;
+    if v <= 100 {
+        Ok(Some(v))
+    } else {
+        Err(serde::de::Error::custom(format!(
+            "`model.ddim_steps` must be at most 100 (the diffusion's step count), found {v}"
+        )))
+    }
+}
+
+/// `model.ensemble.alpha` ∈ [0, 100].
+pub fn ensemble_alpha<'de, D: Deserializer<'de>>(de: D) -> Result<f64, D::Error> {
+    check_f64(de, "model.ensemble.alpha", 0.0, Upper::Closed(100.0))
+}

@@ -51,6 +51,81 @@ pub struct ModelConfig {
     /// adapter's tiny demo sizes.
     #[serde(default)]
     pub demo: Option<DemoConfig>,
+    /// A `tokenizer.json` for checkpoints that ship none (CogACT: the Llama-2 tokenizer).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub tokenizer: Option<PathBuf>,
+    /// Vision-tower weights for checkpoints saved without them (CogACT runs with a frozen
+    /// vision backbone): a checkpoint file or directory holding `vision_backbone.*`.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub vision_checkpoint: Option<PathBuf>,
+    /// Classifier-free guidance scale of a diffusion expert (CogACT: default 1.5; 1 turns
+    /// guidance off).
+    #[serde(
+        default,
+        deserialize_with = "bounded::cfg_scale",
+        skip_serializing_if = "Option::is_none"
+    )]
+    pub cfg_scale: Option<f64>,
+    /// DDIM sampling steps of a diffusion expert (CogACT: default 10, at most 100).
+    #[serde(
+        default,
+        deserialize_with = "bounded::ddim_steps",
+        skip_serializing_if = "Option::is_none"
+    )]
+    pub ddim_steps: Option<usize>,
+    /// `[model.ensemble]`: the adaptive action ensemble (CogACT).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub ensemble: Option<EnsembleConfig>,
+}
+
+impl ModelConfig {
+    /// The adapter-specific `[model]` keys that are set, by name.
+    fn adapter_keys(&self) -> Vec<&'static str> {
+        let set = [
+            ("model.tokenizer", self.tokenizer.is_some()),
+            ("model.vision_checkpoint", self.vision_checkpoint.is_some()),
+            ("model.cfg_scale", self.cfg_scale.is_some()),
+            ("model.ddim_steps", self.ddim_steps.is_some()),
+            ("model.ensemble", self.ensemble.is_some()),
+        ];
+        set.into_iter()
+            .filter(|(_, on)| *on)
+            .map(|(k, _)| k)
+            .collect()
+    }
+
+    /// Refuses an adapter-specific key that `adapter` does not read (`used`), so that a
+    /// setting is never silently ignored.
+    pub fn refuse_unused_keys(&self, adapter: &str, used: &[&str]) -> Result<(), ConfigError> {
+        match self.adapter_keys().into_iter().find(|k| !used.contains(k)) {
+            None => Ok(()),
+            Some(key) => Err(ConfigError::UnusedKey {
+                key: key.to_string(),
+                adapter: adapter.to_string(),
+            }),
+        }
+    }
+}
+
+/// `[model.ensemble]`: CogACT's adaptive action ensemble (`sim_cogact/adaptive_ensemble.py`):
+/// the executed action is a cosine-weighted mean over the last `horizon` chunks' predictions
+/// for the current step.
+#[derive(Debug, Clone, PartialEq, Deserialize, Serialize)]
+#[serde(deny_unknown_fields)]
+pub struct EnsembleConfig {
+    /// Off: every step returns the whole predicted chunk.
+    #[serde(default = "defaults::enabled")]
+    pub enabled: bool,
+    /// Chunks kept (upstream: 7 for WidowX/Bridge, 2 for the Google robot); absent: chosen
+    /// by the `unnorm_key` as the deploy scripts do.
+    #[serde(default, deserialize_with = "bounded::positive_opt")]
+    pub horizon: Option<usize>,
+    /// α of the weights `exp(α · cos)` (upstream 0.1).
+    #[serde(
+        default = "defaults::ensemble_alpha",
+        deserialize_with = "bounded::ensemble_alpha"
+    )]
+    pub alpha: f64,
 }
 
 /// `[model.demo]`: the sizes of a built-in random-weight model, per transformer stack.
@@ -260,6 +335,13 @@ mod defaults {
     pub fn momentum() -> f64 {
         0.99
     }
+    pub fn enabled() -> bool {
+        true
+    }
+    /// `adaptive_ensemble_alpha` of CogACT's SIMPLER policy.
+    pub fn ensemble_alpha() -> f64 {
+        0.1
+    }
 }
 
 /// A config file could not be read or is not a valid config.
@@ -279,6 +361,9 @@ pub enum ConfigError {
         column: usize,
         message: String,
     },
+    /// An adapter-specific `[model]` key set for an adapter that does not read it.
+    #[error("`{key}` is not used by adapter `{adapter}`; remove it (it would be ignored)")]
+    UnusedKey { key: String, adapter: String },
 }
 
 impl Config {
@@ -313,6 +398,8 @@ impl Config {
     fn resolve_paths(&mut self, base: &Path) {
         let paths = [
             self.model.path.as_mut(),
+            self.model.tokenizer.as_mut(),
+            self.model.vision_checkpoint.as_mut(),
             self.pruning.eap.calibration.as_mut(),
             self.pruning.wanda.calibration.as_mut(),
             self.plugin.as_mut().map(|p| &mut p.path),

@@ -265,8 +265,9 @@ impl<B: Backbone, E: ActionExpert<Input = B::Output>> Policy for EcoPolicy<B, E>
         if let (Some(j), Strategy::Eap { orchestrator, .. }) = (job, &mut self.strategy) {
             orchestrator.start(j)?;
         }
-        let actions = self.expert.predict(&output)?;
+        let chunk = self.expert.predict(&output)?;
         let expert_flops = self.expert.flops(&output);
+        let actions = self.expert.episode_action(chunk)?;
         let t_expert = Instant::now();
 
         // The new pattern becomes current for step t+1.

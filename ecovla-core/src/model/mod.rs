@@ -159,8 +159,17 @@ pub trait ActionExpert: Send {
     /// Analytic FLOPs of one prediction.
     fn flops(&self, input: &Self::Input) -> u64;
 
-    /// Starts a new episode: iterative experts re-seed their RNG with `seed`.
+    /// Starts a new episode: iterative experts re-seed their RNG with `seed`, and any
+    /// episode state ([`ActionExpert::episode_action`]) is forgotten.
     fn reset(&mut self, seed: u64);
+
+    /// What an episode step returns for the chunk [`ActionExpert::predict`] just gave:
+    /// the chunk itself by default. An expert whose deploy loop post-processes over the
+    /// episode (CogACT's adaptive action ensemble) keeps that state here, so a step outside
+    /// the episode (`Policy::inspect`, which never calls this) leaves it untouched.
+    fn episode_action(&mut self, chunk: ActionChunk) -> Result<ActionChunk, ModelError> {
+        Ok(chunk)
+    }
 
     /// Named intermediate tensors of the last [`ActionExpert::predict`] (e.g. `head.input`).
     fn intermediates(&self, input: &Self::Input) -> Vec<(String, Tensor)> {

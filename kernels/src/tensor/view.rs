@@ -146,6 +146,12 @@ impl<'a> View<'a> {
         self.len() == 0
     }
 
+    /// A host copy of the region's elements, row-major (a read-back for traces and
+    /// dumps, not for hot paths).
+    pub fn to_f32_vec(self) -> Result<Vec<f32>, KernelError> {
+        Ok(self.host_f32("View::to_f32_vec", "view")?.to_vec())
+    }
+
     /// The region's elements in host memory, for a host backend; `op` and `operand` name it
     /// in the error when its data is not f32 host memory.
     pub(crate) fn host_f32(

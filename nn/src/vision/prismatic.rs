@@ -148,11 +148,31 @@ impl PrismaticVision {
         projector_prefix: &str,
         cfg: PrismaticVisionConfig,
     ) -> Result<Self, ModelError> {
+        Self::load_parts(
+            ckpt,
+            dino_prefix,
+            siglip_prefix,
+            ckpt,
+            projector_prefix,
+            cfg,
+        )
+    }
+
+    /// The towers from `vision` and the projector from `projector` (CogACT runs trained
+    /// with a frozen vision backbone save no tower weights: they come from another file).
+    pub fn load_parts(
+        vision: &Checkpoint,
+        dino_prefix: &str,
+        siglip_prefix: &str,
+        projector: &Checkpoint,
+        projector_prefix: &str,
+        cfg: PrismaticVisionConfig,
+    ) -> Result<Self, ModelError> {
         cfg.validate()?;
         Ok(Self {
-            dino: VitEncoder::load(ckpt, dino_prefix, cfg.dino)?,
-            siglip: VitEncoder::load(ckpt, siglip_prefix, cfg.siglip)?,
-            projector: Projector::load(ckpt, projector_prefix, &cfg)?,
+            dino: VitEncoder::load(vision, dino_prefix, cfg.dino)?,
+            siglip: VitEncoder::load(vision, siglip_prefix, cfg.siglip)?,
+            projector: Projector::load(projector, projector_prefix, &cfg)?,
             cfg,
         })
     }
