@@ -23,7 +23,7 @@ pub struct ForwardArgs {
     /// Where to write the tensors (safetensors).
     #[arg(long)]
     pub dump: PathBuf,
-    /// The initial noise of a sampling expert (π0.5's flow matching), so the run is
+    /// The initial noise of a sampling expert (π0.5's flow matching, CogACT's diffusion), so the run is
     /// comparable with a reference run: a safetensors file holding one float tensor (or one
     /// named `noise`) of shape `[horizon, action_dim]` or `[1, horizon, action_dim]`.
     #[arg(long, value_name = "PATH")]

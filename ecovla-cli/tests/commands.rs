@@ -311,3 +311,88 @@ fn bad_input_gets_an_error_naming_it() {
     );
     assert!(err.contains("nope.png"), "{err}");
 }
+
+#[test]
+fn cogact_forward_with_noise_matches_the_reference_and_the_demo_runs_every_command() {
+    let cog = repo().join("adapters/cogact/tests/fixtures");
+    let dir = tempfile::tempdir().unwrap();
+    let config = write_config(
+        dir.path(),
+        &format!(
+            "[model]\nadapter = \"cogact\"\npath = \"{}\"\ntokenizer = \"{}\"\nunnorm_key = \"fractal20220817_data\"\n",
+            cog.join("tiny-cogact").display(),
+            cog.join("tokenizer/tokenizer.json").display()
+        ),
+    );
+    // The reference file holds the noise it was sampled from (`noise`, [16, 7]).
+    let expected = cog.join("expected/tiny-cogact/obs0.safetensors");
+    let dump = dir.path().join("obs0.safetensors");
+    let stdout = ok(ecovla()
+        .args(["forward", "--config"])
+        .arg(&config)
+        .arg("--obs")
+        .arg(cog.join("obs/obs0.json"))
+        .arg("--noise")
+        .arg(&expected)
+        .arg("--dump")
+        .arg(&dump));
+    for name in [
+        "cognition",
+        "dit.eps.first",
+        "ddim.x",
+        "actions.raw",
+        "actions",
+    ] {
+        assert!(stdout.contains(name), "{name} not listed: {stdout}");
+    }
+    let (got, want) = (
+        Checkpoint::open(&dump).unwrap(),
+        Checkpoint::open(&expected).unwrap(),
+    );
+    for name in ["cognition", "actions.normalized", "actions"] {
+        let (g, w) = (got.get(name).unwrap(), want.get(name).unwrap());
+        assert_eq!(g.numel(), w.numel(), "{name}");
+        let err = g
+            .to_f32_vec()
+            .unwrap()
+            .iter()
+            .zip(w.to_f32_vec().unwrap())
+            .fold(0.0f32, |m, (a, b)| m.max((a - b).abs()));
+        assert!(err <= 1e-4, "{name}: max abs error {err} > 1e-4");
+    }
+
+    // The demo: run, calibrate, bench and models.
+    let demo = repo().join("configs/cogact-demo.toml");
+    let stdout = ok(ecovla()
+        .args(["run", "--config"])
+        .arg(&demo)
+        .args(["--steps", "6"]));
+    assert!(
+        stdout.contains("1 cameras") && stdout.contains("triggers"),
+        "{stdout}"
+    );
+    let calib = dir.path().join("calib.safetensors");
+    ok(ecovla()
+        .args(["calibrate", "--config"])
+        .arg(&demo)
+        .args(["--synthetic", "2", "--out"])
+        .arg(&calib));
+    assert!(Checkpoint::open(&calib)
+        .unwrap()
+        .contains("layer0.mlp.energy"));
+    let stdout = ok(ecovla()
+        .args(["bench", "--config"])
+        .arg(&demo)
+        .args([
+            "--methods",
+            "none,eap",
+            "--ratios",
+            "0.25",
+            "--orchestrations",
+            "interleaved",
+        ])
+        .args(["--steps", "3", "--rounds", "1"]));
+    assert!(stdout.contains("eap"), "{stdout}");
+    let stdout = ok(ecovla().arg("models"));
+    assert!(stdout.contains("cogact"), "{stdout}");
+}

@@ -159,3 +159,96 @@ fn more_than_one_camera_is_refused() {
     let err = p.step(&e.frame(0)).unwrap_err().to_string();
     assert!(err.contains("exactly 1 image"), "{err}");
 }
+
+fn shipped(name: &str) -> ecovla_core::config::Config {
+    let path = std::path::Path::new(env!("CARGO_MANIFEST_DIR"))
+        .join("../../configs")
+        .join(name);
+    ecovla_core::config::Config::load(&path).unwrap()
+}
+
+#[test]
+fn the_shipped_demo_config_builds() {
+    let cfg = shipped("cogact-demo.toml");
+    assert!(cfg.model.path.is_none());
+    let p = ecovla_cogact::build_policy(&cfg, cpu()).unwrap();
+    assert_eq!(p.summary().adapter, "cogact");
+}
+
+/// FLOPs of the full-size CogACT-Base step at sequence length `seq`, with the formulas the
+/// bench counts with (`ecovla_core::flops`, as `Llama::flops`, `VitEncoder::flops`, the
+/// projector and `Dit::flops` apply them): (vision, LLM, DiT over the 10 DDIM steps).
+fn cogact_base_flops(seq: usize) -> (u64, u64, u64) {
+    use ecovla_core::flops::{layer_flops, linear_flops, LayerShape, MlpKind};
+    let shape = |hidden, heads, intermediate, mlp, rope| LayerShape {
+        hidden,
+        heads,
+        kv_heads: heads,
+        head_dim: hidden / heads,
+        intermediate,
+        mlp,
+        rope,
+    };
+    let llama = shape(4096, 32, 11008, MlpKind::Gated, true);
+    let llm = 32 * layer_flops(&llama, seq, seq, 32, 11008) + 4 * (seq * 4096) as u64;
+    let vit = |d: usize, heads, mlp, tokens: usize, blocks: u64, ls: bool| {
+        let block = layer_flops(
+            &shape(d, heads, mlp, MlpKind::Plain, false),
+            tokens,
+            tokens,
+            heads,
+            mlp,
+        ) + ((if ls { 2 } else { 0 } + 2) * tokens * d) as u64;
+        linear_flops(256, 3 * 14 * 14, d) + blocks * block
+    };
+    let projector = linear_flops(256, 2176, 8704)
+        + linear_flops(256, 8704, 4096)
+        + linear_flops(256, 4096, 4096)
+        + 8 * 256 * (8704 + 4096);
+    let vision =
+        vit(1024, 16, 4096, 261, 23, true) + vit(1152, 16, 4304, 256, 26, false) + projector;
+    let dit = shape(768, 12, 3072, MlpKind::Plain, false);
+    let per_call = linear_flops(1, 256, 768)
+        + linear_flops(1, 768, 768)
+        + linear_flops(2, 4096, 768)
+        + linear_flops(16, 7, 768)
+        + 12 * (2 * layer_flops(&dit, 17, 17, 12, 3072) + 2 * 34 * 768)
+        + linear_flops(34, 768, 7);
+    (vision, llm, 10 * (per_call + 9 * 16 * 7))
+}
+
+/// The bench model's LLM share of the step FLOPs is within ±3 points of the full-size
+/// model's at the same sequence layout.
+#[test]
+fn the_bench_mini_model_has_the_full_size_llm_share() {
+    use ecovla_core::model::{ActionExpert, Backbone, LlmPass};
+    let cfg = shipped("bench/cogact-mini.toml");
+    let (mut backbone, expert) = ecovla_cogact::load_model(&cfg, &cpu()).unwrap();
+    let mut c = SyntheticConfig::standard(1);
+    c.cameras = 1;
+    let obs = SyntheticEpisode::new(c).frame(0);
+    let p = backbone.prepare(&obs).unwrap();
+    let f = backbone.flops(&p, None);
+    let hidden = backbone.forward(&p, LlmPass::Dense).unwrap();
+    let dit = expert.flops(&hidden);
+    let seq = p.seq_len();
+    let share = f.llm as f64 / (f.vision + f.llm + dit) as f64;
+    let (fv, fl, fd) = cogact_base_flops(seq);
+    let full = fl as f64 / (fv + fl + fd) as f64;
+    eprintln!(
+        "S = {seq}; mini: vision {:.3} + LLM {:.3} + DiT {:.3} GFLOP, LLM share {share:.4}; \
+         CogACT-Base: vision {:.3} + LLM {:.3} + DiT {:.4} TFLOP, LLM share {full:.4}",
+        f.vision as f64 / 1e9,
+        f.llm as f64 / 1e9,
+        dit as f64 / 1e9,
+        fv as f64 / 1e12,
+        fl as f64 / 1e12,
+        fd as f64 / 1e12
+    );
+    assert!((share - full).abs() <= 0.03, "share {share} vs {full}");
+    assert!(
+        (270..=310).contains(&seq),
+        "S = {seq} (the real layout: ≈ 280–300)"
+    );
+    assert_eq!(p.features.view().row_count(), 256);
+}
