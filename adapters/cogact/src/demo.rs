@@ -104,6 +104,18 @@ pub fn dims_from_config(demo: Option<&DemoConfig>) -> Result<DemoDims, CogactErr
             ));
         }
     }
+    if demo.state_dim.is_some() {
+        return Err(bad("state_dim", "CogACT reads no robot state"));
+    }
+    if let Some(a) = demo.action_dim {
+        if a < 7 {
+            return Err(bad("action_dim", "at least 7 (the gripper is dimension 6)"));
+        }
+        d.action_dim = a;
+    }
+    if let Some(c) = demo.chunk {
+        d.horizon = c;
+    }
     if let Some(t) = &demo.llm {
         (d.hidden, d.layers, d.heads, d.intermediate) =
             (t.hidden, t.layers, t.heads, t.intermediate);

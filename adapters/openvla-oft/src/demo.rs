@@ -321,6 +321,19 @@ pub fn dims_from_config(
         }
         .into()
     };
+    if demo.chunk.is_some() {
+        return Err(bad(
+            "chunk",
+            "OpenVLA-OFT's chunk comes from its platform constants (LIBERO 8, ALOHA 25, BRIDGE 5), chosen by unnorm_key"
+                .into(),
+        ));
+    }
+    if let Some(s) = demo.state_dim {
+        d.proprio_dim = s;
+    }
+    if let Some(a) = demo.action_dim {
+        d.action_dim = a;
+    }
     if demo.expert.is_some() {
         return Err(bad(
             "expert",

@@ -413,6 +413,24 @@ pub fn dims_from_config(demo: Option<&DemoConfig>) -> Result<DemoDims, Pi05Error
             };
         }
     }
+    // The robot interface: π0.5 pads state and actions to its 32 model dimensions.
+    for (key, v, slot) in [
+        ("state_dim", demo.state_dim, &mut d.state_dim),
+        ("action_dim", demo.action_dim, &mut d.action_dim),
+    ] {
+        if let Some(v) = v {
+            if v > d.model_action_dim {
+                return Err(bad(
+                    key,
+                    "at most 32 (π0.5's max_state_dim / max_action_dim)",
+                ));
+            }
+            *slot = v;
+        }
+    }
+    if let Some(c) = demo.chunk {
+        d.chunk = c;
+    }
     if (d.prefix.depth, d.prefix.heads, d.prefix.head_dim)
         != (d.expert.depth, d.expert.heads, d.expert.head_dim)
     {

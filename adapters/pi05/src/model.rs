@@ -103,6 +103,8 @@ pub struct Pi05Backbone {
     ws: LayerWorkspace,
     /// One SigLIP workspace and output per image run in parallel.
     vision_parts: Vec<(SiglipWorkspace, Tensor)>,
+    /// The robot's action dimension (the expert's output slice), for the summary.
+    robot_dim: usize,
     _keep: Option<tempfile::TempDir>,
 }
 
@@ -211,6 +213,7 @@ pub fn build_model(
         description,
         ws: LayerWorkspace::default(),
         vision_parts: Vec::new(),
+        robot_dim: expert.robot_dim,
         _keep: ckpt._keep,
         cfg,
     };
@@ -511,6 +514,7 @@ impl Backbone for Pi05Backbone {
                 ("expert_width".into(), c.expert.width),
                 ("expert_intermediate".into(), c.expert.mlp),
                 ("chunk".into(), c.chunk_size),
+                ("action_dim".into(), self.robot_dim),
                 ("steps".into(), c.num_steps),
                 ("max_token_len".into(), c.max_token_len),
             ],

@@ -200,6 +200,13 @@ pub struct ModelSummary {
     pub prunable_groups: usize,
 }
 
+impl ModelSummary {
+    /// The named dimension, if the model states it (`cameras`, `chunk`, `action_dim`, …).
+    pub fn dim(&self, name: &str) -> Option<usize> {
+        self.dims.iter().find(|(n, _)| n == name).map(|&(_, v)| v)
+    }
+}
+
 /// A whole policy: `step(observation)` → action chunk + report.
 pub trait Policy: Send {
     fn step(&mut self, obs: &Observation) -> Result<StepOutput, crate::error::EngineError>;
