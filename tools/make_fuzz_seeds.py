@@ -78,3 +78,44 @@ put("plugin_wire", "two-tensors.bin", wire([
 ]))
 put("episode_folder", "episode.json",
     b'{"prompt": "put the bowl on the plate", "cameras": ["third_person"]}\x00[1, 2]\n[3, 4]\n')
+put("model_config_json", "cogact-config.json",
+    b"\x03" + read("adapters", "cogact", "tests", "fixtures", "tiny-cogact", "config.json"))
+put("config_toml", "cogact-demo.toml", read("configs", "cogact-demo.toml"))
+
+
+def msgpack(v):
+    """The msgpack subset openpi's client sends (str-keyed maps, bin, str, arrays, ints,
+    floats, bools), written out so this script needs nothing from PyPI."""
+    if isinstance(v, bool):
+        return b"\xc3" if v else b"\xc2"
+    if isinstance(v, int):
+        return bytes([v]) if 0 <= v < 128 else b"\xd3" + struct.pack(">q", v)
+    if isinstance(v, float):
+        return b"\xcb" + struct.pack(">d", v)
+    if isinstance(v, bytes):
+        return b"\xc6" + struct.pack(">I", len(v)) + v
+    if isinstance(v, str):
+        b = v.encode()
+        return b"\xdb" + struct.pack(">I", len(b)) + b
+    if isinstance(v, (list, tuple)):
+        return b"\xdd" + struct.pack(">I", len(v)) + b"".join(msgpack(x) for x in v)
+    if isinstance(v, dict):
+        return b"\xdf" + struct.pack(">I", len(v)) + b"".join(msgpack(k) + msgpack(x) for k, x in v.items())
+    raise TypeError(v)
+
+
+def ndarray(dtype, shape, raw):
+    """openpi's msgpack_numpy encoding: bin keys."""
+    return {b"__ndarray__": True, b"data": raw, b"dtype": dtype, b"shape": list(shape)}
+
+
+
+
+img = ndarray("|u1", (4, 4, 3), bytes(range(48)))
+put("serve_request", "libero.msgpack", msgpack({
+    "observation/image": img, "observation/wrist_image": img,
+    "observation/state": ndarray("<f8", (8,), struct.pack("<8d", *range(8))),
+    "prompt": "pick up the bowl"}))
+put("serve_request", "aloha.msgpack", msgpack({
+    "images": {"cam_high": ndarray("|u1", (3, 2, 2), bytes(12))},
+    "state": ndarray("<f4", (14,), struct.pack("<14f", *([0.5] * 14)))}))

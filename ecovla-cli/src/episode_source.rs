@@ -18,10 +18,8 @@ pub enum EpisodeSource {
 /// that does not say gets the standard synthetic episode's two (third-person, wrist).
 pub fn cameras_of(summary: &ModelSummary) -> usize {
     summary
-        .dims
-        .iter()
-        .find(|(name, _)| name == "cameras")
-        .map_or(SyntheticConfig::standard(0).cameras, |&(_, n)| n)
+        .dim("cameras")
+        .unwrap_or(SyntheticConfig::standard(0).cameras)
 }
 
 impl EpisodeSource {

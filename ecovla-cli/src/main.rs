@@ -10,6 +10,7 @@ mod policy_loader;
 mod progress;
 mod report;
 mod run;
+mod serve;
 
 use clap::{Parser, Subcommand};
 
@@ -32,6 +33,9 @@ enum Command {
     Run(run::RunArgs),
     /// One observation through the model; every intermediate tensor to a safetensors file.
     Forward(forward::ForwardArgs),
+    /// Serve the policy over openpi's websocket protocol (metadata, msgpack-numpy
+    /// observations → actions), one policy per client; `GET /healthz`
+    Serve(serve::ServeArgs),
     /// Compute the calibration energies E^(0) per prunable block over an episode.
     Calibrate(calibrate::CalibrateArgs),
     /// Measure performance: pruning methods side by side (`--config`), or the kernels.
@@ -65,6 +69,7 @@ fn main() -> std::process::ExitCode {
     let result = match &cli.command {
         Command::Run(args) => run::run(args),
         Command::Forward(args) => forward::run(args),
+        Command::Serve(args) => serve::run(args),
         Command::Calibrate(args) => calibrate::run(args),
         Command::Bench(BenchArgs {
             kernels: Some(BenchCommand::Kernels(args)),

@@ -68,6 +68,7 @@ pub fn run(args: &RunArgs) -> anyhow::Result<()> {
     }
     let bar = progress::bar(steps, "steps");
     let mut reports = Vec::with_capacity(steps);
+    let mut actions = Vec::with_capacity(steps);
     for t in 0..steps {
         let obs = episode.frame(t)?;
         let out = loaded
@@ -75,6 +76,7 @@ pub fn run(args: &RunArgs) -> anyhow::Result<()> {
             .step(&obs)
             .with_context(|| format!("step {t}"))?;
         reports.push(out.report);
+        actions.push(out.actions.actions);
         bar.inc(1);
     }
     bar.finish_and_clear();
@@ -94,6 +96,7 @@ pub fn run(args: &RunArgs) -> anyhow::Result<()> {
         config: Some(serde_json::to_value(cfg)?),
         model: summary_model,
         steps: reports,
+        actions,
         summary,
     };
     if let Some(path) = &args.json {

@@ -36,6 +36,9 @@ pub struct RunRecord {
     pub config: Option<serde_json::Value>,
     pub model: ModelSummary,
     pub steps: Vec<StepReport>,
+    /// Each step's returned actions, `horizon × dim` row-major (absent in older records).
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub actions: Vec<Vec<f32>>,
     pub summary: RunSummary,
 }
 

@@ -153,3 +153,30 @@ pub fn ddim_steps<'de, D: Deserializer<'de>>(de: D) -> Result<Option<usize>, D::
 pub fn ensemble_alpha<'de, D: Deserializer<'de>>(de: D) -> Result<f64, D::Error> {
     check_f64(de, "model.ensemble.alpha", 0.0, Upper::Closed(100.0))
 }
+
+/// `serve.max_message_mib` ∈ [1, 4096].
+pub fn max_message_mib<'de, D: Deserializer<'de>>(de: D) -> Result<usize, D::Error> {
+    let v = check_min_usize(de, "serve.max_message_mib", 1)?;
+    if v <= 4096 {
+        Ok(v)
+    } else {
+        Err(serde::de::Error::custom(format!(
+            "`serve.max_message_mib` must be at most 4096, found {v}"
+        )))
+    }
+}
+
+/// `serve.concurrent_inferences` ≥ 1.
+pub fn concurrent_inferences<'de, D: Deserializer<'de>>(de: D) -> Result<usize, D::Error> {
+    check_min_usize(de, "serve.concurrent_inferences", 1)
+}
+
+/// `serve.test_inference_delay_s` ∈ [0, 600].
+pub fn test_inference_delay_s<'de, D: Deserializer<'de>>(de: D) -> Result<f64, D::Error> {
+    check_f64(
+        de,
+        "serve.test_inference_delay_s",
+        0.0,
+        Upper::Closed(600.0),
+    )
+}

@@ -25,6 +25,9 @@ pub struct Config {
     /// Load the adapter from a shared library instead of the static registry.
     #[serde(default)]
     pub plugin: Option<PluginConfig>,
+    /// `ecovla serve`: how requests map to observations, and the server's limits.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub serve: Option<ServeConfig>,
 }
 
 /// `[model]`: which adapter, which checkpoint, where it runs.
@@ -140,6 +143,15 @@ pub struct DemoConfig {
     pub vision: Option<TransformerSize>,
     /// An iterative action expert's transformer (π0.5's Gemma expert, CogACT's DiT).
     pub expert: Option<TransformerSize>,
+    /// The robot's state dimension (e.g. 14 for ALOHA), where the model reads a state.
+    #[serde(default, deserialize_with = "bounded::positive_opt")]
+    pub state_dim: Option<usize>,
+    /// The robot's action dimension (e.g. 14 for ALOHA).
+    #[serde(default, deserialize_with = "bounded::positive_opt")]
+    pub action_dim: Option<usize>,
+    /// Actions per chunk.
+    #[serde(default, deserialize_with = "bounded::positive_opt")]
+    pub chunk: Option<usize>,
 }
 
 /// The dimensions of one transformer stack.
@@ -314,7 +326,152 @@ pub struct PluginConfig {
     pub path: PathBuf,
 }
 
+/// `[serve]`: the openpi-protocol server (`ecovla serve`). The request keys come from a
+/// preset of the keys openpi's example clients send, overridden field by field.
+#[derive(Debug, Clone, PartialEq, Deserialize, Serialize)]
+#[serde(deny_unknown_fields)]
+pub struct ServeConfig {
+    #[serde(default)]
+    pub preset: ServePreset,
+    /// Request keys of the camera images, in the adapter's camera order (`a.b` reads key `b`
+    /// of the map under `a`); the model reads the first as many as it has cameras.
+    #[serde(default)]
+    pub images: Option<Vec<String>>,
+    /// Request keys whose arrays are concatenated into the state vector.
+    #[serde(default)]
+    pub state: Option<Vec<String>>,
+    /// Request key of the instruction.
+    #[serde(default)]
+    pub prompt: Option<String>,
+    /// The instruction when a request has none (openpi's `serve_policy.py --default_prompt`;
+    /// its ALOHA simulation client sends no prompt).
+    #[serde(default)]
+    pub default_prompt: Option<String>,
+    /// The largest request accepted, in MiB (openpi's server has no limit).
+    #[serde(
+        default = "defaults::max_message_mib",
+        deserialize_with = "bounded::max_message_mib"
+    )]
+    pub max_message_mib: usize,
+    /// Inferences that run at once; the clients beyond it wait their turn (their sockets
+    /// keep answering meanwhile).
+    #[serde(
+        default = "defaults::concurrent_inferences",
+        deserialize_with = "bounded::concurrent_inferences"
+    )]
+    pub concurrent_inferences: usize,
+    /// Test knob: seconds added to every inference (the keepalive test slows one past the
+    /// client's 40 s ping window).
+    #[serde(default, deserialize_with = "bounded::test_inference_delay_s")]
+    pub test_inference_delay_s: f64,
+}
+
+impl Default for ServeConfig {
+    fn default() -> Self {
+        Self {
+            preset: ServePreset::default(),
+            images: None,
+            state: None,
+            prompt: None,
+            default_prompt: None,
+            max_message_mib: defaults::max_message_mib(),
+            concurrent_inferences: defaults::concurrent_inferences(),
+            test_inference_delay_s: 0.0,
+        }
+    }
+}
+
+/// The request keys of openpi's example clients.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Deserialize, Serialize)]
+#[serde(rename_all = "lowercase")]
+pub enum ServePreset {
+    /// `examples/libero`: `observation/image`, `observation/wrist_image`,
+    /// `observation/state`, `prompt`.
+    #[default]
+    Libero,
+    /// `examples/aloha_*`: `images.cam_high`, `images.cam_left_wrist`,
+    /// `images.cam_right_wrist` (π0.5's base, left and right wrist slots, as openpi's
+    /// `AlohaInputs` maps them; `cam_low` is not read), `state`, `prompt`.
+    Aloha,
+    /// `examples/droid`: `observation/exterior_image_1_left`, `observation/wrist_image_left`,
+    /// state from `observation/joint_position` + `observation/gripper_position`, `prompt`.
+    Droid,
+}
+
+impl ServePreset {
+    pub const fn name(self) -> &'static str {
+        match self {
+            ServePreset::Libero => "libero",
+            ServePreset::Aloha => "aloha",
+            ServePreset::Droid => "droid",
+        }
+    }
+
+    /// (image keys, state keys, prompt key).
+    pub fn keys(
+        self,
+    ) -> (
+        &'static [&'static str],
+        &'static [&'static str],
+        &'static str,
+    ) {
+        match self {
+            ServePreset::Libero => (
+                &["observation/image", "observation/wrist_image"],
+                &["observation/state"],
+                "prompt",
+            ),
+            ServePreset::Aloha => (
+                &[
+                    "images.cam_high",
+                    "images.cam_left_wrist",
+                    "images.cam_right_wrist",
+                ],
+                &["state"],
+                "prompt",
+            ),
+            ServePreset::Droid => (
+                &[
+                    "observation/exterior_image_1_left",
+                    "observation/wrist_image_left",
+                ],
+                &["observation/joint_position", "observation/gripper_position"],
+                "prompt",
+            ),
+        }
+    }
+}
+
+impl ServeConfig {
+    /// The image keys in effect.
+    pub fn image_keys(&self) -> Vec<String> {
+        self.images
+            .clone()
+            .unwrap_or_else(|| self.preset.keys().0.iter().map(|s| s.to_string()).collect())
+    }
+
+    /// The state keys in effect.
+    pub fn state_keys(&self) -> Vec<String> {
+        self.state
+            .clone()
+            .unwrap_or_else(|| self.preset.keys().1.iter().map(|s| s.to_string()).collect())
+    }
+
+    /// The prompt key in effect.
+    pub fn prompt_key(&self) -> String {
+        self.prompt
+            .clone()
+            .unwrap_or_else(|| self.preset.keys().2.to_string())
+    }
+}
+
 mod defaults {
+    pub fn max_message_mib() -> usize {
+        64
+    }
+    pub fn concurrent_inferences() -> usize {
+        1
+    }
     pub fn ratio() -> f64 {
         0.25
     }
