@@ -287,6 +287,71 @@ pub fn llama_style_tokenizer_json(with_pad: bool) -> (serde_json::Value, usize) 
     (tok, base)
 }
 
+/// A Llama's tensors under `prefix` (the `LlamaModel`, e.g. `language_model.model`):
+/// `embed_tokens` (`N(0, 1)`, so prompt tokens are not drowned by the first RMSNorm), every
+/// layer's norms and (MHA) projections, and the final `norm`.
+pub fn llama(
+    t: &mut TensorSet,
+    seed: u64,
+    prefix: &str,
+    vocab_rows: usize,
+    hidden: usize,
+    layers: usize,
+    intermediate: usize,
+) {
+    t.add(
+        seed,
+        &format!("{prefix}.embed_tokens.weight"),
+        &[vocab_rows, hidden],
+        Init::Unit,
+    );
+    for l in 0..layers {
+        let p = format!("{prefix}.layers.{l}");
+        t.add(
+            seed,
+            &format!("{p}.input_layernorm.weight"),
+            &[hidden],
+            Init::NormWeight,
+        );
+        for n in ["q_proj", "k_proj", "v_proj", "o_proj"] {
+            t.linear(seed, &format!("{p}.self_attn.{n}"), hidden, hidden, false);
+        }
+        t.add(
+            seed,
+            &format!("{p}.post_attention_layernorm.weight"),
+            &[hidden],
+            Init::NormWeight,
+        );
+        t.linear(
+            seed,
+            &format!("{p}.mlp.gate_proj"),
+            intermediate,
+            hidden,
+            false,
+        );
+        t.linear(
+            seed,
+            &format!("{p}.mlp.up_proj"),
+            intermediate,
+            hidden,
+            false,
+        );
+        t.linear(
+            seed,
+            &format!("{p}.mlp.down_proj"),
+            hidden,
+            intermediate,
+            false,
+        );
+    }
+    t.add(
+        seed,
+        &format!("{prefix}.norm.weight"),
+        &[hidden],
+        Init::NormWeight,
+    );
+}
+
 /// Writes `v` as pretty JSON.
 pub fn write_json(path: &Path, v: &serde_json::Value) -> Result<(), LoadError> {
     let text = serde_json::to_string_pretty(v).expect("JSON values serialize");

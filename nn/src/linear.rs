@@ -68,6 +68,27 @@ impl Linear {
         ))
     }
 
+    /// The three `d`-row thirds `[q | k | v]` of a fused `{prefix}.weight` (`[3d, d]`) and
+    /// `{prefix}.bias` (`[3d]`), as timm's `Attention.qkv` stores them: zero-copy views of
+    /// the stored tensors, so each projection is its own GEMM into a contiguous buffer.
+    pub fn load_fused_qkv(
+        ckpt: &Checkpoint,
+        prefix: &str,
+        d: usize,
+    ) -> Result<[Self; 3], ModelError> {
+        let (w_name, b_name) = (format!("{prefix}.weight"), format!("{prefix}.bias"));
+        ckpt.weight(&w_name, &[3 * d, d])?;
+        ckpt.weight(&b_name, &[3 * d])?;
+        let (w, b) = (ckpt.get(&w_name)?, ckpt.get(&b_name)?);
+        let third = |i: usize| -> Result<Self, ModelError> {
+            let rows = i * d..(i + 1) * d;
+            let wi = param::from_tensor(&w_name, w.narrow_rows(rows.clone())?, Role::Linear)?;
+            let bi = param::from_tensor(&b_name, b.narrow_rows(rows)?, Role::Values)?;
+            Ok(Self::from_weights(wi, Some(bi)))
+        };
+        Ok([third(0)?, third(1)?, third(2)?])
+    }
+
     /// A layer from weights already in hand (`weight` a [`Role::Linear`] `[out, in]`).
     pub fn from_weights(weight: Weight, bias: Option<Weight>) -> Self {
         let (out_features, in_features) = weight.dims();

@@ -296,63 +296,14 @@ pub fn write_demo(
     model.linear(seed, &format!("{pp}.0"), 4 * fused, fused, true);
     model.linear(seed, &format!("{pp}.2"), d.hidden, 4 * fused, true);
     model.linear(seed, &format!("{pp}.4"), d.hidden, d.hidden, true);
-    let lm = "model.llm_backbone.llm.model";
-    model.add(
+    demo::llama(
+        &mut model,
         seed,
-        &format!("{lm}.embed_tokens.weight"),
-        &[vocab_rows, d.hidden],
-        Init::Unit,
-    );
-    for l in 0..d.layers {
-        let p = format!("{lm}.layers.{l}");
-        model.add(
-            seed,
-            &format!("{p}.input_layernorm.weight"),
-            &[d.hidden],
-            Init::NormWeight,
-        );
-        for n in ["q_proj", "k_proj", "v_proj", "o_proj"] {
-            model.linear(
-                seed,
-                &format!("{p}.self_attn.{n}"),
-                d.hidden,
-                d.hidden,
-                false,
-            );
-        }
-        model.add(
-            seed,
-            &format!("{p}.post_attention_layernorm.weight"),
-            &[d.hidden],
-            Init::NormWeight,
-        );
-        model.linear(
-            seed,
-            &format!("{p}.mlp.gate_proj"),
-            d.intermediate,
-            d.hidden,
-            false,
-        );
-        model.linear(
-            seed,
-            &format!("{p}.mlp.up_proj"),
-            d.intermediate,
-            d.hidden,
-            false,
-        );
-        model.linear(
-            seed,
-            &format!("{p}.mlp.down_proj"),
-            d.hidden,
-            d.intermediate,
-            false,
-        );
-    }
-    model.add(
-        seed,
-        &format!("{lm}.norm.weight"),
-        &[d.hidden],
-        Init::NormWeight,
+        "model.llm_backbone.llm.model",
+        vocab_rows,
+        d.hidden,
+        d.layers,
+        d.intermediate,
     );
     model.linear(
         seed,

@@ -170,20 +170,9 @@ impl DitBlock {
         cfg: &DitConfig,
     ) -> Result<Self, ModelError> {
         let (h, m) = (cfg.hidden, cfg.mlp_hidden);
-        let qkv_name = format!("{prefix}.attn.qkv.weight");
-        let bias_name = format!("{prefix}.attn.qkv.bias");
-        ckpt.weight(&qkv_name, &[3 * h, h])?;
-        ckpt.weight(&bias_name, &[3 * h])?;
-        let (w, b) = (ckpt.get(&qkv_name)?, ckpt.get(&bias_name)?);
-        let third = |i: usize| -> Result<Linear, ModelError> {
-            let rows = i * h..(i + 1) * h;
-            let wi = param::from_tensor(&qkv_name, w.narrow_rows(rows.clone())?, Role::Linear)?;
-            let bi = param::from_tensor(&bias_name, b.narrow_rows(rows)?, Role::Values)?;
-            Ok(Linear::from_weights(wi, Some(bi)))
-        };
         Ok(Self {
             index,
-            qkv: [third(0)?, third(1)?, third(2)?],
+            qkv: Linear::load_fused_qkv(ckpt, &format!("{prefix}.attn.qkv"), h)?,
             proj: Linear::load(ckpt, &format!("{prefix}.attn.proj"), h, h, true)?,
             fc1: Linear::load(ckpt, &format!("{prefix}.mlp.fc1"), m, h, true)?,
             fc2: Linear::load(ckpt, &format!("{prefix}.mlp.fc2"), h, m, true)?,

@@ -17,7 +17,7 @@
 
 use std::path::Path;
 
-use ecovla_nn::demo::{self, name_seed, vit, Init, TensorSet};
+use ecovla_nn::demo::{self, name_seed, vit, TensorSet};
 use ecovla_nn::openvla::DatasetStatistics;
 use ecovla_nn::sampling::SplitMix64;
 use ecovla_nn::LoadError;
@@ -187,63 +187,14 @@ pub fn write_demo(dir: &Path, seed: u64, d: &DemoDims) -> Result<OftCheckpoint, 
     model.linear(seed, "projector.fc1", 4 * fused, fused, true);
     model.linear(seed, "projector.fc2", d.hidden, 4 * fused, true);
     model.linear(seed, "projector.fc3", d.hidden, d.hidden, true);
-    let lm = crate::llm::LLM_PREFIX;
-    model.add(
+    demo::llama(
+        &mut model,
         seed,
-        &format!("{lm}.embed_tokens.weight"),
-        &[vocab_rows, d.hidden],
-        Init::Unit,
-    );
-    for l in 0..d.layers {
-        let p = format!("{lm}.layers.{l}");
-        model.add(
-            seed,
-            &format!("{p}.input_layernorm.weight"),
-            &[d.hidden],
-            Init::NormWeight,
-        );
-        for n in ["q_proj", "k_proj", "v_proj", "o_proj"] {
-            model.linear(
-                seed,
-                &format!("{p}.self_attn.{n}"),
-                d.hidden,
-                d.hidden,
-                false,
-            );
-        }
-        model.add(
-            seed,
-            &format!("{p}.post_attention_layernorm.weight"),
-            &[d.hidden],
-            Init::NormWeight,
-        );
-        model.linear(
-            seed,
-            &format!("{p}.mlp.gate_proj"),
-            d.intermediate,
-            d.hidden,
-            false,
-        );
-        model.linear(
-            seed,
-            &format!("{p}.mlp.up_proj"),
-            d.intermediate,
-            d.hidden,
-            false,
-        );
-        model.linear(
-            seed,
-            &format!("{p}.mlp.down_proj"),
-            d.hidden,
-            d.intermediate,
-            false,
-        );
-    }
-    model.add(
-        seed,
-        &format!("{lm}.norm.weight"),
-        &[d.hidden],
-        Init::NormWeight,
+        crate::llm::LLM_PREFIX,
+        vocab_rows,
+        d.hidden,
+        d.layers,
+        d.intermediate,
     );
     model.linear(seed, "language_model.lm_head", vocab_rows, d.hidden, false);
 

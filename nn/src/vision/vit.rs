@@ -336,17 +336,6 @@ impl VitBlock {
         cfg: &VitConfig,
     ) -> Result<Self, ModelError> {
         let (d, c) = (cfg.embed_dim, cfg.mlp_hidden);
-        let qkv_name = format!("{prefix}.attn.qkv.weight");
-        let bias_name = format!("{prefix}.attn.qkv.bias");
-        ckpt.weight(&qkv_name, &[3 * d, d])?;
-        ckpt.weight(&bias_name, &[3 * d])?;
-        let (qkv_w, qkv_b) = (ckpt.get(&qkv_name)?, ckpt.get(&bias_name)?);
-        let third = |i: usize| -> Result<Linear, ModelError> {
-            let rows = i * d..(i + 1) * d;
-            let w = param::from_tensor(&qkv_name, qkv_w.narrow_rows(rows.clone())?, Role::Linear)?;
-            let b = param::from_tensor(&bias_name, qkv_b.narrow_rows(rows)?, Role::Values)?;
-            Ok(Linear::from_weights(w, Some(b)))
-        };
         let ls = |name: &str| -> Result<Option<Weight>, ModelError> {
             cfg.layer_scale
                 .then(|| load_layer_scale(ckpt, &format!("{prefix}.{name}"), d))
@@ -355,7 +344,7 @@ impl VitBlock {
         Ok(Self {
             index,
             norm1: LayerNorm::load(ckpt, &format!("{prefix}.norm1"), d, cfg.ln_eps)?,
-            qkv: [third(0)?, third(1)?, third(2)?],
+            qkv: Linear::load_fused_qkv(ckpt, &format!("{prefix}.attn.qkv"), d)?,
             proj: Linear::load(ckpt, &format!("{prefix}.attn.proj"), d, d, true)?,
             ls1: ls("ls1")?,
             norm2: LayerNorm::load(ckpt, &format!("{prefix}.norm2"), d, cfg.ln_eps)?,
