@@ -14,6 +14,14 @@ fn fixtures() -> PathBuf {
     repo().join("adapters/openvla-oft/tests/fixtures")
 }
 
+/// max |a − b| over two tensors' values.
+fn max_abs_diff(a: &ecovla_kernels::Tensor, b: &ecovla_kernels::Tensor) -> f32 {
+    let (a, b) = (a.to_f32_vec().unwrap(), b.to_f32_vec().unwrap());
+    a.iter()
+        .zip(&b)
+        .fold(0.0f32, |m, (x, y)| m.max((x - y).abs()))
+}
+
 fn write_config(dir: &Path, text: &str) -> PathBuf {
     let path = dir.join("config.toml");
     std::fs::write(&path, text).unwrap();
@@ -62,12 +70,7 @@ fn forward_on_the_fixture_matches_the_pytorch_reference() {
             .unwrap()
             .iter()
             .fold(1.0f32, |m, v| m.max(v.abs()));
-        let err = g
-            .to_f32_vec()
-            .unwrap()
-            .iter()
-            .zip(w.to_f32_vec().unwrap())
-            .fold(0.0f32, |m, (a, b)| m.max((a - b).abs()));
+        let err = max_abs_diff(g, w);
         let tol = if name.starts_with("actions") {
             1e-4
         } else {
@@ -119,12 +122,7 @@ fn forward_with_noise_on_the_pi05_fixture_matches_lerobot() {
     for name in ["actions.normalized", "actions"] {
         let (g, w) = (got.get(name).unwrap(), want.get(name).unwrap());
         assert_eq!(g.shape(), w.shape(), "{name}");
-        let err = g
-            .to_f32_vec()
-            .unwrap()
-            .iter()
-            .zip(w.to_f32_vec().unwrap())
-            .fold(0.0f32, |m, (a, b)| m.max((a - b).abs()));
+        let err = max_abs_diff(g, w);
         assert!(err <= 1e-4, "{name}: max abs error {err} > 1e-4");
     }
 
@@ -352,12 +350,7 @@ fn cogact_forward_with_noise_matches_the_reference_and_the_demo_runs_every_comma
     for name in ["cognition", "actions.normalized", "actions"] {
         let (g, w) = (got.get(name).unwrap(), want.get(name).unwrap());
         assert_eq!(g.numel(), w.numel(), "{name}");
-        let err = g
-            .to_f32_vec()
-            .unwrap()
-            .iter()
-            .zip(w.to_f32_vec().unwrap())
-            .fold(0.0f32, |m, (a, b)| m.max((a - b).abs()));
+        let err = max_abs_diff(g, w);
         assert!(err <= 1e-4, "{name}: max abs error {err} > 1e-4");
     }
 

@@ -73,27 +73,20 @@ pub struct CogactBackbone {
     prompt_cache: Option<(String, Vec<i64>)>,
 }
 
-/// One tower's configuration: the `timm_model_args` extension, else the real id's sizes.
+/// One tower's configuration: the `timm_model_args` extension (`act_layer: null` is timm's
+/// exact GELU, as `VitConfig::from_timm_args` reads it), else the real id's sizes.
 fn vit_config(ckpt: &CogactCheckpoint, id: &str) -> Result<VitConfig, CogactError> {
-    let file = ckpt.files.config.clone();
-    let cfg = match ckpt.config.timm_args(id) {
-        Some(args) => {
-            let mut args = args.clone();
-            if let Some(obj) = args.as_object_mut() {
-                // `act_layer: null` is timm's default (exact GELU), which the block runs.
-                if obj.get("act_layer") == Some(&serde_json::Value::Null) {
-                    obj.remove("act_layer");
-                }
-            }
-            VitConfig::from_timm_args(id, &args).map_err(|e| LoadError::Key {
-                file,
+    match ckpt.config.timm_args(id) {
+        Some(args) => VitConfig::from_timm_args(id, args).map_err(|e| {
+            LoadError::Key {
+                file: ckpt.files.config.clone(),
                 key: format!("timm_model_args.{id}"),
                 detail: e.to_string(),
-            })?
-        }
-        None => VitConfig::from_timm_id(id).expect("the two Prismatic ids are known"),
-    };
-    Ok(cfg)
+            }
+            .into()
+        }),
+        None => Ok(VitConfig::from_timm_id(id).expect("the two Prismatic ids are known")),
+    }
 }
 
 /// The vision, projector and LLM of a release, prepared for `device`.

@@ -265,8 +265,6 @@ pub struct DitWorkspace {
     attn: Tensor,
     branch: Tensor,
     mlp: Tensor,
-    t_hidden: Tensor,
-    t_emb: Tensor,
     c: Tensor,
     x_emb: Tensor,
     out: Tensor,
@@ -346,55 +344,91 @@ impl Dit {
             .collect()
     }
 
-    /// The network's ε for `x_t` (`T × action_dim`) at model timestep `t`, once per row of
-    /// `z` (`n × cond_dim`, n = 1 or 2: `[cognition; uncondition]` for guidance), into
-    /// `out` (`n·T × action_dim`, sequence `s` at rows `s·T ..`).
+    /// `t_embedder(t)`, `1 × H`. It depends on the model timestep only, so a sampler
+    /// computes it once per timestep of its schedule, not once per call.
+    pub fn timestep_embedding(&self, device: &Device, t: usize) -> Result<Tensor, ModelError> {
+        let h = self.cfg.hidden;
+        let err = |what: &'static str| ModelError::kernel(format!("dit.{what}"));
+        let features = Tensor::from_f32(vec![1, FREQUENCY_DIM], &Self::timestep_features(t))?;
+        let mut hidden = Tensor::zeros(device, &[1, h])?;
+        let mut emb = Tensor::zeros(device, &[1, h])?;
+        self.t_mlp[0]
+            .forward(device, features.view(), None, hidden.view_mut())
+            .map_err(err("t_embedder.mlp.0"))?;
+        ops::activate(device, Activation::Silu, hidden.view_mut())
+            .map_err(err("t_embedder.act"))?;
+        self.t_mlp[1]
+            .forward(device, hidden.view(), None, emb.view_mut())
+            .map_err(err("t_embedder.mlp.2"))?;
+        Ok(emb)
+    }
+
+    /// `z_embedder(z)` of each condition row (`n × cond_dim` → `n × H` into `out`, n = 1 or
+    /// 2: `[cognition; uncondition]` for guidance). The conditions do not change over a
+    /// sample's steps, so a sampler embeds them once per sample.
+    pub fn embed_conditions(
+        &self,
+        device: &Device,
+        z: View<'_>,
+        out: &mut Tensor,
+    ) -> Result<(), ModelError> {
+        let (n, c) = (z.row_count(), self.cfg.cond_dim);
+        if z.cols() != c || n == 0 {
+            return Err(ModelError::Input {
+                what: "DiT conditions".into(),
+                expected: format!("n ≥ 1 rows × {c}"),
+                found: format!("{n} × {}", z.cols()),
+            });
+        }
+        out.resize(device, &[n, self.cfg.hidden])?;
+        self.z_embedder
+            .forward(device, z, None, out.view_mut())
+            .map_err(ModelError::kernel("dit.z_embedder"))
+    }
+
+    /// The network's ε for `x_t` (`T × action_dim`) given the timestep's embedding `t_emb`
+    /// (`1 × H`, [`Dit::timestep_embedding`]) and the embedded conditions `z_emb` (`n × H`,
+    /// [`Dit::embed_conditions`]), once per condition row, into `out` (`n·T × action_dim`,
+    /// sequence `s` at rows `s·T ..`).
     pub fn eps(
         &self,
         device: &Device,
-        t: usize,
+        t_emb: View<'_>,
+        z_emb: View<'_>,
         x_t: View<'_>,
-        z: View<'_>,
         ws: &mut DitWorkspace,
         out: ViewMut<'_>,
     ) -> Result<(), ModelError> {
         let cfg = &self.cfg;
         let (h, a, tok) = (cfg.hidden, cfg.action_dim, cfg.tokens());
-        let n = z.row_count();
-        if x_t.row_count() != cfg.horizon || x_t.cols() != a || z.cols() != cfg.cond_dim || n == 0 {
+        let n = z_emb.row_count();
+        if x_t.row_count() != cfg.horizon
+            || x_t.cols() != a
+            || z_emb.cols() != h
+            || t_emb.shape() != (1, h)
+            || n == 0
+        {
             return Err(ModelError::Input {
                 what: "DiT input".into(),
                 expected: format!(
-                    "x_t {} × {a} and conditions n × {}",
-                    cfg.horizon, cfg.cond_dim
+                    "x_t {} × {a}, a 1 × {h} timestep embedding and n × {h} conditions",
+                    cfg.horizon
                 ),
                 found: format!(
-                    "x_t {} × {}, conditions {n} × {}",
+                    "x_t {} × {}, timestep {:?}, conditions {n} × {}",
                     x_t.row_count(),
                     x_t.cols(),
-                    z.cols()
+                    t_emb.shape(),
+                    z_emb.cols()
                 ),
             });
         }
         let err = |what: &'static str| ModelError::kernel(format!("dit.{what}"));
-        // c = t_embedder(t) + z_embedder(z), one row per sequence.
-        let features = Tensor::from_f32(vec![1, FREQUENCY_DIM], &Self::timestep_features(t))?;
-        ws.t_hidden.resize(device, &[1, h])?;
-        ws.t_emb.resize(device, &[1, h])?;
+        // c = z_embedder(z) + t_embedder(t), one row per sequence.
         ws.c.resize(device, &[n, h])?;
-        self.t_mlp[0]
-            .forward(device, features.view(), None, ws.t_hidden.view_mut())
-            .map_err(err("t_embedder.mlp.0"))?;
-        ops::activate(device, Activation::Silu, ws.t_hidden.view_mut())
-            .map_err(err("t_embedder.act"))?;
-        self.t_mlp[1]
-            .forward(device, ws.t_hidden.view(), None, ws.t_emb.view_mut())
-            .map_err(err("t_embedder.mlp.2"))?;
-        self.z_embedder
-            .forward(device, z, None, ws.c.view_mut())
-            .map_err(err("z_embedder"))?;
+        ops::copy(device, z_emb, ws.c.view_mut()).map_err(err("c"))?;
         for s in 0..n {
-            ops::add(device, ws.c.rows_mut(s..s + 1)?, ws.t_emb.view()).map_err(err("c"))?;
+            ops::add(device, ws.c.rows_mut(s..s + 1)?, t_emb).map_err(err("c"))?;
         }
         // X = [c; x_embedder(x_t)] + positional_embedding, per sequence.
         ws.x_emb.resize(device, &[cfg.horizon, h])?;
@@ -446,18 +480,23 @@ impl Dit {
         Ok(())
     }
 
-    /// FLOPs of one [`Dit::eps`] call over `n` sequences.
+    /// FLOPs of one [`Dit::eps`] call over `n` sequences (the timestep and condition
+    /// embeddings are not part of it).
     pub fn flops(&self, n: usize) -> u64 {
         let cfg = &self.cfg;
         let (h, tok) = (cfg.hidden, cfg.tokens());
         let rows = n * tok;
-        let embed = linear_flops(1, FREQUENCY_DIM, h)
-            + linear_flops(1, h, h)
-            + linear_flops(n, cfg.cond_dim, h)
-            + linear_flops(cfg.horizon, cfg.action_dim, h);
+        let embed = linear_flops(cfg.horizon, cfg.action_dim, h) + (n * h) as u64;
         let block = n as u64 * layer_flops(&cfg.layer_shape(), tok, tok, cfg.heads, cfg.mlp_hidden)
             + 2 * (rows * h) as u64; // the residual adds
         embed + block * cfg.depth as u64 + linear_flops(rows, h, cfg.action_dim)
+    }
+}
+
+impl Dit {
+    /// FLOPs of [`Dit::embed_conditions`] over `n` conditions.
+    pub fn condition_flops(&self, n: usize) -> u64 {
+        linear_flops(n, self.cfg.cond_dim, self.cfg.hidden)
     }
 }
 

@@ -58,28 +58,30 @@ impl AdaptiveEnsemble {
         let dim = chunk.dim;
         self.history.push_back(chunk);
         let n = self.history.len();
-        // preds[i]: the chunk i positions back from the oldest kept, at offset n−1−i.
-        let pick = |c: &ActionChunk, k: usize, normalized: bool| -> Vec<f64> {
-            let src = if normalized {
-                &c.normalized
-            } else {
-                &c.actions
-            };
-            src[k * dim..(k + 1) * dim]
+        // preds[i]: the i-th kept chunk (oldest first) at offset n−1−i, as f64.
+        let preds = |normalized: bool| -> Vec<Vec<f64>> {
+            self.history
                 .iter()
-                .map(|&v| v as f64)
+                .enumerate()
+                .map(|(i, c)| {
+                    let src = if normalized {
+                        &c.normalized
+                    } else {
+                        &c.actions
+                    };
+                    let k = n - 1 - i;
+                    src[k * dim..(k + 1) * dim]
+                        .iter()
+                        .map(|&v| v as f64)
+                        .collect()
+                })
                 .collect()
         };
-        let preds: Vec<Vec<f64>> = self
-            .history
-            .iter()
-            .enumerate()
-            .map(|(i, c)| pick(c, n - 1 - i, false))
-            .collect();
-        let reference = &preds[n - 1];
+        let (actions, normalized) = (preds(false), preds(true));
+        let reference = &actions[n - 1];
         let norm = |v: &[f64]| v.iter().map(|x| x * x).sum::<f64>().sqrt();
         let ref_norm = norm(reference);
-        let weights: Vec<f64> = preds
+        let weights: Vec<f64> = actions
             .iter()
             .map(|p| {
                 let dot: f64 = p.iter().zip(reference).map(|(a, b)| a * b).sum();
@@ -87,10 +89,9 @@ impl AdaptiveEnsemble {
             })
             .collect();
         let total: f64 = weights.iter().sum();
-        let combine = |normalized: bool| -> Vec<f32> {
+        let combine = |preds: &[Vec<f64>]| -> Vec<f32> {
             let mut out = vec![0.0f64; dim];
-            for (i, (c, w)) in self.history.iter().zip(&weights).enumerate() {
-                let p = pick(c, n - 1 - i, normalized);
+            for (p, w) in preds.iter().zip(&weights) {
                 for (o, v) in out.iter_mut().zip(p) {
                     *o += (w / total) * v;
                 }
@@ -100,8 +101,8 @@ impl AdaptiveEnsemble {
         ActionChunk {
             horizon: 1,
             dim,
-            actions: combine(false),
-            normalized: combine(true),
+            actions: combine(&actions),
+            normalized: combine(&normalized),
         }
     }
 }

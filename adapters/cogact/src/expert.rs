@@ -84,6 +84,11 @@ pub struct CogactExpert {
     ensemble: Option<AdaptiveEnsemble>,
     /// `[cognition; uncondition]` (or the cognition alone without guidance).
     conditions: Tensor,
+    /// Their embeddings, once per sample.
+    embedded: Tensor,
+    /// `t_embedder(t)` of each sampling step (depends on the schedule only; filled on the
+    /// first sample, once the weights are prepared).
+    timestep_embeddings: Vec<Tensor>,
     pair: Tensor,
     ws: DitWorkspace,
     last: Option<Trace>,
@@ -133,6 +138,8 @@ impl CogactExpert {
             bounds,
             ensemble,
             conditions: Tensor::default(),
+            embedded: Tensor::default(),
+            timestep_embeddings: Vec::new(),
             pair: Tensor::default(),
             ws: DitWorkspace::default(),
             last: None,
@@ -181,46 +188,65 @@ impl CogactExpert {
             )
             .map_err(ModelError::kernel("cogact.uncondition"))?;
         }
+        self.dit
+            .embed_conditions(&device, self.conditions.view(), &mut self.embedded)?;
+        if self.timestep_embeddings.is_empty() {
+            self.timestep_embeddings = self
+                .sampler
+                .schedule()
+                .sampling_order()
+                .map(|(_, t)| self.dit.timestep_embedding(&device, t))
+                .collect::<Result<_, _>>()?;
+        }
         self.pair.resize(&device, &[n * t_len, a])?;
         let mut x = Tensor::from_f32(vec![t_len, a], &noise)?;
         let mut trace = Trace {
             noise,
             ..Trace::default()
         };
-        let (dit, guidance, ws, pair, conditions) = (
+        let (dit, guidance, ws, pair, embedded, t_embs) = (
             &self.dit,
             self.guidance,
             &mut self.ws,
             &mut self.pair,
-            &self.conditions,
+            &self.embedded,
+            &self.timestep_embeddings,
         );
-        self.sampler.sample(&device, &mut x, |s, t, x_t, mut eps| {
-            trace.xs.extend(
-                x_t.to_f32_vec()
-                    .map_err(ModelError::kernel("cogact.trace"))?,
-            );
-            dit.eps(&device, t, x_t, conditions.view(), ws, pair.view_mut())?;
-            if n == 2 {
-                guidance.combine_pair(&device, pair.view(), eps.reborrow())?;
-            } else {
-                ops::copy(&device, pair.view(), eps.reborrow())
-                    .map_err(ModelError::kernel("cogact.eps"))?;
-            }
-            if s == 0 {
-                let p = pair.to_f32_vec()?;
-                trace.eps_cond_first = p[..t_len * a].to_vec();
-                trace.eps_uncond_first = if n == 2 {
-                    p[t_len * a..].to_vec()
+        self.sampler
+            .sample(&device, &mut x, |s, _t, x_t, mut eps| {
+                trace.xs.extend(
+                    x_t.to_f32_vec()
+                        .map_err(ModelError::kernel("cogact.trace"))?,
+                );
+                dit.eps(
+                    &device,
+                    t_embs[s].view(),
+                    embedded.view(),
+                    x_t,
+                    ws,
+                    pair.view_mut(),
+                )?;
+                if n == 2 {
+                    guidance.combine_pair(&device, pair.view(), eps.reborrow())?;
                 } else {
-                    Vec::new()
-                };
-                trace.eps_first = eps
-                    .as_view()
-                    .to_f32_vec()
-                    .map_err(ModelError::kernel("cogact.trace"))?;
-            }
-            Ok(())
-        })?;
+                    ops::copy(&device, pair.view(), eps.reborrow())
+                        .map_err(ModelError::kernel("cogact.eps"))?;
+                }
+                if s == 0 {
+                    let p = pair.to_f32_vec()?;
+                    trace.eps_cond_first = p[..t_len * a].to_vec();
+                    trace.eps_uncond_first = if n == 2 {
+                        p[t_len * a..].to_vec()
+                    } else {
+                        Vec::new()
+                    };
+                    trace.eps_first = eps
+                        .as_view()
+                        .to_f32_vec()
+                        .map_err(ModelError::kernel("cogact.trace"))?;
+                }
+                Ok(())
+            })?;
         trace.xs.extend(x.to_f32_vec()?);
         Ok(trace)
     }
@@ -278,10 +304,11 @@ impl ActionExpert for CogactExpert {
 
     fn flops(&self, _: &CogactHidden) -> u64 {
         let cfg = self.dit.config();
-        let per_step = self.dit.flops(self.sequences())
+        let n = self.sequences();
+        let per_step = self.dit.flops(n)
             + 3 * (cfg.horizon * cfg.action_dim) as u64 // guidance
             + 6 * (cfg.horizon * cfg.action_dim) as u64; // the DDIM update
-        per_step * self.sampler.schedule().len() as u64
+        self.dit.condition_flops(n) + per_step * self.sampler.schedule().len() as u64
     }
 
     fn reset(&mut self, seed: u64) {

@@ -208,13 +208,17 @@ fn cogact_base_flops(seq: usize) -> (u64, u64, u64) {
     let vision =
         vit(1024, 16, 4096, 261, 23, true) + vit(1152, 16, 4304, 256, 26, false) + projector;
     let dit = shape(768, 12, 3072, MlpKind::Plain, false);
-    let per_call = linear_flops(1, 256, 768)
-        + linear_flops(1, 768, 768)
-        + linear_flops(2, 4096, 768)
-        + linear_flops(16, 7, 768)
+    // Per DDIM step (the timestep embeddings are computed once per schedule, the
+    // conditions once per sample).
+    let per_call = linear_flops(16, 7, 768)
+        + 2 * 768
         + 12 * (2 * layer_flops(&dit, 17, 17, 12, 3072) + 2 * 34 * 768)
         + linear_flops(34, 768, 7);
-    (vision, llm, 10 * (per_call + 9 * 16 * 7))
+    (
+        vision,
+        llm,
+        linear_flops(2, 4096, 768) + 10 * (per_call + 9 * 16 * 7),
+    )
 }
 
 /// The bench model's LLM share of the step FLOPs is within ±3 points of the full-size
