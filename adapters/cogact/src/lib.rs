@@ -189,7 +189,9 @@ pub fn build_model(
     };
     let ensemble = ensemble_for(config, &key);
     let mut expert = CogactExpert::new(device, dit, settings, bounds, ensemble, config.model.seed)?;
-    prepare(&mut expert, device, Packing::InPlace)?;
+    // The DiT is never pruned and runs ddim_steps × its blocks per chunk on 2 × 17 rows:
+    // its weights are packed once here instead of on every call.
+    prepare(&mut expert, device, Packing::Pack)?;
     backbone.set_expert_dims(vec![
         ("dit_hidden".into(), dit_cfg.hidden),
         ("dit_depth".into(), dit_cfg.depth),

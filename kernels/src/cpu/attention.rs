@@ -220,8 +220,17 @@ pub struct PackedKv {
     d: usize,
     sk: usize,
     n_tiles: usize,
+    /// Keys a tile holds ([`tile_keys`]).
+    bk: usize,
     kp: Vec<f32>,
     vp: Vec<f32>,
+}
+
+/// Keys per tile for `sk` keys: `BK`, or all of them (rounded up to whole `mr` key
+/// panels) when they are fewer — so a short sequence (a DiT's 17 tokens) packs, zeroes
+/// and multiplies 18 keys, not 96.
+fn tile_keys(sk: usize, mr: usize) -> usize {
+    BK.min(sk.next_multiple_of(mr)).max(mr)
 }
 
 impl PackedKv {
@@ -261,25 +270,27 @@ impl PackedKv {
         let mr = MicroKernel::for_isa(cpu.isa()).mr;
         debug_assert!(BK.is_multiple_of(mr));
         let dpad = d.next_multiple_of(mr);
-        let n_tiles = sk.div_ceil(BK);
-        let mut kp = vec![0.0f32; n_kv * n_tiles * BK * d];
-        let mut vp = vec![0.0f32; n_kv * n_tiles * BK * dpad];
+        let bk = tile_keys(sk, mr);
+        let n_tiles = sk.div_ceil(bk);
+        let mut kp = vec![0.0f32; n_kv * n_tiles * bk * d];
+        let mut vp = vec![0.0f32; n_kv * n_tiles * bk * dpad];
         // One key tile of one slot: its K panels and its V panels.
         let pack = |(idx, (kdst, vdst)): (usize, (&mut [f32], &mut [f32]))| {
-            let (slot, j0) = (idx / n_tiles, (idx % n_tiles) * BK);
-            for jj in 0..(sk - j0).min(BK) {
+            let (slot, j0) = (idx / n_tiles, (idx % n_tiles) * bk);
+            for jj in 0..(sk - j0).min(bk) {
                 let at = (j0 + jj) * kv_stride + slot * d;
-                let kpanel = &mut kdst[(jj / mr) * d * mr..];
+                let kpanel = &mut kdst[(jj / mr) * d * mr + jj % mr..];
                 for (c, &x) in k[at..at + d].iter().enumerate() {
-                    kpanel[c * mr + jj % mr] = x;
+                    kpanel[c * mr] = x;
                 }
-                for (c, &x) in v[at..at + d].iter().enumerate() {
-                    vdst[((c / mr) * BK + jj) * mr + c % mr] = x;
+                let (src, dst) = (&v[at..at + d], &mut vdst[jj * mr..]);
+                for (cr, vals) in src.chunks(mr).enumerate() {
+                    dst[cr * bk * mr..][..vals.len()].copy_from_slice(vals);
                 }
             }
         };
-        let kchunks = kp.chunks_mut(BK * d);
-        let vchunks = vp.chunks_mut(BK * dpad);
+        let kchunks = kp.chunks_mut(bk * d);
+        let vchunks = vp.chunks_mut(bk * dpad);
         if cpu.threads() > 1 && n_kv * n_tiles > 1 && k.len() >= 16_384 {
             let tiles: Vec<_> = kchunks.zip(vchunks).enumerate().collect();
             cpu.pool().install(|| tiles.into_par_iter().for_each(pack));
@@ -292,6 +303,7 @@ impl PackedKv {
             d,
             sk,
             n_tiles,
+            bk,
             kp,
             vp,
         })
@@ -410,23 +422,40 @@ fn attend(
             })
         })
         .collect();
-    let results: Vec<Vec<f32>> = if cpu.threads() > 1 && panels.len() > 1 {
-        cpu.pool()
-            .install(|| panels.par_iter().map(|b| plan.panel(b)).collect())
-    } else {
-        panels.iter().map(|b| plan.panel(b)).collect()
+    let dst = OutRows(out.as_mut_ptr());
+    let run = |st: &mut PanelState, b: &RowPanel<'_>| {
+        // SAFETY: `out` holds sq × q_stride floats (checked above); the panels' rows are
+        // distinct (query, head) pairs, so no two panels write the same output row.
+        unsafe { plan.panel(b, st, dst) }
     };
-    for (b, rows) in panels.iter().zip(&results) {
-        for (r, row) in b.rows.clone().zip(rows.chunks_exact(d)) {
-            let (i, p) = b.row(r);
-            out[i * q_stride + p * d..][..d].copy_from_slice(row);
-        }
+    let macs = 2 * sq * sk * q_stride;
+    if cpu.threads() > 1 && panels.len() > 1 && macs >= PARALLEL_MIN_MACS {
+        cpu.pool().install(|| {
+            panels
+                .par_iter()
+                .for_each_init(|| PanelState::new(ker.nr, plan.dpad), run)
+        });
+    } else {
+        let mut st = PanelState::new(ker.nr, plan.dpad);
+        panels.iter().for_each(|b| run(&mut st, b));
     }
     if let Some(e) = energy {
         channel_energy(cpu, out, e)?;
     }
     Ok(())
 }
+
+/// Below this many multiply-adds (both products) a call runs on the calling thread: waking
+/// a worker costs more than a DiT's 17-token attention.
+const PARALLEL_MIN_MACS: usize = 1 << 17;
+
+/// The output rows of one call, written by the panels (each row by exactly one panel).
+#[derive(Clone, Copy)]
+struct OutRows(*mut f32);
+// SAFETY: panels write disjoint rows of the output; see `attend`.
+unsafe impl Send for OutRows {}
+// SAFETY: as above.
+unsafe impl Sync for OutRows {}
 
 /// At most `nr` rows of kv slot `slot`; row `r` is query `r / heads.len()` of present
 /// head `heads[r % heads.len()]`.
@@ -505,53 +534,60 @@ impl Plan<'_> {
             }
     }
 
-    /// The normalized output rows of one panel, `rows.len() × d`.
-    fn panel(&self, b: &RowPanel<'_>) -> Vec<f32> {
-        let (d, dpad, nr) = (self.d, self.dpad, self.ker.nr);
+    /// Computes one panel and writes its normalized rows into `out`.
+    ///
+    /// # Safety
+    /// `out` points to `sq × q_stride` writable floats, and no other panel of this call
+    /// runs with the same rows.
+    unsafe fn panel(&self, b: &RowPanel<'_>, ps: &mut PanelState, out: OutRows) {
+        let (d, nr) = (self.d, self.ker.nr);
         let rows = b.rows.len();
+        ps.reset();
         // (scale·Q)ᵀ as a B micro-panel of depth d (columns past the panel's rows are zero).
-        let mut qb = vec![0.0f32; d * nr];
         for n in 0..rows {
             let (i, p) = b.row(b.rows.start + n);
+            ps.queries.push(i);
             let src = &self.q[i * self.q_stride + p * d..][..d];
             for (c, &x) in src.iter().enumerate() {
-                qb[c * nr + n] = x * self.scale;
+                ps.qb[c * nr + n] = x * self.scale;
             }
         }
-        let mut ps = PanelState {
-            queries: (0..rows).map(|n| b.row(b.rows.start + n).0).collect(),
-            qb,
-            st: ColumnSoftmax::new(nr),
-            acc: vec![0.0f32; dpad * nr],
-            s: vec![0.0f32; BK * nr],
-        };
         let kend = self.key_end(ps.queries[rows - 1] + 1);
         for &(seg, first) in &self.segments {
-            let kp = &seg.kp[b.slot * seg.n_tiles * BK * d..];
-            let vp = &seg.vp[b.slot * seg.n_tiles * BK * dpad..];
+            let bk = seg.bk;
+            let kp = &seg.kp[b.slot * seg.n_tiles * bk * d..];
+            let vp = &seg.vp[b.slot * seg.n_tiles * bk * self.dpad..];
             let seg_end = kend.saturating_sub(first).min(seg.sk);
-            for t0 in (0..seg_end).step_by(BK) {
-                let nk = (seg_end - t0).min(BK);
-                let (kt, vt) = (&kp[t0 * d..][..BK * d], &vp[t0 * dpad..][..BK * dpad]);
-                self.tile(&mut ps, first + t0, nk, kt, vt);
+            for t0 in (0..seg_end).step_by(bk) {
+                let nk = (seg_end - t0).min(bk);
+                let kt = &kp[t0 * d..][..bk * d];
+                let vt = &vp[t0 * self.dpad..][..bk * self.dpad];
+                self.tile(ps, first + t0, nk, bk, kt, vt);
             }
         }
-        let mut out = vec![0.0f32; rows * d];
-        for (n, o) in out.chunks_exact_mut(d).enumerate() {
+        for n in 0..rows {
+            let (i, p) = b.row(b.rows.start + n);
+            // SAFETY: row (i, p) lies inside `out` and belongs to this panel only
+            // (caller contract).
+            let o =
+                unsafe { std::slice::from_raw_parts_mut(out.0.add(i * self.q_stride + p * d), d) };
             let l = ps.st.l[n];
             if l > 0.0 {
                 let inv = 1.0 / l;
                 for (c, o) in o.iter_mut().enumerate() {
                     *o = ps.acc[c * nr + n] * inv;
                 }
-            } // else no admissible key: the row stays zero
+            } else {
+                o.fill(0.0); // no admissible key
+            }
         }
-        out
     }
 
-    /// One tile of `nk` keys starting at key `j0`, packed as `kt` and `vt` (one tile of
-    /// [`PackedKv`]'s layouts): `Sᵀ`, the softmax update, `accᵀ += Vᵀ · Pᵀ`.
-    fn tile(&self, ps: &mut PanelState, j0: usize, nk: usize, kt: &[f32], vt: &[f32]) {
+    /// One tile of `nk ≤ bk` keys starting at key `j0`, packed as `kt` and `vt` (one tile
+    /// of [`PackedKv`]'s layouts, `bk` keys a tile): `Sᵀ`, the softmax update,
+    /// `accᵀ += Vᵀ · Pᵀ`.
+    #[allow(clippy::too_many_arguments)]
+    fn tile(&self, ps: &mut PanelState, j0: usize, nk: usize, bk: usize, kt: &[f32], vt: &[f32]) {
         let (ker, d, dpad) = (self.ker, self.d, self.dpad);
         let (mr, nr) = (ker.mr, ker.nr);
         for kr in 0..nk.div_ceil(mr) {
@@ -581,13 +617,13 @@ impl Plan<'_> {
         }
         ps.st.update(self.lanes, s, &mut ps.acc);
         for cr in 0..dpad / mr {
-            // SAFETY: channel panel `cr` of the tile holds BK ≥ nk rows of mr floats; `s`
+            // SAFETY: channel panel `cr` of the tile holds bk ≥ nk rows of mr floats; `s`
             // is a full B panel of depth nk; the mr × nr tile at row cr·mr of `acc`
             // (dpad × nr) lies inside it.
             unsafe {
                 (ker.run)(
                     nk,
-                    vt[cr * BK * mr..].as_ptr(),
+                    vt[cr * bk * mr..].as_ptr(),
                     s.as_ptr(),
                     ps.acc.as_mut_ptr().add(cr * mr * nr),
                     nr,
@@ -599,16 +635,38 @@ impl Plan<'_> {
 }
 
 /// What one row panel carries across key tiles.
+/// Allocated once per worker and reset per panel.
 struct PanelState {
     /// The query index of each of the panel's rows.
     queries: Vec<usize>,
-    /// `(scale·Q)ᵀ`: a B micro-panel of depth d.
+    /// `(scale·Q)ᵀ`: a B micro-panel of depth d (`dpad × nr` allocated).
     qb: Vec<f32>,
     st: ColumnSoftmax,
     /// `accᵀ`: `dpad × nr`.
     acc: Vec<f32>,
     /// One tile of scores `Sᵀ` (then `Pᵀ`): `BK × nr`.
     s: Vec<f32>,
+}
+
+impl PanelState {
+    fn new(nr: usize, dpad: usize) -> Self {
+        Self {
+            queries: Vec::with_capacity(nr),
+            qb: vec![0.0; dpad * nr],
+            st: ColumnSoftmax::new(nr),
+            acc: vec![0.0; dpad * nr],
+            s: vec![0.0; BK * nr],
+        }
+    }
+
+    /// The state before a panel's first key tile (`s` needs no reset: each tile writes
+    /// the rows it reads).
+    fn reset(&mut self) {
+        self.queries.clear();
+        self.qb.fill(0.0);
+        self.acc.fill(0.0);
+        self.st.reset();
+    }
 }
 
 /// The vector width of the online softmax, chosen once per call from the context's ISA.
@@ -645,6 +703,12 @@ impl ColumnSoftmax {
             l: vec![0.0; nr],
             corr: vec![0.0; nr],
         }
+    }
+
+    fn reset(&mut self) {
+        self.m.fill(f32::NEG_INFINITY);
+        self.l.fill(0.0);
+        self.corr.fill(0.0);
     }
 
     /// One key tile: `s` holds `nk` rows of scores for the `nr` columns (`−inf`: masked).
