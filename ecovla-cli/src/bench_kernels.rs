@@ -98,6 +98,8 @@ impl Case {
 struct Report {
     threads: usize,
     isa: String,
+    /// The machine (`ecovla devices`' CPU entry), so a figure names where it came from.
+    cpu: crate::devices::CpuEntry,
     cases: Vec<Case>,
 }
 
@@ -540,12 +542,14 @@ pub fn run(args: &BenchKernelsArgs) -> Result<()> {
     let cpu = Cpu::new(args.threads);
     let sh = shapes(args.quick);
     let mut plans = plan(args, &sh);
+    let info = ecovla_kernels::cpu::CpuInfo::detect();
     println!(
-        "ecovla bench kernels: {} threads, isa {}, {} cases, median of {} runs",
+        "ecovla bench kernels: {} threads, isa {}, {} cases, median of {} runs\ncpu: {}",
         cpu.threads(),
         cpu.isa(),
         plans.len(),
-        args.runs.max(1)
+        args.runs.max(1),
+        info.summary()
     );
     let header = format!(
         "{:<9} {:<10} {:>4} {:>6} {:>6} {:<5} {:<5} {:>4} {:>10} {:>8}  relative: median/min",
@@ -595,6 +599,7 @@ pub fn run(args: &BenchKernelsArgs) -> Result<()> {
     let report = Report {
         threads: cpu.threads(),
         isa: cpu.isa().to_string(),
+        cpu: crate::devices::CpuEntry::new(&info, &cpu),
         cases: done,
     };
     if let Some(path) = &args.json {
@@ -643,6 +648,8 @@ mod tests {
         std::fs::remove_file(&path).ok();
         assert_eq!(v["threads"], 2);
         assert!(v["isa"].is_string());
+        assert!(v["cpu"]["model_name"].is_string());
+        assert_eq!(v["cpu"]["isa"], v["isa"]);
         let cases = v["cases"].as_array().unwrap();
         // 3 GEMM shapes × 2 dtypes × (3 dense + 4 sparse) + 2 dtypes × 3 gated cases
         // + 2 attention shapes × 3 cases.

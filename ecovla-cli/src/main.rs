@@ -3,6 +3,7 @@
 mod bench_kernels;
 mod bench_policy;
 mod calibrate;
+mod devices;
 mod episode_source;
 mod forward;
 mod models;
@@ -42,6 +43,9 @@ enum Command {
     Bench(BenchArgs),
     /// List the model adapters this build can run.
     Models(models::ModelsArgs),
+    /// The compute devices this build can run on: the CPU (name, SIMD features, caches, the
+    /// instruction set and thread count the kernels use).
+    Devices(devices::DevicesArgs),
     /// A run's JSON (and its pruning dump, a benchmark) as one self-contained HTML page:
     /// trigger timeline, stage latencies, kept-group maps, pattern overlap, speedups.
     Report(report::ReportArgs),
@@ -77,6 +81,7 @@ fn main() -> std::process::ExitCode {
         }) => bench_kernels::run(args),
         Command::Bench(BenchArgs { policy, .. }) => bench_policy::run(policy),
         Command::Models(args) => models::run(args),
+        Command::Devices(args) => devices::run(args),
         Command::Report(args) => report::run(args),
     };
     match result {

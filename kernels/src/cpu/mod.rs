@@ -8,6 +8,7 @@ pub mod attention;
 mod context;
 pub mod elementwise;
 pub mod gemm;
+mod info;
 pub mod norm;
 pub mod patch_embed;
 pub mod reduce;
@@ -20,3 +21,4 @@ pub use gemm::{
     gated_mlp, gated_mlp_packed, gemm, gemm_packed, mlp_block, transpose, GateActivation,
     MlpWeights, OwnedMat, PackedWeight, WeightOperand,
 };
+pub use info::{CacheLevel, CpuInfo};

@@ -1,0 +1,115 @@
+//! `ecovla devices`: what this build can compute on. Today that is the CPU; the entry names
+//! the machine as `lscpu` does, so that benchmark figures can quote it.
+
+use std::path::PathBuf;
+
+use ecovla_kernels::cpu::{Cpu, CpuInfo};
+use serde::Serialize;
+
+#[derive(clap::Args, Debug)]
+pub struct DevicesArgs {
+    /// Worker threads the kernels would use (default: ECOVLA_THREADS, else one per logical
+    /// CPU).
+    #[arg(long)]
+    pub threads: Option<usize>,
+    /// Also write the list as JSON.
+    #[arg(long)]
+    pub json: Option<PathBuf>,
+}
+
+#[derive(Serialize, Debug, Clone)]
+pub struct CacheEntry {
+    level: u8,
+    kind: &'static str,
+    size_bytes: usize,
+    shared_by: usize,
+}
+
+/// The CPU as the kernels see it.
+#[derive(Serialize, Debug, Clone)]
+pub struct CpuEntry {
+    model_name: String,
+    vendor: String,
+    family: u32,
+    model: u32,
+    logical_cpus: usize,
+    features: Vec<&'static str>,
+    caches: Vec<CacheEntry>,
+    /// The instruction set the kernels run with and their worker threads.
+    isa: String,
+    threads: usize,
+}
+
+impl CpuEntry {
+    pub fn new(info: &CpuInfo, cpu: &Cpu) -> Self {
+        Self {
+            model_name: info.model_name.clone(),
+            vendor: info.vendor.clone(),
+            family: info.family,
+            model: info.model,
+            logical_cpus: info.logical_cpus,
+            features: info.features.clone(),
+            caches: info
+                .caches
+                .iter()
+                .map(|c| CacheEntry {
+                    level: c.level,
+                    kind: c.kind,
+                    size_bytes: c.size_bytes,
+                    shared_by: c.shared_by,
+                })
+                .collect(),
+            isa: cpu.isa().to_string(),
+            threads: cpu.threads(),
+        }
+    }
+}
+
+#[derive(Serialize)]
+struct Devices {
+    cpu: CpuEntry,
+}
+
+pub fn run(args: &DevicesArgs) -> anyhow::Result<()> {
+    let info = CpuInfo::detect();
+    let cpu = Cpu::new(args.threads);
+    println!("cpu: {}", info.summary());
+    println!(
+        "     kernels run {} on {} thread(s)",
+        cpu.isa(),
+        cpu.threads()
+    );
+    if let Some(path) = &args.json {
+        let devices = Devices {
+            cpu: CpuEntry::new(&info, &cpu),
+        };
+        let text = serde_json::to_string_pretty(&devices)?;
+        std::fs::write(path, text + "\n")
+            .map_err(|e| anyhow::anyhow!("writing {}: {e}", path.display()))?;
+    }
+    Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn the_json_names_the_cpu_its_features_and_the_kernels_isa() {
+        let dir = tempfile::tempdir().unwrap();
+        let path = dir.path().join("devices.json");
+        run(&DevicesArgs {
+            threads: Some(2),
+            json: Some(path.clone()),
+        })
+        .unwrap();
+        let v: serde_json::Value =
+            serde_json::from_str(&std::fs::read_to_string(&path).unwrap()).unwrap();
+        let cpu = &v["cpu"];
+        assert!(!cpu["model_name"].as_str().unwrap().is_empty());
+        assert_eq!(cpu["threads"], 2);
+        assert_eq!(cpu["isa"], ecovla_kernels::Isa::detect().name());
+        assert!(cpu["features"].is_array());
+        assert!(cpu["caches"].is_array());
+    }
+}
