@@ -17,25 +17,12 @@ pub struct DevicesArgs {
     pub json: Option<PathBuf>,
 }
 
-#[derive(Serialize, Debug, Clone)]
-pub struct CacheEntry {
-    level: u8,
-    kind: &'static str,
-    size_bytes: usize,
-    shared_by: usize,
-}
-
-/// The CPU as the kernels see it.
+/// The CPU as the kernels see it: [`CpuInfo`], and the instruction set and worker threads
+/// the kernels run with.
 #[derive(Serialize, Debug, Clone)]
 pub struct CpuEntry {
-    model_name: String,
-    vendor: String,
-    family: u32,
-    model: u32,
-    logical_cpus: usize,
-    features: Vec<&'static str>,
-    caches: Vec<CacheEntry>,
-    /// The instruction set the kernels run with and their worker threads.
+    #[serde(flatten)]
+    info: CpuInfo,
     isa: String,
     threads: usize,
 }
@@ -43,22 +30,7 @@ pub struct CpuEntry {
 impl CpuEntry {
     pub fn new(info: &CpuInfo, cpu: &Cpu) -> Self {
         Self {
-            model_name: info.model_name.clone(),
-            vendor: info.vendor.clone(),
-            family: info.family,
-            model: info.model,
-            logical_cpus: info.logical_cpus,
-            features: info.features.clone(),
-            caches: info
-                .caches
-                .iter()
-                .map(|c| CacheEntry {
-                    level: c.level,
-                    kind: c.kind,
-                    size_bytes: c.size_bytes,
-                    shared_by: c.shared_by,
-                })
-                .collect(),
+            info: info.clone(),
             isa: cpu.isa().to_string(),
             threads: cpu.threads(),
         }
@@ -110,6 +82,10 @@ mod tests {
         assert_eq!(cpu["threads"], 2);
         assert_eq!(cpu["isa"], ecovla_kernels::Isa::detect().name());
         assert!(cpu["features"].is_array());
-        assert!(cpu["caches"].is_array());
+        for c in cpu["caches"].as_array().unwrap() {
+            for key in ["level", "kind", "size_bytes", "shared_by"] {
+                assert!(!c[key].is_null(), "{key} in {c}");
+            }
+        }
     }
 }

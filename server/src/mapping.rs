@@ -177,7 +177,7 @@ fn image(value: &Value, key: &str) -> Result<RgbImage, WireError> {
         return Err(bad("an empty image".into()));
     }
     let bytes: Vec<u8> = match a.dtype {
-        DType::U8 => a.data.clone(),
+        DType::U8 => a.data,
         DType::F16 | DType::F32 | DType::F64 => a
             .to_f64()
             .iter()

@@ -91,23 +91,6 @@ pub struct NdArray {
     pub data: Vec<u8>,
 }
 
-fn f16_to_f32(h: u16) -> f32 {
-    let sign = if h & 0x8000 != 0 { -1.0 } else { 1.0 };
-    let exp = ((h >> 10) & 0x1f) as i32;
-    let frac = (h & 0x3ff) as f32;
-    sign * match exp {
-        0 => frac * 2f32.powi(-24),
-        31 => {
-            if frac == 0.0 {
-                f32::INFINITY
-            } else {
-                f32::NAN
-            }
-        }
-        e => (1.0 + frac / 1024.0) * 2f32.powi(e - 15),
-    }
-}
-
 impl NdArray {
     pub fn numel(&self) -> usize {
         self.shape.iter().product()
@@ -124,7 +107,7 @@ impl NdArray {
                 DType::I8 => b[0] as i8 as f64,
                 DType::U16 => u16::from_le_bytes([b[0], b[1]]) as f64,
                 DType::I16 => i16::from_le_bytes([b[0], b[1]]) as f64,
-                DType::F16 => f16_to_f32(u16::from_le_bytes([b[0], b[1]])) as f64,
+                DType::F16 => half::f16::from_le_bytes([b[0], b[1]]).to_f64(),
                 DType::U32 => u32::from_le_bytes(b.try_into().expect("4 bytes")) as f64,
                 DType::I32 => i32::from_le_bytes(b.try_into().expect("4 bytes")) as f64,
                 DType::F32 => f32::from_le_bytes(b.try_into().expect("4 bytes")) as f64,

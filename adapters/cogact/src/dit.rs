@@ -491,9 +491,7 @@ impl Dit {
             + 2 * (rows * h) as u64; // the residual adds
         embed + block * cfg.depth as u64 + linear_flops(rows, h, cfg.action_dim)
     }
-}
 
-impl Dit {
     /// FLOPs of [`Dit::embed_conditions`] over `n` conditions.
     pub fn condition_flops(&self, n: usize) -> u64 {
         linear_flops(n, self.cfg.cond_dim, self.cfg.hidden)

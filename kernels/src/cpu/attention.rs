@@ -26,6 +26,7 @@ use std::ops::Range;
 use rayon::prelude::*;
 
 use crate::cpu::activation::{exp1, Simd};
+use crate::cpu::disjoint::DisjointOut;
 use crate::cpu::gemm::microkernel::MicroKernel;
 use crate::cpu::reduce::channel_energy;
 use crate::cpu::Cpu;
@@ -422,7 +423,7 @@ fn attend(
             })
         })
         .collect();
-    let dst = OutRows(out.as_mut_ptr());
+    let dst = DisjointOut(out.as_mut_ptr());
     let run = |st: &mut PanelState, b: &RowPanel<'_>| {
         // SAFETY: `out` holds sq × q_stride floats (checked above); the panels' rows are
         // distinct (query, head) pairs, so no two panels write the same output row.
@@ -448,14 +449,6 @@ fn attend(
 /// Below this many multiply-adds (both products) a call runs on the calling thread: waking
 /// a worker costs more than a DiT's 17-token attention.
 const PARALLEL_MIN_MACS: usize = 1 << 17;
-
-/// The output rows of one call, written by the panels (each row by exactly one panel).
-#[derive(Clone, Copy)]
-struct OutRows(*mut f32);
-// SAFETY: panels write disjoint rows of the output; see `attend`.
-unsafe impl Send for OutRows {}
-// SAFETY: as above.
-unsafe impl Sync for OutRows {}
 
 /// At most `nr` rows of kv slot `slot`; row `r` is query `r / heads.len()` of present
 /// head `heads[r % heads.len()]`.
@@ -539,7 +532,7 @@ impl Plan<'_> {
     /// # Safety
     /// `out` points to `sq × q_stride` writable floats, and no other panel of this call
     /// runs with the same rows.
-    unsafe fn panel(&self, b: &RowPanel<'_>, ps: &mut PanelState, out: OutRows) {
+    unsafe fn panel(&self, b: &RowPanel<'_>, ps: &mut PanelState, out: DisjointOut) {
         let (d, nr) = (self.d, self.ker.nr);
         let rows = b.rows.len();
         ps.reset();
@@ -562,7 +555,7 @@ impl Plan<'_> {
                 let nk = (seg_end - t0).min(bk);
                 let kt = &kp[t0 * d..][..bk * d];
                 let vt = &vp[t0 * self.dpad..][..bk * self.dpad];
-                self.tile(ps, first + t0, nk, bk, kt, vt);
+                self.tile(ps, first + t0, nk, kt, vt);
             }
         }
         for n in 0..rows {
@@ -583,12 +576,12 @@ impl Plan<'_> {
         }
     }
 
-    /// One tile of `nk ≤ bk` keys starting at key `j0`, packed as `kt` and `vt` (one tile
-    /// of [`PackedKv`]'s layouts, `bk` keys a tile): `Sᵀ`, the softmax update,
-    /// `accᵀ += Vᵀ · Pᵀ`.
-    #[allow(clippy::too_many_arguments)]
-    fn tile(&self, ps: &mut PanelState, j0: usize, nk: usize, bk: usize, kt: &[f32], vt: &[f32]) {
+    /// One tile of `nk` keys starting at key `j0`, packed as `kt` and `vt` (one tile of
+    /// [`PackedKv`]'s layouts, whose tile size `bk ≥ nk` is `vt.len() / dpad`): `Sᵀ`, the
+    /// softmax update, `accᵀ += Vᵀ · Pᵀ`.
+    fn tile(&self, ps: &mut PanelState, j0: usize, nk: usize, kt: &[f32], vt: &[f32]) {
         let (ker, d, dpad) = (self.ker, self.d, self.dpad);
+        let bk = vt.len() / dpad;
         let (mr, nr) = (ker.mr, ker.nr);
         for kr in 0..nk.div_ceil(mr) {
             // SAFETY: key panel `kr` of the tile holds d × mr floats; `qb` is a full B
@@ -634,8 +627,8 @@ impl Plan<'_> {
     }
 }
 
-/// What one row panel carries across key tiles.
-/// Allocated once per worker and reset per panel.
+/// What one row panel carries across key tiles; allocated once per worker and reset per
+/// panel.
 struct PanelState {
     /// The query index of each of the panel's rows.
     queries: Vec<usize>,

@@ -6,8 +6,10 @@
 //! are those the OS has enabled too (`is_x86_feature_detected!`, and XCR0 for AMX). Where
 //! CPUID gives no cache list, Linux's `/sys/devices/system/cpu/cpu0/cache` is read.
 
+use serde::Serialize;
+
 /// One cache level as the first core sees it.
-#[derive(Clone, Debug, PartialEq, Eq)]
+#[derive(Clone, Debug, PartialEq, Eq, Serialize)]
 pub struct CacheLevel {
     pub level: u8,
     /// `data`, `instruction` or `unified`.
@@ -18,7 +20,7 @@ pub struct CacheLevel {
 }
 
 /// The CPU the kernels run on.
-#[derive(Clone, Debug, PartialEq, Eq)]
+#[derive(Clone, Debug, PartialEq, Eq, Serialize)]
 pub struct CpuInfo {
     /// The brand string (`lscpu`'s "Model name").
     pub model_name: String,
@@ -53,13 +55,6 @@ impl CpuInfo {
             features: Vec::new(),
             caches: sysfs_caches(),
         }
-    }
-
-    /// The size of the data (or unified) cache of `level`, if known.
-    pub fn data_cache(&self, level: u8) -> Option<&CacheLevel> {
-        self.caches
-            .iter()
-            .find(|c| c.level == level && c.kind != "instruction")
     }
 
     /// One line: `AMD EPYC (family 25, model 1), 2 logical CPUs; avx2 fma f16c; L1d 32 KiB, …`.
@@ -319,7 +314,11 @@ mod tests {
             assert!(c.size_bytes >= 1 << 10, "{c:?}");
         }
         if !info.caches.is_empty() {
-            assert!(info.data_cache(1).is_some(), "{:?}", info.caches);
+            let l1 = info
+                .caches
+                .iter()
+                .any(|c| c.level == 1 && c.kind != "instruction");
+            assert!(l1, "{:?}", info.caches);
         }
         let s = info.summary();
         assert!(s.contains(&info.model_name), "{s}");

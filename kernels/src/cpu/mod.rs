@@ -6,6 +6,7 @@
 pub mod activation;
 pub mod attention;
 mod context;
+mod disjoint;
 pub mod elementwise;
 pub mod gemm;
 mod info;

@@ -22,6 +22,7 @@ use std::ops::Range;
 use super::epilogue::{gated_row, GateActivation};
 use super::microkernel::MicroKernel;
 use super::pack::{self, Lane};
+use crate::cpu::disjoint::DisjointOut;
 use crate::cpu::Cpu;
 use crate::MatRef;
 
@@ -71,13 +72,6 @@ pub(crate) enum Epilogue<'a> {
     /// `H[:, c] = act(gate) ⊙ up`, from a per-thread scratch holding the partial sums.
     Gated { act: GateActivation },
 }
-
-#[derive(Clone, Copy)]
-struct OutPtr(*mut f32);
-// SAFETY: threads write disjoint (rows × columns) regions of the output; see `execute`.
-unsafe impl Send for OutPtr {}
-// SAFETY: as above.
-unsafe impl Sync for OutPtr {}
 
 /// One product `out[m × ncols] = epilogue(X[m × k] · B)`; all lengths already validated.
 pub(crate) struct Problem<'a> {
@@ -170,7 +164,7 @@ pub(crate) fn execute_with(
     }
     let panels = prob.ncols.div_ceil(prob.cols_per_panel(ker.nr));
     let threads = cpu.threads();
-    let ptr = OutPtr(out.as_mut_ptr());
+    let ptr = DisjointOut(out.as_mut_ptr());
     if threads == 1 || prob.m * prob.k * prob.ncols < PARALLEL_MIN_MACS {
         with_bufs(|b| run_part(ker, prob, ptr, 0..prob.m, 0..panels, b));
         return;
@@ -279,7 +273,7 @@ pub(crate) fn pack_all(
 fn run_part(
     ker: &MicroKernel,
     prob: &Problem<'_>,
-    out: OutPtr,
+    out: DisjointOut,
     rows: Range<usize>,
     pans: Range<usize>,
     bufs: &mut Bufs,
