@@ -3,13 +3,17 @@
 //! Groups are query heads. Head `h` is rows `h·d … h·d+d−1` of `q_proj` and the same
 //! columns of `o_proj` (`docs/pruning.md`). With MHA the k/v rows of the head go with it;
 //! with GQA/MQA every k/v head stays (only query heads are pruned). The EAP energy is taken
-//! at the o_proj input (attention output, heads × head_dim).
+//! at the o_proj input (attention output, heads × head_dim). FastV's token score (the
+//! attention one query gives every key, [`AttentionContext::received_from`]) comes out of
+//! the same kernel call.
 
 use ecovla_checkpoint::Checkpoint;
 use ecovla_core::eap::{BlockDescriptor, BlockId, BlockKind, FinalWeightStats, GroupStructure};
 use ecovla_core::model::{BlockPass, Module, ModuleVisitor, PrunableBlock};
 use ecovla_core::ModelError;
-use ecovla_kernels::ops::{self, AttentionParams, Heads, KvCache, KvHeads, Mask, Rope};
+use ecovla_kernels::ops::{
+    self, AttentionParams, Heads, KvCache, KvHeads, Mask, ReceivedAttention, Rope,
+};
 use ecovla_kernels::{Device, Tensor, View, ViewMut};
 
 use crate::linear::{Linear, TransposedLinear};
@@ -45,6 +49,9 @@ pub struct AttentionContext<'a> {
     pub prefix_kv: Option<&'a KvCache>,
     /// Softmax scale; `None`: `1/sqrt(head_dim)`.
     pub scale: Option<f32>,
+    /// With `Some(i)`, the call also writes the attention query `i` gives every key,
+    /// averaged over the present heads, into [`AttentionWorkspace::received`].
+    pub received_from: Option<usize>,
 }
 
 impl<'a> AttentionContext<'a> {
@@ -56,6 +63,7 @@ impl<'a> AttentionContext<'a> {
             key_valid: None,
             prefix_kv: None,
             scale: None,
+            received_from: None,
         }
     }
 }
@@ -69,6 +77,8 @@ pub struct AttentionWorkspace {
     /// Values of the block's own tokens after a call.
     pub v: Tensor,
     out: Tensor,
+    /// After a call with [`AttentionContext::received_from`]: one value per key.
+    pub received: Tensor,
 }
 
 /// q/k/v → attention → o over checkpoint weights.
@@ -192,19 +202,24 @@ impl AttentionBlock {
             scale: ctx.scale,
         };
         ws.out.resize(device, &[s, n_q * hd])?;
+        let keys = s + ctx.prefix_kv.map_or(0, KvCache::tokens);
+        let received = match ctx.received_from {
+            Some(query) => {
+                ws.received.resize(device, &[keys])?;
+                Some(ReceivedAttention {
+                    query,
+                    out: ws.received.view_mut(),
+                })
+            }
+            None => None,
+        };
         let (q, k, v) = (ws.q.view(), ws.k.view(), ws.v.view());
+        let out = ws.out.view_mut();
         match ctx.prefix_kv {
-            None => ops::attention(device, &params, q, k, v, ws.out.view_mut(), energy),
-            Some(prefix) => ops::attention_with_prefix(
-                device,
-                &params,
-                q,
-                prefix,
-                k,
-                v,
-                ws.out.view_mut(),
-                energy,
-            ),
+            None => ops::attention(device, &params, q, k, v, out, energy, received),
+            Some(prefix) => {
+                ops::attention_with_prefix(device, &params, q, prefix, k, v, out, energy, received)
+            }
         }
         .map_err(err("attention"))?;
         self.o

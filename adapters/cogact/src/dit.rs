@@ -223,6 +223,7 @@ impl DitBlock {
                 ws.v.rows(r.clone())?,
                 ws.attn.rows_mut(r)?,
                 None,
+                None,
             )
             .map_err(err("attn"))?;
         }

@@ -898,6 +898,7 @@ impl Pi05Expert {
                 key_valid: key_valid.as_deref(),
                 prefix_kv: Some(&prefix_kv[l]),
                 scale: None,
+                received_from: None,
             };
             let [scale, shift, gate] = modulation(input_norm)?;
             ops::ada_rms_norm(dev, hs.view(), scale, shift, RMS_EPS, normed.view_mut())

@@ -20,6 +20,11 @@
 //!
 //! Optional energy output: `energy[c] += Σ_i out[i, c]²` over all query rows, for every output
 //! channel `c` (present heads × d), the EAP statistic of the o_proj input.
+//!
+//! Optional received-attention output ([`ReceivedAttention`]): for one query row `i`, the
+//! softmax probabilities `P[i, j]` of every key, averaged over the present heads — FastV's
+//! token score, computed from the same scaled scores, masks and packed keys, so the layer
+//! that needs it stays on this kernel.
 
 use std::ops::Range;
 
@@ -166,6 +171,15 @@ impl<'a> AttentionParams<'a> {
     }
 }
 
+/// FastV's statistic of one call: `out[j] = (1/H) Σ_p softmax_j(scale · q[i,p] · k[j,p] + mask)`
+/// over the present heads `p`, for every key `j` of the call (prefix keys first), for query
+/// row `query`. A fully masked row gives zeros.
+#[derive(Debug)]
+pub struct ReceivedAttention<'a> {
+    pub query: usize,
+    pub out: &'a mut [f32],
+}
+
 /// Keys per tile of the online softmax: a multiple of every microkernel's `mr` (4, 6, 12).
 const BK: usize = 96;
 
@@ -182,11 +196,12 @@ pub fn attention(
     sk: usize,
     out: &mut [f32],
     energy: Option<&mut [f32]>,
+    received: Option<ReceivedAttention<'_>>,
 ) -> Result<(), KernelError> {
     const OP: &str = "attention";
     params.layout.validate()?;
     let own = PackedKv::pack_for(OP, cpu, &params.layout, k, v, sk)?;
-    attend(OP, cpu, params, q, sq, &[&own], out, energy)
+    attend(OP, cpu, params, q, sq, &[&own], out, energy, received)
 }
 
 /// [`attention`] over the keys of `prefix` (packed once, e.g. a prefix K/V cache that every
@@ -204,12 +219,23 @@ pub fn attention_with_prefix(
     sk: usize,
     out: &mut [f32],
     energy: Option<&mut [f32]>,
+    received: Option<ReceivedAttention<'_>>,
 ) -> Result<(), KernelError> {
     const OP: &str = "attention_with_prefix";
     params.layout.validate()?;
     prefix.check(OP, cpu, &params.layout)?;
     let own = PackedKv::pack_for(OP, cpu, &params.layout, k, v, sk)?;
-    attend(OP, cpu, params, q, sq, &[prefix, &own], out, energy)
+    attend(
+        OP,
+        cpu,
+        params,
+        q,
+        sq,
+        &[prefix, &own],
+        out,
+        energy,
+        received,
+    )
 }
 
 /// Keys and values packed for the attention microkernel of one ISA (the layouts of
@@ -350,6 +376,7 @@ fn attend(
     segments: &[&PackedKv],
     out: &mut [f32],
     energy: Option<&mut [f32]>,
+    received: Option<ReceivedAttention<'_>>,
 ) -> Result<(), KernelError> {
     let layout = &params.layout;
     let d = layout.head_dim;
@@ -366,6 +393,15 @@ fn attend(
     }
     if let Some(e) = &energy {
         check_len(op, "energy", q_stride, e.len())?;
+    }
+    if let Some(r) = &received {
+        check_len(op, "received", sk, r.out.len())?;
+        if r.query >= sq {
+            return Err(KernelError::Shape {
+                op,
+                detail: format!("received attention of query {} of {sq}", r.query),
+            });
+        }
     }
     let scale = params.scale.unwrap_or(1.0 / (d as f32).sqrt());
     if !scale.is_finite() {
@@ -443,6 +479,9 @@ fn attend(
     if let Some(e) = energy {
         channel_energy(cpu, out, e)?;
     }
+    if let Some(r) = received {
+        plan.received(layout, r.query, r.out);
+    }
     Ok(())
 }
 
@@ -497,6 +536,56 @@ struct Plan<'a> {
 }
 
 impl Plan<'_> {
+    /// [`ReceivedAttention`] of query row `i` into `out` (`sk` entries): one query row, so
+    /// a scalar pass over the packed keys (`Sk · d` per head) beside the tiled product.
+    fn received(&self, layout: &HeadLayout<'_>, i: usize, out: &mut [f32]) {
+        let (d, mr) = (self.d, self.ker.mr);
+        out.fill(0.0);
+        let n_heads = layout.n_q_present();
+        let mut scores = vec![f32::NEG_INFINITY; self.sk];
+        for p in 0..n_heads {
+            let slot = layout.kv_slot(p);
+            let qrow = &self.q[i * self.q_stride + p * d..][..d];
+            let mut max = f32::NEG_INFINITY;
+            for &(seg, first) in &self.segments {
+                let kp = &seg.kp[slot * seg.n_tiles * seg.bk * d..];
+                for jj in 0..seg.sk {
+                    let j = first + jj;
+                    scores[j] = if self.allowed(i, j) {
+                        let (t, kk) = (jj / seg.bk, jj % seg.bk);
+                        let panel = &kp[t * seg.bk * d + (kk / mr) * d * mr + kk % mr..];
+                        let dot: f32 = qrow
+                            .iter()
+                            .enumerate()
+                            .map(|(c, &x)| x * panel[c * mr])
+                            .sum();
+                        let s = dot * self.scale;
+                        max = max.max(s);
+                        s
+                    } else {
+                        f32::NEG_INFINITY
+                    };
+                }
+            }
+            if max == f32::NEG_INFINITY {
+                continue;
+            }
+            let mut sum = 0.0f64;
+            for s in scores.iter_mut() {
+                *s = if *s == f32::NEG_INFINITY {
+                    0.0
+                } else {
+                    (*s - max).exp()
+                };
+                sum += f64::from(*s);
+            }
+            let w = (1.0 / (sum * n_heads as f64)) as f32;
+            for (o, &e) in out.iter_mut().zip(&scores) {
+                *o += e * w;
+            }
+        }
+    }
+
     /// Whether query `i` may attend key `j < sk`.
     #[inline(always)]
     fn allowed(&self, i: usize, j: usize) -> bool {
@@ -893,8 +982,59 @@ mod tests {
             .collect()
     }
 
+    /// Softmax probabilities of query `i`, present head `hp`, over the `sk` keys, in f64
+    /// straight from the definitions (all zero when every key is masked).
+    fn reference_probs(
+        p: &AttentionParams<'_>,
+        q: &[f32],
+        k: &[f32],
+        sk: usize,
+        hp: usize,
+        i: usize,
+    ) -> Vec<f64> {
+        let lay = &p.layout;
+        let d = lay.head_dim;
+        let (qs, kvs) = (lay.n_q_present() * d, lay.n_kv_present() * d);
+        let scale = p.scale.map_or(1.0 / (d as f64).sqrt(), |s| s as f64);
+        let h = lay.q_heads.map_or(hp, |x| x[hp] as usize);
+        let slot = match lay.kv {
+            KvHeads::SameAsQuery => hp,
+            KvHeads::All => h / (lay.n_q_heads / lay.n_kv_heads),
+        };
+        let ok = |j: usize| {
+            let m = match p.mask {
+                Mask::Full => true,
+                Mask::Causal { offset } => j <= offset + i,
+                Mask::Block { q_groups, k_groups } => k_groups[j] <= q_groups[i],
+            };
+            m && p.key_valid.is_none_or(|kv| kv[j])
+        };
+        let sc: Vec<Option<f64>> = (0..sk)
+            .map(|j| {
+                ok(j).then(|| {
+                    (0..d)
+                        .map(|c| q[i * qs + hp * d + c] as f64 * k[j * kvs + slot * d + c] as f64)
+                        .sum::<f64>()
+                        * scale
+                })
+            })
+            .collect();
+        let mx = sc
+            .iter()
+            .flatten()
+            .fold(f64::NEG_INFINITY, |a, &b| a.max(b));
+        if mx == f64::NEG_INFINITY {
+            return vec![0.0; sk];
+        }
+        let w: Vec<f64> = sc
+            .iter()
+            .map(|s| s.map_or(0.0, |s| (s - mx).exp()))
+            .collect();
+        let z: f64 = w.iter().sum();
+        w.iter().map(|x| x / z).collect()
+    }
+
     /// Naive attention in f64, straight from the definitions.
-    #[allow(clippy::too_many_arguments)]
     fn reference(
         p: &AttentionParams<'_>,
         q: &[f32],
@@ -906,7 +1046,6 @@ mod tests {
         let lay = &p.layout;
         let d = lay.head_dim;
         let (qs, kvs) = (lay.n_q_present() * d, lay.n_kv_present() * d);
-        let scale = p.scale.map_or(1.0 / (d as f64).sqrt(), |s| s as f64);
         let mut out = vec![0.0f64; sq * qs];
         for hp in 0..lay.n_q_present() {
             let h = lay.q_heads.map_or(hp, |x| x[hp] as usize);
@@ -915,47 +1054,33 @@ mod tests {
                 KvHeads::All => h / (lay.n_q_heads / lay.n_kv_heads),
             };
             for i in 0..sq {
-                let ok = |j: usize| {
-                    let m = match p.mask {
-                        Mask::Full => true,
-                        Mask::Causal { offset } => j <= offset + i,
-                        Mask::Block { q_groups, k_groups } => k_groups[j] <= q_groups[i],
-                    };
-                    m && p.key_valid.is_none_or(|kv| kv[j])
-                };
-                let sc: Vec<Option<f64>> = (0..sk)
-                    .map(|j| {
-                        ok(j).then(|| {
-                            (0..d)
-                                .map(|c| {
-                                    q[i * qs + hp * d + c] as f64 * k[j * kvs + slot * d + c] as f64
-                                })
-                                .sum::<f64>()
-                                * scale
-                        })
-                    })
-                    .collect();
-                let mx = sc
-                    .iter()
-                    .flatten()
-                    .fold(f64::NEG_INFINITY, |a, &b| a.max(b));
-                if mx == f64::NEG_INFINITY {
-                    continue;
-                }
-                let w: Vec<f64> = sc
-                    .iter()
-                    .map(|s| s.map_or(0.0, |s| (s - mx).exp()))
-                    .collect();
-                let z: f64 = w.iter().sum();
+                let w = reference_probs(p, q, k, sk, hp, i);
                 for c in 0..d {
                     out[i * qs + hp * d + c] = (0..sk)
                         .map(|j| w[j] * v[j * kvs + slot * d + c] as f64)
-                        .sum::<f64>()
-                        / z;
+                        .sum::<f64>();
                 }
             }
         }
         out
+    }
+
+    /// FastV's statistic in f64: the probabilities of query `i`, averaged over present heads.
+    fn reference_received(
+        p: &AttentionParams<'_>,
+        q: &[f32],
+        k: &[f32],
+        sk: usize,
+        i: usize,
+    ) -> Vec<f64> {
+        let n = p.layout.n_q_present();
+        let mut acc = vec![0.0f64; sk];
+        for hp in 0..n {
+            for (a, w) in acc.iter_mut().zip(reference_probs(p, q, k, sk, hp, i)) {
+                *a += w / n as f64;
+            }
+        }
+        acc
     }
 
     /// Tolerance: inputs are O(1) (|q| ≤ 2, |k|, |v| ≤ 1), outputs are convex combinations
@@ -992,6 +1117,13 @@ mod tests {
             .map(|c| (0..case.sq).map(|i| want[i * qs + c].powi(2)).sum())
             .collect();
         let mut worst = 0.0f64;
+        // FastV's row: the last query (the one FastV reads), and the first (under a causal
+        // mask it sees one key only, or none with an offset-free padding mask).
+        let probe_rows = [case.sq - 1, 0];
+        let want_received: Vec<Vec<f64>> = probe_rows
+            .iter()
+            .map(|&i| reference_received(&p, &q, &k, case.sk, i))
+            .collect();
         for cpu in cpus() {
             let mut out = vec![f32::NAN; case.sq * qs];
             let mut energy = vec![0.5f32; qs];
@@ -1005,8 +1137,43 @@ mod tests {
                 case.sk,
                 &mut out,
                 Some(&mut energy),
+                None,
             )
             .unwrap();
+            for (&i, want_r) in probe_rows.iter().zip(&want_received) {
+                let mut again = vec![f32::NAN; case.sq * qs];
+                let mut received = vec![f32::NAN; case.sk];
+                let probe = ReceivedAttention {
+                    query: i,
+                    out: &mut received,
+                };
+                attention(
+                    &cpu,
+                    &p,
+                    &q,
+                    &k,
+                    &v,
+                    case.sq,
+                    case.sk,
+                    &mut again,
+                    None,
+                    Some(probe),
+                )
+                .unwrap();
+                assert_eq!(
+                    again.iter().map(|x| x.to_bits()).collect::<Vec<_>>(),
+                    out.iter().map(|x| x.to_bits()).collect::<Vec<_>>(),
+                    "{} {cpu:?}: the received output changed the attention output",
+                    case.name
+                );
+                for (j, (&g, &w)) in received.iter().zip(want_r).enumerate() {
+                    assert!(
+                        (g as f64 - w).abs() <= TOL,
+                        "{} {cpu:?}: received[{j}] of query {i} = {g}, want {w}",
+                        case.name
+                    );
+                }
+            }
             for (idx, (&g, &w)) in out.iter().zip(&want).enumerate() {
                 let err = (g as f64 - w).abs();
                 worst = worst.max(err);
@@ -1242,10 +1409,32 @@ mod tests {
                         let prefix = PackedKv::pack(&cpu, n_kv, d, pk, pv, np).unwrap();
                         assert_eq!(prefix.tokens(), np);
                         let mut out = vec![f32::NAN; sq * qs];
+                        let mut received = vec![f32::NAN; sk];
+                        let probe = ReceivedAttention {
+                            query: sq - 1,
+                            out: &mut received,
+                        };
                         attention_with_prefix(
-                            &cpu, &p, &q, &prefix, own_k, own_v, sq, sq, &mut out, None,
+                            &cpu,
+                            &p,
+                            &q,
+                            &prefix,
+                            own_k,
+                            own_v,
+                            sq,
+                            sq,
+                            &mut out,
+                            None,
+                            Some(probe),
                         )
                         .unwrap();
+                        let want_r = reference_received(&p, &q, &k, sk, sq - 1);
+                        for (j, (&g, &w)) in received.iter().zip(&want_r).enumerate() {
+                            assert!(
+                                (g as f64 - w).abs() <= TOL,
+                                "{lname} {mname} prefix {np}: received[{j}] {g} vs {w}"
+                            );
+                        }
                         for (idx, (&g, &w)) in out.iter().zip(&want).enumerate() {
                             assert!(
                                 (g as f64 - w).abs() <= TOL,
@@ -1269,9 +1458,10 @@ mod tests {
         let p = AttentionParams::new(HeadLayout::dense(4, 1, 16), Mask::Full);
         for isa in Isa::available().into_iter().filter(|&i| i != Isa::Portable) {
             let cpu = Cpu::with_isa(isa, Some(1)).unwrap();
-            let err =
-                attention_with_prefix(&cpu, &p, &q, &prefix, own.0, own.1, 2, 2, &mut out, None)
-                    .unwrap_err();
+            let err = attention_with_prefix(
+                &cpu, &p, &q, &prefix, own.0, own.1, 2, 2, &mut out, None, None,
+            )
+            .unwrap_err();
             assert!(err.to_string().contains("packed for portable"), "{err}");
         }
         let p2 = AttentionParams::new(HeadLayout::dense(4, 2, 8), Mask::Full);
@@ -1285,6 +1475,7 @@ mod tests {
             2,
             2,
             &mut out[..64],
+            None,
             None,
         )
         .unwrap_err();
@@ -1340,7 +1531,19 @@ mod tests {
             for (p, dead) in &cases {
                 let mut out = vec![f32::NAN; sq * 16];
                 let mut energy = vec![0.0; 16];
-                attention(cpu, p, &q, &k, &v, sq, sk, &mut out, Some(&mut energy)).unwrap();
+                attention(
+                    cpu,
+                    p,
+                    &q,
+                    &k,
+                    &v,
+                    sq,
+                    sk,
+                    &mut out,
+                    Some(&mut energy),
+                    None,
+                )
+                .unwrap();
                 assert!(out.iter().all(|x| x.is_finite()));
                 for &r in *dead {
                     assert!(out[r * 16..(r + 1) * 16].iter().all(|&x| x == 0.0));
@@ -1355,7 +1558,7 @@ mod tests {
             // No keys at all.
             let mut out = vec![f32::NAN; 16];
             let p = AttentionParams::new(layout, Mask::Full);
-            attention(cpu, &p, &q[..16], &[], &[], 1, 0, &mut out, None).unwrap();
+            attention(cpu, &p, &q[..16], &[], &[], 1, 0, &mut out, None, None).unwrap();
             assert!(out.iter().all(|&x| x == 0.0));
         }
     }
@@ -1403,6 +1606,7 @@ mod tests {
                         sk,
                         &mut full,
                         Some(&mut e_full),
+                        None,
                     )
                     .unwrap();
                     let want = gather(&full, nq, &kept);
@@ -1426,7 +1630,19 @@ mod tests {
                         let p = AttentionParams { layout, ..dense };
                         let mut out = vec![0.0; sq * kept.len() * d];
                         let mut e = vec![0.0; kept.len() * d];
-                        attention(&cpu, &p, &qk, &kk, &vv, sq, sk, &mut out, Some(&mut e)).unwrap();
+                        attention(
+                            &cpu,
+                            &p,
+                            &qk,
+                            &kk,
+                            &vv,
+                            sq,
+                            sk,
+                            &mut out,
+                            Some(&mut e),
+                            None,
+                        )
+                        .unwrap();
                         assert_eq!(out, want, "{cpu:?} {nq}/{nkv} {kept:?} {kvh:?}");
                         assert_eq!(e, want_e, "{cpu:?} energy {nq}/{nkv} {kvh:?}");
                     }
@@ -1443,13 +1659,14 @@ mod tests {
         let k = vec![0.0; sk * 2 * d];
         let mut out = vec![0.0; sq * 2 * d];
         let ok = AttentionParams::new(HeadLayout::dense(2, 2, d), Mask::Full);
-        assert!(attention(&cpu, &ok, &q, &k, &k, sq, sk, &mut out, None).is_ok());
-        let run =
-            |p: AttentionParams<'_>,
-             q: &[f32],
-             k: &[f32],
-             out: &mut [f32],
-             e: Option<&mut [f32]>| { attention(&cpu, &p, q, k, k, sq, sk, out, e) };
+        assert!(attention(&cpu, &ok, &q, &k, &k, sq, sk, &mut out, None, None).is_ok());
+        let run = |p: AttentionParams<'_>,
+                   q: &[f32],
+                   k: &[f32],
+                   out: &mut [f32],
+                   e: Option<&mut [f32]>| {
+            attention(&cpu, &p, q, k, k, sq, sk, out, e, None)
+        };
         let bad_layouts = [
             HeadLayout::dense(3, 2, d),
             HeadLayout::dense(0, 1, d),
@@ -1475,6 +1692,12 @@ mod tests {
         assert!(run(ok, &q, &k[1..], &mut out, None).is_err());
         assert!(run(ok, &q, &k, &mut out[1..], None).is_err());
         assert!(run(ok, &q, &k, &mut out, Some(&mut [0.0; 3])).is_err());
+        for (query, len) in [(0, sk - 1), (sq, sk)] {
+            let mut r = vec![0.0; len];
+            let probe = ReceivedAttention { query, out: &mut r };
+            let e = attention(&cpu, &ok, &q, &k, &k, sq, sk, &mut out, None, Some(probe));
+            assert!(e.unwrap_err().to_string().contains("received"));
+        }
         let g = [0u32; 2];
         let p = AttentionParams::new(
             HeadLayout::dense(2, 2, d),

@@ -1,11 +1,13 @@
 //! Scaled dot-product attention over one device: heads (MHA/GQA/MQA, pruned query heads),
-//! masks, padding, a prefix K/V cache packed once ([`KvCache`]), and the optional energy
-//! output of the o_proj input.
+//! masks, padding, a prefix K/V cache packed once ([`KvCache`]), and two optional outputs:
+//! the energy of the o_proj input (EAP) and the attention one query row gives every key
+//! ([`ReceivedAttention`], FastV).
 
 use super::host_indices;
 use crate::cpu::attention::{
     attention as cpu_attention, attention_with_prefix as cpu_attention_with_prefix,
     AttentionParams as CpuParams, HeadLayout, KvHeads, Mask, PackedKv,
+    ReceivedAttention as CpuReceived,
 };
 use crate::device::{Backend, Device};
 use crate::indices::Indices;
@@ -71,6 +73,14 @@ impl<'a> AttentionParams<'a> {
     }
 }
 
+/// The attention query row `query` gives each key, averaged over the present heads:
+/// `out[j] = (1/H) Σ_p P_p[query, j]` over all `Sk` keys of the call (prefix keys first);
+/// zeros for a fully masked row. FastV ranks visual tokens by it.
+pub struct ReceivedAttention<'a> {
+    pub query: usize,
+    pub out: ViewMut<'a>,
+}
+
 /// Keys and values packed once for every call that attends them (a prefix K/V cache that
 /// each Euler step of a flow-matching expert reads).
 #[derive(Clone, Debug)]
@@ -115,7 +125,9 @@ fn cpu_params<'a>(p: &'a AttentionParams<'a>) -> CpuParams<'a> {
 }
 
 /// `out = softmax(scale · q kᵀ + mask) v` per present head (`Sq` = rows of `q`, `Sk` = rows
-/// of `k`); with `energy` (`Hq_present · d` values), also `energy[c] += Σ_i out[i, c]²`.
+/// of `k`); with `energy` (`Hq_present · d` values), also `energy[c] += Σ_i out[i, c]²`;
+/// with `received` (`Sk` values), the [`ReceivedAttention`] of its query row.
+#[allow(clippy::too_many_arguments)]
 pub fn attention(
     device: &Device,
     params: &AttentionParams<'_>,
@@ -124,12 +136,16 @@ pub fn attention(
     v: View<'_>,
     out: ViewMut<'_>,
     energy: Option<ViewMut<'_>>,
+    received: Option<ReceivedAttention<'_>>,
 ) -> Result<(), KernelError> {
     match device.backend() {
         Backend::Cpu(c) => {
-            let h = HostOperands::of("attention", q, k, v, out, energy)?;
+            let h = HostOperands::of("attention", q, k, v, out, energy, received)?;
             let p = cpu_params(params);
-            cpu_attention(&c.cpu, &p, h.q, h.k, h.v, h.sq, h.sk, h.out, h.energy)
+            let (qs, ks, vs) = (h.q, h.k, h.v);
+            cpu_attention(
+                &c.cpu, &p, qs, ks, vs, h.sq, h.sk, h.out, h.energy, h.received,
+            )
         }
     }
 }
@@ -146,13 +162,17 @@ pub fn attention_with_prefix(
     v: View<'_>,
     out: ViewMut<'_>,
     energy: Option<ViewMut<'_>>,
+    received: Option<ReceivedAttention<'_>>,
 ) -> Result<(), KernelError> {
     match device.backend() {
         Backend::Cpu(c) => {
-            let h = HostOperands::of("attention_with_prefix", q, k, v, out, energy)?;
+            let h = HostOperands::of("attention_with_prefix", q, k, v, out, energy, received)?;
             let p = cpu_params(params);
             let kv = &prefix.cpu;
-            cpu_attention_with_prefix(&c.cpu, &p, h.q, kv, h.k, h.v, h.sq, h.sk, h.out, h.energy)
+            let (qs, ks, vs) = (h.q, h.k, h.v);
+            cpu_attention_with_prefix(
+                &c.cpu, &p, qs, kv, ks, vs, h.sq, h.sk, h.out, h.energy, h.received,
+            )
         }
     }
 }
@@ -165,6 +185,7 @@ struct HostOperands<'a> {
     v: &'a [f32],
     out: &'a mut [f32],
     energy: Option<&'a mut [f32]>,
+    received: Option<CpuReceived<'a>>,
     sq: usize,
     sk: usize,
 }
@@ -177,6 +198,7 @@ impl<'a> HostOperands<'a> {
         v: View<'a>,
         out: ViewMut<'a>,
         energy: Option<ViewMut<'a>>,
+        received: Option<ReceivedAttention<'a>>,
     ) -> Result<Self, KernelError> {
         Ok(HostOperands {
             sq: q.row_count(),
@@ -186,6 +208,15 @@ impl<'a> HostOperands<'a> {
             v: v.host_f32(op, "v")?,
             out: out.host_f32(op, "out")?,
             energy: energy.map(|e| e.host_f32(op, "energy")).transpose()?,
+            received: received
+                .map(|r| {
+                    let out = r.out.host_f32(op, "received")?;
+                    Ok::<_, KernelError>(CpuReceived {
+                        query: r.query,
+                        out,
+                    })
+                })
+                .transpose()?,
         })
     }
 }

@@ -30,7 +30,9 @@ mod reduce;
 mod rope;
 mod sampler;
 
-pub use attention::{attention, attention_with_prefix, AttentionParams, Heads, KvCache};
+pub use attention::{
+    attention, attention_with_prefix, AttentionParams, Heads, KvCache, ReceivedAttention,
+};
 pub use elementwise::{
     activate, add, add_scaled, add_values, axpy, concat_cols, copy, copy_values, embedding, fill,
     scale,

@@ -257,6 +257,7 @@ fn attention_with_and_without_a_packed_prefix_matches_the_kernel() {
                 v.view(),
                 out.view_mut(),
                 Some(e.view_mut()),
+                None,
             )
             .unwrap();
             let cp = cpu::attention::AttentionParams {
@@ -277,8 +278,19 @@ fn attention_with_and_without_a_packed_prefix_matches_the_kernel() {
                 k.to_f32_vec().unwrap(),
                 v.to_f32_vec().unwrap(),
             );
-            cpu::attention::attention(&cpu, &cp, &qs, &ks, &vs, sq, sk, &mut wo, Some(&mut we))
-                .unwrap();
+            cpu::attention::attention(
+                &cpu,
+                &cp,
+                &qs,
+                &ks,
+                &vs,
+                sq,
+                sk,
+                &mut wo,
+                Some(&mut we),
+                None,
+            )
+            .unwrap();
             assert_eq!(bits(&out.to_f32_vec().unwrap()), bits(&wo));
             assert_eq!(bits(&e.to_f32_vec().unwrap()), bits(&we));
 
@@ -293,6 +305,7 @@ fn attention_with_and_without_a_packed_prefix_matches_the_kernel() {
                 k.view(),
                 v.view(),
                 out.view_mut(),
+                None,
                 None,
             )
             .unwrap();
@@ -310,7 +323,7 @@ fn attention_with_and_without_a_packed_prefix_matches_the_kernel() {
                 ..cp
             };
             cpu::attention::attention_with_prefix(
-                &cpu, &cp, &qs, &packed, &ks, &vs, sq, sk, &mut wo, None,
+                &cpu, &cp, &qs, &packed, &ks, &vs, sq, sk, &mut wo, None, None,
             )
             .unwrap();
             assert_eq!(bits(&out.to_f32_vec().unwrap()), bits(&wo));

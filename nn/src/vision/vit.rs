@@ -400,6 +400,7 @@ impl VitBlock {
             ws.v.view(),
             ws.attn.view_mut(),
             None,
+            None,
         )
         .map_err(err("attn"))?;
         self.proj
