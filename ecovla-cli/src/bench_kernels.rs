@@ -406,7 +406,9 @@ fn prepare<'a>(
                     },
                 };
                 let p = AttentionParams::new(layout, Mask::Full);
-                Ok(attention(cpu, &p, &q, &kk, &v, sq, sk, &mut out, None, None)?)
+                Ok(attention(
+                    cpu, &p, &q, &kk, &v, sq, sk, &mut out, None, None,
+                )?)
             })
         }
         ("gemm", _) => {

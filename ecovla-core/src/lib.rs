@@ -19,5 +19,6 @@ pub mod orchestration;
 pub mod record;
 pub mod registry;
 pub mod report;
+pub mod tokens;
 
 pub use error::{EngineError, ModelError};

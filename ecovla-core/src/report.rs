@@ -56,6 +56,25 @@ pub struct StepReport {
     pub kept_fraction: f64,
     /// Which pattern update the pass used (0: none).
     pub pattern_generation: u64,
+    /// The visual tokens a token reduction kept (absent: no reduction ran).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub tokens: Option<TokenReport>,
+}
+
+/// What a step's visual-token reduction kept.
+#[derive(Debug, Clone, PartialEq, Eq, Serialize, Deserialize)]
+pub struct TokenReport {
+    /// `fastv`.
+    pub method: String,
+    /// The first layer that ran on the kept tokens.
+    pub layer: usize,
+    /// Visual tokens in the input.
+    pub visual: usize,
+    /// Visual tokens kept.
+    pub kept: usize,
+    pub kept_per_camera: Vec<usize>,
+    /// The kept visual tokens' positions in the LLM input, ascending.
+    pub kept_positions: Vec<usize>,
 }
 
 /// Medians of a run's latencies, in milliseconds.
@@ -187,6 +206,7 @@ mod tests {
             },
             kept_fraction: 1.0,
             pattern_generation: 0,
+            tokens: None,
         }
     }
 

@@ -18,7 +18,8 @@ use std::ffi::{c_char, c_void};
 /// - 1: the first vtable.
 /// - 2: [`PluginVTable::set_initial_noise`] added (after `summary`, in the order of the
 ///   `Policy` trait's methods), so every `Policy` method crosses.
-pub const ECOVLA_PLUGIN_ABI_VERSION: u32 = 2;
+/// - 3: [`StepResultC::tokens`] added (a step's visual-token report, as JSON).
+pub const ECOVLA_PLUGIN_ABI_VERSION: u32 = 3;
 
 /// The ecovla version both sides must have been built from, compared exactly: the JSON
 /// messages (config, summary, blocks) follow the serde types of that version.
@@ -166,6 +167,9 @@ pub struct StepResultC {
     pub actions: OwnedBytes,
     pub normalized: OwnedBytes,
     pub current_pattern_generation: u64,
+    /// The report's `tokens` (`TokenReport`) as JSON; empty when the step ran no token
+    /// reduction.
+    pub tokens: OwnedBytes,
 }
 
 /// The host's observation source for [`PluginVTable::calibrate`]: fills `out` with the

@@ -352,6 +352,10 @@ unsafe extern "C" fn step(
             actions: give(f32s(&s.actions.actions)),
             normalized: give(f32s(&s.actions.normalized)),
             current_pattern_generation: p.pattern().generation(),
+            tokens: match &r.tokens {
+                Some(t) => give(json(t)?),
+                None => OwnedBytes::EMPTY,
+            },
         });
         Ok(())
     })

@@ -489,6 +489,7 @@ fn report_from(r: &StepReportC) -> Result<StepReport, String> {
         },
         kept_fraction: r.kept_fraction,
         pattern_generation: r.pattern_generation,
+        tokens: None,
     })
 }
 
@@ -565,14 +566,20 @@ impl Policy for PluginPolicy {
             actions: OwnedBytes::EMPTY,
             normalized: OwnedBytes::EMPTY,
             current_pattern_generation: 0,
+            tokens: OwnedBytes::EMPTY,
         };
         let mut err = OwnedBytes::EMPTY;
         // SAFETY: vtable call; `r` borrows `obs` and `images`, both alive for the call.
         let status = unsafe { (self.lib.vt().step)(self.handle, &r, &mut out, &mut err) };
         let actions = self.lib.take(out.actions);
         let normalized = self.lib.take(out.normalized);
+        let tokens = self.lib.take(out.tokens);
         self.lib.check("step", status, err)?;
-        let report = report_from(&out.report).map_err(|e| self.lib.protocol("step", e))?;
+        let mut report = report_from(&out.report).map_err(|e| self.lib.protocol("step", e))?;
+        if !tokens.is_empty() {
+            report.tokens =
+                Some(serde_json::from_slice(&tokens).map_err(|e| self.lib.protocol("step", e))?);
+        }
         // Whole f32s only: a byte count that is not 4 × horizon × dim is malformed (not
         // truncated to the floats it holds).
         let n = out

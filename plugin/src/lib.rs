@@ -305,7 +305,7 @@ path = "/libx.so"
         use ecovla_core::model::{ActionChunk, ModelError, ModelSummary, Policy, StepOutput};
         use ecovla_core::observation::Observation;
         use ecovla_core::registry::{AdapterDescriptor, AdapterOrigin};
-        use ecovla_core::report::{PassMode, StepReport};
+        use ecovla_core::report::{PassMode, StepReport, TokenReport};
         use ecovla_kernels::tensor::{DType, Tensor};
         use ecovla_kernels::Device;
 
@@ -349,6 +349,15 @@ path = "/libx.so"
 
         impl Policy for Sampler {
             fn step(&mut self, _: &Observation) -> Result<StepOutput, EngineError> {
+                // A token report on the steps that sample from a given noise, none after.
+                let tokens = self.noise.is_some().then(|| TokenReport {
+                    method: "fastv".into(),
+                    layer: 1,
+                    visual: 4,
+                    kept: 2,
+                    kept_per_camera: vec![2],
+                    kept_positions: vec![1, 3],
+                });
                 let noise = self
                     .noise
                     .take()
@@ -371,6 +380,7 @@ path = "/libx.so"
                         flops_detail: Default::default(),
                         kept_fraction: 1.0,
                         pattern_generation: 0,
+                        tokens,
                     },
                 })
             }
@@ -504,8 +514,13 @@ path = "/libx.so"
             let (a, b) = (stat.step(&obs()).unwrap(), plug.step(&obs()).unwrap());
             assert_eq!(bits(&a.actions.actions), bits(&b.actions.actions));
             assert_eq!(bits(&b.actions.actions), bits(&n.to_f32_vec().unwrap()));
-            // Consumed: the step after draws its own (here: zeros).
-            assert_eq!(plug.step(&obs()).unwrap().actions.actions, vec![0.0; 6]);
+            // The whole report crosses, its token report included.
+            assert!(b.report.tokens.is_some());
+            assert_eq!(a.report, b.report);
+            // Consumed: the step after draws its own (here: zeros), and reports no tokens.
+            let after = plug.step(&obs()).unwrap();
+            assert_eq!(after.actions.actions, vec![0.0; 6]);
+            assert_eq!(after.report.tokens, None);
         }
 
         #[test]

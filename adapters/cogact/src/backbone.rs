@@ -21,6 +21,7 @@ use ecovla_core::model::{
     ModuleVisitor,
 };
 use ecovla_core::observation::Observation;
+use ecovla_core::tokens::{KeptTokens, TokenReduction, VisualTokens};
 use ecovla_kernels::{ops, Device, Packing, Tensor, View};
 use ecovla_nn::openvla::PrismaticPrompt;
 use ecovla_nn::preprocess::PrismaticImageTransform;
@@ -253,18 +254,46 @@ impl Backbone for CogactBackbone {
         p: &CogactPrepared,
         pass: LlmPass<'_>,
     ) -> Result<CogactHidden, ModelError> {
+        self.forward_tokens(p, pass, &mut TokenReduction::none())
+    }
+
+    fn flops(&self, p: &CogactPrepared, pattern: Option<&PruningPattern>) -> BackboneFlops {
+        self.flops_tokens(p, pattern, None)
+    }
+
+    fn reduces_tokens(&self) -> bool {
+        true
+    }
+
+    /// The patch tokens after BOS; the cognition position (the last) is never visual, so a
+    /// reduction keeps it.
+    fn visual_tokens(&self, p: &CogactPrepared) -> Result<VisualTokens, ModelError> {
+        VisualTokens::new(vec![1..1 + p.projected.view().row_count()])
+    }
+
+    fn forward_tokens(
+        &mut self,
+        p: &CogactPrepared,
+        pass: LlmPass<'_>,
+        tokens: &mut TokenReduction,
+    ) -> Result<CogactHidden, ModelError> {
         self.assemble(p)?;
         let device = self.device.clone();
         let mut last = Tensor::default();
         let (llm, x) = (&mut self.llm, &mut self.x);
-        device.install(|| llm.forward(&device, x, pass, &mut last))?;
+        device.install(|| llm.forward(&device, x, pass, tokens, &mut last))?;
         Ok(CogactHidden { last })
     }
 
-    fn flops(&self, p: &CogactPrepared, pattern: Option<&PruningPattern>) -> BackboneFlops {
+    fn flops_tokens(
+        &self,
+        p: &CogactPrepared,
+        pattern: Option<&PruningPattern>,
+        kept: Option<&KeptTokens>,
+    ) -> BackboneFlops {
         BackboneFlops {
             vision: self.vision.flops(1),
-            llm: self.llm.flops(p.seq_len(), pattern),
+            llm: self.llm.flops_tokens(p.seq_len(), pattern, kept),
         }
     }
 

@@ -15,6 +15,7 @@ use ecovla_core::model::{
     ModuleVisitor,
 };
 use ecovla_core::observation::Observation;
+use ecovla_core::tokens::{KeptTokens, TokenReduction, VisualTokens};
 use ecovla_kernels::{Device, Packing, Tensor, View};
 use ecovla_nn::openvla::Bounds;
 use ecovla_nn::preprocess::PrismaticImageTransform;
@@ -316,24 +317,43 @@ impl Backbone for OftBackbone {
     }
 
     fn forward(&mut self, p: &OftPrepared, pass: LlmPass<'_>) -> Result<OftHidden, ModelError> {
-        let input = LlmInput {
-            ids: &p.tokens.ids,
-            action_range: p.tokens.action_range(),
-            prompt_len: p.tokens.prompt_len,
-            patches: p.projected.view(),
-            proprio: p.proprio.as_ref().map(|(_, t)| t.view()),
-        };
-        let (llm, device) = (&mut self.llm, &self.device);
-        device.install(|| llm.forward(device, &input, pass))
+        self.forward_tokens(p, pass, &mut TokenReduction::none())
     }
 
     fn flops(&self, p: &OftPrepared, pattern: Option<&PruningPattern>) -> BackboneFlops {
-        let seq =
-            p.tokens.ids.len() + p.projected.view().row_count() + usize::from(p.proprio.is_some());
+        self.flops_tokens(p, pattern, None)
+    }
+
+    fn reduces_tokens(&self) -> bool {
+        true
+    }
+
+    fn visual_tokens(&self, p: &OftPrepared) -> Result<VisualTokens, ModelError> {
+        llm_input(p).visual_tokens(self.vision.patches_per_image())
+    }
+
+    fn forward_tokens(
+        &mut self,
+        p: &OftPrepared,
+        pass: LlmPass<'_>,
+        tokens: &mut TokenReduction,
+    ) -> Result<OftHidden, ModelError> {
+        let input = llm_input(p);
+        let (llm, device) = (&mut self.llm, &self.device);
+        device.install(|| llm.forward(device, &input, pass, tokens))
+    }
+
+    fn flops_tokens(
+        &self,
+        p: &OftPrepared,
+        pattern: Option<&PruningPattern>,
+        kept: Option<&KeptTokens>,
+    ) -> BackboneFlops {
+        let seq = llm_input(p).seq_len();
         let proprio = self.proprio.as_ref().map_or(0, |x| x.flops());
         BackboneFlops {
             vision: self.vision.flops(p.n_images),
-            llm: self.llm.flops(seq, pattern) + proprio,
+            llm: self.llm.flops(seq, pattern, kept) + proprio,
         }
     }
 
@@ -398,6 +418,17 @@ impl Backbone for OftBackbone {
         }
         push("llm.hidden_last", Ok(out.last.clone()));
         v
+    }
+}
+
+/// The LLM input of a prepared step.
+fn llm_input(p: &OftPrepared) -> LlmInput<'_> {
+    LlmInput {
+        ids: &p.tokens.ids,
+        action_range: p.tokens.action_range(),
+        prompt_len: p.tokens.prompt_len,
+        patches: p.projected.view(),
+        proprio: p.proprio.as_ref().map(|(_, t)| t.view()),
     }
 }
 

@@ -12,10 +12,15 @@
 //! position and placeholders 1 … A·K−1): the hidden state of the token before each action
 //! token, exactly as training used it. The placeholders enter as all-zero vectors
 //! (`input_embeddings * ~all_actions_mask`); STOP keeps its `</s>` embedding.
+//!
+//! The patch tokens (rows `1 … 256·n_img`) are the visual tokens a token reduction may drop;
+//! BOS, proprio, the prompt and the action positions always stay, so the action slice is
+//! the same positions, found in the shortened output by position.
 
 use ecovla_checkpoint::Checkpoint;
 use ecovla_core::eap::PruningPattern;
 use ecovla_core::model::{LlmPass, Module, ModuleVisitor};
+use ecovla_core::tokens::{KeptTokens, TokenReduction, VisualTokens};
 use ecovla_core::ModelError;
 use ecovla_kernels::{ops, Device, Tensor, View};
 use ecovla_nn::{Attention, Llama, LlamaConfig, LlamaShape};
@@ -60,6 +65,16 @@ impl LlmInput<'_> {
 
     pub fn seq_len(&self) -> usize {
         self.ids.len() + self.num_patches()
+    }
+
+    /// The patch tokens' positions, `per_image` per camera, after BOS.
+    pub fn visual_tokens(&self, per_image: usize) -> Result<VisualTokens, ModelError> {
+        let n = self.patches.row_count() / per_image.max(1);
+        VisualTokens::new(
+            (0..n)
+                .map(|i| 1 + i * per_image..1 + (i + 1) * per_image)
+                .collect(),
+        )
     }
 }
 
@@ -114,26 +129,42 @@ impl OftLlm {
         Ok(())
     }
 
-    /// The whole LLM pass.
+    /// The whole LLM pass, with `tokens`' reduction.
     pub fn forward(
         &mut self,
         device: &Device,
         input: &LlmInput<'_>,
         pass: LlmPass<'_>,
+        tokens: &mut TokenReduction,
     ) -> Result<OftHidden, ModelError> {
         self.assemble(device, input)?;
         let mut last = Tensor::default();
-        self.llm.forward(device, &mut self.x, pass, &mut last)?;
+        self.llm
+            .forward(device, &mut self.x, pass, tokens, &mut last)?;
         let start = input.num_patches() + input.prompt_len;
+        // Non-visual positions are never dropped: the slice stays contiguous.
+        let row = match tokens.kept() {
+            None => start,
+            Some(k) => k.row_of(start).ok_or_else(|| ModelError::Unsupported {
+                what: "token reduction".into(),
+                detail: format!("position {start} (the first action slot) was dropped"),
+            })?,
+        };
         Ok(OftHidden {
             last,
-            action_rows: start..start + input.action_range.len(),
+            action_rows: row..row + input.action_range.len(),
         })
     }
 
-    /// FLOPs of the decoder layers and the final norm over `seq` tokens.
-    pub fn flops(&self, seq: usize, pattern: Option<&PruningPattern>) -> u64 {
-        self.llm.flops(seq, pattern)
+    /// FLOPs of the decoder layers and the final norm over `seq` tokens, the layers after a
+    /// token reduction over the kept ones.
+    pub fn flops(
+        &self,
+        seq: usize,
+        pattern: Option<&PruningPattern>,
+        kept: Option<&KeptTokens>,
+    ) -> u64 {
+        self.llm.flops_tokens(seq, pattern, kept)
     }
 }
 

@@ -77,6 +77,16 @@ pub fn window<'de, D: Deserializer<'de>>(de: D) -> Result<usize, D::Error> {
     check_min_usize(de, "pruning.eap.window", 2)
 }
 
+/// `tokens.fastv.ratio` (R) ∈ [0, 1).
+pub fn fastv_ratio<'de, D: Deserializer<'de>>(de: D) -> Result<f64, D::Error> {
+    check_f64(de, "tokens.fastv.ratio", 0.0, Upper::Open(1.0))
+}
+
+/// `tokens.fastv.layer` (K) ≥ 1: layer K − 1's attention ranks the tokens.
+pub fn fastv_layer<'de, D: Deserializer<'de>>(de: D) -> Result<usize, D::Error> {
+    check_min_usize(de, "tokens.fastv.layer", 1)
+}
+
 /// `pruning.channel_multiple` ≥ 1.
 pub fn channel_multiple<'de, D: Deserializer<'de>>(de: D) -> Result<usize, D::Error> {
     check_min_usize(de, "pruning.channel_multiple", 1)

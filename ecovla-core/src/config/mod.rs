@@ -22,6 +22,9 @@ pub struct Config {
     pub pruning: PruningConfig,
     #[serde(default)]
     pub orchestration: OrchestrationConfig,
+    /// Visual-token reduction, composed with the channel pruning.
+    #[serde(default, skip_serializing_if = "TokensConfig::is_default")]
+    pub tokens: TokensConfig,
     /// Load the adapter from a shared library instead of the static registry.
     #[serde(default)]
     pub plugin: Option<PluginConfig>,
@@ -300,6 +303,63 @@ pub struct WandaConfig {
     pub calibration: Option<PathBuf>,
 }
 
+/// `[tokens]`: visual-token reduction (`docs/pruning.md#visual-token-reduction`), which
+/// composes with any `[pruning]` method.
+#[derive(Debug, Clone, Copy, PartialEq, Default, Deserialize, Serialize)]
+#[serde(deny_unknown_fields)]
+pub struct TokensConfig {
+    #[serde(default)]
+    pub method: TokenMethodName,
+    #[serde(default)]
+    pub fastv: FastVConfig,
+}
+
+impl TokensConfig {
+    fn is_default(&self) -> bool {
+        *self == Self::default()
+    }
+}
+
+/// Which token reduction runs.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Deserialize, Serialize)]
+#[serde(rename_all = "lowercase")]
+pub enum TokenMethodName {
+    /// Every layer runs on every token.
+    #[default]
+    None,
+    /// FastV: drop the least-attended visual tokens after layer K.
+    Fastv,
+}
+
+/// `[tokens.fastv]`: FastV's K and R (the original's `fast_v_agg_layer` and the pruned
+/// share of `fast_v_image_token_length`).
+#[derive(Debug, Clone, Copy, PartialEq, Deserialize, Serialize)]
+#[serde(deny_unknown_fields)]
+pub struct FastVConfig {
+    /// K ≥ 1: layers `K…` run on the kept tokens (K below the LLM's layer count, checked
+    /// when the model is loaded).
+    #[serde(
+        default = "defaults::fastv_layer",
+        deserialize_with = "bounded::fastv_layer"
+    )]
+    pub layer: usize,
+    /// R ∈ [0, 1): the fraction of the visual tokens dropped.
+    #[serde(
+        default = "defaults::fastv_ratio",
+        deserialize_with = "bounded::fastv_ratio"
+    )]
+    pub ratio: f64,
+}
+
+impl Default for FastVConfig {
+    fn default() -> Self {
+        Self {
+            layer: defaults::fastv_layer(),
+            ratio: defaults::fastv_ratio(),
+        }
+    }
+}
+
 /// `[orchestration]`: how pruning work is scheduled against inference
 /// (`docs/pruning.md#interleaved-inference-orchestration-orchestration`).
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Deserialize, Serialize)]
@@ -494,6 +554,14 @@ mod defaults {
     }
     pub fn enabled() -> bool {
         true
+    }
+    /// FastV's K (its scripts' and the EcoVLA paper's setting).
+    pub fn fastv_layer() -> usize {
+        2
+    }
+    /// FastV's R as the EcoVLA paper combines it ("FastV with a 50% pruning ratio").
+    pub fn fastv_ratio() -> f64 {
+        0.5
     }
     /// `adaptive_ensemble_alpha` of CogACT's SIMPLER policy.
     pub fn ensemble_alpha() -> f64 {

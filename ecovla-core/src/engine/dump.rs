@@ -6,7 +6,8 @@
 //! `layer{l}.{mlp|attn}.weight_norm`. `energy`, `history_prev`, `fused` and `weight_norm`
 //! are per channel (attention: o_proj input channels, heads × head_dim); `score` is per
 //! group; `kept` holds the kept group indices ascending, as I64. Enough to recompute every
-//! pattern from the dump alone.
+//! pattern from the dump alone. With a visual-token reduction, every step `t` also has
+//! `step{t}.tokens.kept`: the kept visual tokens' LLM input positions, ascending, as I64.
 
 use std::collections::HashMap;
 use std::path::Path;
@@ -24,17 +25,19 @@ fn vector(name: String, v: &[f32]) -> (String, Tensor) {
     (name, t)
 }
 
-fn indices(name: String, v: &[u32]) -> (String, Tensor) {
-    let v: Vec<i64> = v.iter().map(|&k| k as i64).collect();
+fn indices<T: Copy + Into<u64>>(name: String, v: &[T]) -> (String, Tensor) {
+    let v: Vec<i64> = v.iter().map(|&k| k.into() as i64).collect();
     let t = Tensor::from_i64(vec![v.len()], &v).expect("a vector's shape matches its length");
     (name, t)
 }
 
-/// Writes the `--dump-pruning` file from the recorded updates `(step, record)`.
+/// Writes the `--dump-pruning` file from the recorded updates `(step, record)` and the
+/// recorded kept visual tokens `(step, positions)`.
 pub fn write_pruning_dump(
     path: &Path,
     blocks: &[BlockDescriptor],
     updates: &[(u64, UpdateRecord)],
+    tokens: &[(u64, Vec<usize>)],
 ) -> Result<(), EngineError> {
     let mut tensors: Vec<(String, Tensor)> = blocks
         .iter()
@@ -57,6 +60,10 @@ pub fn write_pruning_dump(
             tensors.push(vector(format!("{p}.score"), &rec.score));
             tensors.push(indices(format!("{p}.kept"), &rec.kept));
         }
+    }
+    for (step, kept) in tokens {
+        let kept: Vec<u64> = kept.iter().map(|&p| p as u64).collect();
+        tensors.push(indices(format!("step{step}.tokens.kept"), &kept));
     }
     let steps: Vec<String> = updates.iter().map(|(s, _)| s.to_string()).collect();
     let metadata = HashMap::from([

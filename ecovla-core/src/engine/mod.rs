@@ -11,6 +11,9 @@
 //! Methods: `none` runs every step dense; `wanda` runs one fixed Wanda-sp pattern from
 //! calibration (without a calibration file, step 0 runs dense and is the calibration);
 //! `eap` runs the trigger and temporal-consistency pruning through the I²O orchestrator.
+//! A visual-token reduction (`[tokens]`, [`crate::tokens`]) runs in every step's LLM pass,
+//! whatever the channels do: the backbone declares its visual tokens, the engine asks for
+//! the configured reduction, and reports what was kept.
 
 mod dump;
 mod settings;
@@ -32,7 +35,8 @@ use crate::error::ModelError;
 use crate::model::{ActionExpert, Backbone, LlmPass, ModelSummary, Policy, StepOutput};
 use crate::observation::Observation;
 use crate::orchestration::{Orchestrator, PruningJob, UpdateRecord};
-use crate::report::{PassMode, StepFlops, StepLatency, StepReport};
+use crate::report::{PassMode, StepFlops, StepLatency, StepReport, TokenReport};
+use crate::tokens::{TokenMethod, TokenReduction};
 
 /// How patterns are produced. One per policy, built at construction and on reset, so the
 /// size of the `Eap` variant (its spare job's buffers inline) costs nothing per step.
@@ -72,6 +76,8 @@ pub struct EcoPolicy<B: Backbone, E: ActionExpert<Input = B::Output>> {
     cosines: Tensor,
     step: u64,
     records: Vec<(u64, UpdateRecord)>,
+    /// The kept visual positions of every step, when recording with a token reduction.
+    token_records: Vec<(u64, Vec<usize>)>,
 }
 
 impl<B: Backbone, E: ActionExpert<Input = B::Output>> EcoPolicy<B, E> {
@@ -81,6 +87,16 @@ impl<B: Backbone, E: ActionExpert<Input = B::Output>> EcoPolicy<B, E> {
         device: Device,
         settings: EngineSettings,
     ) -> Result<Self, EngineError> {
+        if settings.tokens != TokenMethod::None && !backbone.reduces_tokens() {
+            return Err(ModelError::Unsupported {
+                what: format!("[tokens] method = \"{}\"", settings.tokens.name()),
+                detail: format!(
+                    "the {} backbone does not declare its visual tokens",
+                    backbone.summary().adapter
+                ),
+            }
+            .into());
+        }
         let blocks = backbone.prunable_blocks().to_vec();
         let structures: Vec<GroupStructure> = blocks.iter().map(|b| b.structure).collect();
         expert.reset(settings.seed);
@@ -100,6 +116,7 @@ impl<B: Backbone, E: ActionExpert<Input = B::Output>> EcoPolicy<B, E> {
             cosines: Tensor::default(),
             step: 0,
             records: Vec::new(),
+            token_records: Vec::new(),
         };
         policy.strategy = policy.fresh_strategy()?;
         policy.current_device.update(&policy.current);
@@ -152,6 +169,14 @@ impl<B: Backbone, E: ActionExpert<Input = B::Output>> EcoPolicy<B, E> {
     /// The recorded updates `(step, record)`, when recording.
     pub fn records(&self) -> &[(u64, UpdateRecord)] {
         &self.records
+    }
+
+    /// This step's token reduction: the configured method over the backbone's visual tokens.
+    fn token_reduction(&self, prepared: &B::Prepared) -> Result<TokenReduction, EngineError> {
+        Ok(match self.settings.tokens {
+            TokenMethod::None => TokenReduction::none(),
+            method => TokenReduction::new(method, self.backbone.visual_tokens(prepared)?),
+        })
     }
 
     /// `s_t` against the previous frame's features (`None` at the first frame), and keeps
@@ -223,40 +248,51 @@ impl<B: Backbone, E: ActionExpert<Input = B::Output>> Policy for EcoPolicy<B, E>
         };
 
         // LLM pass.
+        let mut tokens = self.token_reduction(&prepared)?;
         let mut job = None;
+        let (backbone, prepared_ref) = (&mut self.backbone, &prepared);
+        let mut forward =
+            |pass: LlmPass<'_>| backbone.forward_tokens(prepared_ref, pass, &mut tokens);
         let output = match &mut self.strategy {
-            Strategy::Dense => self.backbone.forward(&prepared, LlmPass::Dense)?,
+            Strategy::Dense => forward(LlmPass::Dense)?,
             Strategy::Wanda {
                 ready: false,
                 energies,
             } => {
                 energies.clear();
-                self.backbone
-                    .forward(&prepared, LlmPass::Collect(energies))?
+                forward(LlmPass::Collect(energies))?
             }
-            Strategy::Wanda { ready: true, .. } => self
-                .backbone
-                .forward(&prepared, LlmPass::Sparse(&self.current_device))?,
+            Strategy::Wanda { ready: true, .. } => forward(LlmPass::Sparse(&self.current_device))?,
             Strategy::Eap { spare, .. } if dense => {
                 let mut j = spare.take().expect("a spare job between updates");
                 j.energies.clear();
-                let out = self
-                    .backbone
-                    .forward(&prepared, LlmPass::Collect(&mut j.energies))?;
+                let out = forward(LlmPass::Collect(&mut j.energies))?;
                 job = Some(j);
                 out
             }
-            Strategy::Eap { .. } => self
-                .backbone
-                .forward(&prepared, LlmPass::Sparse(&self.current_device))?,
+            Strategy::Eap { .. } => forward(LlmPass::Sparse(&self.current_device))?,
         };
         let sparse_pattern = (!dense).then_some(&self.current);
-        let backbone_flops = self.backbone.flops(&prepared, sparse_pattern);
-        let dense_backbone_flops = if dense {
+        let kept = tokens.kept();
+        let backbone_flops = self.backbone.flops_tokens(&prepared, sparse_pattern, kept);
+        let dense_backbone_flops = if dense && kept.is_none() {
             backbone_flops
         } else {
             self.backbone.flops(&prepared, None)
         };
+        let token_report = kept.map(|k| TokenReport {
+            method: tokens.method().name().into(),
+            layer: k.layer,
+            visual: k.visual_per_camera.iter().sum(),
+            kept: k.visual.len(),
+            kept_per_camera: k.kept_per_camera.clone(),
+            kept_positions: k.visual.clone(),
+        });
+        if self.settings.record {
+            if let Some(k) = kept {
+                self.token_records.push((step, k.visual.clone()));
+            }
+        }
         let kept_fraction = self.kept_fraction(sparse_pattern);
         let pattern_generation = if dense { 0 } else { self.current.generation() };
         let t_backbone = Instant::now();
@@ -335,6 +371,7 @@ impl<B: Backbone, E: ActionExpert<Input = B::Output>> Policy for EcoPolicy<B, E>
             flops_detail,
             kept_fraction,
             pattern_generation,
+            tokens: token_report,
         };
         Ok(StepOutput { actions, report })
     }
@@ -344,6 +381,7 @@ impl<B: Backbone, E: ActionExpert<Input = B::Output>> Policy for EcoPolicy<B, E>
         self.prev_shape = None;
         self.step = 0;
         self.records.clear();
+        self.token_records.clear();
         self.expert.reset(self.settings.seed);
         if !matches!(self.strategy, Strategy::Wanda { ready: true, .. }) {
             self.current = PruningPattern::dense(&self.structures);
@@ -379,7 +417,7 @@ impl<B: Backbone, E: ActionExpert<Input = B::Output>> Policy for EcoPolicy<B, E>
     }
 
     fn write_pruning_dump(&self, path: &std::path::Path) -> Result<(), EngineError> {
-        write_pruning_dump(path, &self.blocks, &self.records)
+        write_pruning_dump(path, &self.blocks, &self.records, &self.token_records)
     }
 
     fn calibrate(

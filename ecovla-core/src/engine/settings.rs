@@ -2,8 +2,9 @@
 
 use std::path::{Path, PathBuf};
 
-use crate::config::{Config, OrchestrationMode, PruningMethod};
+use crate::config::{Config, OrchestrationMode, PruningMethod, TokenMethodName};
 use crate::eap::{BlockDescriptor, EnergySet, GroupStructure, PruningAmount, TemporalParams};
+use crate::tokens::{FastV, TokenMethod};
 use ecovla_checkpoint::Checkpoint;
 
 use super::EngineError;
@@ -28,6 +29,8 @@ pub struct EngineSettings {
     pub record: bool,
     /// Seeds the action expert's sampler.
     pub seed: u64,
+    /// The visual-token reduction every step runs (`[tokens]`).
+    pub tokens: TokenMethod,
 }
 
 impl EngineSettings {
@@ -65,6 +68,13 @@ impl EngineSettings {
             },
             record: false,
             seed: config.model.seed,
+            tokens: match config.tokens.method {
+                TokenMethodName::None => TokenMethod::None,
+                TokenMethodName::Fastv => TokenMethod::FastV(FastV {
+                    layer: config.tokens.fastv.layer,
+                    ratio: config.tokens.fastv.ratio,
+                }),
+            },
         })
     }
 }

@@ -51,6 +51,7 @@ use ecovla_kernels::{Tensor, View};
 
 use crate::eap::{BlockDescriptor, DevicePattern, EnergySet, PruningPattern};
 use crate::observation::Observation;
+use crate::tokens::{KeptTokens, TokenReduction, VisualTokens};
 
 /// How the LLM pass of one step runs.
 pub enum LlmPass<'a> {
@@ -118,6 +119,47 @@ pub trait Backbone: Send {
     /// Analytic FLOPs of this prepared step with `pattern` (`None`: dense).
     fn flops(&self, prepared: &Self::Prepared, pattern: Option<&PruningPattern>) -> BackboneFlops;
 
+    /// Whether the LLM pass can run a visual-token reduction ([`crate::tokens`]). A backbone
+    /// that says so implements [`Backbone::visual_tokens`], [`Backbone::forward_tokens`] and
+    /// [`Backbone::flops_tokens`].
+    fn reduces_tokens(&self) -> bool {
+        false
+    }
+
+    /// The LLM input positions of this step's visual tokens, per camera.
+    fn visual_tokens(&self, prepared: &Self::Prepared) -> Result<VisualTokens, ModelError> {
+        let _ = prepared;
+        Err(no_token_reduction())
+    }
+
+    /// The LLM pass with `tokens`' reduction; afterwards [`TokenReduction::kept`] says what
+    /// the shortened layers ran on. Without a reduction it is [`Backbone::forward`].
+    fn forward_tokens(
+        &mut self,
+        prepared: &Self::Prepared,
+        pass: LlmPass<'_>,
+        tokens: &mut TokenReduction,
+    ) -> Result<Self::Output, ModelError> {
+        if tokens.is_active() {
+            return Err(no_token_reduction());
+        }
+        self.forward(prepared, pass)
+    }
+
+    /// Analytic FLOPs with `pattern` and the tokens a reduced pass kept (`None`: all).
+    fn flops_tokens(
+        &self,
+        prepared: &Self::Prepared,
+        pattern: Option<&PruningPattern>,
+        kept: Option<&KeptTokens>,
+    ) -> BackboneFlops {
+        debug_assert!(
+            kept.is_none(),
+            "a reducing backbone implements flops_tokens"
+        );
+        self.flops(prepared, pattern)
+    }
+
     /// Static facts about the model.
     fn summary(&self) -> ModelSummary;
 
@@ -130,6 +172,13 @@ pub trait Backbone: Send {
     ) -> Vec<(String, Tensor)> {
         let _ = (prepared, output);
         Vec::new()
+    }
+}
+
+fn no_token_reduction() -> ModelError {
+    ModelError::Unsupported {
+        what: "visual-token reduction ([tokens] method)".into(),
+        detail: "this model's LLM pass does not declare its visual tokens".into(),
     }
 }
 

@@ -53,6 +53,29 @@ pub fn copy(src: &[f32], dst: &mut [f32]) -> Result<(), KernelError> {
     Ok(())
 }
 
+/// Row `i` of `out` is row `rows[i]` of `src` (both `cols` wide): a sequence shortened to
+/// the kept tokens. A row outside `src` is an error naming it.
+pub fn select_rows(
+    src: &[f32],
+    cols: usize,
+    rows: &[usize],
+    out: &mut [f32],
+) -> Result<(), KernelError> {
+    const OP: &str = "select_rows";
+    check_len(OP, "out", rows.len() * cols, out.len())?;
+    let n = if cols == 0 { 0 } else { src.len() / cols };
+    if let Some(&r) = rows.iter().find(|&&r| r >= n) {
+        return Err(KernelError::Shape {
+            op: OP,
+            detail: format!("row {r} of a {n}-row source"),
+        });
+    }
+    for (dst, &r) in out.chunks_exact_mut(cols.max(1)).zip(rows) {
+        dst.copy_from_slice(&src[r * cols..(r + 1) * cols]);
+    }
+    Ok(())
+}
+
 /// Row `r` of `out` is row `r` of every part, side by side (`torch.cat(parts, dim=-1)`).
 pub fn concat_cols(parts: &[(&[f32], usize)], out: &mut [f32]) -> Result<(), KernelError> {
     const OP: &str = "concat_cols";
@@ -115,6 +138,16 @@ pub fn gather_rows(
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn select_rows_picks_rows_in_the_order_given_and_refuses_a_row_outside() {
+        let src: Vec<f32> = (0..12).map(|x| x as f32).collect();
+        let mut out = vec![0.0; 6];
+        select_rows(&src, 3, &[3, 0], &mut out).unwrap();
+        assert_eq!(out, [9.0, 10.0, 11.0, 0.0, 1.0, 2.0]);
+        assert!(select_rows(&src, 3, &[4, 0], &mut out).is_err());
+        assert!(select_rows(&src, 3, &[1], &mut out).is_err());
+    }
 
     #[test]
     fn formulas_hold_elementwise() {

@@ -93,6 +93,36 @@ pub fn copy_values(device: &Device, w: &Weight, dst: ViewMut<'_>) -> Result<(), 
     }
 }
 
+/// Row `i` of `out` is row `rows[i]` of `src` (the same width): a sequence shortened to
+/// the tokens it keeps.
+pub fn select_rows(
+    device: &Device,
+    src: View<'_>,
+    rows: &[usize],
+    out: ViewMut<'_>,
+) -> Result<(), KernelError> {
+    const OP: &str = "select_rows";
+    if src.cols() != out.cols() {
+        return Err(KernelError::Shape {
+            op: OP,
+            detail: format!(
+                "{} source columns, {} output columns",
+                src.cols(),
+                out.cols()
+            ),
+        });
+    }
+    let cols = src.cols();
+    match device.backend() {
+        Backend::Cpu(_) => cpu::select_rows(
+            src.host_f32(OP, "src")?,
+            cols,
+            rows,
+            out.host_f32(OP, "out")?,
+        ),
+    }
+}
+
 /// Every element of `x` set to `value`.
 pub fn fill(device: &Device, x: ViewMut<'_>, value: f32) -> Result<(), KernelError> {
     match device.backend() {

@@ -12,6 +12,7 @@ use ecovla_checkpoint::{Checkpoint, CheckpointError};
 use ecovla_core::eap::PruningPattern;
 use ecovla_core::flops::{layer_flops, LayerShape, MlpKind};
 use ecovla_core::model::{LlmPass, Module, ModuleVisitor, PrunableBlock};
+use ecovla_core::tokens::{KeptTokens, TokenReduction};
 use ecovla_core::ModelError;
 use ecovla_kernels::ops::{self, Gain, Mask, Rope};
 use ecovla_kernels::{Device, Role, Tensor, ViewMut, Weight};
@@ -205,6 +206,8 @@ pub struct Llama {
     ws: LayerWorkspace,
     /// The RoPE table of the last sequence length (positions `0..s`).
     rope: Option<(usize, Rope)>,
+    /// The residual stream of a token-reduced pass's shortened layers.
+    kept_x: Tensor,
 }
 
 impl Llama {
@@ -266,6 +269,7 @@ impl Llama {
             layers,
             ws: LayerWorkspace::default(),
             rope: None,
+            kept_x: Tensor::default(),
         })
     }
 
@@ -293,38 +297,59 @@ impl Llama {
     /// The decoder layers over the assembled input `x` (`seq × hidden`, positions
     /// `0..seq`, the residual stream, changed in place), then the final norm into `last`
     /// (`hidden_states[-1]`); each prunable block runs as `pass` says for it.
+    ///
+    /// With a token reduction (FastV), layer K − 1 also yields the attention the last
+    /// position gives every token, `tokens` picks the kept positions, and layers K… run on
+    /// those rows only, with their original RoPE positions; `last` then holds the kept
+    /// rows (row `i` is position `tokens.kept().positions[i]`), and `x` the input of
+    /// layer K.
     pub fn forward(
         &mut self,
         device: &Device,
         x: &mut Tensor,
         mut pass: LlmPass<'_>,
+        tokens: &mut TokenReduction,
         last: &mut Tensor,
     ) -> Result<(), ModelError> {
         let (s, d) = x.view().shape();
+        let probe = tokens.probe(self.layers.len(), s)?;
         if self.rope.as_ref().is_none_or(|(n, _)| *n != s) {
             let positions: Vec<i64> = (0..s as i64).collect();
-            let table = Rope::new(
-                device,
-                &positions,
-                self.shape.head_dim,
-                self.shape.rope_theta,
-            )
-            .map_err(ModelError::kernel("llm.rope"))?;
+            let table = self.rope_table(device, &positions)?;
             self.rope = Some((s, table));
         }
         let rope = &self.rope.as_ref().expect("built above").1;
         let mask = match self.attention {
+            // Causal over the kept rows is causal over their positions: the order is kept.
             Attention::Bidirectional => Mask::Full,
             Attention::Causal => Mask::Causal { offset: 0 },
         };
-        let ctx = AttentionContext::new(Some(rope), mask);
-        for layer in &self.layers {
+        let split = probe.map_or(self.layers.len(), |(l, _)| l + 1);
+        for (l, layer) in self.layers[..split].iter().enumerate() {
+            let mut ctx = AttentionContext::new(Some(rope), mask);
+            ctx.received_from = probe.filter(|&(pl, _)| pl == l).map(|(_, q)| q);
             layer.forward(device, x, &ctx, &mut pass, &mut self.ws)?;
         }
-        last.resize(device, &[s, d])?;
+        let mut stream = &mut *x;
+        if probe.is_some() {
+            let received = self.ws.attention.received.to_f32_vec()?;
+            let kept = tokens.select(&received)?;
+            self.kept_x.resize(device, &[kept.positions.len(), d])?;
+            ops::select_rows(device, x.view(), &kept.positions, self.kept_x.view_mut())
+                .map_err(ModelError::kernel("llm.token_reduction"))?;
+            let positions: Vec<i64> = kept.positions.iter().map(|&p| p as i64).collect();
+            let kept_rope = self.rope_table(device, &positions)?;
+            let ctx = AttentionContext::new(Some(&kept_rope), mask);
+            for layer in &self.layers[split..] {
+                layer.forward(device, &mut self.kept_x, &ctx, &mut pass, &mut self.ws)?;
+            }
+            stream = &mut self.kept_x;
+        }
+        let rows = stream.view().row_count();
+        last.resize(device, &[rows, d])?;
         ops::rms_norm(
             device,
-            x.view(),
+            stream.view(),
             Gain::Mul(&self.norm),
             self.shape.rms_eps,
             last.view_mut(),
@@ -332,29 +357,58 @@ impl Llama {
         .map_err(ModelError::kernel("llm.norm"))
     }
 
+    fn rope_table(&self, device: &Device, positions: &[i64]) -> Result<Rope, ModelError> {
+        Rope::new(
+            device,
+            positions,
+            self.shape.head_dim,
+            self.shape.rope_theta,
+        )
+        .map_err(ModelError::kernel("llm.rope"))
+    }
+
     /// FLOPs of the decoder layers and the final norm over `seq` tokens.
     pub fn flops(&self, seq: usize, pattern: Option<&PruningPattern>) -> u64 {
+        self.flops_tokens(seq, pattern, None)
+    }
+
+    /// [`Llama::flops`] for a pass that ran layers `kept.layer…` on the kept tokens only
+    /// (the probe layer's received-attention row included: `2·seq·head_dim` per head).
+    pub fn flops_tokens(
+        &self,
+        seq: usize,
+        pattern: Option<&PruningPattern>,
+        kept: Option<&KeptTokens>,
+    ) -> u64 {
         let shape = self.shape.layer_shape();
-        let kept = |b: &dyn PrunableBlock, all: usize| {
+        let kept_groups = |b: &dyn PrunableBlock, all: usize| {
             pattern
                 .zip(b.id())
                 .and_then(|(p, id)| p.kept(id.index()))
                 .map_or(all, <[u32]>::len)
         };
+        let seq_at = |l: usize| kept.map_or(seq, |k| k.seq_at(l));
         let layers: u64 = self
             .layers
             .iter()
-            .map(|l| {
+            .enumerate()
+            .map(|(l, layer)| {
+                let (s, heads) = (seq_at(l), kept_groups(&layer.attn, self.shape.heads));
+                let probe = match kept {
+                    Some(k) if l + 1 == k.layer => 2 * (seq * self.shape.head_dim * heads) as u64,
+                    _ => 0,
+                };
                 layer_flops(
                     &shape,
-                    seq,
-                    seq,
-                    kept(&l.attn, self.shape.heads),
-                    kept(&l.mlp, self.shape.intermediate),
-                )
+                    s,
+                    s,
+                    heads,
+                    kept_groups(&layer.mlp, self.shape.intermediate),
+                ) + probe
             })
             .sum();
-        layers + 4 * (seq * self.shape.hidden) as u64
+        let out_rows = seq_at(self.layers.len());
+        layers + 4 * (out_rows * self.shape.hidden) as u64
     }
 }
 
@@ -365,3 +419,6 @@ impl Module for Llama {
         self.norm.visit(v)
     }
 }
+
+#[cfg(test)]
+mod tests;

@@ -1,0 +1,368 @@
+//! FastV in the Llama pass: the kept set is the top of layer K − 1's last-position
+//! attention row (recomputed here in f64 from the weights), and the shortened layers give
+//! exactly what a dense run gives when the dropped tokens are removed from the input of
+//! layers ≥ K with their original position ids.
+
+use std::collections::HashMap;
+
+use ecovla_core::eap::{DevicePattern, GroupStructure, PruningPattern};
+use ecovla_core::model::{enumerate_blocks, prepare};
+use ecovla_core::tokens::{FastV, TokenMethod, VisualTokens};
+use ecovla_kernels::Packing;
+
+use super::*;
+use crate::demo::{self, TensorSet};
+
+const HIDDEN: usize = 32;
+const HEADS: usize = 4;
+const LAYERS: usize = 4;
+const INTERMEDIATE: usize = 48;
+const VOCAB: usize = 16;
+/// `[BOS, camera 0: 1..6, camera 1: 6..11, text 11..13, last 13]`.
+const SEQ: usize = 14;
+
+struct Fixture {
+    llm: Llama,
+    weights: HashMap<String, Vec<f32>>,
+    device: Device,
+    _dir: tempfile::TempDir,
+}
+
+fn fixture(attention: Attention) -> Fixture {
+    let mut t = TensorSet::default();
+    demo::llama(&mut t, 3, "m", VOCAB, HIDDEN, LAYERS, INTERMEDIATE);
+    let dir = tempfile::tempdir().unwrap();
+    let path = dir.path().join("model.safetensors");
+    t.write(&path).unwrap();
+    let ckpt = Checkpoint::open(&path).unwrap();
+    let cfg = LlamaConfig {
+        hidden_size: HIDDEN,
+        intermediate_size: INTERMEDIATE,
+        num_hidden_layers: LAYERS,
+        num_attention_heads: HEADS,
+        vocab_size: VOCAB,
+        ..LlamaConfig::default()
+    };
+    let mut llm = Llama::load(&ckpt, "m", &cfg, attention).unwrap();
+    let device = Device::cpu(Some(2));
+    prepare(&mut llm, &device, Packing::InPlace).unwrap();
+    let weights = t.tensors.into_iter().map(|(n, _, v)| (n, v)).collect();
+    Fixture {
+        llm,
+        weights,
+        device,
+        _dir: dir,
+    }
+}
+
+fn visual() -> VisualTokens {
+    VisualTokens::new(vec![1..6, 6..11]).unwrap()
+}
+
+fn fastv(layer: usize, ratio: f64) -> TokenReduction {
+    TokenReduction::new(TokenMethod::FastV(FastV { layer, ratio }), visual())
+}
+
+fn input(device: &Device) -> Tensor {
+    let mut s = 0x5EED_u64;
+    let v: Vec<f32> = (0..SEQ * HIDDEN)
+        .map(|_| {
+            s = s.wrapping_mul(6364136223846793005).wrapping_add(1);
+            ((s >> 40) as f32 / (1u64 << 24) as f32) * 2.0 - 1.0
+        })
+        .collect();
+    let mut x = Tensor::default();
+    x.resize(device, &[SEQ, HIDDEN]).unwrap();
+    ops::copy(
+        device,
+        Tensor::from_f32(vec![SEQ, HIDDEN], &v).unwrap().view(),
+        x.view_mut(),
+    )
+    .unwrap();
+    x
+}
+
+/// Layer `l`'s attention from the last position over every key, averaged over heads, in
+/// f64 from the weights: RMSNorm, q/k projections, RoPE (rotate-half, θ = 10⁴), softmax.
+/// The last position sees every key under either mask.
+fn reference_row(f: &Fixture, x: &[f32], l: usize) -> Vec<f64> {
+    let w = |n: &str| &f.weights[&format!("m.layers.{l}.{n}")];
+    let hd = HIDDEN / HEADS;
+    let normed: Vec<Vec<f64>> = (0..SEQ)
+        .map(|t| {
+            let row = &x[t * HIDDEN..(t + 1) * HIDDEN];
+            let ms = row.iter().map(|&v| (v as f64).powi(2)).sum::<f64>() / HIDDEN as f64;
+            let inv = 1.0 / (ms + 1e-6).sqrt();
+            let g = w("input_layernorm.weight");
+            (0..HIDDEN)
+                .map(|k| row[k] as f64 * inv * g[k] as f64)
+                .collect()
+        })
+        .collect();
+    let project = |wm: &[f32], t: usize| -> Vec<f64> {
+        (0..HIDDEN)
+            .map(|o| {
+                (0..HIDDEN)
+                    .map(|k| normed[t][k] * wm[o * HIDDEN + k] as f64)
+                    .sum()
+            })
+            .collect()
+    };
+    let rope = |v: &mut [f64], pos: usize| {
+        for h in 0..HEADS {
+            let head = &mut v[h * hd..(h + 1) * hd];
+            for i in 0..hd / 2 {
+                let a = pos as f64 * 10000f64.powf(-2.0 * i as f64 / hd as f64);
+                let (x1, x2) = (head[i], head[i + hd / 2]);
+                head[i] = x1 * a.cos() - x2 * a.sin();
+                head[i + hd / 2] = x2 * a.cos() + x1 * a.sin();
+            }
+        }
+    };
+    let last = SEQ - 1;
+    let mut q = project(w("self_attn.q_proj.weight"), last);
+    rope(&mut q, last);
+    let keys: Vec<Vec<f64>> = (0..SEQ)
+        .map(|t| {
+            let mut k = project(w("self_attn.k_proj.weight"), t);
+            rope(&mut k, t);
+            k
+        })
+        .collect();
+    let mut row = vec![0.0; SEQ];
+    for h in 0..HEADS {
+        let s: Vec<f64> = keys
+            .iter()
+            .map(|k| {
+                (0..hd).map(|c| q[h * hd + c] * k[h * hd + c]).sum::<f64>() / (hd as f64).sqrt()
+            })
+            .collect();
+        let m = s.iter().cloned().fold(f64::NEG_INFINITY, f64::max);
+        let z: f64 = s.iter().map(|v| (v - m).exp()).sum();
+        for (r, v) in row.iter_mut().zip(&s) {
+            *r += (v - m).exp() / z / HEADS as f64;
+        }
+    }
+    row
+}
+
+/// Runs layers `from..to` of `f.llm` on `x` over positions `positions`.
+fn run_layers(
+    f: &mut Fixture,
+    x: &mut Tensor,
+    positions: &[i64],
+    layers: std::ops::Range<usize>,
+    pass: &mut LlmPass<'_>,
+) {
+    let rope = Rope::new(&f.device, positions, HIDDEN / HEADS, 10000.0).unwrap();
+    let mask = match f.llm.attention {
+        Attention::Bidirectional => Mask::Full,
+        Attention::Causal => Mask::Causal { offset: 0 },
+    };
+    let ctx = AttentionContext::new(Some(&rope), mask);
+    for layer in &f.llm.layers[layers] {
+        layer
+            .forward(&f.device, x, &ctx, pass, &mut f.llm.ws)
+            .unwrap();
+    }
+}
+
+fn final_norm(f: &Fixture, x: &Tensor) -> Vec<f32> {
+    let mut out = Tensor::default();
+    let (s, d) = x.view().shape();
+    out.resize(&f.device, &[s, d]).unwrap();
+    ops::rms_norm(
+        &f.device,
+        x.view(),
+        Gain::Mul(&f.llm.norm),
+        f.llm.shape.rms_eps,
+        out.view_mut(),
+    )
+    .unwrap();
+    out.to_f32_vec().unwrap()
+}
+
+fn bits(v: &[f32]) -> Vec<u32> {
+    v.iter().map(|x| x.to_bits()).collect()
+}
+
+fn check_fastv(attention: Attention, layer: usize, ratio: f64) {
+    let mut f = fixture(attention);
+    let dev = f.device.clone();
+    let x0 = input(&dev);
+
+    // The reduced pass.
+    let mut x = x0.clone();
+    let mut tokens = fastv(layer, ratio);
+    let mut last = Tensor::default();
+    f.llm
+        .forward(&dev, &mut x, LlmPass::Dense, &mut tokens, &mut last)
+        .unwrap();
+    let kept = tokens.kept().unwrap().clone();
+
+    // The kept set: the top ⌈(1 − R)·10⌉ visual tokens of layer K − 1's last-row attention.
+    let mut xr = x0.clone();
+    let all: Vec<i64> = (0..SEQ as i64).collect();
+    run_layers(&mut f, &mut xr, &all, 0..layer - 1, &mut LlmPass::Dense);
+    let row = reference_row(&f, &xr.to_f32_vec().unwrap(), layer - 1);
+    let mut ranked: Vec<usize> = (1..11).collect();
+    ranked.sort_by(|&a, &b| row[b].total_cmp(&row[a]));
+    let keep = 10 - (ratio * 10.0).floor() as usize;
+    assert!(
+        row[ranked[keep - 1]] - row[ranked[keep]] > 1e-4,
+        "the fixture's cut is not a near-tie"
+    );
+    let mut want_visual = ranked[..keep].to_vec();
+    want_visual.sort_unstable();
+    assert_eq!(
+        kept.visual, want_visual,
+        "{attention:?} K={layer} R={ratio}"
+    );
+    let want_positions: Vec<usize> = std::iter::once(0)
+        .chain(want_visual.iter().copied())
+        .chain(11..SEQ)
+        .collect();
+    assert_eq!(kept.positions, want_positions);
+    assert_eq!(kept.layer, layer);
+
+    // The shortened layers: exactly the dense layers ≥ K on the kept rows at their
+    // original positions.
+    run_layers(&mut f, &mut xr, &all, layer - 1..layer, &mut LlmPass::Dense);
+    assert_eq!(
+        bits(&xr.to_f32_vec().unwrap()),
+        bits(&x.to_f32_vec().unwrap())
+    );
+    let mut short = Tensor::default();
+    short.resize(&dev, &[kept.positions.len(), HIDDEN]).unwrap();
+    ops::select_rows(&dev, xr.view(), &kept.positions, short.view_mut()).unwrap();
+    let positions: Vec<i64> = kept.positions.iter().map(|&p| p as i64).collect();
+    let mut want = short.clone();
+    run_layers(
+        &mut f,
+        &mut want,
+        &positions,
+        layer..LAYERS,
+        &mut LlmPass::Dense,
+    );
+    let got = last.to_f32_vec().unwrap();
+    assert_eq!(bits(&got), bits(&final_norm(&f, &want)), "{attention:?}");
+
+    // A position-id mistake (renumbering the kept rows 0..n) changes the result: the
+    // comparison above would catch it.
+    let renumbered: Vec<i64> = (0..kept.positions.len() as i64).collect();
+    let mut wrong = short;
+    run_layers(
+        &mut f,
+        &mut wrong,
+        &renumbered,
+        layer..LAYERS,
+        &mut LlmPass::Dense,
+    );
+    assert_ne!(bits(&got), bits(&final_norm(&f, &wrong)));
+
+    // FLOPs: layers < K over 14 tokens, layers ≥ K over the kept ones, plus the probe row.
+    let shape = f.llm.shape.layer_shape();
+    let n = kept.positions.len();
+    let want_flops: u64 = (0..LAYERS)
+        .map(|l| {
+            let s = if l < layer { SEQ } else { n };
+            layer_flops(&shape, s, s, HEADS, INTERMEDIATE)
+        })
+        .sum::<u64>()
+        + 2 * (SEQ * HIDDEN) as u64
+        + 4 * (n * HIDDEN) as u64;
+    assert_eq!(f.llm.flops_tokens(SEQ, None, Some(&kept)), want_flops);
+    assert!(f.llm.flops_tokens(SEQ, None, Some(&kept)) < f.llm.flops(SEQ, None));
+}
+
+#[test]
+fn fastv_bidirectional_keeps_the_most_attended_visual_tokens_and_their_positions() {
+    check_fastv(Attention::Bidirectional, 2, 0.5);
+    check_fastv(Attention::Bidirectional, 1, 0.75);
+}
+
+#[test]
+fn fastv_causal_keeps_the_most_attended_visual_tokens_and_their_positions() {
+    check_fastv(Attention::Causal, 2, 0.5);
+    check_fastv(Attention::Causal, 3, 0.3);
+}
+
+#[test]
+fn fastv_composes_with_a_sparse_channel_pattern() {
+    let mut f = fixture(Attention::Bidirectional);
+    let dev = f.device.clone();
+    let blocks = enumerate_blocks(&mut f.llm).unwrap();
+    let structures: Vec<GroupStructure> = blocks.iter().map(|b| b.structure).collect();
+    let mut pattern = PruningPattern::dense(&structures);
+    for (b, s) in structures.iter().enumerate().skip(2) {
+        let kept: Vec<u32> = (0..s.groups() as u32).filter(|g| g % 4 != 1).collect();
+        pattern.set_kept(b, &kept);
+    }
+    let device_pattern = {
+        let mut p = DevicePattern::dense(&dev, &structures);
+        p.update(&pattern);
+        p
+    };
+    let x0 = input(&dev);
+    let mut x = x0.clone();
+    let mut tokens = fastv(2, 0.5);
+    let mut last = Tensor::default();
+    f.llm
+        .forward(
+            &dev,
+            &mut x,
+            LlmPass::Sparse(&device_pattern),
+            &mut tokens,
+            &mut last,
+        )
+        .unwrap();
+    let kept = tokens.kept().unwrap().clone();
+
+    let mut want = x0;
+    let all: Vec<i64> = (0..SEQ as i64).collect();
+    run_layers(
+        &mut f,
+        &mut want,
+        &all,
+        0..2,
+        &mut LlmPass::Sparse(&device_pattern),
+    );
+    let mut short = Tensor::default();
+    short.resize(&dev, &[kept.positions.len(), HIDDEN]).unwrap();
+    ops::select_rows(&dev, want.view(), &kept.positions, short.view_mut()).unwrap();
+    let positions: Vec<i64> = kept.positions.iter().map(|&p| p as i64).collect();
+    run_layers(
+        &mut f,
+        &mut short,
+        &positions,
+        2..LAYERS,
+        &mut LlmPass::Sparse(&device_pattern),
+    );
+    assert_eq!(
+        bits(&last.to_f32_vec().unwrap()),
+        bits(&final_norm(&f, &short))
+    );
+    assert!(
+        f.llm.flops_tokens(SEQ, Some(&pattern), Some(&kept))
+            < f.llm.flops_tokens(SEQ, None, Some(&kept))
+    );
+}
+
+#[test]
+fn a_fastv_layer_outside_the_model_is_an_error_naming_the_key() {
+    let mut f = fixture(Attention::Causal);
+    let dev = f.device.clone();
+    let mut x = input(&dev);
+    let mut last = Tensor::default();
+    let e = f
+        .llm
+        .forward(
+            &dev,
+            &mut x,
+            LlmPass::Dense,
+            &mut fastv(LAYERS, 0.5),
+            &mut last,
+        )
+        .unwrap_err();
+    assert!(e.to_string().contains("tokens.fastv.layer"), "{e}");
+}
