@@ -1,10 +1,15 @@
 //! `ecovla bench --config PATH`: pruning methods and ratios side by side in one process, on
 //! the same synthetic episode, with speedups against `none` measured in the same run.
+//!
+//! A method is a pruning method (`none`, `wanda`, `eap`), a token reduction (`fastv`), or
+//! both joined by `+` (`eap+fastv`). A row with a token reduction and no pruning has no
+//! dense/sparse split — every step is reduced — so its "sparse" columns describe all its
+//! steps. Every row reports how far its actions are from `none`'s on the same frames.
 
 use std::path::PathBuf;
 
 use anyhow::Context;
-use ecovla_core::config::{Config, OrchestrationMode, PruningMethod};
+use ecovla_core::config::{Config, OrchestrationMode, PruningMethod, TokenMethodName};
 use ecovla_core::record::{BenchRecord, BenchRow};
 use ecovla_core::report::{median_f64, RunSummary, StepReport};
 
@@ -18,7 +23,9 @@ pub struct BenchPolicyArgs {
     /// The config file (TOML); its method/ratio/orchestration are overridden per row.
     #[arg(long)]
     pub config: Option<PathBuf>,
-    /// Methods to compare (`none` always runs first, as the baseline).
+    /// Methods to compare (`none` always runs first, as the baseline): `none`, `wanda`,
+    /// `eap`, `fastv`, or a pruning method and `fastv` joined by `+` (`eap+fastv`); FastV's
+    /// K and R come from the config's `[tokens.fastv]`.
     #[arg(long, value_delimiter = ',', default_value = "none,wanda,eap")]
     pub methods: Vec<String>,
     /// Pruning ratios for `wanda` and `eap`.
@@ -40,13 +47,57 @@ pub struct BenchPolicyArgs {
     pub json: Option<PathBuf>,
 }
 
-fn parse_method(s: &str) -> anyhow::Result<PruningMethod> {
-    match s {
-        "none" => Ok(PruningMethod::None),
-        "wanda" => Ok(PruningMethod::Wanda),
-        "eap" => Ok(PruningMethod::Eap),
-        other => anyhow::bail!("unknown method `{other}`; expected none, wanda or eap"),
+/// One bench row's settings.
+#[derive(Debug, Clone, Copy, PartialEq)]
+struct Row {
+    method: PruningMethod,
+    tokens: TokenMethodName,
+    ratio: f64,
+    mode: OrchestrationMode,
+}
+
+impl Row {
+    const BASELINE: Row = Row {
+        method: PruningMethod::None,
+        tokens: TokenMethodName::None,
+        ratio: 0.0,
+        mode: OrchestrationMode::Interleaved,
+    };
+
+    /// `eap`, `fastv`, `eap+fastv`, …
+    fn name(&self) -> String {
+        match (self.method, self.tokens) {
+            (m, TokenMethodName::None) => m.name().to_string(),
+            (PruningMethod::None, TokenMethodName::Fastv) => "fastv".into(),
+            (m, TokenMethodName::Fastv) => format!("{}+fastv", m.name()),
+        }
     }
+
+    /// Every step is reduced (tokens only): no dense/sparse split.
+    fn reduces_every_step(&self) -> bool {
+        self.method == PruningMethod::None && self.tokens != TokenMethodName::None
+    }
+}
+
+fn parse_method(s: &str) -> anyhow::Result<(PruningMethod, TokenMethodName)> {
+    let mut method = PruningMethod::None;
+    let mut tokens = TokenMethodName::None;
+    for part in s.split('+').map(str::trim) {
+        match part {
+            "none" => {}
+            "wanda" if method == PruningMethod::None => method = PruningMethod::Wanda,
+            "eap" if method == PruningMethod::None => method = PruningMethod::Eap,
+            "fastv" if tokens == TokenMethodName::None => tokens = TokenMethodName::Fastv,
+            "vla-cache" => anyhow::bail!(
+                "method `{s}`: VLA-Cache is not implemented yet; token reductions: fastv"
+            ),
+            other => anyhow::bail!(
+                "unknown method `{other}` in `{s}`; expected none, wanda, eap, fastv, or a \
+                 pruning method and a token reduction joined by `+` (eap+fastv)"
+            ),
+        }
+    }
+    Ok((method, tokens))
 }
 
 fn parse_mode(s: &str) -> anyhow::Result<OrchestrationMode> {
@@ -58,26 +109,61 @@ fn parse_mode(s: &str) -> anyhow::Result<OrchestrationMode> {
 }
 
 /// The rows to run, `none` first.
-fn plan(args: &BenchPolicyArgs) -> anyhow::Result<Vec<(PruningMethod, f64, OrchestrationMode)>> {
-    let mut rows = vec![(PruningMethod::None, 0.0, OrchestrationMode::Interleaved)];
+fn plan(args: &BenchPolicyArgs) -> anyhow::Result<Vec<Row>> {
+    let mut rows = vec![Row::BASELINE];
     for m in &args.methods {
-        let method = parse_method(m.trim())?;
+        let (method, tokens) = parse_method(m.trim())?;
+        let row = |ratio, mode| Row {
+            method,
+            tokens,
+            ratio,
+            mode,
+        };
+        if method == PruningMethod::None {
+            if tokens != TokenMethodName::None {
+                rows.push(row(0.0, OrchestrationMode::Interleaved));
+            }
+            continue;
+        }
         for &r in &args.ratios {
             if !(0.0..1.0).contains(&r) {
                 anyhow::bail!("ratio {r} is outside [0, 1)");
             }
             match method {
                 PruningMethod::None => {}
-                PruningMethod::Wanda => rows.push((method, r, OrchestrationMode::Interleaved)),
+                PruningMethod::Wanda => rows.push(row(r, OrchestrationMode::Interleaved)),
                 PruningMethod::Eap => {
                     for o in &args.orchestrations {
-                        rows.push((method, r, parse_mode(o.trim())?));
+                        rows.push(row(r, parse_mode(o.trim())?));
                     }
                 }
             }
         }
     }
     Ok(rows)
+}
+
+/// Mean and max of `|a − b|` over every action of every step, `None` without steps.
+#[derive(Debug, Default, Clone, Copy)]
+struct ActionDiff {
+    sum: f64,
+    count: usize,
+    max: f64,
+}
+
+impl ActionDiff {
+    fn add(&mut self, a: &[f32], b: &[f32]) {
+        for (x, y) in a.iter().zip(b) {
+            let d = (f64::from(*x) - f64::from(*y)).abs();
+            self.sum += d;
+            self.max = self.max.max(d);
+            self.count += 1;
+        }
+    }
+
+    fn mean(&self) -> Option<f64> {
+        (self.count > 0).then(|| self.sum / self.count as f64)
+    }
 }
 
 pub fn run(args: &BenchPolicyArgs) -> anyhow::Result<()> {
@@ -88,11 +174,12 @@ pub fn run(args: &BenchPolicyArgs) -> anyhow::Result<()> {
     let base = Config::load(path)?;
     let rows = plan(args)?;
     let mut policies = Vec::with_capacity(rows.len());
-    for &(method, ratio, mode) in &rows {
+    for row in &rows {
         let mut cfg = base.clone();
-        cfg.pruning.method = method;
-        cfg.pruning.ratio = ratio;
-        cfg.orchestration.mode = mode;
+        cfg.pruning.method = row.method;
+        cfg.pruning.ratio = row.ratio;
+        cfg.orchestration.mode = row.mode;
+        cfg.tokens.method = row.tokens;
         policies.push(build_policy(cfg)?);
     }
     let cameras = policies
@@ -108,15 +195,22 @@ pub fn run(args: &BenchPolicyArgs) -> anyhow::Result<()> {
     // apart, so a shared machine's drifts hit them alike. Each policy keeps its own state.
     let bar = progress::bar(args.rounds as usize * rows.len() * args.steps, "steps");
     let mut runs: Vec<Vec<Vec<StepReport>>> = vec![Vec::new(); rows.len()];
+    let mut diffs = vec![ActionDiff::default(); rows.len()];
     for _ in 0..args.rounds {
         for (loaded, row_runs) in policies.iter_mut().zip(&mut runs) {
             loaded.policy.reset();
             row_runs.push(Vec::with_capacity(frames.len()));
         }
         for obs in &frames {
-            for (loaded, row_runs) in policies.iter_mut().zip(&mut runs) {
-                let report = loaded.policy.step(obs)?.report;
-                row_runs.last_mut().expect("pushed above").push(report);
+            let mut baseline_actions = Vec::new();
+            for (i, (loaded, row_runs)) in policies.iter_mut().zip(&mut runs).enumerate() {
+                let out = loaded.policy.step(obs)?;
+                if i == 0 {
+                    baseline_actions = out.actions.actions;
+                } else {
+                    diffs[i].add(&out.actions.actions, &baseline_actions);
+                }
+                row_runs.last_mut().expect("pushed above").push(out.report);
                 bar.inc(1);
             }
         }
@@ -131,8 +225,11 @@ pub fn run(args: &BenchPolicyArgs) -> anyhow::Result<()> {
         .collect();
     let med = |v: Vec<Option<f64>>| median_f64(v.into_iter().flatten().collect());
     let mut results: Vec<BenchRow> = Vec::new();
-    for (((method, ratio, _), loaded), (sums, reps)) in
-        rows.iter().zip(&policies).zip(summaries.iter().zip(&runs))
+    for (((row, loaded), (sums, reps)), diff) in rows
+        .iter()
+        .zip(&policies)
+        .zip(summaries.iter().zip(&runs))
+        .zip(&diffs)
     {
         let per_round = |f: &dyn Fn(&RunSummary) -> Option<f64>| -> Vec<Option<f64>> {
             sums.iter()
@@ -143,26 +240,37 @@ pub fn run(args: &BenchPolicyArgs) -> anyhow::Result<()> {
                 })
                 .collect()
         };
-        let sparse_rounds = per_round(&|s| s.latency_ms.sparse_median);
+        // The reduced step: sparse steps, or every step of a tokens-only row.
+        let all_reduced = row.reduces_every_step();
+        let reduced_ms = |s: &RunSummary| {
+            if all_reduced {
+                s.latency_ms.all_median
+            } else {
+                s.latency_ms.sparse_median
+            }
+        };
+        let sparse_rounds = per_round(&reduced_ms);
         let s = &sums[0];
+        let reduced_flops = if all_reduced {
+            s.flops.all_median
+        } else {
+            s.flops.sparse_median
+        };
         results.push(BenchRow {
-            method: method.name().into(),
-            ratio: *ratio,
+            method: row.name(),
+            ratio: row.ratio,
             orchestration: crate::run::orchestration_name(&loaded.config).into(),
             dense_step_ms: med(sums.iter().map(|s| s.latency_ms.dense_median).collect()),
-            sparse_step_ms: med(sums.iter().map(|s| s.latency_ms.sparse_median).collect()),
+            sparse_step_ms: med(sums.iter().map(reduced_ms).collect()),
             all_steps_ms: med(sums.iter().map(|s| s.latency_ms.all_median).collect()),
             dense_flops: s.flops.dense,
-            sparse_flops: s.flops.sparse_median,
+            sparse_flops: reduced_flops,
             speedup_sparse: med(sparse_rounds.clone()),
             speedup_all: med(per_round(&|s| s.latency_ms.all_median)),
-            flops_ratio: s
-                .flops
-                .sparse_median
-                .map(|f| s.flops.dense as f64 / f as f64),
+            flops_ratio: reduced_flops.map(|f| s.flops.dense as f64 / f as f64),
             speedup_sparse_rounds: sparse_rounds.into_iter().flatten().collect(),
             trigger_rate: s.trigger_rate,
-            i2o_delta_ms: if *method == PruningMethod::Eap {
+            i2o_delta_ms: if row.method == PruningMethod::Eap {
                 med(sums
                     .iter()
                     .map(|s| s.latency_ms.trigger_overhead_median)
@@ -175,6 +283,15 @@ pub fn run(args: &BenchPolicyArgs) -> anyhow::Result<()> {
                     .flatten()
                     .filter(|r| r.triggered)
                     .map(|r| r.latency_ms.prune)
+                    .collect(),
+            ),
+            action_diff_mean: diff.mean(),
+            action_diff_max: diff.mean().map(|_| diff.max),
+            kept_visual_tokens: median_f64(
+                reps.iter()
+                    .flatten()
+                    .filter_map(|r| r.tokens.as_ref())
+                    .map(|t| t.kept as f64)
                     .collect(),
             ),
         });
@@ -203,7 +320,7 @@ pub fn run(args: &BenchPolicyArgs) -> anyhow::Result<()> {
 fn render(rows: &[BenchRow]) -> String {
     let f = |v: Option<f64>, p: usize| v.map_or("-".to_string(), |v| format!("{v:.p$}"));
     let mut out = format!(
-        "{:<6} {:>5} {:<12} {:>9} {:>9} {:>9} {:>8} {:>8} {:>8} {:>8} {:>8}\n",
+        "{:<11} {:>5} {:<12} {:>9} {:>9} {:>9} {:>8} {:>8} {:>8} {:>8} {:>8} {:>9} {:>9}\n",
         "method",
         "ratio",
         "orch",
@@ -214,11 +331,13 @@ fn render(rows: &[BenchRow]) -> String {
         "sp. x",
         "all x",
         "trig %",
-        "delta ms"
+        "delta ms",
+        "|da| mean",
+        "|da| max"
     );
     for r in rows {
         out += &format!(
-            "{:<6} {:>5.3} {:<12} {:>9} {:>9} {:>9} {:>8} {:>8} {:>8} {:>8.1} {:>8}\n",
+            "{:<11} {:>5.3} {:<12} {:>9} {:>9} {:>9} {:>8} {:>8} {:>8} {:>8.1} {:>8} {:>9} {:>9}\n",
             r.method,
             r.ratio,
             r.orchestration,
@@ -230,6 +349,8 @@ fn render(rows: &[BenchRow]) -> String {
             f(r.speedup_all, 3),
             100.0 * r.trigger_rate,
             f(r.i2o_delta_ms, 3),
+            f(r.action_diff_mean, 5),
+            f(r.action_diff_max, 5),
         );
     }
     out
@@ -255,12 +376,28 @@ mod tests {
     fn the_plan_puts_the_baseline_first_and_crosses_methods_ratios_and_modes() {
         let p = plan(&args("none,wanda,eap", "0.25,0.4", "interleaved,sync")).unwrap();
         assert_eq!(p.len(), 1 + 2 + 4);
-        assert_eq!(p[0].0, PruningMethod::None);
+        assert_eq!(p[0], Row::BASELINE);
+        let r = |method, tokens, ratio, mode| Row {
+            method,
+            tokens,
+            ratio,
+            mode,
+        };
+        use OrchestrationMode::{Interleaved, Sync};
+        use TokenMethodName::{Fastv, None as NoTokens};
+        assert_eq!(p[1], r(PruningMethod::Wanda, NoTokens, 0.25, Interleaved));
+        assert_eq!(p[6], r(PruningMethod::Eap, NoTokens, 0.4, Sync));
+
+        // Token reductions: alone once, combined per ratio and mode.
+        let p = plan(&args("none,fastv,eap+fastv", "0.25,0.4", "interleaved")).unwrap();
+        assert_eq!(p.len(), 1 + 1 + 2);
+        assert_eq!(p[1], r(PruningMethod::None, Fastv, 0.0, Interleaved));
+        assert_eq!(p[3], r(PruningMethod::Eap, Fastv, 0.4, Interleaved));
         assert_eq!(
-            p[1],
-            (PruningMethod::Wanda, 0.25, OrchestrationMode::Interleaved)
+            p.iter().map(Row::name).collect::<Vec<_>>(),
+            ["none", "fastv", "eap+fastv", "eap+fastv"]
         );
-        assert_eq!(p[6], (PruningMethod::Eap, 0.4, OrchestrationMode::Sync));
+        assert!(p[1].reduces_every_step() && !p[2].reduces_every_step());
     }
 
     #[test]
@@ -271,5 +408,9 @@ mod tests {
         assert!(e.to_string().contains("async"));
         let e = plan(&args("eap", "1.5", "sync")).unwrap_err();
         assert!(e.to_string().contains("1.5"));
+        let e = plan(&args("eap+wanda", "0.25", "sync")).unwrap_err();
+        assert!(e.to_string().contains("wanda"), "{e}");
+        let e = plan(&args("eap+vla-cache", "0.25", "sync")).unwrap_err();
+        assert!(e.to_string().contains("VLA-Cache"), "{e}");
     }
 }

@@ -184,5 +184,16 @@ pub fn render_summary(s: &RunSummary) -> String {
         "GFLOPs, sparse step median",
         s.flops.sparse_median.map_or("-".into(), gflops)
     );
+    if let Some(t) = &s.tokens {
+        out += &format!(
+            "{:<28} {} of {} ({})\n",
+            "visual tokens kept, median", t.kept_median, t.visual_median, t.method
+        );
+        out += &format!(
+            "{:<28} {}\n",
+            "GFLOPs, all steps median",
+            s.flops.all_median.map_or("-".into(), gflops)
+        );
+    }
     out
 }

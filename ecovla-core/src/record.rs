@@ -66,6 +66,15 @@ pub struct BenchRow {
     /// the control loop paid (δ for `interleaved`, ≈ T_prune for `sync`).
     pub i2o_delta_ms: Option<f64>,
     pub prune_ms: Option<f64>,
+    /// Mean and max over every action of every step of `|a − a_none|` against `none`'s
+    /// action on the same frame and round (absent for `none` itself).
+    #[serde(default)]
+    pub action_diff_mean: Option<f64>,
+    #[serde(default)]
+    pub action_diff_max: Option<f64>,
+    /// Median kept visual tokens per step, for rows with a token reduction.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub kept_visual_tokens: Option<f64>,
 }
 
 /// What `ecovla bench --json` writes.

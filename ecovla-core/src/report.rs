@@ -99,6 +99,19 @@ pub struct SummaryFlops {
     pub dense: u64,
     /// Over sparse steps (`None` when no step ran sparse).
     pub sparse_median: Option<u64>,
+    /// Over all steps.
+    #[serde(default)]
+    pub all_median: Option<u64>,
+}
+
+/// The visual tokens a run's token reduction kept.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct SummaryTokens {
+    pub method: String,
+    /// Visual tokens in a step's input (median).
+    pub visual_median: f64,
+    /// Visual tokens kept (median).
+    pub kept_median: f64,
 }
 
 /// A whole run.
@@ -109,6 +122,9 @@ pub struct RunSummary {
     pub trigger_rate: f64,
     pub latency_ms: SummaryLatency,
     pub flops: SummaryFlops,
+    /// Absent when no step ran a token reduction.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub tokens: Option<SummaryTokens>,
 }
 
 impl RunSummary {
@@ -145,6 +161,19 @@ impl RunSummary {
                 dense: median_u64(steps.iter().map(|s| s.flops_detail.dense_total).collect())
                     .unwrap_or(0),
                 sparse_median: median_u64(sparse_flops),
+                all_median: median_u64(steps.iter().map(|s| s.flops).collect()),
+            },
+            tokens: {
+                let reduced: Vec<&TokenReport> =
+                    steps.iter().filter_map(|s| s.tokens.as_ref()).collect();
+                let med = |f: &dyn Fn(&TokenReport) -> usize| {
+                    median_f64(reduced.iter().map(|t| f(t) as f64).collect())
+                };
+                reduced.first().map(|t| SummaryTokens {
+                    method: t.method.clone(),
+                    visual_median: med(&|t| t.visual).unwrap_or(0.0),
+                    kept_median: med(&|t| t.kept).unwrap_or(0.0),
+                })
             },
         }
     }

@@ -141,6 +141,9 @@ mod tests {
             trigger_rate: 0.1,
             i2o_delta_ms: None,
             prune_ms: None,
+            action_diff_mean: None,
+            action_diff_max: None,
+            kept_visual_tokens: None,
         }
     }
 
