@@ -256,3 +256,35 @@ fn the_bench_mini_model_has_the_full_size_llm_share() {
     );
     assert_eq!(p.features.view().row_count(), 256);
 }
+
+/// FastV on CogACT: R = 0 is the dense model bit for bit; R = 0.5 keeps half the patches
+/// and the cognition position (the last), with fewer FLOPs.
+#[test]
+fn fastv_reduces_the_patch_tokens_and_keeps_the_cognition_position() {
+    let fastv = |ratio: f64| {
+        format!(
+            "[model.ensemble]\nenabled = false\n[tokens]\nmethod = \"fastv\"\n[tokens.fastv]\nlayer = 1\nratio = {ratio}"
+        )
+    };
+    let run = |tables: &str| {
+        let mut p = ecovla_cogact::build_policy(&config(None, "", tables), cpu()).unwrap();
+        let e = one_camera_episode(2);
+        (0..3)
+            .map(|t| p.step(&e.frame(t)).unwrap())
+            .collect::<Vec<_>>()
+    };
+    let dense = run("[model.ensemble]\nenabled = false");
+    let all = run(&fastv(0.0));
+    let half = run(&fastv(0.5));
+    for ((d, a), h) in dense.iter().zip(&all).zip(&half) {
+        assert_eq!(d.actions, a.actions);
+        let (ka, kh) = (
+            a.report.tokens.as_ref().unwrap(),
+            h.report.tokens.as_ref().unwrap(),
+        );
+        assert_eq!(ka.kept, ka.visual);
+        assert_eq!(kh.kept, kh.visual - kh.visual / 2);
+        assert!(h.report.flops < d.report.flops);
+        assert!(h.actions.actions.iter().all(|v| v.is_finite()));
+    }
+}

@@ -60,3 +60,19 @@ fn the_mini_bench_model_has_the_full_size_prefix_share() {
         "mini {mini:.3} vs full {full_share:.3}"
     );
 }
+
+/// π0.5's expert reads every prefix layer's K/V, so a token reduction would have to shrink
+/// each layer's cache; until it does, asking for one is refused when the policy is built.
+#[test]
+fn a_token_reduction_is_refused_by_name() {
+    let text = "[model]\nadapter = \"pi05\"\n[tokens]\nmethod = \"fastv\"\n";
+    let config = Config::parse(text, Path::new("fastv.toml")).unwrap();
+    let e = ecovla_pi05::build_policy(&config, Device::cpu(Some(2)))
+        .err()
+        .unwrap();
+    let e = format!("{e:#}");
+    assert!(
+        e.contains("[tokens] method = \"fastv\"") && e.contains("pi05"),
+        "{e}"
+    );
+}

@@ -287,3 +287,29 @@ fn demo_sizes_parse_and_validate() {
     );
     assert!(msg.contains("width"), "{msg}");
 }
+
+#[test]
+fn tokens_take_fastv_with_its_defaults_and_name_bad_values() {
+    let c = parse("[model]\nadapter = \"x\"\n").unwrap();
+    assert_eq!(c.tokens.method, TokenMethodName::None);
+    let c = parse("[model]\nadapter = \"x\"\n[tokens]\nmethod = \"fastv\"\n").unwrap();
+    assert_eq!(c.tokens.method, TokenMethodName::Fastv);
+    assert_eq!((c.tokens.fastv.layer, c.tokens.fastv.ratio), (2, 0.5));
+    let c = parse("[model]\nadapter = \"x\"\n[tokens.fastv]\nlayer = 3\nratio = 0.75\n").unwrap();
+    assert_eq!((c.tokens.fastv.layer, c.tokens.fastv.ratio), (3, 0.75));
+
+    let (line, msg) = invalid("[model]\nadapter = \"x\"\n[tokens.fastv]\nratio = 1.0\n");
+    assert_eq!(line, 4);
+    assert!(
+        msg.contains("tokens.fastv.ratio") && msg.contains("[0, 1)"),
+        "{msg}"
+    );
+    let (_, msg) = invalid("[model]\nadapter = \"x\"\n[tokens.fastv]\nlayer = 0\n");
+    assert!(msg.contains("tokens.fastv.layer"), "{msg}");
+    let (line, msg) = invalid("[model]\nadapter = \"x\"\n[tokens]\nmethod = \"tome\"\n");
+    assert_eq!(line, 4);
+    assert!(msg.contains("tome") && msg.contains("fastv"), "{msg}");
+    // A config without [tokens] serializes without it (plugins receive the same text).
+    let text = toml::to_string(&parse("[model]\nadapter = \"x\"\n").unwrap()).unwrap();
+    assert!(!text.contains("tokens"), "{text}");
+}

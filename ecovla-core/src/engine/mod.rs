@@ -98,6 +98,18 @@ impl<B: Backbone, E: ActionExpert<Input = B::Output>> EcoPolicy<B, E> {
             .into());
         }
         let blocks = backbone.prunable_blocks().to_vec();
+        if let TokenMethod::FastV(f) = settings.tokens {
+            // The LLM's layers are the prunable blocks' layers.
+            let layers = blocks.iter().map(|b| b.layer + 1).max().unwrap_or(0);
+            if f.layer == 0 || f.layer >= layers {
+                return Err(ModelError::Input {
+                    what: "tokens.fastv.layer".into(),
+                    expected: format!("1 ≤ K < {layers} (the LLM's layers)"),
+                    found: f.layer.to_string(),
+                }
+                .into());
+            }
+        }
         let structures: Vec<GroupStructure> = blocks.iter().map(|b| b.structure).collect();
         expert.reset(settings.seed);
         let mut policy = Self {
