@@ -16,6 +16,11 @@
 //! masked cameras, no text padding — which gives the same K/V at valid positions and the same
 //! actions as `Padded`, the reference's fixed layout (every camera slot, masked ones as all −1
 //! images, text padded to `tokenizer_max_length`, padding excluded by a key mask).
+//!
+//! A token reduction (FastV, `docs/pruning.md#visual-token-reduction-tokens`) drops image
+//! tokens from the prefix after layer K − 1, ranked by the attention of the last valid
+//! prefix position; from layer K on the prefix layers — and so the K/V caches the expert
+//! reads at those layers — hold only the kept tokens, at their original positions.
 
 use ecovla_checkpoint::{Checkpoint, CheckpointError};
 use ecovla_core::eap::{BlockDescriptor, PruningPattern};
@@ -27,6 +32,7 @@ use ecovla_core::model::{
     LlmPass, ModelError, ModelSummary, Module, ModuleVisitor, PrunableBlock,
 };
 use ecovla_core::observation::Observation;
+use ecovla_core::tokens::{KeptTokens, TokenReduction, VisualTokens};
 use ecovla_kernels::ops::{self, Activation, GateActivation, KvCache, Mask, Rope};
 use ecovla_kernels::{Device, Packing, Role, Tensor, View, ViewMut, Weight};
 use ecovla_nn::preprocess::resize_with_pad_signed;
@@ -78,13 +84,34 @@ pub struct Pi05Prepared {
 /// The backbone's output: post-RoPE K and V of every prefix layer, on the device.
 #[derive(Debug, Clone)]
 pub struct PrefixCache {
-    /// Per layer `(k, v)`, each `tokens × head_dim` (one K/V head).
+    /// Per layer `(k, v)`, each `tokens × head_dim` (one K/V head) — the kept tokens only
+    /// from a token reduction's first shortened layer on.
     pub layers: Vec<(Tensor, Tensor)>,
     pub tokens: usize,
     /// Valid prefix positions (the suffix positions start here).
     pub n_valid: usize,
     /// Per-key validity (Padded layout only).
     pub key_valid: Option<Vec<bool>>,
+    /// After a token reduction: the first shortened layer, and the kept tokens' validity
+    /// (Padded layout only).
+    pub reduced: Option<(usize, Option<Vec<bool>>)>,
+}
+
+impl PrefixCache {
+    /// The keys the expert reads at layer `l`.
+    pub fn tokens_at(&self, l: usize) -> usize {
+        self.layers
+            .get(l)
+            .map_or(self.tokens, |(k, _)| k.view().row_count())
+    }
+
+    /// The key validity at layer `l` (Padded layout only).
+    pub fn key_valid_at(&self, l: usize) -> Option<&[bool]> {
+        match &self.reduced {
+            Some((first, kv)) if l >= *first => kv.as_deref(),
+            _ => self.key_valid.as_deref(),
+        }
+    }
 }
 
 /// Vision, projector, prompt and the Gemma prefix.
@@ -406,14 +433,32 @@ impl Pi05Backbone {
     }
 
     /// The prefix pass: its K/V cache, layer by layer.
+    /// The image tokens of the computed slots (the first rows of the prefix), per slot,
+    /// ranked by the last valid position's attention.
+    fn visual_tokens_of(&self, p: &Pi05Prepared) -> Result<VisualTokens, ModelError> {
+        let n = self.patches();
+        let slots = p.computed_slots.len();
+        let text_valid = match self.layout {
+            PrefixLayout::Compact => p.tokens.n_valid(),
+            PrefixLayout::Padded => p.tokens.valid.iter().rposition(|&v| v).map_or(0, |i| i + 1),
+        };
+        let visual = VisualTokens::new((0..slots).map(|i| i * n..(i + 1) * n).collect())?;
+        Ok(match text_valid {
+            0 => visual,
+            t => visual.with_query(slots * n + t - 1),
+        })
+    }
+
     fn prefix(
         &mut self,
         p: &Pi05Prepared,
         mut pass: LlmPass<'_>,
+        tokens: &mut TokenReduction,
     ) -> Result<PrefixCache, ModelError> {
         let mut x = Tensor::default();
         let valid = self.assemble(p, &mut x)?;
         let s = valid.len();
+        let probe = tokens.probe(self.layers.len(), s)?;
         let positions = positions_from_mask(&valid);
         let dev = &self.device;
         let rope = Rope::new(dev, &positions, self.cfg.prefix.head_dim, ROPE_THETA)
@@ -423,16 +468,41 @@ impl Pi05Backbone {
         if padded {
             ctx.key_valid = Some(&valid);
         }
+        let split = probe.map_or(self.layers.len(), |(l, _)| l + 1);
         let mut layers = Vec::with_capacity(self.layers.len());
-        for layer in &self.layers {
+        for (l, layer) in self.layers[..split].iter().enumerate() {
+            ctx.received_from = probe.filter(|&(pl, _)| pl == l).map(|(_, q)| q);
             layer.forward(dev, &mut x, &ctx, &mut pass, &mut self.ws)?;
             layers.push((self.ws.attention.k.clone(), self.ws.attention.v.clone()));
+        }
+        let mut reduced = None;
+        if probe.is_some() {
+            let received = self.ws.attention.received.to_f32_vec()?;
+            let kept = tokens.select(&received)?;
+            let mut short = Tensor::default();
+            short.resize(dev, &[kept.positions.len(), self.cfg.prefix.width])?;
+            ops::select_rows(dev, x.view(), &kept.positions, short.view_mut())
+                .map_err(ModelError::kernel("prefix.token_reduction"))?;
+            let kept_positions: Vec<i64> = kept.positions.iter().map(|&i| positions[i]).collect();
+            let kept_valid: Vec<bool> = kept.positions.iter().map(|&i| valid[i]).collect();
+            let rope = Rope::new(dev, &kept_positions, self.cfg.prefix.head_dim, ROPE_THETA)
+                .map_err(ModelError::kernel("prefix.rope"))?;
+            let mut ctx = AttentionContext::new(Some(&rope), Mask::Full);
+            if padded {
+                ctx.key_valid = Some(&kept_valid);
+            }
+            for layer in &self.layers[split..] {
+                layer.forward(dev, &mut short, &ctx, &mut pass, &mut self.ws)?;
+                layers.push((self.ws.attention.k.clone(), self.ws.attention.v.clone()));
+            }
+            reduced = Some((split, padded.then_some(kept_valid)));
         }
         Ok(PrefixCache {
             layers,
             tokens: s,
             n_valid: valid.iter().filter(|v| **v).count(),
             key_valid: padded.then_some(valid),
+            reduced,
         })
     }
 }
@@ -464,16 +534,42 @@ impl Backbone for Pi05Backbone {
     }
 
     fn forward(&mut self, p: &Pi05Prepared, pass: LlmPass<'_>) -> Result<PrefixCache, ModelError> {
-        let device = self.device.clone();
-        device.install(|| self.prefix(p, pass))
+        self.forward_tokens(p, pass, &mut TokenReduction::none())
     }
 
     fn flops(&self, p: &Pi05Prepared, pattern: Option<&PruningPattern>) -> BackboneFlops {
+        self.flops_tokens(p, pattern, None)
+    }
+
+    fn reduces_tokens(&self) -> bool {
+        true
+    }
+
+    fn visual_tokens(&self, p: &Pi05Prepared) -> Result<VisualTokens, ModelError> {
+        self.visual_tokens_of(p)
+    }
+
+    fn forward_tokens(
+        &mut self,
+        p: &Pi05Prepared,
+        pass: LlmPass<'_>,
+        tokens: &mut TokenReduction,
+    ) -> Result<PrefixCache, ModelError> {
+        let device = self.device.clone();
+        device.install(|| self.prefix(p, pass, tokens))
+    }
+
+    fn flops_tokens(
+        &self,
+        p: &Pi05Prepared,
+        pattern: Option<&PruningPattern>,
+        kept: Option<&KeptTokens>,
+    ) -> BackboneFlops {
         let text = match self.layout {
             PrefixLayout::Compact => p.tokens.n_valid(),
             PrefixLayout::Padded => p.tokens.ids.len(),
         };
-        let kept = |b: &dyn PrunableBlock| {
+        let kept_groups = |b: &dyn PrunableBlock| {
             pattern
                 .zip(b.id())
                 .and_then(|(p, id)| p.kept(id.index()))
@@ -482,12 +578,12 @@ impl Backbone for Pi05Backbone {
         let kept_per_layer: Vec<(Option<usize>, Option<usize>)> = self
             .layers
             .iter()
-            .map(|l| (kept(&l.attn), kept(&l.mlp)))
+            .map(|l| (kept_groups(&l.attn), kept_groups(&l.mlp)))
             .collect();
         let slots = p.computed_slots.len();
         BackboneFlops {
             vision: vision_flops(&self.cfg, slots),
-            llm: prefix_flops(&self.cfg.prefix, slots * self.patches(), text, |l| {
+            llm: prefix_flops(&self.cfg.prefix, slots * self.patches(), text, kept, |l| {
                 kept_per_layer[l]
             }),
         }
@@ -566,20 +662,24 @@ pub fn prefix_flops(
     g: &GemmaSize,
     image_tokens: usize,
     text: usize,
+    tokens: Option<&KeptTokens>,
     kept: impl Fn(usize) -> (Option<usize>, Option<usize>),
 ) -> u64 {
     let shape = gemma_shape(g);
-    let seq = image_tokens + text;
+    let full = image_tokens + text;
     (0..g.depth)
         .map(|l| {
             let (heads, channels) = kept(l);
-            layer_flops(
-                &shape,
-                seq,
-                seq,
-                heads.unwrap_or(g.heads),
-                channels.unwrap_or(g.mlp),
-            ) + 2 * (seq * g.width) as u64
+            let heads = heads.unwrap_or(g.heads);
+            let seq = tokens.map_or(full, |k| k.seq_at(l));
+            // The probe layer's received-attention row.
+            let probe = match tokens {
+                Some(k) if l + 1 == k.layer => 2 * (full * g.head_dim * heads) as u64,
+                _ => 0,
+            };
+            layer_flops(&shape, seq, seq, heads, channels.unwrap_or(g.mlp))
+                + 2 * (seq * g.width) as u64
+                + probe
         })
         .sum::<u64>()
         + (text * g.width) as u64
@@ -591,17 +691,21 @@ pub fn prefix_flops(
 pub fn expert_flops(
     g: &GemmaSize,
     horizon: usize,
-    prefix_tokens: usize,
+    prefix_tokens: impl Fn(usize) -> usize,
     model_dim: usize,
     steps: usize,
 ) -> u64 {
     let shape = gemma_shape(g);
     let h = horizon;
-    let layer = attention_flops(&shape, h, prefix_tokens + h, g.heads)
-        + mlp_flops(&shape, h, g.mlp)
-        + 2 * 6 * (h * g.width) as u64;
+    let layers: u64 = (0..g.depth)
+        .map(|l| {
+            attention_flops(&shape, h, prefix_tokens(l) + h, g.heads)
+                + mlp_flops(&shape, h, g.mlp)
+                + 2 * 6 * (h * g.width) as u64
+        })
+        .sum();
     let step = linear_flops(h, model_dim, g.width)
-        + layer * g.depth as u64
+        + layers
         + 4 * (h * g.width) as u64
         + linear_flops(h, g.width, model_dim)
         + 2 * (h * model_dim) as u64;
@@ -641,7 +745,8 @@ struct SuffixPass {
     rope: Rope,
     /// Per layer, the prefix K/V cache packed for the attention op.
     prefix_kv: Vec<KvCache>,
-    key_valid: Option<Vec<bool>>,
+    /// Per layer, the validity of `[prefix keys; own keys]` (Padded layout only).
+    key_valid: Vec<Option<Vec<bool>>>,
     hs: Tensor,
     normed: Tensor,
     branch: Tensor,
@@ -842,11 +947,15 @@ impl Pi05Expert {
         let positions: Vec<i64> = (0..h as i64).map(|i| cache.n_valid as i64 + i).collect();
         let rope = Rope::new(dev, &positions, self.size.head_dim, ROPE_THETA)
             .map_err(ModelError::kernel("expert.rope"))?;
-        let key_valid = cache.key_valid.as_ref().map(|kv| {
-            let mut v = kv.clone();
-            v.extend(std::iter::repeat_n(true, h));
-            v
-        });
+        let key_valid = (0..cache.layers.len())
+            .map(|l| {
+                cache.key_valid_at(l).map(|kv| {
+                    let mut v = kv.to_vec();
+                    v.extend(std::iter::repeat_n(true, h));
+                    v
+                })
+            })
+            .collect();
         let prefix_kv = cache
             .layers
             .iter()
@@ -895,7 +1004,7 @@ impl Pi05Expert {
             let ctx = AttentionContext {
                 rope: Some(rope),
                 mask: Mask::Full,
-                key_valid: key_valid.as_deref(),
+                key_valid: key_valid[l].as_deref(),
                 prefix_kv: Some(&prefix_kv[l]),
                 scale: None,
                 received_from: None,
@@ -997,7 +1106,17 @@ impl ActionExpert for Pi05Expert {
         expert_flops(
             &self.size,
             self.horizon,
-            cache.tokens,
+            |l| cache.tokens_at(l),
+            self.model_dim,
+            self.steps.len(),
+        )
+    }
+
+    fn flops_unreduced(&self, cache: &PrefixCache) -> u64 {
+        expert_flops(
+            &self.size,
+            self.horizon,
+            |_| cache.tokens,
             self.model_dim,
             self.steps.len(),
         )

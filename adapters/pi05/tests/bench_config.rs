@@ -41,12 +41,12 @@ fn the_mini_bench_model_has_the_full_size_prefix_share() {
         head_dim: llm.head_dim(),
     };
     let text = (1..=200)
-        .find(|&t| prefix_flops(&mini_prefix, image_tokens, t, |_| (None, None)) == f.llm)
+        .find(|&t| prefix_flops(&mini_prefix, image_tokens, t, None, |_| (None, None)) == f.llm)
         .expect("the prompt length is recoverable from the step's FLOPs");
     let (v, l, e) = (
         vision_flops(&full, 2),
-        prefix_flops(&full.prefix, image_tokens, text, |_| (None, None)),
-        expert_flops(&full.expert, 50, image_tokens + text, 32, 10),
+        prefix_flops(&full.prefix, image_tokens, text, None, |_| (None, None)),
+        expert_flops(&full.expert, 50, |_| image_tokens + text, 32, 10),
     );
     let full_share = l as f64 / (v + l + e) as f64;
     println!(
@@ -58,21 +58,5 @@ fn the_mini_bench_model_has_the_full_size_prefix_share() {
     assert!(
         (mini - full_share).abs() <= 0.03,
         "mini {mini:.3} vs full {full_share:.3}"
-    );
-}
-
-/// π0.5's expert reads every prefix layer's K/V, so a token reduction would have to shrink
-/// each layer's cache; until it does, asking for one is refused when the policy is built.
-#[test]
-fn a_token_reduction_is_refused_by_name() {
-    let text = "[model]\nadapter = \"pi05\"\n[tokens]\nmethod = \"fastv\"\n";
-    let config = Config::parse(text, Path::new("fastv.toml")).unwrap();
-    let e = ecovla_pi05::build_policy(&config, Device::cpu(Some(2)))
-        .err()
-        .unwrap();
-    let e = format!("{e:#}");
-    assert!(
-        e.contains("[tokens] method = \"fastv\"") && e.contains("pi05"),
-        "{e}"
     );
 }

@@ -303,7 +303,7 @@ pub struct WandaConfig {
     pub calibration: Option<PathBuf>,
 }
 
-/// `[tokens]`: visual-token reduction (`docs/pruning.md#visual-token-reduction`), which
+/// `[tokens]`: visual-token reduction (`docs/pruning.md#visual-token-reduction-tokens`), which
 /// composes with any `[pruning]` method.
 #[derive(Debug, Clone, Copy, PartialEq, Default, Deserialize, Serialize)]
 #[serde(deny_unknown_fields)]

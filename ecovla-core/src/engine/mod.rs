@@ -315,6 +315,11 @@ impl<B: Backbone, E: ActionExpert<Input = B::Output>> Policy for EcoPolicy<B, E>
         }
         let chunk = self.expert.predict(&output)?;
         let expert_flops = self.expert.flops(&output);
+        let dense_expert_flops = if token_report.is_some() {
+            self.expert.flops_unreduced(&output)
+        } else {
+            expert_flops
+        };
         let actions = self.expert.episode_action(chunk)?;
         let t_expert = Instant::now();
 
@@ -360,7 +365,9 @@ impl<B: Backbone, E: ActionExpert<Input = B::Output>> Policy for EcoPolicy<B, E>
             vision: backbone_flops.vision,
             llm: backbone_flops.llm,
             expert: expert_flops,
-            dense_total: dense_backbone_flops.vision + dense_backbone_flops.llm + expert_flops,
+            dense_total: dense_backbone_flops.vision
+                + dense_backbone_flops.llm
+                + dense_expert_flops,
         };
         let report = StepReport {
             step,

@@ -208,6 +208,13 @@ pub trait ActionExpert: Send {
     /// Analytic FLOPs of one prediction.
     fn flops(&self, input: &Self::Input) -> u64;
 
+    /// Analytic FLOPs of one prediction had the backbone kept every token (what a step
+    /// without token reduction would cost: π0.5's expert attends every prefix key). The
+    /// same as [`ActionExpert::flops`] for experts whose input does not shrink.
+    fn flops_unreduced(&self, input: &Self::Input) -> u64 {
+        self.flops(input)
+    }
+
     /// Starts a new episode: iterative experts re-seed their RNG with `seed`, and any
     /// episode state ([`ActionExpert::episode_action`]) is forgotten.
     fn reset(&mut self, seed: u64);

@@ -1,4 +1,4 @@
-//! Visual-token reduction beside the channel pruner (`docs/pruning.md#visual-token-reduction`).
+//! Visual-token reduction beside the channel pruner (`docs/pruning.md#visual-token-reduction-tokens`).
 //!
 //! An adapter declares which positions of its LLM input are visual tokens, per camera
 //! ([`VisualTokens`], from [`Backbone::visual_tokens`](crate::model::Backbone::visual_tokens));
@@ -28,10 +28,13 @@ use std::ops::Range;
 use crate::error::ModelError;
 
 /// The LLM input positions of the visual tokens, one range per camera, ascending and
-/// disjoint.
+/// disjoint, and the position whose attention row ranks them (FastV's "last token": the
+/// sequence's last position unless the adapter names another, e.g. the last valid one
+/// before padding).
 #[derive(Debug, Clone, Default, PartialEq, Eq)]
 pub struct VisualTokens {
     cameras: Vec<Range<usize>>,
+    query: Option<usize>,
 }
 
 impl VisualTokens {
@@ -46,7 +49,21 @@ impl VisualTokens {
                 found: format!("{cameras:?}"),
             });
         }
-        Ok(Self { cameras })
+        Ok(Self {
+            cameras,
+            query: None,
+        })
+    }
+
+    /// Ranks by the attention row of position `query` instead of the last position.
+    pub fn with_query(mut self, query: usize) -> Self {
+        self.query = Some(query);
+        self
+    }
+
+    /// The position whose attention row ranks the visual tokens in a `seq`-token sequence.
+    pub fn query(&self, seq: usize) -> usize {
+        self.query.unwrap_or(seq.saturating_sub(1))
     }
 
     pub fn cameras(&self) -> &[Range<usize>] {
@@ -67,16 +84,21 @@ impl VisualTokens {
         self.cameras.iter().position(|r| r.contains(&position))
     }
 
-    /// The last position of the sequence is never visual (FastV reads its attention row).
+    /// The visual tokens lie inside the sequence, and the query position is inside it and
+    /// not visual (FastV reads its attention row).
     fn check_sequence(&self, seq: usize) -> Result<(), ModelError> {
-        match self.cameras.last() {
-            Some(r) if r.end >= seq => Err(ModelError::Input {
+        let query = self.query(seq);
+        let inside = self.cameras.last().is_none_or(|r| r.end <= seq);
+        if !inside || seq == 0 || query >= seq || self.contains(query) {
+            return Err(ModelError::Input {
                 what: "visual token positions".into(),
-                expected: format!("inside a {seq}-token sequence, before its last position"),
-                found: format!("{:?}", self.cameras),
-            }),
-            _ => Ok(()),
+                expected: format!(
+                    "inside a {seq}-token sequence, apart from the ranking query position"
+                ),
+                found: format!("{:?}, query {query}", self.cameras),
+            });
         }
+        Ok(())
     }
 }
 
@@ -167,7 +189,7 @@ impl TokenReduction {
     }
 
     /// The layer whose attention the reduction reads and the query row it reads, for an
-    /// LLM of `layers` layers over `seq` tokens: FastV `(K − 1, seq − 1)`. Refuses a layer
+    /// LLM of `layers` layers over `seq` tokens: FastV `(K − 1, the query position)`. Refuses a layer
     /// outside the model, and visual positions outside the sequence.
     pub fn probe(&self, layers: usize, seq: usize) -> Result<Option<(usize, usize)>, ModelError> {
         match self.method {
@@ -181,7 +203,7 @@ impl TokenReduction {
                     });
                 }
                 self.visual.check_sequence(seq)?;
-                Ok(Some((f.layer - 1, seq - 1)))
+                Ok(Some((f.layer - 1, self.visual.query(seq))))
             }
         }
     }

@@ -56,3 +56,14 @@ fn bad_positions_layers_and_scores_are_errors_naming_them() {
     assert_eq!(TokenReduction::none().probe(8, 10).unwrap(), None);
     assert!(TokenReduction::none().select(&[0.0; 3]).is_err());
 }
+
+#[test]
+fn an_adapter_may_rank_by_another_query_position() {
+    let visual = VisualTokens::new(vec![0..3]).unwrap().with_query(4);
+    let r = TokenReduction::new(TokenMethod::FastV(fastv(1, 0.5)), visual.clone());
+    assert_eq!(r.probe(4, 7).unwrap(), Some((0, 4)));
+    // The query may not be visual or outside the sequence.
+    let bad = VisualTokens::new(vec![0..5]).unwrap().with_query(4);
+    assert!(fastv(1, 0.5).select(&bad, &[0.0; 7]).is_err());
+    assert!(fastv(1, 0.5).select(&visual, &[0.0; 4]).is_err());
+}
