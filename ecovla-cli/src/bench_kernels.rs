@@ -20,6 +20,10 @@
 //! `cols` sparsity uses the transposed `K × N` storage with kept input channels (X holds
 //! only those channels). A dense case is measured for each layout so that every sparse
 //! case has its dense baseline in the same run.
+//!
+//! `--compare numpy` times numpy/OpenBLAS on each dense f32 GEMM shape in a child process
+//! right after ecovla's own cases of that shape ([`crate::numpy_reference`]) and prints
+//! `ecovla / numpy` in the relative column.
 
 use std::collections::HashMap;
 use std::io::IsTerminal;
@@ -35,6 +39,8 @@ use ecovla_kernels::cpu::{
 };
 use ecovla_kernels::{FloatDType as DType, MatRef, WeightView};
 use serde::Serialize;
+
+use crate::numpy_reference::{NumpyFigure, NumpyReference};
 
 #[derive(clap::Args, Debug)]
 pub struct BenchKernelsArgs {
@@ -53,6 +59,22 @@ pub struct BenchKernelsArgs {
     /// only cases whose name contains this substring (e.g. `gated_mlp`, `bf16`, `k4096`)
     #[arg(long)]
     pub filter: Option<String>,
+    /// also time each dense f32 GEMM shape with this reference, alternating shape by shape
+    #[arg(long, value_enum)]
+    pub compare: Option<Reference>,
+    /// the Python that runs the numpy reference (with numpy; threadpoolctl to name the BLAS)
+    #[arg(long, default_value = "python3")]
+    pub python: PathBuf,
+    /// the numpy reference script
+    #[arg(long, default_value = crate::numpy_reference::DEFAULT_SCRIPT)]
+    pub numpy_script: PathBuf,
+}
+
+/// A library to compare against.
+#[derive(clap::ValueEnum, Clone, Copy, Debug, PartialEq, Eq)]
+pub enum Reference {
+    /// numpy's matmul (OpenBLAS in the PyPI wheels)
+    Numpy,
 }
 
 #[derive(Serialize, Debug, Clone)]
@@ -72,9 +94,18 @@ struct Case {
     min_s: f64,
     gflops: f64,
     runs: usize,
+    /// `--compare numpy`: the same shape in numpy, timed right after.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    numpy: Option<NumpyFigure>,
 }
 
 impl Case {
+    /// A dense f32 GEMM in the nn.Linear layout: what numpy's `X @ W.T` computes.
+    fn has_numpy_twin(&self) -> bool {
+        (self.op, self.layout, self.sparsity, self.weight_dtype)
+            == ("gemm", "row_major", "none", "f32")
+    }
+
     fn name(&self) -> String {
         format!(
             "{} {} m{} k{} n{} {} {}{}",
@@ -257,6 +288,7 @@ fn plan(args: &BenchKernelsArgs, sh: &Shapes) -> Vec<Plan> {
         min_s: 0.0,
         gflops: 0.0,
         runs: args.runs.max(1),
+        numpy: None,
     };
     for (bi, &(h, i)) in sh.blocks.iter().enumerate() {
         for (k, n) in [(h, h), (h, i), (i, h)] {
@@ -489,6 +521,13 @@ fn run_group(cpu: &Cpu, cases: &mut [Case], sh: &Shapes, runs: usize) -> Result<
 /// shared machine), next to the target.
 fn relative(c: &Case, done: &[Case]) -> String {
     let same = |o: &&Case| o.op == c.op && o.layout == c.layout && o.k == c.k && o.n == c.n;
+    if let Some(np) = &c.numpy {
+        return format!(
+            "{:.3}× numpy ({:.1} GFLOPS, ≥1.000)",
+            c.gflops / np.gflops,
+            np.gflops
+        );
+    }
     let (base, what, target) = if c.layout == "packed" {
         let b = done.iter().find(|o| {
             o.op == c.op
@@ -570,6 +609,13 @@ pub fn run(args: &BenchKernelsArgs) -> Result<()> {
         None => println!("{s}"),
     };
     say(&header);
+    let numpy = (args.compare == Some(Reference::Numpy)).then(|| NumpyReference {
+        python: args.python.clone(),
+        script: args.numpy_script.clone(),
+        threads: cpu.threads(),
+        runs: args.runs,
+    });
+    let mut numpy_library: Option<String> = None;
     let mut done: Vec<Case> = Vec::with_capacity(plans.len());
     let mut last_block = usize::MAX;
     let mut rest = &mut plans[..];
@@ -587,6 +633,16 @@ pub fn run(args: &BenchKernelsArgs) -> Result<()> {
         last_block = group[0].block;
         let mut cases: Vec<Case> = group.iter().map(|p| p.case.clone()).collect();
         run_group(&cpu, &mut cases, &sh, args.runs)?;
+        if let Some(reference) = &numpy {
+            for c in cases.iter_mut().filter(|c| c.has_numpy_twin()) {
+                let figure = reference.gemm(c.m, c.k, c.n)?;
+                if numpy_library.as_ref() != Some(&figure.library) {
+                    say(&format!("numpy reference: {}", figure.library));
+                    numpy_library = Some(figure.library.clone());
+                }
+                c.numpy = Some(figure);
+            }
+        }
         for c in cases {
             say(&row(&c, &relative(&c, &done)));
             done.push(c);

@@ -7,6 +7,7 @@ mod devices;
 mod episode_source;
 mod forward;
 mod models;
+mod numpy_reference;
 mod policy_loader;
 mod progress;
 mod report;

@@ -268,7 +268,7 @@ impl Backbone for CogactBackbone {
     /// The patch tokens after BOS; the cognition position (the last) is never visual, so a
     /// reduction keeps it.
     fn visual_tokens(&self, p: &CogactPrepared) -> Result<VisualTokens, ModelError> {
-        VisualTokens::new(vec![1..1 + p.projected.view().row_count()])
+        VisualTokens::one_camera(1..1 + p.projected.view().row_count())
     }
 
     fn forward_tokens(

@@ -1,7 +1,7 @@
 //! Visual-token reduction beside the channel pruner (`docs/pruning.md#visual-token-reduction-tokens`).
 //!
 //! An adapter declares which positions of its LLM input are visual tokens, per camera
-//! ([`VisualTokens`], from [`Backbone::visual_tokens`](crate::model::Backbone::visual_tokens));
+//! ([`VisualTokens`], from the backbone's `visual_tokens`);
 //! the engine decides per step which reduction runs ([`TokenReduction`]); the LLM runs it
 //! and records what it kept ([`KeptTokens`]). The reduction composes with any channel
 //! pattern: the two act on different axes of the same pass (tokens × channels).
@@ -53,6 +53,11 @@ impl VisualTokens {
             cameras,
             query: None,
         })
+    }
+
+    /// The tokens of a single camera.
+    pub fn one_camera(positions: Range<usize>) -> Result<Self, ModelError> {
+        Self::new(std::iter::once(positions).collect())
     }
 
     /// Ranks by the attention row of position `query` instead of the last position.

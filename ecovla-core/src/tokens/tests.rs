@@ -25,7 +25,7 @@ fn fastv_keeps_the_most_attended_visual_tokens_and_every_other_position_in_order
 
 #[test]
 fn fastv_ties_go_to_the_earlier_position_and_the_count_is_n_minus_floor_rn() {
-    let visual = VisualTokens::new(vec![0..5]).unwrap();
+    let visual = VisualTokens::one_camera(0..5).unwrap();
     let received = [0.1, 0.1, 0.1, 0.1, 0.1, 0.5];
     let kept = fastv(1, 0.4).select(&visual, &received).unwrap();
     assert_eq!(kept.visual, vec![0, 1, 2]);
@@ -39,8 +39,8 @@ fn fastv_ties_go_to_the_earlier_position_and_the_count_is_n_minus_floor_rn() {
 #[test]
 fn bad_positions_layers_and_scores_are_errors_naming_them() {
     assert!(VisualTokens::new(vec![3..5, 4..6]).is_err());
-    assert!(VisualTokens::new(vec![3..3]).is_err());
-    let visual = VisualTokens::new(vec![1..4]).unwrap();
+    assert!(VisualTokens::one_camera(3..3).is_err());
+    let visual = VisualTokens::one_camera(1..4).unwrap();
     // The last position may not be visual: FastV reads its row.
     let e = fastv(2, 0.5).select(&visual, &[0.0; 4]).unwrap_err();
     assert!(e.to_string().contains("visual token positions"), "{e}");
@@ -59,11 +59,11 @@ fn bad_positions_layers_and_scores_are_errors_naming_them() {
 
 #[test]
 fn an_adapter_may_rank_by_another_query_position() {
-    let visual = VisualTokens::new(vec![0..3]).unwrap().with_query(4);
+    let visual = VisualTokens::one_camera(0..3).unwrap().with_query(4);
     let r = TokenReduction::new(TokenMethod::FastV(fastv(1, 0.5)), visual.clone());
     assert_eq!(r.probe(4, 7).unwrap(), Some((0, 4)));
     // The query may not be visual or outside the sequence.
-    let bad = VisualTokens::new(vec![0..5]).unwrap().with_query(4);
+    let bad = VisualTokens::one_camera(0..5).unwrap().with_query(4);
     assert!(fastv(1, 0.5).select(&bad, &[0.0; 7]).is_err());
     assert!(fastv(1, 0.5).select(&visual, &[0.0; 4]).is_err());
 }

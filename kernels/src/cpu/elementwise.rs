@@ -63,7 +63,7 @@ pub fn select_rows(
 ) -> Result<(), KernelError> {
     const OP: &str = "select_rows";
     check_len(OP, "out", rows.len() * cols, out.len())?;
-    let n = if cols == 0 { 0 } else { src.len() / cols };
+    let n = src.len().checked_div(cols).unwrap_or(0);
     if let Some(&r) = rows.iter().find(|&&r| r >= n) {
         return Err(KernelError::Shape {
             op: OP,
