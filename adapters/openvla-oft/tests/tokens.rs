@@ -104,3 +104,30 @@ fn a_fastv_layer_beyond_the_llm_is_an_error_naming_the_key() {
     let e = ecovla_openvla_oft::build_policy(&cfg, cpu()).err().unwrap();
     assert!(format!("{e:#}").contains("tokens.fastv.layer"), "{e:#}");
 }
+
+#[test]
+fn calibration_sums_over_the_tokens_each_layer_runs_on() {
+    let calibrate = |extra: &str| {
+        let mut p = ecovla_openvla_oft::build_policy(&config(None, extra), cpu()).unwrap();
+        let e = episode();
+        let (energies, n) = p.calibrate(&mut (0..2).map(|t| e.frame(t))).unwrap();
+        assert_eq!(n, 2);
+        (energies, p.blocks().to_vec())
+    };
+    let (all, blocks) = calibrate(EAP);
+    let (reduced, _) = calibrate(&format!(
+        "{EAP}\n[tokens]\nmethod = \"fastv\"\n[tokens.fastv]\nlayer = 1"
+    ));
+    for (b, block) in blocks.iter().enumerate() {
+        let (x, y): (f32, f32) = (all.block(b).iter().sum(), reduced.block(b).iter().sum());
+        if block.layer < 1 {
+            assert_eq!(
+                all.block(b),
+                reduced.block(b),
+                "layer 0 runs on every token"
+            );
+        } else {
+            assert!(y < x, "block {b}: {y} over the kept tokens, {x} over all");
+        }
+    }
+}

@@ -449,8 +449,11 @@ impl<B: Backbone, E: ActionExpert<Input = B::Output>> Policy for EcoPolicy<B, E>
         for obs in observations {
             let prepared = self.backbone.prepare(&obs)?;
             frame.clear();
+            // With the configured token reduction, so that E^(0) sums over the tokens each
+            // layer will run on.
+            let mut tokens = self.token_reduction(&prepared)?;
             self.backbone
-                .forward(&prepared, LlmPass::Collect(&mut frame))?;
+                .forward_tokens(&prepared, LlmPass::Collect(&mut frame), &mut tokens)?;
             sum.accumulate(&frame);
             n += 1;
         }

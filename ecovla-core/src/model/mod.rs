@@ -306,7 +306,8 @@ pub trait Policy: Send {
     fn write_pruning_dump(&self, path: &std::path::Path) -> Result<(), crate::error::EngineError>;
 
     /// `E^(0)`: the mean channel energies per block over `observations` (dense passes
-    /// outside the episode), and how many frames were used.
+    /// outside the episode, with the configured token reduction), and how many frames were
+    /// used.
     fn calibrate(
         &mut self,
         observations: &mut dyn Iterator<Item = Observation>,
