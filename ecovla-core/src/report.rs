@@ -73,6 +73,8 @@ pub struct TokenReport {
     /// Visual tokens kept.
     pub kept: usize,
     pub kept_per_camera: Vec<usize>,
+    /// Each camera's visual positions in the LLM input, `[start, end)`.
+    pub cameras: Vec<[usize; 2]>,
     /// The kept visual tokens' positions in the LLM input, ascending.
     pub kept_positions: Vec<usize>,
 }

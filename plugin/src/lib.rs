@@ -356,6 +356,7 @@ path = "/libx.so"
                     visual: 4,
                     kept: 2,
                     kept_per_camera: vec![2],
+                    cameras: vec![[1, 5]],
                     kept_positions: vec![1, 3],
                 });
                 let noise = self

@@ -111,6 +111,24 @@ impl ReportInputs {
                 },
             },
         ];
+        if let Some(svg) = charts::tokens::chart(&self.run)? {
+            sections.push(Section {
+                id: "tokens",
+                title: "Which visual tokens were kept",
+                intro: "Each camera's patch tokens (rows) at every step (columns): a filled \
+                        cell is a token the token reduction kept for the LLM's later layers."
+                    .into(),
+                body: SectionBody::Chart {
+                    svg,
+                    caption: format!(
+                        "<span class=\"swatch\" style=\"background:{}\"></span>kept \
+                         <span class=\"swatch\" style=\"background:{}\"></span>dropped",
+                        palette::hex(palette::KEPT),
+                        palette::hex(palette::LIGHT_GREY)
+                    ),
+                },
+            });
+        }
         let no_dump = "Run with <code>--dump-pruning PATH</code> and pass it as \
                        <code>--dump</code> (or use <code>ecovla run --report</code>) to see \
                        the patterns.";

@@ -298,6 +298,7 @@ impl<B: Backbone, E: ActionExpert<Input = B::Output>> Policy for EcoPolicy<B, E>
             visual: k.visual_per_camera.iter().sum(),
             kept: k.visual.len(),
             kept_per_camera: k.kept_per_camera.clone(),
+            cameras: k.cameras.iter().map(|r| [r.start, r.end]).collect(),
             kept_positions: k.visual.clone(),
         });
         if self.settings.record {

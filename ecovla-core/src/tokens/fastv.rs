@@ -68,6 +68,7 @@ impl FastV {
                 .map(ExactSizeIterator::len)
                 .collect(),
             kept_per_camera,
+            cameras: visual.cameras().to_vec(),
         })
     }
 }

@@ -140,6 +140,8 @@ pub struct KeptTokens {
     pub visual_per_camera: Vec<usize>,
     /// Kept visual tokens per camera.
     pub kept_per_camera: Vec<usize>,
+    /// Each camera's visual positions.
+    pub cameras: Vec<Range<usize>>,
 }
 
 impl KeptTokens {

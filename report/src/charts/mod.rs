@@ -8,6 +8,7 @@ pub mod overlap;
 pub mod patterns;
 pub mod similarity;
 pub mod speedup;
+pub mod tokens;
 
 use plotters::coord::Shift;
 use plotters::prelude::*;

@@ -8,7 +8,7 @@ use plotters::prelude::*;
 use super::{column_label, svg, DrawResult, FONT, WIDTH};
 use crate::error::ReportError;
 use crate::palette;
-use crate::pattern::{BlockPatterns, PatternHistory};
+use crate::pattern::PatternHistory;
 
 const CAPTION_PX: u32 = 22;
 const X_LABELS_PX: u32 = 30;
@@ -54,36 +54,55 @@ pub fn chart(history: &PatternHistory) -> Result<String, ReportError> {
         let mut rest = root.clone();
         for block in &history.blocks {
             let (panel, below) = rest.split_vertically(panel_height(block.groups));
-            draw_panel(&panel, block, &history.trigger_steps)?;
+            let kept_now = block
+                .kept
+                .last()
+                .map_or(block.groups, |k| k.as_ref().map_or(block.groups, Vec::len));
+            let title = format!(
+                "{} ({} groups; {} kept at the last update)",
+                block_title(&block.key),
+                block.groups,
+                kept_now
+            );
+            let map = KeptMap {
+                title: &title,
+                rows: "group",
+                size: block.groups,
+                kept: &block.kept,
+            };
+            draw_panel(&panel, &map, &history.trigger_steps)?;
             rest = below;
         }
         Ok(())
     })
 }
 
-fn draw_panel(area: &super::Area, block: &BlockPatterns, steps: &[u64]) -> DrawResult {
+/// One panel: what was kept of `size` rows (groups, tokens) in each column.
+pub(crate) struct KeptMap<'a> {
+    pub title: &'a str,
+    /// The y axis' name.
+    pub rows: &'a str,
+    pub size: usize,
+    /// Per column: the kept rows ascending (`None`: all).
+    pub kept: &'a [Option<Vec<u32>>],
+}
+
+/// The height of a [`KeptMap`] panel of `size` rows.
+pub(crate) fn kept_map_height(size: usize) -> u32 {
+    panel_height(size)
+}
+
+pub(crate) fn draw_panel(area: &super::Area, map: &KeptMap<'_>, steps: &[u64]) -> DrawResult {
     let columns = steps.len();
     let names: Vec<String> = steps.iter().map(|s| s.to_string()).collect();
-    let kept_now = block
-        .kept
-        .last()
-        .map_or(block.groups, |k| k.as_ref().map_or(block.groups, Vec::len));
     let mut chart = ChartBuilder::on(area)
         .margin_left(12)
         .margin_right(12)
         .margin_top(4)
-        .caption(
-            format!(
-                "{} ({} groups; {} kept at the last update)",
-                block_title(&block.key),
-                block.groups,
-                kept_now
-            ),
-            (FONT, 14),
-        )
+        .caption(map.title, (FONT, 14))
         .x_label_area_size(X_LABELS_PX)
         .y_label_area_size(72)
-        .build_cartesian_2d(-0.5..columns as f64 - 0.5, 0.0..block.groups as f64)?;
+        .build_cartesian_2d(-0.5..columns as f64 - 0.5, 0.0..map.size as f64)?;
     chart
         .configure_mesh()
         .disable_mesh()
@@ -91,11 +110,11 @@ fn draw_panel(area: &super::Area, block: &BlockPatterns, steps: &[u64]) -> DrawR
         .x_label_formatter(&|x| column_label(&names, *x))
         .y_labels(3)
         .y_label_formatter(&|y| format!("{y:.0}"))
-        .y_desc("group")
+        .y_desc(map.rows)
         .axis_desc_style((FONT, 13))
         .label_style((FONT, 12))
         .draw()?;
-    let g = block.groups as f64;
+    let g = map.size as f64;
     chart.draw_series((0..columns).map(|j| {
         let x = j as f64;
         Rectangle::new(
@@ -103,8 +122,8 @@ fn draw_panel(area: &super::Area, block: &BlockPatterns, steps: &[u64]) -> DrawR
             palette::LIGHT_GREY.filled(),
         )
     }))?;
-    let all: Vec<u32> = (0..block.groups as u32).collect();
-    chart.draw_series(block.kept.iter().enumerate().flat_map(|(j, kept)| {
+    let all: Vec<u32> = (0..map.size as u32).collect();
+    chart.draw_series(map.kept.iter().enumerate().flat_map(|(j, kept)| {
         let x = j as f64;
         runs(kept.as_deref().unwrap_or(&all))
             .into_iter()
