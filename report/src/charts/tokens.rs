@@ -7,9 +7,12 @@ use super::{svg, WIDTH};
 use crate::error::ReportError;
 use ecovla_core::record::RunRecord;
 
-/// Per camera: its patch count and, per reduced step, the kept patches (relative to the
-/// camera's first position); with the steps that ran a reduction.
-fn per_camera(run: &RunRecord) -> (Vec<u64>, Vec<(usize, Vec<Option<Vec<u32>>>)>) {
+/// One camera's patch count and, per reduced step, its kept patches (relative to the
+/// camera's first position).
+type CameraKept = (usize, Vec<Option<Vec<u32>>>);
+
+/// Every camera's [`CameraKept`], with the steps that ran a reduction.
+fn per_camera(run: &RunRecord) -> (Vec<u64>, Vec<CameraKept>) {
     let reduced: Vec<_> = run
         .steps
         .iter()
