@@ -59,6 +59,10 @@ pub struct BenchKernelsArgs {
     /// only cases whose name contains this substring (e.g. `gated_mlp`, `bf16`, `k4096`)
     #[arg(long)]
     pub filter: Option<String>,
+    /// tokens (rows of X) of the GEMM and gated-MLP cases instead of 605 (37 with --quick):
+    /// e.g. 50 for π0.5's expert, or a FastV-shortened sequence
+    #[arg(long, value_parser = clap::value_parser!(u64).range(1..))]
+    pub m: Option<u64>,
     /// also time each dense f32 GEMM shape with this reference, alternating shape by shape
     #[arg(long, value_enum)]
     pub compare: Option<Reference>,
@@ -581,7 +585,10 @@ fn row(c: &Case, rel: &str) -> String {
 
 pub fn run(args: &BenchKernelsArgs) -> Result<()> {
     let cpu = Cpu::new(args.threads);
-    let sh = shapes(args.quick);
+    let mut sh = shapes(args.quick);
+    if let Some(m) = args.m {
+        sh.m = m as usize;
+    }
     let mut plans = plan(args, &sh);
     let info = ecovla_kernels::cpu::CpuInfo::detect();
     println!(
@@ -745,8 +752,34 @@ mod tests {
     #[test]
     fn filter_selects_cases() {
         let w = Wrap::parse_from(["x", "--quick", "--filter", "gated_mlp"]);
+        assert_eq!(w.args.m, None);
         let p = plan(&w.args, &shapes(true));
         assert_eq!(p.len(), 6);
         assert!(p.iter().all(|p| p.case.op == "gated_mlp"));
+    }
+
+    #[test]
+    fn m_sets_the_rows_of_the_gemm_cases() {
+        let path = std::env::temp_dir().join(format!("ecovla-bench-m-{}.json", std::process::id()));
+        let w = Wrap::parse_from([
+            "x",
+            "--quick",
+            "--runs",
+            "1",
+            "--m",
+            "5",
+            "--filter",
+            "row_major",
+            "--json",
+            path.to_str().unwrap(),
+        ]);
+        run(&w.args).unwrap();
+        let v: serde_json::Value =
+            serde_json::from_str(&std::fs::read_to_string(&path).unwrap()).unwrap();
+        let _ = std::fs::remove_file(&path);
+        let cases = v["cases"].as_array().unwrap();
+        assert!(!cases.is_empty());
+        assert!(cases.iter().all(|c| c["m"] == 5), "{cases:?}");
+        assert!(Wrap::try_parse_from(["x", "--m", "0"]).is_err());
     }
 }
