@@ -433,8 +433,10 @@ impl Pi05Backbone {
     }
 
     /// The prefix pass: its K/V cache, layer by layer.
-    /// The image tokens of the computed slots (the first rows of the prefix), per slot,
-    /// ranked by the last valid position's attention.
+    /// The image tokens of the present cameras (the first rows of the prefix), per camera,
+    /// ranked by the last valid position's attention. A masked camera's tokens (Padded
+    /// layout) are not visual tokens: they stay, masked, so both layouts rank and keep the
+    /// same tokens.
     fn visual_tokens_of(&self, p: &Pi05Prepared) -> Result<VisualTokens, ModelError> {
         let n = self.patches();
         let slots = p.computed_slots.len();
@@ -442,7 +444,14 @@ impl Pi05Backbone {
             PrefixLayout::Compact => p.tokens.n_valid(),
             PrefixLayout::Padded => p.tokens.valid.iter().rposition(|&v| v).map_or(0, |i| i + 1),
         };
-        let visual = VisualTokens::new((0..slots).map(|i| i * n..(i + 1) * n).collect())?;
+        let cameras = p
+            .computed_slots
+            .iter()
+            .enumerate()
+            .filter(|&(_, &slot)| p.camera_valid[slot])
+            .map(|(i, _)| i * n..(i + 1) * n)
+            .collect();
+        let visual = VisualTokens::new(cameras)?;
         Ok(match text_valid {
             0 => visual,
             t => visual.with_query(slots * n + t - 1),

@@ -7,6 +7,7 @@ use std::path::Path;
 
 use ecovla_core::config::Config;
 use ecovla_core::model::{Backbone, LlmPass};
+use ecovla_core::observation::RgbImage;
 use ecovla_core::tokens::{FastV, TokenMethod, TokenReduction};
 use ecovla_episode::{SyntheticConfig, SyntheticEpisode};
 use ecovla_kernels::Device;
@@ -111,4 +112,44 @@ fn the_padded_layout_ranks_by_the_last_valid_position() {
             }
         }
     }
+}
+
+/// With a masked camera, the Padded layout declares only the present cameras' tokens, so
+/// both layouts rank the same tokens and keep as many of each camera's, and their caches
+/// hold the same number of valid keys from layer K on.
+#[test]
+fn both_layouts_keep_the_same_tokens_of_the_present_cameras() {
+    let cfg = config("");
+    let device = Device::cpu(Some(2));
+    let (mut backbone, _) = ecovla_pi05::load_model(&cfg, &device).unwrap();
+    let mut obs = episode().frame(0);
+    obs.images[1] = RgbImage {
+        width: 0,
+        height: 0,
+        data: vec![],
+    };
+    let mut kept = Vec::new();
+    for layout in [PrefixLayout::Compact, PrefixLayout::Padded] {
+        backbone.layout = layout;
+        let p = backbone.prepare(&obs).unwrap();
+        let visual = backbone.visual_tokens(&p).unwrap();
+        assert_eq!(visual.count(), 256, "{layout:?}: one present camera");
+        let method = TokenMethod::FastV(FastV {
+            layer: 1,
+            ratio: 0.5,
+        });
+        let mut tokens = TokenReduction::new(method, visual);
+        let cache = backbone
+            .forward_tokens(&p, LlmPass::Dense, &mut tokens)
+            .unwrap();
+        let k = tokens.kept().unwrap().clone();
+        let valid_keys = cache
+            .key_valid_at(1)
+            .map_or(cache.tokens_at(1), |kv| kv.iter().filter(|v| **v).count());
+        // The kept patches, relative to their camera's first position.
+        let start = k.cameras[0].start;
+        let rel: Vec<usize> = k.visual.iter().map(|p| p - start).collect();
+        kept.push((k.kept_per_camera.clone(), valid_keys, rel));
+    }
+    assert_eq!(kept[0], kept[1]);
 }
