@@ -681,11 +681,7 @@ pub fn prefix_flops(
             let (heads, channels) = kept(l);
             let heads = heads.unwrap_or(g.heads);
             let seq = tokens.map_or(full, |k| k.seq_at(l));
-            // The probe layer's received-attention row.
-            let probe = match tokens {
-                Some(k) if l + 1 == k.layer => 2 * (full * g.head_dim * heads) as u64,
-                _ => 0,
-            };
+            let probe = tokens.map_or(0, |k| k.probe_flops(l, g.head_dim, heads));
             layer_flops(&shape, seq, seq, heads, channels.unwrap_or(g.mlp))
                 + 2 * (seq * g.width) as u64
                 + probe

@@ -149,7 +149,7 @@ fn both_layouts_keep_the_same_tokens_of_the_present_cameras() {
         // The kept patches, relative to their camera's first position.
         let start = k.cameras[0].start;
         let rel: Vec<usize> = k.visual.iter().map(|p| p - start).collect();
-        kept.push((k.kept_per_camera.clone(), valid_keys, rel));
+        kept.push((k.kept_per_camera(), valid_keys, rel));
     }
     assert_eq!(kept[0], kept[1]);
 }

@@ -25,8 +25,8 @@ fn vector(name: String, v: &[f32]) -> (String, Tensor) {
     (name, t)
 }
 
-fn indices<T: Copy + Into<u64>>(name: String, v: &[T]) -> (String, Tensor) {
-    let v: Vec<i64> = v.iter().map(|&k| k.into() as i64).collect();
+fn indices(name: String, v: impl IntoIterator<Item = i64>) -> (String, Tensor) {
+    let v: Vec<i64> = v.into_iter().collect();
     let t = Tensor::from_i64(vec![v.len()], &v).expect("a vector's shape matches its length");
     (name, t)
 }
@@ -58,12 +58,15 @@ pub fn write_pruning_dump(
             tensors.push(vector(format!("{p}.history_prev"), &rec.history_prev));
             tensors.push(vector(format!("{p}.fused"), &rec.fused));
             tensors.push(vector(format!("{p}.score"), &rec.score));
-            tensors.push(indices(format!("{p}.kept"), &rec.kept));
+            tensors.push(indices(
+                format!("{p}.kept"),
+                rec.kept.iter().map(|&k| i64::from(k)),
+            ));
         }
     }
     for (step, kept) in tokens {
-        let kept: Vec<u64> = kept.iter().map(|&p| p as u64).collect();
-        tensors.push(indices(format!("step{step}.tokens.kept"), &kept));
+        let kept = kept.iter().map(|&p| p as i64);
+        tensors.push(indices(format!("step{step}.tokens.kept"), kept));
     }
     let steps: Vec<String> = updates.iter().map(|(s, _)| s.to_string()).collect();
     let metadata = HashMap::from([

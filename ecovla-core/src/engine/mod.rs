@@ -100,15 +100,7 @@ impl<B: Backbone, E: ActionExpert<Input = B::Output>> EcoPolicy<B, E> {
         let blocks = backbone.prunable_blocks().to_vec();
         if let TokenMethod::FastV(f) = settings.tokens {
             // The LLM's layers are the prunable blocks' layers.
-            let layers = blocks.iter().map(|b| b.layer + 1).max().unwrap_or(0);
-            if f.layer == 0 || f.layer >= layers {
-                return Err(ModelError::Input {
-                    what: "tokens.fastv.layer".into(),
-                    expected: format!("1 ≤ K < {layers} (the LLM's layers)"),
-                    found: f.layer.to_string(),
-                }
-                .into());
-            }
+            f.check_layer(blocks.iter().map(|b| b.layer + 1).max().unwrap_or(0))?;
         }
         let structures: Vec<GroupStructure> = blocks.iter().map(|b| b.structure).collect();
         expert.reset(settings.seed);
@@ -295,9 +287,9 @@ impl<B: Backbone, E: ActionExpert<Input = B::Output>> Policy for EcoPolicy<B, E>
         let token_report = kept.map(|k| TokenReport {
             method: tokens.method().name().into(),
             layer: k.layer,
-            visual: k.visual_per_camera.iter().sum(),
+            visual: k.visual_count(),
             kept: k.visual.len(),
-            kept_per_camera: k.kept_per_camera.clone(),
+            kept_per_camera: k.kept_per_camera(),
             cameras: k.cameras.iter().map(|r| [r.start, r.end]).collect(),
             kept_positions: k.visual.clone(),
         });
@@ -316,7 +308,7 @@ impl<B: Backbone, E: ActionExpert<Input = B::Output>> Policy for EcoPolicy<B, E>
         }
         let chunk = self.expert.predict(&output)?;
         let expert_flops = self.expert.flops(&output);
-        let dense_expert_flops = if token_report.is_some() {
+        let dense_expert_flops = if kept.is_some() {
             self.expert.flops_unreduced(&output)
         } else {
             expert_flops

@@ -13,6 +13,18 @@ pub struct FastV {
 }
 
 impl FastV {
+    /// That K names a layer of an LLM of `layers` layers with one before it: `1 ≤ K < L`.
+    pub fn check_layer(&self, layers: usize) -> Result<(), ModelError> {
+        if self.layer == 0 || self.layer >= layers {
+            return Err(ModelError::Input {
+                what: "tokens.fastv.layer".into(),
+                expected: format!("1 ≤ K < {layers} (the LLM's layers)"),
+                found: self.layer.to_string(),
+            });
+        }
+        Ok(())
+    }
+
     /// Visual tokens kept of `n`: `n − ⌊R·n⌋` (at least one while `n > 0`, as R < 1).
     pub fn keep_count(&self, n: usize) -> usize {
         n - ((self.ratio * n as f64).floor() as usize).min(n)
@@ -41,12 +53,6 @@ impl FastV {
         ranked.sort_by(|&a, &b| received[b].total_cmp(&received[a]).then(a.cmp(&b)));
         ranked.truncate(keep);
         ranked.sort_unstable();
-        let mut kept_per_camera = vec![0; visual.cameras().len()];
-        for &p in &ranked {
-            if let Some(c) = visual.camera_of(p) {
-                kept_per_camera[c] += 1;
-            }
-        }
         let mut next_visual = ranked.iter().copied().peekable();
         let positions = (0..seq)
             .filter(|&p| {
@@ -62,12 +68,6 @@ impl FastV {
             layer: self.layer,
             positions,
             visual: ranked,
-            visual_per_camera: visual
-                .cameras()
-                .iter()
-                .map(ExactSizeIterator::len)
-                .collect(),
-            kept_per_camera,
             cameras: visual.cameras().to_vec(),
         })
     }

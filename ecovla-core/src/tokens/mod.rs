@@ -84,11 +84,6 @@ impl VisualTokens {
         self.cameras.iter().any(|r| r.contains(&position))
     }
 
-    /// The camera of a visual position.
-    pub fn camera_of(&self, position: usize) -> Option<usize> {
-        self.cameras.iter().position(|r| r.contains(&position))
-    }
-
     /// The visual tokens lie inside the sequence, and the query position is inside it and
     /// not visual (FastV reads its attention row).
     fn check_sequence(&self, seq: usize) -> Result<(), ModelError> {
@@ -136,15 +131,34 @@ pub struct KeptTokens {
     pub positions: Vec<usize>,
     /// The kept visual positions, ascending.
     pub visual: Vec<usize>,
-    /// Visual tokens before the reduction, per camera.
-    pub visual_per_camera: Vec<usize>,
-    /// Kept visual tokens per camera.
-    pub kept_per_camera: Vec<usize>,
     /// Each camera's visual positions.
     pub cameras: Vec<Range<usize>>,
 }
 
 impl KeptTokens {
+    /// Visual tokens before the reduction, over all cameras.
+    pub fn visual_count(&self) -> usize {
+        self.cameras.iter().map(ExactSizeIterator::len).sum()
+    }
+
+    /// Kept visual tokens per camera.
+    pub fn kept_per_camera(&self) -> Vec<usize> {
+        self.cameras
+            .iter()
+            .map(|r| self.visual.iter().filter(|p| r.contains(p)).count())
+            .collect()
+    }
+
+    /// The extra FLOPs of layer `l`: the probe layer's received-attention row over the
+    /// `seq` keys, `2 · seq · head_dim` per present head.
+    pub fn probe_flops(&self, l: usize, head_dim: usize, heads: usize) -> u64 {
+        if l + 1 == self.layer {
+            2 * (self.seq * head_dim * heads) as u64
+        } else {
+            0
+        }
+    }
+
     /// The row of original position `p` in the shortened sequence (`None`: dropped).
     pub fn row_of(&self, p: usize) -> Option<usize> {
         self.positions.binary_search(&p).ok()
@@ -202,13 +216,7 @@ impl TokenReduction {
         match self.method {
             TokenMethod::None => Ok(None),
             TokenMethod::FastV(f) => {
-                if f.layer == 0 || f.layer >= layers {
-                    return Err(ModelError::Input {
-                        what: "tokens.fastv.layer".into(),
-                        expected: format!("1 ≤ K < {layers} (the LLM's layers)"),
-                        found: f.layer.to_string(),
-                    });
-                }
+                f.check_layer(layers)?;
                 self.visual.check_sequence(seq)?;
                 Ok(Some((f.layer - 1, self.visual.query(seq))))
             }

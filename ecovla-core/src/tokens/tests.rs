@@ -15,8 +15,14 @@ fn fastv_keeps_the_most_attended_visual_tokens_and_every_other_position_in_order
     // 8 visual tokens, R = 0.5: keep 4 — 0.3 (7), 0.2 (2), 0.1 (4), 0.06 (6).
     assert_eq!(kept.visual, vec![2, 4, 6, 7]);
     assert_eq!(kept.positions, vec![0, 2, 4, 6, 7, 9, 10, 11]);
-    assert_eq!(kept.visual_per_camera, vec![4, 4]);
-    assert_eq!(kept.kept_per_camera, vec![2, 2]);
+    assert_eq!(kept.visual_count(), 8);
+    assert_eq!(kept.kept_per_camera(), vec![2, 2]);
+    assert_eq!(kept.cameras, vec![1..5, 5..9]);
+    // The probe row is at layer K − 1 = 1, over all 12 keys.
+    assert_eq!(
+        (kept.probe_flops(1, 4, 3), kept.probe_flops(2, 4, 3)),
+        (2 * 12 * 4 * 3, 0)
+    );
     assert_eq!((kept.seq, kept.layer), (12, 2));
     assert_eq!(kept.row_of(7), Some(4));
     assert_eq!(kept.row_of(5), None);

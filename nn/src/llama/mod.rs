@@ -394,10 +394,7 @@ impl Llama {
             .enumerate()
             .map(|(l, layer)| {
                 let (s, heads) = (seq_at(l), kept_groups(&layer.attn, self.shape.heads));
-                let probe = match kept {
-                    Some(k) if l + 1 == k.layer => 2 * (seq * self.shape.head_dim * heads) as u64,
-                    _ => 0,
-                };
+                let probe = kept.map_or(0, |k| k.probe_flops(l, self.shape.head_dim, heads));
                 layer_flops(
                     &shape,
                     s,
