@@ -10,6 +10,7 @@
 
 use ecovla_checkpoint::Checkpoint;
 use ecovla_core::model::{LlmPass, Module, ModuleVisitor, PrunableBlock};
+use ecovla_core::tokens::{KeptTokens, TokenReduction};
 use ecovla_core::ModelError;
 use ecovla_kernels::ops::{self, Gain, GateActivation};
 use ecovla_kernels::{Device, Role, Tensor, Weight};
@@ -95,6 +96,25 @@ pub struct LayerWorkspace {
     branch: Tensor,
     mlp: Tensor,
     pub attention: AttentionWorkspace,
+}
+
+/// A token reduction's cut, after its probe layer ran with
+/// [`AttentionContext::received_from`]: `tokens` picks the kept positions from the attention
+/// the probe row gave (left in `ws`), and their rows of the residual stream `x` go to
+/// `kept_x`, in order — the input of the shortened layers.
+pub fn keep_tokens<'t>(
+    device: &Device,
+    tokens: &'t mut TokenReduction,
+    ws: &LayerWorkspace,
+    x: &Tensor,
+    kept_x: &mut Tensor,
+) -> Result<&'t KeptTokens, ModelError> {
+    let received = ws.attention.received.to_f32_vec()?;
+    let kept = tokens.select(&received)?;
+    kept_x.resize(device, &[kept.positions.len(), x.view().cols()])?;
+    ops::select_rows(device, x.view(), &kept.positions, kept_x.view_mut())
+        .map_err(ModelError::kernel("token_reduction"))?;
+    Ok(kept)
 }
 
 /// One decoder layer over checkpoint weights (HF tensor names).

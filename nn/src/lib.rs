@@ -29,7 +29,7 @@ pub mod sampling;
 pub mod vision;
 
 pub use attention::{AttentionBlock, AttentionConfig, AttentionContext, AttentionWorkspace};
-pub use decoder::{DecoderLayer, DecoderLayerConfig, LayerWorkspace, RmsGain};
+pub use decoder::{keep_tokens, DecoderLayer, DecoderLayerConfig, LayerWorkspace, RmsGain};
 pub use files::LoadError;
 pub use layer_norm::LayerNorm;
 pub use linear::{Linear, TransposedLinear};

@@ -40,8 +40,8 @@ use ecovla_nn::sampling::flow::euler_times;
 use ecovla_nn::sampling::{EulerSampler, NoiseSource};
 use ecovla_nn::vision::siglip::SiglipWorkspace;
 use ecovla_nn::{
-    param, AttentionBlock, AttentionConfig, AttentionContext, AttentionWorkspace, DecoderLayer,
-    DecoderLayerConfig, GatedMlpBlock, LayerWorkspace, Linear, SiglipVision,
+    keep_tokens, param, AttentionBlock, AttentionConfig, AttentionContext, AttentionWorkspace,
+    DecoderLayer, DecoderLayerConfig, GatedMlpBlock, LayerWorkspace, Linear, SiglipVision,
 };
 
 use crate::checkpoint::{Pi05Checkpoint, EXPERT, PALIGEMMA};
@@ -486,12 +486,8 @@ impl Pi05Backbone {
         }
         let mut reduced = None;
         if probe.is_some() {
-            let received = self.ws.attention.received.to_f32_vec()?;
-            let kept = tokens.select(&received)?;
             let mut short = Tensor::default();
-            short.resize(dev, &[kept.positions.len(), self.cfg.prefix.width])?;
-            ops::select_rows(dev, x.view(), &kept.positions, short.view_mut())
-                .map_err(ModelError::kernel("prefix.token_reduction"))?;
+            let kept = keep_tokens(dev, tokens, &self.ws, &x, &mut short)?;
             let kept_positions: Vec<i64> = kept.positions.iter().map(|&i| positions[i]).collect();
             let kept_valid: Vec<bool> = kept.positions.iter().map(|&i| valid[i]).collect();
             let rope = Rope::new(dev, &kept_positions, self.cfg.prefix.head_dim, ROPE_THETA)

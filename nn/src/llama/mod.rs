@@ -19,7 +19,7 @@ use ecovla_kernels::{Device, Role, Tensor, ViewMut, Weight};
 use serde::Deserialize;
 
 use crate::attention::AttentionContext;
-use crate::decoder::{DecoderLayer, DecoderLayerConfig, LayerWorkspace};
+use crate::decoder::{keep_tokens, DecoderLayer, DecoderLayerConfig, LayerWorkspace};
 use crate::files::LoadError;
 use crate::param;
 
@@ -332,11 +332,7 @@ impl Llama {
         }
         let mut stream = &mut *x;
         if probe.is_some() {
-            let received = self.ws.attention.received.to_f32_vec()?;
-            let kept = tokens.select(&received)?;
-            self.kept_x.resize(device, &[kept.positions.len(), d])?;
-            ops::select_rows(device, x.view(), &kept.positions, self.kept_x.view_mut())
-                .map_err(ModelError::kernel("llm.token_reduction"))?;
+            let kept = keep_tokens(device, tokens, &self.ws, x, &mut self.kept_x)?;
             let positions: Vec<i64> = kept.positions.iter().map(|&p| p as i64).collect();
             let kept_rope = self.rope_table(device, &positions)?;
             let ctx = AttentionContext::new(Some(&kept_rope), mask);
