@@ -1125,21 +1125,16 @@ mod tests {
             .map(|&i| reference_received(&p, &q, &k, case.sk, i))
             .collect();
         for cpu in cpus() {
+            let call = |out: &mut [f32],
+                        energy: Option<&mut [f32]>,
+                        received: Option<ReceivedAttention<'_>>| {
+                attention(
+                    &cpu, &p, &q, &k, &v, case.sq, case.sk, out, energy, received,
+                )
+            };
             let mut out = vec![f32::NAN; case.sq * qs];
             let mut energy = vec![0.5f32; qs];
-            attention(
-                &cpu,
-                &p,
-                &q,
-                &k,
-                &v,
-                case.sq,
-                case.sk,
-                &mut out,
-                Some(&mut energy),
-                None,
-            )
-            .unwrap();
+            call(&mut out, Some(&mut energy), None).unwrap();
             for (&i, want_r) in probe_rows.iter().zip(&want_received) {
                 let mut again = vec![f32::NAN; case.sq * qs];
                 let mut received = vec![f32::NAN; case.sk];
@@ -1147,19 +1142,7 @@ mod tests {
                     query: i,
                     out: &mut received,
                 };
-                attention(
-                    &cpu,
-                    &p,
-                    &q,
-                    &k,
-                    &v,
-                    case.sq,
-                    case.sk,
-                    &mut again,
-                    None,
-                    Some(probe),
-                )
-                .unwrap();
+                call(&mut again, None, Some(probe)).unwrap();
                 assert_eq!(
                     again.iter().map(|x| x.to_bits()).collect::<Vec<_>>(),
                     out.iter().map(|x| x.to_bits()).collect::<Vec<_>>(),
