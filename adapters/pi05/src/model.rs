@@ -433,31 +433,6 @@ impl Pi05Backbone {
     }
 
     /// The prefix pass: its K/V cache, layer by layer.
-    /// The image tokens of the present cameras (the first rows of the prefix), per camera,
-    /// ranked by the last valid position's attention. A masked camera's tokens (Padded
-    /// layout) are not visual tokens: they stay, masked, so both layouts rank and keep the
-    /// same tokens.
-    fn visual_tokens_of(&self, p: &Pi05Prepared) -> Result<VisualTokens, ModelError> {
-        let n = self.patches();
-        let slots = p.computed_slots.len();
-        let text_valid = match self.layout {
-            PrefixLayout::Compact => p.tokens.n_valid(),
-            PrefixLayout::Padded => p.tokens.valid.iter().rposition(|&v| v).map_or(0, |i| i + 1),
-        };
-        let cameras = p
-            .computed_slots
-            .iter()
-            .enumerate()
-            .filter(|&(_, &slot)| p.camera_valid[slot])
-            .map(|(i, _)| i * n..(i + 1) * n)
-            .collect();
-        let visual = VisualTokens::new(cameras)?;
-        Ok(match text_valid {
-            0 => visual,
-            t => visual.with_query(slots * n + t - 1),
-        })
-    }
-
     fn prefix(
         &mut self,
         p: &Pi05Prepared,
@@ -550,8 +525,29 @@ impl Backbone for Pi05Backbone {
         true
     }
 
+    /// The image tokens of the present cameras (the first rows of the prefix), per camera,
+    /// ranked by the last valid position's attention. A masked camera's tokens (Padded
+    /// layout) are not visual tokens: they stay, masked, so both layouts rank and keep the
+    /// same tokens.
     fn visual_tokens(&self, p: &Pi05Prepared) -> Result<VisualTokens, ModelError> {
-        self.visual_tokens_of(p)
+        let n = self.patches();
+        let slots = p.computed_slots.len();
+        let text_valid = match self.layout {
+            PrefixLayout::Compact => p.tokens.n_valid(),
+            PrefixLayout::Padded => p.tokens.valid.iter().rposition(|&v| v).map_or(0, |i| i + 1),
+        };
+        let cameras = p
+            .computed_slots
+            .iter()
+            .enumerate()
+            .filter(|&(_, &slot)| p.camera_valid[slot])
+            .map(|(i, _)| i * n..(i + 1) * n)
+            .collect();
+        let visual = VisualTokens::new(cameras)?;
+        Ok(match text_valid {
+            0 => visual,
+            t => visual.with_query(slots * n + t - 1),
+        })
     }
 
     fn forward_tokens(
