@@ -173,28 +173,59 @@ pub(crate) unsafe fn pack_b_lanes(dst: &mut [f32], kc: usize, lanes: &[Option<La
     }
 }
 
-/// [`pack::convert`] with 8-wide conversions.
+/// [`pack::pack_b_krows`] with 8-wide loads and conversions.
 ///
 /// # Safety
-/// AVX2 and F16C are available.
+/// AVX2 and F16C are available; `nr` is a multiple of 8. (Every row range is bounds-checked
+/// once per depth and pass; `dst` is indexed by checked slices.)
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx2,f16c")]
-pub(crate) unsafe fn convert(view: WeightView<'_>, start: usize, out: &mut [f32]) {
-    let n = out.len();
+pub(crate) unsafe fn pack_b_krows(
+    dst: &mut [f32],
+    nr: usize,
+    kc: usize,
+    jn: usize,
+    view: WeightView<'_>,
+    row_start: impl Fn(usize) -> usize,
+    cols: usize,
+) {
+    assert!(nr.is_multiple_of(8) && dst.len() >= jn * kc * nr);
     let dtype = view.dtype();
     let sz = dtype.size_bytes();
-    let src = &view.bytes()[start * sz..(start + n) * sz];
-    let n8 = n / 8 * 8;
-    for i in (0..n8).step_by(8) {
-        // SAFETY: `i + 8 ≤ n`: the load stays in `src` and the store in `out`.
-        unsafe {
-            _mm256_storeu_ps(
-                out.as_mut_ptr().add(i),
-                load8(src.as_ptr().add(i * sz), dtype),
-            )
-        };
+    let bytes = view.bytes();
+    let full = (cols / nr).min(jn);
+    for g0 in (0..full).step_by(pack::KROWS_GROUP) {
+        let g1 = (g0 + pack::KROWS_GROUP).min(full);
+        for kk in 0..kc {
+            let s = row_start(kk);
+            // The pass's run of this stored row, checked once.
+            let run = &bytes[(s + g0 * nr) * sz..(s + g1 * nr) * sz];
+            for p in g0..g1 {
+                let row = &mut dst[(p * kc + kk) * nr..][..nr];
+                for v in (0..nr).step_by(8) {
+                    // SAFETY: `(p − g0)·nr + v + 8 ≤ (g1 − g0)·nr` elements: inside `run`;
+                    // `v + 8 ≤ nr = row.len()`.
+                    unsafe {
+                        let src = run.as_ptr().add(((p - g0) * nr + v) * sz);
+                        _mm256_storeu_ps(row.as_mut_ptr().add(v), load8(src, dtype));
+                    }
+                }
+            }
+        }
     }
-    pack::convert(view, start + n8, &mut out[n8..]);
+    if full < jn {
+        // The partial panel and any past the end: the portable packer.
+        let off = full * kc * nr;
+        pack::pack_b_krows(
+            &mut dst[off..],
+            nr,
+            kc,
+            jn - full,
+            view,
+            |kk| row_start(kk) + full * nr,
+            cols - full * nr,
+        );
+    }
 }
 
 /// [`pack::pack_a`] for `mr` a multiple of 2 (AVX2's 6, AVX-512's 12): each full panel is

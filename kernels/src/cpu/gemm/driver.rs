@@ -21,7 +21,7 @@ use std::ops::Range;
 
 use super::epilogue::{gated_row, GateActivation};
 use super::microkernel::MicroKernel;
-use super::pack::{self, Lane};
+use super::pack::Lane;
 use crate::cpu::disjoint::DisjointOut;
 use crate::cpu::Cpu;
 use crate::MatRef;
@@ -205,6 +205,14 @@ fn pack_b_block(
     kc: usize,
 ) {
     let nr = ker.nr;
+    if let BSource::KRows { wt, kept } = b {
+        // Depth `k0 + kk` of the block is stored row `sel(k0 + kk)` of Wᵀ, from column
+        // `p0 · nr` on: contiguous, so it is read as a run and dealt out to the panels.
+        let cols = (jn * nr).min(ncols - p0 * nr);
+        let row_start = |kk: usize| sel(kept, k0 + kk) * wt.cols + p0 * nr;
+        ker.pack_krows(dst, kc, jn, wt.data, row_start, cols);
+        return;
+    }
     let mut lanes: [Option<Lane<'_>>; 32] = [None; 32];
     for (jp, panel) in dst.chunks_exact_mut(kc * nr).take(jn).enumerate() {
         let p = p0 + jp;
@@ -234,14 +242,7 @@ fn pack_b_block(
                 }
                 ker.pack_lanes(panel, kc, &lanes[..nr]);
             }
-            BSource::KRows { wt, kept } => {
-                let col0 = p * nr;
-                let valid = nr.min(ncols - col0);
-                let starts = (k0..k0 + kc).map(|k| sel(kept, k) * wt.cols + col0);
-                pack::pack_b_krows(panel, nr, wt.data, starts, valid, |v, s, o| {
-                    ker.convert(v, s, o)
-                });
-            }
+            BSource::KRows { .. } => unreachable!("packed above"),
             BSource::Packed { .. } => {
                 unreachable!("a packed operand is read in place (run_part), never repacked")
             }

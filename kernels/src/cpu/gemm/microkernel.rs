@@ -109,14 +109,23 @@ impl MicroKernel {
         pack::pack_a(dst, x, ldx, rows, ks, self.mr);
     }
 
-    pub(crate) fn convert(&self, view: WeightView<'_>, start: usize, out: &mut [f32]) {
+    /// Packs a B block of `jn` panels from rows of `Wᵀ` (see [`pack::pack_b_krows`]).
+    pub(crate) fn pack_krows(
+        &self,
+        dst: &mut [f32],
+        kc: usize,
+        jn: usize,
+        view: WeightView<'_>,
+        row_start: impl Fn(usize) -> usize,
+        cols: usize,
+    ) {
         #[cfg(target_arch = "x86_64")]
-        if self.use_simd_pack() {
-            // SAFETY: AVX2 and F16C were detected.
-            unsafe { avx2::convert(view, start, out) };
+        if self.use_simd_pack() && self.nr.is_multiple_of(8) {
+            // SAFETY: AVX2 and F16C were detected; nr is a multiple of 8.
+            unsafe { avx2::pack_b_krows(dst, self.nr, kc, jn, view, row_start, cols) };
             return;
         }
-        pack::convert(view, start, out);
+        pack::pack_b_krows(dst, self.nr, kc, jn, view, row_start, cols);
     }
 
     pub(crate) fn for_isa(isa: Isa) -> &'static MicroKernel {

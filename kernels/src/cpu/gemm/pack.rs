@@ -85,20 +85,34 @@ pub(crate) fn pack_lane(
     }
 }
 
-/// Packs one B micro-panel whose rows are stored rows of `Wᵀ` (the transposed `K × N`
-/// form): panel row `k` is elements `[starts[k], starts[k] + valid)` of `view`, zero-padded
-/// to `nr`. `dst` holds `starts.len() · nr` floats.
+/// Panels dealt per pass over the depths by the `Wᵀ` packers: a pass reads `KROWS_GROUP · nr`
+/// contiguous elements of each of the block's stored rows and writes as many panel
+/// streams, so neither side strides through more than a handful of lines at once.
+pub(crate) const KROWS_GROUP: usize = 8;
+
+/// Packs a B block whose depths are stored rows of `Wᵀ` (the transposed `K × N` form):
+/// depth `kk` of panel `p` is elements `[row_start(kk) + p·nr, … + nr)` of `view`, for the
+/// `jn` panels of `dst` (panel stride `kc · nr`); columns from `cols` on are zero.
 pub(crate) fn pack_b_krows(
     dst: &mut [f32],
     nr: usize,
+    kc: usize,
+    jn: usize,
     view: WeightView<'_>,
-    starts: impl Iterator<Item = usize>,
-    valid: usize,
-    convert: impl Fn(WeightView<'_>, usize, &mut [f32]),
+    row_start: impl Fn(usize) -> usize,
+    cols: usize,
 ) {
-    for (row, start) in dst.chunks_exact_mut(nr).zip(starts) {
-        convert(view, start, &mut row[..valid]);
-        row[valid..].fill(0.0);
+    for g0 in (0..jn).step_by(KROWS_GROUP) {
+        let g1 = (g0 + KROWS_GROUP).min(jn);
+        for kk in 0..kc {
+            let s = row_start(kk);
+            for p in g0..g1 {
+                let row = &mut dst[(p * kc + kk) * nr..][..nr];
+                let valid = cols.saturating_sub(p * nr).min(nr);
+                convert(view, s + p * nr, &mut row[..valid]);
+                row[valid..].fill(0.0);
+            }
+        }
     }
 }
 

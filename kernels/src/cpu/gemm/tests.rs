@@ -902,3 +902,48 @@ fn avx2_pack_a_equals_the_portable_packer() {
         }
     }
 }
+
+/// The AVX2 `Wᵀ` packer writes exactly the portable packer's panels: every dtype, kept
+/// (permuted, repeated) depth rows, full and partial last panels, blocks of more panels
+/// than one pass deals, and columns offset into the stored rows.
+#[cfg(target_arch = "x86_64")]
+#[test]
+fn avx2_krows_packer_equals_the_portable_packer() {
+    if !(std::arch::is_x86_feature_detected!("avx2") && std::arch::is_x86_feature_detected!("f16c"))
+    {
+        return;
+    }
+    let (rows, ld) = (23usize, 16 * 21 + 5);
+    let v = rand_vec(rows * ld, 91);
+    let kept: Vec<usize> = (0..19).map(|i| (i * 7 + 3) % rows).collect();
+    for dtype in DTYPES {
+        let w = Stored::new(&v, rows, ld, dtype);
+        let view = w.mat().data;
+        for nr in [16usize, 32] {
+            for (col0, jn, cols) in [
+                (0, 1, 16),
+                (0, 1, 5),
+                (16, 11, 170),
+                (5, 9, 9 * 16),
+                (0, 20, 16 * 20),
+            ] {
+                let cols = cols.min(ld - col0).min(jn * nr);
+                let jn = cols.div_ceil(nr);
+                for kc in [1usize, 7, kept.len()] {
+                    let start = |kk: usize| kept[kk] * ld + col0;
+                    let mut want = vec![f32::NAN; jn * kc * nr];
+                    let mut got = vec![f32::NAN; jn * kc * nr];
+                    super::pack::pack_b_krows(&mut want, nr, kc, jn, view, start, cols);
+                    // SAFETY: AVX2 and F16C were detected; nr is a multiple of 8.
+                    unsafe { super::avx2::pack_b_krows(&mut got, nr, kc, jn, view, start, cols) };
+                    assert!(
+                        want.iter()
+                            .zip(&got)
+                            .all(|(a, b)| a.to_bits() == b.to_bits()),
+                        "{dtype} nr {nr} col0 {col0} jn {jn} cols {cols} kc {kc}"
+                    );
+                }
+            }
+        }
+    }
+}
