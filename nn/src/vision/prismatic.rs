@@ -212,20 +212,31 @@ impl PrismaticVision {
             self.cfg.siglip.embed_dim,
         );
         features.resize(device, &[n_images * np, dd + ds])?;
-        let mut ws = VitWorkspace::default();
-        let mut dino = Tensor::zeros(device, &[np, dd])?;
-        let mut siglip = Tensor::zeros(device, &[np, ds])?;
         // One image is 6 channel planes of `img` rows: DINO's 3, then SigLIP's 3.
         let pixels = pixel_values.view().reshape(n_images * 6 * img, img)?;
-        for i in 0..n_images {
-            let plane = |c: usize| pixels.rows((6 * i + c) * img..(6 * i + c + 3) * img);
-            self.dino
-                .forward_features(device, plane(0)?, &mut ws, dino.view_mut())?;
-            self.siglip
-                .forward_features(device, plane(3)?, &mut ws, siglip.view_mut())?;
+        // Each (image, tower) pass is an independent part: on the CPU they run one per
+        // thread on one-thread devices, since whole passes scale across threads better
+        // than the towers' M = 256 GEMMs do. Results do not depend on the thread count.
+        let parts: Vec<(usize, bool)> = (0..n_images)
+            .flat_map(|i| [(i, false), (i, true)])
+            .collect();
+        let towers = device.map_parts(parts, |d, (i, siglip)| -> Result<Tensor, ModelError> {
+            let (tower, first_plane, dim) = if siglip {
+                (&self.siglip, 3, ds)
+            } else {
+                (&self.dino, 0, dd)
+            };
+            let plane =
+                pixels.rows((6 * i + first_plane) * img..(6 * i + first_plane + 3) * img)?;
+            let mut out = Tensor::zeros(d, &[np, dim])?;
+            tower.forward_features(d, plane, &mut VitWorkspace::default(), out.view_mut())?;
+            Ok(out)
+        });
+        let towers = towers.into_iter().collect::<Result<Vec<_>, _>>()?;
+        for (i, pair) in towers.chunks_exact(2).enumerate() {
             ops::concat_cols(
                 device,
-                &[dino.view(), siglip.view()],
+                &[pair[0].view(), pair[1].view()],
                 features.rows_mut(i * np..(i + 1) * np)?,
             )
             .map_err(ModelError::kernel("vision.features"))?;
