@@ -28,7 +28,7 @@
 use std::collections::HashMap;
 use std::io::IsTerminal;
 use std::path::PathBuf;
-use std::rc::Rc;
+use std::sync::Arc;
 use std::time::Instant;
 
 use anyhow::{Context, Result};
@@ -63,6 +63,11 @@ pub struct BenchKernelsArgs {
     /// e.g. 50 for π0.5's expert, or a FastV-shortened sequence
     #[arg(long, value_parser = clap::value_parser!(u64).range(1..))]
     pub m: Option<u64>,
+    /// a Llama-style block `HIDDEN x INTERMEDIATE` (e.g. `512x1376`, OpenVLA-OFT-mini's
+    /// LLM), repeatable, instead of the Llama-2-7B and 1024 × 2816 blocks: its q/o, up and
+    /// down GEMMs and its gated MLP
+    #[arg(long = "block", value_parser = parse_block)]
+    pub blocks: Vec<(usize, usize)>,
     /// also time each dense f32 GEMM shape with this reference, alternating shape by shape
     #[arg(long, value_enum)]
     pub compare: Option<Reference>,
@@ -72,6 +77,16 @@ pub struct BenchKernelsArgs {
     /// the numpy reference script
     #[arg(long, default_value = crate::numpy_reference::DEFAULT_SCRIPT)]
     pub numpy_script: PathBuf,
+}
+
+/// `HIDDEN x INTERMEDIATE`, both positive.
+fn parse_block(s: &str) -> Result<(usize, usize), String> {
+    let bad = || format!("`{s}`: expected HIDDENxINTERMEDIATE with positive sizes, e.g. 512x1376");
+    let (h, i) = s.split_once(['x', 'X', '×']).ok_or_else(bad)?;
+    match (h.trim().parse::<usize>(), i.trim().parse::<usize>()) {
+        (Ok(h), Ok(i)) if h > 0 && i > 0 => Ok((h, i)),
+        _ => Err(bad()),
+    }
 }
 
 /// A library to compare against.
@@ -185,6 +200,18 @@ fn shapes(quick: bool) -> Shapes {
             ],
         }
     }
+}
+
+/// The shapes with the command line's `--m` and `--block`s applied.
+fn shapes_for(args: &BenchKernelsArgs) -> Shapes {
+    let mut sh = shapes(args.quick);
+    if let Some(m) = args.m {
+        sh.m = m as usize;
+    }
+    if !args.blocks.is_empty() {
+        sh.blocks.clone_from(&args.blocks);
+    }
+    sh
 }
 
 const RATIOS: [f64; 2] = [0.25, 0.4];
@@ -348,29 +375,29 @@ fn plan(args: &BenchKernelsArgs, sh: &Shapes) -> Vec<Plan> {
 }
 
 /// A prepared case: one call of the kernel on its own buffers.
-type Runner<'a> = Box<dyn FnMut() -> Result<()> + 'a>;
+type Runner<'a> = Box<dyn FnMut() -> Result<()> + Send + 'a>;
 
 /// Weights shared by the cases of one group (dense and sparse cases read the same ones).
 #[derive(Default)]
 struct WeightCache {
-    row_major: HashMap<(&'static str, u64), Rc<Vec<u8>>>,
-    transposed: HashMap<&'static str, Rc<OwnedMat>>,
+    row_major: HashMap<(&'static str, u64), Arc<Vec<u8>>>,
+    transposed: HashMap<&'static str, Arc<OwnedMat>>,
 }
 
 impl WeightCache {
-    fn row_major(&mut self, dtype: DType, rows: usize, cols: usize, seed: u64) -> Rc<Vec<u8>> {
+    fn row_major(&mut self, dtype: DType, rows: usize, cols: usize, seed: u64) -> Arc<Vec<u8>> {
         self.row_major
             .entry((dtype_name(dtype), seed))
-            .or_insert_with(|| Rc::new(encode(&fill_random(rows * cols, seed), dtype)))
+            .or_insert_with(|| Arc::new(encode(&fill_random(rows * cols, seed), dtype)))
             .clone()
     }
 
-    fn transposed(&mut self, dtype: DType, n: usize, k: usize, seed: u64) -> Result<Rc<OwnedMat>> {
+    fn transposed(&mut self, dtype: DType, n: usize, k: usize, seed: u64) -> Result<Arc<OwnedMat>> {
         if let Some(t) = self.transposed.get(dtype_name(dtype)) {
             return Ok(t.clone());
         }
         let w = self.row_major(dtype, n, k, seed);
-        let t = Rc::new(transpose(mat(&w, dtype, n, k)?)?);
+        let t = Arc::new(transpose(mat(&w, dtype, n, k)?)?);
         self.transposed.insert(dtype_name(dtype), t.clone());
         Ok(t)
     }
@@ -486,17 +513,22 @@ fn run_group(cpu: &Cpu, cases: &mut [Case], sh: &Shapes, runs: usize) -> Result<
         runners.push(r);
     }
     drop(cache);
-    for r in runners.iter_mut() {
-        r()?;
-    }
-    let mut times = vec![Vec::with_capacity(runs); cases.len()];
-    for _ in 0..runs.max(1) {
-        for (r, t) in runners.iter_mut().zip(&mut times) {
-            let start = Instant::now();
+    // On a pool worker, as the engine runs its stages (`Device::install`): a kernel called
+    // from outside the pool would also time handing its work over and waking up again.
+    let mut times = cpu.pool().install(|| -> Result<Vec<Vec<f64>>> {
+        for r in runners.iter_mut() {
             r()?;
-            t.push(start.elapsed().as_secs_f64());
         }
-    }
+        let mut times = vec![Vec::with_capacity(runs); runners.len()];
+        for _ in 0..runs.max(1) {
+            for (r, t) in runners.iter_mut().zip(&mut times) {
+                let start = Instant::now();
+                r()?;
+                t.push(start.elapsed().as_secs_f64());
+            }
+        }
+        Ok(times)
+    })?;
     for (case, t) in cases.iter_mut().zip(&mut times) {
         t.sort_by(f64::total_cmp);
         let (m, k, n) = (case.m, case.k, case.n);
@@ -585,10 +617,7 @@ fn row(c: &Case, rel: &str) -> String {
 
 pub fn run(args: &BenchKernelsArgs) -> Result<()> {
     let cpu = Cpu::new(args.threads);
-    let mut sh = shapes(args.quick);
-    if let Some(m) = args.m {
-        sh.m = m as usize;
-    }
+    let sh = shapes_for(args);
     let mut plans = plan(args, &sh);
     let info = ecovla_kernels::cpu::CpuInfo::detect();
     println!(
@@ -781,5 +810,29 @@ mod tests {
         assert!(!cases.is_empty());
         assert!(cases.iter().all(|c| c["m"] == 5), "{cases:?}");
         assert!(Wrap::try_parse_from(["x", "--m", "0"]).is_err());
+    }
+
+    #[test]
+    fn block_replaces_the_gemm_shapes() {
+        let w = Wrap::parse_from([
+            "x", "--block", "24x40", "--block", "16×8", "--filter", "gemm",
+        ]);
+        assert_eq!(w.args.blocks, [(24, 40), (16, 8)]);
+        let mut kn: Vec<(usize, usize)> = plan(&w.args, &shapes_for(&w.args))
+            .iter()
+            .map(|p| (p.case.k, p.case.n))
+            .collect();
+        kn.sort_unstable();
+        kn.dedup();
+        assert_eq!(
+            kn,
+            [(8, 16), (16, 8), (16, 16), (24, 24), (24, 40), (40, 24)]
+        );
+        for bad in ["0x5", "12", "axb", "12x"] {
+            let err = Wrap::try_parse_from(["x", "--block", bad])
+                .err()
+                .unwrap_or_else(|| panic!("`{bad}` was accepted"));
+            assert!(err.to_string().contains("HIDDENxINTERMEDIATE"), "{err}");
+        }
     }
 }
