@@ -109,7 +109,9 @@ pub(crate) fn pack_b_krows(
             for p in g0..g1 {
                 let row = &mut dst[(p * kc + kk) * nr..][..nr];
                 let valid = cols.saturating_sub(p * nr).min(nr);
-                convert(view, s + p * nr, &mut row[..valid]);
+                if valid > 0 {
+                    convert(view, s + p * nr, &mut row[..valid]);
+                }
                 row[valid..].fill(0.0);
             }
         }
