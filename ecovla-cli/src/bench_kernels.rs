@@ -68,6 +68,10 @@ pub struct BenchKernelsArgs {
     /// down GEMMs and its gated MLP
     #[arg(long = "block", value_parser = parse_block)]
     pub blocks: Vec<(usize, usize)>,
+    /// an attention shape `SQxSKxHEADSxKV_HEADSxHEAD_DIM` (e.g. `257x257x4x4x32`, a
+    /// 128-wide ViT), repeatable, instead of the π0.5 and Llama-2 shapes
+    #[arg(long = "attention", value_parser = parse_attention)]
+    pub attention: Vec<[usize; 5]>,
     /// also time each dense f32 GEMM shape with this reference, alternating shape by shape
     #[arg(long, value_enum)]
     pub compare: Option<Reference>,
@@ -87,6 +91,25 @@ fn parse_block(s: &str) -> Result<(usize, usize), String> {
         (Ok(h), Ok(i)) if h > 0 && i > 0 => Ok((h, i)),
         _ => Err(bad()),
     }
+}
+
+/// `SQxSKxHEADSxKV_HEADSxHEAD_DIM`, all positive, the query heads a multiple of the K/V
+/// heads.
+fn parse_attention(s: &str) -> Result<[usize; 5], String> {
+    let bad = |why: &str| {
+        format!("`{s}`: expected SQxSKxHEADSxKV_HEADSxHEAD_DIM, e.g. 257x257x4x4x32 ({why})")
+    };
+    let parts: Vec<&str> = s.split(['x', 'X', '×']).collect();
+    let dims: Vec<usize> = parts
+        .iter()
+        .map(|p| p.trim().parse::<usize>().ok().filter(|&v| v > 0))
+        .collect::<Option<_>>()
+        .ok_or_else(|| bad("positive integers"))?;
+    let dims: [usize; 5] = dims.try_into().map_err(|_| bad("five sizes"))?;
+    if !dims[2].is_multiple_of(dims[3]) {
+        return Err(bad("the query heads must be a multiple of the K/V heads"));
+    }
+    Ok(dims)
 }
 
 /// A library to compare against.
@@ -202,7 +225,7 @@ fn shapes(quick: bool) -> Shapes {
     }
 }
 
-/// The shapes with the command line's `--m` and `--block`s applied.
+/// The shapes with the command line's `--m`, `--block`s and `--attention` shapes applied.
 fn shapes_for(args: &BenchKernelsArgs) -> Shapes {
     let mut sh = shapes(args.quick);
     if let Some(m) = args.m {
@@ -210,6 +233,22 @@ fn shapes_for(args: &BenchKernelsArgs) -> Shapes {
     }
     if !args.blocks.is_empty() {
         sh.blocks.clone_from(&args.blocks);
+    }
+    if !args.attention.is_empty() {
+        sh.attention = args
+            .attention
+            .iter()
+            .map(|&[sq, sk, heads, kv_heads, head_dim]| AttentionShape {
+                // The shape's name is its layout column; a command line's few shapes are
+                // leaked once, for the process, to sit beside the built-in `&'static` ones.
+                name: Box::leak(format!("{heads}:{kv_heads}x{head_dim}").into_boxed_str()),
+                sq,
+                sk,
+                heads,
+                kv_heads,
+                head_dim,
+            })
+            .collect();
     }
     sh
 }
@@ -833,6 +872,43 @@ mod tests {
                 .err()
                 .unwrap_or_else(|| panic!("`{bad}` was accepted"));
             assert!(err.to_string().contains("HIDDENxINTERMEDIATE"), "{err}");
+        }
+    }
+
+    #[test]
+    fn attention_replaces_the_attention_shapes() {
+        let w = Wrap::parse_from([
+            "x",
+            "--attention",
+            "257x257x4x4x32",
+            "--attention",
+            "17x40x8x1x16",
+            "--filter",
+            "attention",
+        ]);
+        let sh = shapes_for(&w.args);
+        let got: Vec<_> = sh
+            .attention
+            .iter()
+            .map(|a| (a.name, a.sq, a.sk, a.heads, a.kv_heads, a.head_dim))
+            .collect();
+        assert_eq!(
+            got,
+            [("4:4x32", 257, 257, 4, 4, 32), ("8:1x16", 17, 40, 8, 1, 16)]
+        );
+        let plans = plan(&w.args, &sh);
+        assert_eq!(plans.len(), 2 * 3, "dense and two head ratios per shape");
+        assert!(plans
+            .iter()
+            .all(|p| ["4:4x32", "8:1x16"].contains(&p.case.layout)));
+        for bad in ["257x257x4x4", "1x1x3x2x8", "0x1x1x1x1", "axbxcxdxe"] {
+            let err = Wrap::try_parse_from(["x", "--attention", bad])
+                .err()
+                .unwrap_or_else(|| panic!("`{bad}` was accepted"));
+            assert!(
+                err.to_string().contains("SQxSKxHEADSxKV_HEADSxHEAD_DIM"),
+                "{err}"
+            );
         }
     }
 }
