@@ -213,19 +213,28 @@ impl DitBlock {
             Heads::dense(cfg.heads, cfg.heads, cfg.head_dim()),
             Mask::Full,
         );
-        for s in 0..n {
+        // The batch's sequences attend independently: one part each (on the CPU, one per
+        // thread), since a 17-token attention is too short to split across threads.
+        let (q, k, v) = (&ws.q, &ws.k, &ws.v);
+        let outs = device.map_parts((0..n).collect(), |d, s| -> Result<Tensor, ModelError> {
             let r = s * t..(s + 1) * t;
+            let mut out = Tensor::zeros(d, &[t, h])?;
             ops::attention(
-                device,
+                d,
                 &params,
-                ws.q.rows(r.clone())?,
-                ws.k.rows(r.clone())?,
-                ws.v.rows(r.clone())?,
-                ws.attn.rows_mut(r)?,
+                q.rows(r.clone())?,
+                k.rows(r.clone())?,
+                v.rows(r)?,
+                out.view_mut(),
                 None,
                 None,
             )
             .map_err(err("attn"))?;
+            Ok(out)
+        });
+        for (s, out) in outs.into_iter().enumerate() {
+            ops::copy(device, out?.view(), ws.attn.rows_mut(s * t..(s + 1) * t)?)
+                .map_err(err("attn"))?;
         }
         self.proj
             .forward(device, ws.attn.view(), None, ws.branch.view_mut())
