@@ -35,7 +35,7 @@ pub use layer_norm::LayerNorm;
 pub use linear::{Linear, TransposedLinear};
 pub use llama::{Attention, Llama, LlamaConfig, LlamaShape};
 pub use mlp::GatedMlpBlock;
-pub use vision::prismatic::{PrismaticVision, PrismaticVisionConfig};
+pub use vision::prismatic::{PrismaticVision, PrismaticVisionConfig, PrismaticWorkspace};
 pub use vision::siglip::{SiglipVision, SiglipVisionConfig};
 pub use vision::vit::{GeluKind, VitBlock, VitConfig, VitEncoder, VitWorkspace};
 

@@ -13,7 +13,7 @@ use ecovla_core::model::prepare;
 use ecovla_core::observation::RgbImage;
 use ecovla_kernels::{Device, Packing, Tensor};
 use ecovla_nn::preprocess::PrismaticImageTransform;
-use ecovla_nn::{PrismaticVision, PrismaticVisionConfig, VitConfig};
+use ecovla_nn::{PrismaticVision, PrismaticVisionConfig, PrismaticWorkspace, VitConfig};
 use serde_json::Value;
 
 const REL_TOL: f64 = 1e-5;
@@ -78,6 +78,8 @@ fn check_fixture(name: &str) {
     prepare(&mut model, &dev, Packing::InPlace).unwrap();
     // Preprocessing does not depend on the weights: pixel_values live in the f32 fixture.
     let pixel_golden = fixtures().join("expected/tiny-oft");
+    // One workspace for every observation, as a policy keeps it across steps.
+    let mut ws = PrismaticWorkspace::default();
 
     for obs in ["obs0", "obs1", "obs2"] {
         let obs_dir = fixtures().join("obs");
@@ -113,6 +115,7 @@ fn check_fixture(name: &str) {
                 &dev,
                 &pixel_values,
                 images.len(),
+                &mut ws,
                 &mut features,
                 &mut projected,
             )

@@ -25,7 +25,7 @@ use ecovla_core::tokens::{KeptTokens, TokenReduction, VisualTokens};
 use ecovla_kernels::{ops, Device, Packing, Tensor, View};
 use ecovla_nn::openvla::PrismaticPrompt;
 use ecovla_nn::preprocess::PrismaticImageTransform;
-use ecovla_nn::vision::prismatic::{PrismaticVision, PrismaticVisionConfig};
+use ecovla_nn::vision::prismatic::{PrismaticVision, PrismaticVisionConfig, PrismaticWorkspace};
 use ecovla_nn::vision::vit::VitConfig;
 use ecovla_nn::{Attention, Llama, LoadError};
 
@@ -61,6 +61,8 @@ pub struct CogactBackbone {
     device: Device,
     transform: PrismaticImageTransform,
     vision: PrismaticVision,
+    /// The towers' scratch, kept across steps.
+    vision_ws: PrismaticWorkspace,
     llm: Llama,
     prompt: PrismaticPrompt,
     cognition_id: i64,
@@ -145,6 +147,7 @@ pub fn build_backbone(
         device: device.clone(),
         transform: PrismaticImageTransform::full_precision(dino.img_size),
         vision,
+        vision_ws: PrismaticWorkspace::default(),
         llm,
         prompt,
         cognition_id,
@@ -230,9 +233,10 @@ impl Backbone for CogactBackbone {
         let size = self.transform.size;
         let pixel_values = Tensor::from_vec(vec![6, size, size], pixels)?;
         let (mut features, mut projected) = (Tensor::default(), Tensor::default());
-        let (vision, device) = (&self.vision, &self.device);
-        device
-            .install(|| vision.forward(device, &pixel_values, 1, &mut features, &mut projected))?;
+        let (vision, ws, device) = (&self.vision, &mut self.vision_ws, &self.device);
+        device.install(|| {
+            vision.forward(device, &pixel_values, 1, ws, &mut features, &mut projected)
+        })?;
         Ok(CogactPrepared {
             ids,
             pixel_values,

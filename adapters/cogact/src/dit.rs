@@ -215,10 +215,12 @@ impl DitBlock {
         );
         // The batch's sequences attend independently: one part each (on the CPU, one per
         // thread), since a 17-token attention is too short to split across threads.
+        ws.attn_parts.resize_with(n, Tensor::default);
         let (q, k, v) = (&ws.q, &ws.k, &ws.v);
-        let outs = device.map_parts((0..n).collect(), |d, s| -> Result<Tensor, ModelError> {
+        let parts: Vec<_> = ws.attn_parts.iter_mut().enumerate().collect();
+        let results = device.map_parts(parts, |d, (s, out)| -> Result<(), ModelError> {
             let r = s * t..(s + 1) * t;
-            let mut out = Tensor::zeros(d, &[t, h])?;
+            out.resize(d, &[t, h])?;
             ops::attention(
                 d,
                 &params,
@@ -229,11 +231,11 @@ impl DitBlock {
                 None,
                 None,
             )
-            .map_err(err("attn"))?;
-            Ok(out)
+            .map_err(err("attn"))
         });
-        for (s, out) in outs.into_iter().enumerate() {
-            ops::copy(device, out?.view(), ws.attn.rows_mut(s * t..(s + 1) * t)?)
+        results.into_iter().collect::<Result<(), _>>()?;
+        for (s, out) in ws.attn_parts.iter().enumerate() {
+            ops::copy(device, out.view(), ws.attn.rows_mut(s * t..(s + 1) * t)?)
                 .map_err(err("attn"))?;
         }
         self.proj
@@ -273,6 +275,8 @@ pub struct DitWorkspace {
     k: Tensor,
     v: Tensor,
     attn: Tensor,
+    /// Each sequence's attention output, computed as its own part.
+    attn_parts: Vec<Tensor>,
     branch: Tensor,
     mlp: Tensor,
     c: Tensor,

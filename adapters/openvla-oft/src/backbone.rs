@@ -19,7 +19,7 @@ use ecovla_core::tokens::{KeptTokens, TokenReduction, VisualTokens};
 use ecovla_kernels::{Device, Packing, Tensor, View};
 use ecovla_nn::openvla::Bounds;
 use ecovla_nn::preprocess::PrismaticImageTransform;
-use ecovla_nn::vision::prismatic::{PrismaticVision, PrismaticVisionConfig};
+use ecovla_nn::vision::prismatic::{PrismaticVision, PrismaticVisionConfig, PrismaticWorkspace};
 use ecovla_nn::vision::vit::VitConfig;
 use ecovla_nn::LoadError;
 
@@ -68,6 +68,8 @@ pub struct OftBackbone {
     device: Device,
     transform: PrismaticImageTransform,
     vision: PrismaticVision,
+    /// The towers' scratch, kept across steps.
+    vision_ws: PrismaticWorkspace,
     llm: OftLlm,
     prompt: PromptBuilder,
     proprio: Option<ProprioProjector>,
@@ -218,6 +220,7 @@ pub fn build_model(
         device: device.clone(),
         transform,
         vision,
+        vision_ws: PrismaticWorkspace::default(),
         llm,
         prompt,
         proprio,
@@ -287,9 +290,10 @@ impl Backbone for OftBackbone {
         let size = self.transform.size;
         let pixel_values = Tensor::from_vec(vec![6 * n, size, size], pixels)?;
         let (mut features, mut projected) = (Tensor::default(), Tensor::default());
-        let (vision, device) = (&self.vision, &self.device);
-        device
-            .install(|| vision.forward(device, &pixel_values, n, &mut features, &mut projected))?;
+        let (vision, ws, device) = (&self.vision, &mut self.vision_ws, &self.device);
+        device.install(|| {
+            vision.forward(device, &pixel_values, n, ws, &mut features, &mut projected)
+        })?;
         let proprio = match &self.proprio {
             Some(p) => {
                 let normalized = p.normalize(&obs.state)?;

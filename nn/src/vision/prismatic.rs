@@ -117,6 +117,13 @@ impl Projector {
     }
 }
 
+/// Scratch of [`PrismaticVision::forward`], kept by its caller across steps: per
+/// (image, tower) pass, the tower's workspace and its feature map.
+#[derive(Debug, Default)]
+pub struct PrismaticWorkspace {
+    parts: Vec<(VitWorkspace, Tensor)>,
+}
+
 /// DINOv2 + SigLIP + projector over checkpoint weights.
 #[derive(Clone, Debug)]
 pub struct PrismaticVision {
@@ -194,6 +201,7 @@ impl PrismaticVision {
         device: &Device,
         pixel_values: &Tensor,
         n_images: usize,
+        ws: &mut PrismaticWorkspace,
         features: &mut Tensor,
         projected: &mut Tensor,
     ) -> Result<(), ModelError> {
@@ -217,26 +225,25 @@ impl PrismaticVision {
         // Each (image, tower) pass is an independent part: on the CPU they run one per
         // thread on one-thread devices, since whole passes scale across threads better
         // than the towers' M = 256 GEMMs do. Results do not depend on the thread count.
-        let parts: Vec<(usize, bool)> = (0..n_images)
-            .flat_map(|i| [(i, false), (i, true)])
-            .collect();
-        let towers = device.map_parts(parts, |d, (i, siglip)| -> Result<Tensor, ModelError> {
-            let (tower, first_plane, dim) = if siglip {
+        // Part `j` is image `j / 2` through DINOv2 (even `j`) or SigLIP (odd `j`).
+        ws.parts.resize_with(2 * n_images, Default::default);
+        let parts: Vec<_> = ws.parts.iter_mut().enumerate().collect();
+        let results = device.map_parts(parts, |d, (j, (tower_ws, out))| {
+            let (tower, first_plane, dim) = if j % 2 == 1 {
                 (&self.siglip, 3, ds)
             } else {
                 (&self.dino, 0, dd)
             };
-            let plane =
-                pixels.rows((6 * i + first_plane) * img..(6 * i + first_plane + 3) * img)?;
-            let mut out = Tensor::zeros(d, &[np, dim])?;
-            tower.forward_features(d, plane, &mut VitWorkspace::default(), out.view_mut())?;
-            Ok(out)
+            let plane = 6 * (j / 2) + first_plane;
+            out.resize(d, &[np, dim])?;
+            let image = pixels.rows(plane * img..(plane + 3) * img)?;
+            tower.forward_features(d, image, tower_ws, out.view_mut())
         });
-        let towers = towers.into_iter().collect::<Result<Vec<_>, _>>()?;
-        for (i, pair) in towers.chunks_exact(2).enumerate() {
+        results.into_iter().collect::<Result<(), ModelError>>()?;
+        for (i, pair) in ws.parts.chunks_exact(2).enumerate() {
             ops::concat_cols(
                 device,
-                &[pair[0].view(), pair[1].view()],
+                &[pair[0].1.view(), pair[1].1.view()],
                 features.rows_mut(i * np..(i + 1) * np)?,
             )
             .map_err(ModelError::kernel("vision.features"))?;

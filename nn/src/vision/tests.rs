@@ -604,7 +604,14 @@ fn fused_backbone_is_concat_of_both_towers_then_projector() {
         let (mut features, mut projected) = (Tensor::default(), Tensor::default());
         let pixel_values = Tensor::from_f32(vec![n_images * 6, 42, 42], &pixels).unwrap();
         model
-            .forward(&dev, &pixel_values, n_images, &mut features, &mut projected)
+            .forward(
+                &dev,
+                &pixel_values,
+                n_images,
+                &mut Default::default(),
+                &mut features,
+                &mut projected,
+            )
             .unwrap();
         let (features, projected) = (
             features.to_f32_vec().unwrap(),
