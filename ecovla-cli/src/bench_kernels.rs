@@ -851,6 +851,16 @@ mod tests {
         assert!(Wrap::try_parse_from(["x", "--m", "0"]).is_err());
     }
 
+    /// Each of `values` after `flag` is refused with an error that states `form`.
+    fn assert_refused(flag: &str, values: &[&str], form: &str) {
+        for bad in values {
+            let err = Wrap::try_parse_from(["x", flag, bad])
+                .err()
+                .unwrap_or_else(|| panic!("`{flag} {bad}` was accepted"));
+            assert!(err.to_string().contains(form), "{err}");
+        }
+    }
+
     #[test]
     fn block_replaces_the_gemm_shapes() {
         let w = Wrap::parse_from([
@@ -867,12 +877,11 @@ mod tests {
             kn,
             [(8, 16), (16, 8), (16, 16), (24, 24), (24, 40), (40, 24)]
         );
-        for bad in ["0x5", "12", "axb", "12x"] {
-            let err = Wrap::try_parse_from(["x", "--block", bad])
-                .err()
-                .unwrap_or_else(|| panic!("`{bad}` was accepted"));
-            assert!(err.to_string().contains("HIDDENxINTERMEDIATE"), "{err}");
-        }
+        assert_refused(
+            "--block",
+            &["0x5", "12", "axb", "12x"],
+            "HIDDENxINTERMEDIATE",
+        );
     }
 
     #[test]
@@ -901,14 +910,10 @@ mod tests {
         assert!(plans
             .iter()
             .all(|p| ["4:4x32", "8:1x16"].contains(&p.case.layout)));
-        for bad in ["257x257x4x4", "1x1x3x2x8", "0x1x1x1x1", "axbxcxdxe"] {
-            let err = Wrap::try_parse_from(["x", "--attention", bad])
-                .err()
-                .unwrap_or_else(|| panic!("`{bad}` was accepted"));
-            assert!(
-                err.to_string().contains("SQxSKxHEADSxKV_HEADSxHEAD_DIM"),
-                "{err}"
-            );
-        }
+        assert_refused(
+            "--attention",
+            &["257x257x4x4", "1x1x3x2x8", "0x1x1x1x1", "axbxcxdxe"],
+            "SQxSKxHEADSxKV_HEADSxHEAD_DIM",
+        );
     }
 }
