@@ -1,8 +1,9 @@
 //! [`Device`]: where tensors live and ops run.
 //!
-//! A device is a cheap handle (clone it freely). Today there is one backend, the CPU
-//! ([`crate::cpu`]: runtime SIMD dispatch and a thread pool); a GPU backend is one more
-//! variant of the private `Backend` enum, dispatched to in the same `match` of every op.
+//! A device is a cheap handle (clone it freely). Two backends, variants of the private
+//! `Backend` enum that every op dispatches on in one `match`: the CPU ([`crate::cpu`]:
+//! runtime SIMD dispatch and a thread pool) and a GPU through wgpu ([`crate::wgpu`]: WGSL
+//! kernels, resident tensors and weights).
 //!
 //! **Why an enum and not a trait.** The set of backends is closed and compiled into this
 //! crate, and everything above it — blocks, adapters, the engine, the plugin ABI — must stay
@@ -14,6 +15,7 @@
 use std::sync::{Arc, OnceLock};
 
 use crate::cpu::Cpu;
+use crate::wgpu::{AdapterRequest, Gpu};
 use crate::{Isa, KernelError};
 
 /// Where tensors live and ops run; see the module docs.
@@ -25,6 +27,7 @@ pub struct Device {
 #[derive(Clone)]
 pub(crate) enum Backend {
     Cpu(Arc<CpuDevice>),
+    Wgpu(Arc<Gpu>),
 }
 
 /// The CPU backend: the kernel context, and a one-thread context of the same ISA for work
@@ -63,6 +66,14 @@ impl Device {
         }
     }
 
+    /// The GPU `request` selects, through wgpu; an error that lists the adapters found
+    /// when none matches (or none exists).
+    pub fn wgpu(request: &AdapterRequest) -> Result<Device, KernelError> {
+        Ok(Device {
+            backend: Backend::Wgpu(Arc::new(Gpu::open(request)?)),
+        })
+    }
+
     pub(crate) fn backend(&self) -> &Backend {
         &self.backend
     }
@@ -71,6 +82,7 @@ impl Device {
     pub fn as_cpu(&self) -> Option<&Cpu> {
         match &self.backend {
             Backend::Cpu(c) => Some(&c.cpu),
+            Backend::Wgpu(_) => None,
         }
     }
 
@@ -79,7 +91,15 @@ impl Device {
         matches!(self.backend, Backend::Cpu(_))
     }
 
-    /// One line for logs and reports: `cpu (avx512f, 2 threads)`.
+    /// The adapter, when this is a GPU.
+    pub fn gpu_adapter(&self) -> Option<&crate::wgpu::AdapterEntry> {
+        match &self.backend {
+            Backend::Cpu(_) => None,
+            Backend::Wgpu(g) => Some(&g.entry),
+        }
+    }
+
+    /// One line for logs and reports: `cpu (avx512f, 2 threads)`, `wgpu (NVIDIA …, vulkan)`.
     pub fn describe(&self) -> String {
         match &self.backend {
             Backend::Cpu(c) => format!(
@@ -88,13 +108,16 @@ impl Device {
                 c.cpu.threads(),
                 if c.cpu.threads() == 1 { "" } else { "s" }
             ),
+            Backend::Wgpu(g) => format!("wgpu ({}, {})", g.entry.name, g.entry.backend),
         }
     }
 
-    /// How many workers run the ops in parallel (CPU threads).
+    /// How many workers run the ops in parallel (CPU threads; 1 for a GPU, whose
+    /// parallelism is inside each kernel).
     pub fn threads(&self) -> usize {
         match &self.backend {
             Backend::Cpu(c) => c.cpu.threads(),
+            Backend::Wgpu(_) => 1,
         }
     }
 
@@ -102,16 +125,36 @@ impl Device {
     pub fn same_as(&self, other: &Device) -> bool {
         match (&self.backend, &other.backend) {
             (Backend::Cpu(a), Backend::Cpu(b)) => Arc::ptr_eq(a, b),
+            (Backend::Wgpu(a), Backend::Wgpu(b)) => Arc::ptr_eq(a, b),
+            _ => false,
         }
     }
 
     /// Runs a whole stage of ops. On the CPU, inside the kernel thread pool: a kernel
     /// called from outside the pool hands its work over and sleeps until it comes back
     /// (about 400 such calls per π0.5 action chunk), while calls from one of its workers
-    /// split the work between the workers directly.
+    /// split the work between the workers directly. On a GPU, the stage's ops are recorded
+    /// into one batch that is submitted when the stage returns.
     pub fn install<R: Send>(&self, stage: impl FnOnce() -> R + Send) -> R {
         match &self.backend {
             Backend::Cpu(c) => c.cpu.pool().install(stage),
+            Backend::Wgpu(g) => {
+                let r = stage();
+                g.flush();
+                r
+            }
+        }
+    }
+
+    /// Waits until everything the device was given has run, and reports a GPU error that
+    /// happened meanwhile (the CPU runs ops synchronously: nothing to wait for).
+    pub fn synchronize(&self) -> Result<(), KernelError> {
+        match &self.backend {
+            Backend::Cpu(_) => Ok(()),
+            Backend::Wgpu(g) => {
+                g.submit()?;
+                g.wait()
+            }
         }
     }
 
@@ -138,7 +181,7 @@ impl Device {
                     .pool()
                     .install(|| parts.into_par_iter().map(|p| f(single, p)).collect())
             }
-            Backend::Cpu(_) => parts.into_iter().map(|p| f(self, p)).collect(),
+            Backend::Cpu(_) | Backend::Wgpu(_) => parts.into_iter().map(|p| f(self, p)).collect(),
         }
     }
 }

@@ -26,6 +26,8 @@ pub enum TensorError {
         to: Vec<usize>,
         to_numel: usize,
     },
+    #[error("{op}: {detail}")]
+    Device { op: &'static str, detail: String },
     #[error("{op}: rows {start}..{end} of a tensor of shape {shape:?}")]
     Rows {
         op: &'static str,
@@ -76,6 +78,16 @@ pub enum KernelError {
         name: String,
         device: String,
     },
+    /// No GPU adapter matched the request.
+    #[error("wanted {wanted}; wgpu found: {found}")]
+    NoAdapter { wanted: String, found: String },
+    /// The GPU reported an error (validation, out of memory, a lost device), or a limit of
+    /// the adapter was exceeded.
+    #[error("{op} on the GPU: {detail}")]
+    Gpu { op: &'static str, detail: String },
+    /// An op the device's backend does not provide yet.
+    #[error("{op} is not implemented on {device} yet")]
+    NotOnDevice { op: &'static str, device: String },
     #[error(transparent)]
     Tensor(#[from] TensorError),
 }

@@ -28,6 +28,7 @@ pub mod ops;
 mod stored;
 pub mod tensor;
 mod weight;
+pub mod wgpu;
 
 pub use device::Device;
 pub use dtype::{DType, FloatDType};

@@ -11,7 +11,9 @@
 //! | [`Role::Values`] | converted to f32 once | the same |
 //! | [`Role::Table`] | read in place; gathered rows converted per call | the same |
 //!
-//! (A GPU backend uploads every parameter once, in its stored dtype.) An op refuses a
+//! The GPU backend uploads every parameter once: GEMM weights and tables in their stored
+//! dtype (a bf16 weight stays 2 bytes an element in GPU memory), values as f32; both
+//! packings mean the same there, since its kernels read the stored layout. An op refuses a
 //! parameter that was not prepared for its device, naming it: a model that forgets a
 //! parameter fails on the CPU already, not first on a GPU.
 
@@ -20,6 +22,7 @@ use std::sync::Arc;
 use crate::cpu::gemm::{transpose, PackedWeight, WeightOperand};
 use crate::device::{Backend, Device};
 use crate::tensor::Tensor;
+use crate::wgpu::{Gpu, GpuWeight};
 use crate::{FloatDType, KernelError, MatRef, WeightView};
 
 /// How a backend may prepare a GEMM weight (see the module docs).
@@ -75,6 +78,7 @@ pub struct Weight {
     role: Role,
     stored: Tensor,
     cpu: Option<CpuForm>,
+    gpu: Option<GpuWeight>,
 }
 
 impl std::fmt::Debug for Weight {
@@ -84,7 +88,7 @@ impl std::fmt::Debug for Weight {
             .field("role", &self.role)
             .field("shape", &self.stored.shape())
             .field("dtype", &self.stored.dtype())
-            .field("prepared", &self.cpu.is_some())
+            .field("prepared", &(self.cpu.is_some() || self.gpu.is_some()))
             .finish()
     }
 }
@@ -160,6 +164,7 @@ impl Weight {
             role,
             stored,
             cpu: None,
+            gpu: None,
         }
     }
 
@@ -194,6 +199,23 @@ impl Weight {
     pub fn is_prepared_for(&self, device: &Device) -> bool {
         match device.backend() {
             Backend::Cpu(_) => self.cpu.is_some(),
+            Backend::Wgpu(g) => self.gpu.as_ref().is_some_and(|w| Arc::ptr_eq(&w.gpu, g)),
+        }
+    }
+
+    /// The parameter in `gpu`'s memory (prepared for it).
+    pub(crate) fn gpu_form(
+        &self,
+        gpu: &Arc<Gpu>,
+        op: &'static str,
+    ) -> Result<&GpuWeight, KernelError> {
+        match &self.gpu {
+            Some(w) if Arc::ptr_eq(&w.gpu, gpu) => Ok(w),
+            _ => Err(KernelError::NotPrepared {
+                op,
+                name: self.name.to_string(),
+                device: format!("wgpu ({})", gpu.entry.name),
+            }),
         }
     }
 
@@ -255,6 +277,17 @@ impl Param for Weight {
 
     fn prepare(&mut self, device: &Device, packing: Packing) -> Result<(), KernelError> {
         let form = match device.backend() {
+            Backend::Wgpu(g) => {
+                let w = match self.role {
+                    Role::Values => {
+                        let v = self.stored.to_f32_vec()?;
+                        GpuWeight::upload(g, &self.name, bytemuck::cast_slice(&v), FloatDType::F32)?
+                    }
+                    _ => GpuWeight::upload(g, &self.name, self.stored.bytes()?, self.dtype())?,
+                };
+                self.gpu = Some(w);
+                return Ok(());
+            }
             Backend::Cpu(c) => match (self.role, packing) {
                 (Role::Values, _) => CpuForm::F32(self.stored.to_f32_vec()?.into()),
                 (Role::Table, _) | (_, Packing::InPlace) => CpuForm::InPlace,
@@ -276,6 +309,7 @@ impl Param for Weight {
         Ok(())
     }
 
+    /// (GPU memory is not counted: it is the device's, not the process's.)
     fn prepared_bytes(&self) -> usize {
         match &self.cpu {
             None | Some(CpuForm::InPlace) => 0,
@@ -353,7 +387,7 @@ impl Param for GateUp {
                 );
                 Some(Arc::new(PackedWeight::pack_gated(&c.cpu, gate, up, None)?))
             }
-            (Backend::Cpu(_), Packing::InPlace) => None,
+            (Backend::Cpu(_), Packing::InPlace) | (Backend::Wgpu(_), _) => None,
         };
         Ok(())
     }

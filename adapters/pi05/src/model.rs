@@ -1049,7 +1049,7 @@ impl Pi05Expert {
     ) -> Result<Sample, ModelError> {
         let dev = &self.device;
         let mut pass = self.suffix_pass(cache)?;
-        let mut x = Tensor::from_f32(vec![self.horizon, self.model_dim], &noise)?.to_device(dev);
+        let mut x = Tensor::from_f32(vec![self.horizon, self.model_dim], &noise)?.to_device(dev)?;
         let mut velocity0 = vec![0.0f32; noise.len()];
         let mut sampler = EulerSampler::new(self.steps.len())?;
         sampler.sample(dev, &mut x, |k, _t, x, mut v| {

@@ -99,6 +99,7 @@ impl KvCache {
     ) -> Result<KvCache, KernelError> {
         const OP: &str = "KvCache::pack";
         match device.backend() {
+            Backend::Wgpu(g) => Err(super::not_on_device("pack", g)),
             Backend::Cpu(c) => {
                 let sk = k.row_count();
                 let (ks, vs) = (k.host_f32(OP, "k")?, v.host_f32(OP, "v")?);
@@ -139,6 +140,7 @@ pub fn attention(
     received: Option<ReceivedAttention<'_>>,
 ) -> Result<(), KernelError> {
     match device.backend() {
+        Backend::Wgpu(g) => Err(super::not_on_device("attention", g)),
         Backend::Cpu(c) => {
             let h = HostOperands::of("attention", q, k, v, out, energy, received)?;
             let p = cpu_params(params);
@@ -165,6 +167,7 @@ pub fn attention_with_prefix(
     received: Option<ReceivedAttention<'_>>,
 ) -> Result<(), KernelError> {
     match device.backend() {
+        Backend::Wgpu(g) => Err(super::not_on_device("attention_with_prefix", g)),
         Backend::Cpu(c) => {
             let h = HostOperands::of("attention_with_prefix", q, k, v, out, energy, received)?;
             let p = cpu_params(params);

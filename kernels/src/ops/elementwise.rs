@@ -11,6 +11,7 @@ use crate::KernelError;
 /// `x = act(x)`, in place.
 pub fn activate(device: &Device, act: Activation, x: ViewMut<'_>) -> Result<(), KernelError> {
     match device.backend() {
+        Backend::Wgpu(g) => Err(super::not_on_device("activate", g)),
         Backend::Cpu(c) => {
             cpu_activate(&c.cpu, act, x.host_f32("activate", "x")?);
             Ok(())
@@ -22,6 +23,7 @@ pub fn activate(device: &Device, act: Activation, x: ViewMut<'_>) -> Result<(), 
 pub fn add(device: &Device, x: ViewMut<'_>, y: View<'_>) -> Result<(), KernelError> {
     const OP: &str = "add";
     match device.backend() {
+        Backend::Wgpu(g) => Err(super::not_on_device("add", g)),
         Backend::Cpu(_) => cpu::add(x.host_f32(OP, "x")?, y.host_f32(OP, "y")?),
     }
 }
@@ -36,6 +38,7 @@ pub fn add_scaled(
 ) -> Result<(), KernelError> {
     const OP: &str = "add_scaled";
     match device.backend() {
+        Backend::Wgpu(g) => Err(super::not_on_device("add_scaled", g)),
         Backend::Cpu(_) => {
             let s = scale.cpu_f32(OP)?;
             if s.len() != x.cols() {
@@ -55,6 +58,7 @@ pub fn add_scaled(
 pub fn add_values(device: &Device, x: ViewMut<'_>, w: &Weight) -> Result<(), KernelError> {
     const OP: &str = "add_values";
     match device.backend() {
+        Backend::Wgpu(g) => Err(super::not_on_device("add_values", g)),
         Backend::Cpu(_) => cpu::add(x.host_f32(OP, "x")?, w.cpu_f32(OP)?),
     }
 }
@@ -63,6 +67,7 @@ pub fn add_values(device: &Device, x: ViewMut<'_>, w: &Weight) -> Result<(), Ker
 pub fn axpy(device: &Device, alpha: f32, x: View<'_>, y: ViewMut<'_>) -> Result<(), KernelError> {
     const OP: &str = "axpy";
     match device.backend() {
+        Backend::Wgpu(g) => Err(super::not_on_device("axpy", g)),
         Backend::Cpu(_) => cpu::axpy(alpha, x.host_f32(OP, "x")?, y.host_f32(OP, "y")?),
     }
 }
@@ -70,6 +75,7 @@ pub fn axpy(device: &Device, alpha: f32, x: View<'_>, y: ViewMut<'_>) -> Result<
 /// `x = alpha · x`.
 pub fn scale(device: &Device, x: ViewMut<'_>, alpha: f32) -> Result<(), KernelError> {
     match device.backend() {
+        Backend::Wgpu(g) => Err(super::not_on_device("scale", g)),
         Backend::Cpu(_) => {
             cpu::scale(x.host_f32("scale", "x")?, alpha);
             Ok(())
@@ -81,6 +87,7 @@ pub fn scale(device: &Device, x: ViewMut<'_>, alpha: f32) -> Result<(), KernelEr
 pub fn copy(device: &Device, src: View<'_>, dst: ViewMut<'_>) -> Result<(), KernelError> {
     const OP: &str = "copy";
     match device.backend() {
+        Backend::Wgpu(g) => Err(super::not_on_device("copy", g)),
         Backend::Cpu(_) => cpu::copy(src.host_f32(OP, "src")?, dst.host_f32(OP, "dst")?),
     }
 }
@@ -89,6 +96,7 @@ pub fn copy(device: &Device, src: View<'_>, dst: ViewMut<'_>) -> Result<(), Kern
 pub fn copy_values(device: &Device, w: &Weight, dst: ViewMut<'_>) -> Result<(), KernelError> {
     const OP: &str = "copy_values";
     match device.backend() {
+        Backend::Wgpu(g) => Err(super::not_on_device("copy_values", g)),
         Backend::Cpu(_) => cpu::copy(w.cpu_f32(OP)?, dst.host_f32(OP, "dst")?),
     }
 }
@@ -114,6 +122,7 @@ pub fn select_rows(
     }
     let cols = src.cols();
     match device.backend() {
+        Backend::Wgpu(g) => Err(super::not_on_device("select_rows", g)),
         Backend::Cpu(_) => cpu::select_rows(
             src.host_f32(OP, "src")?,
             cols,
@@ -126,6 +135,7 @@ pub fn select_rows(
 /// Every element of `x` set to `value`.
 pub fn fill(device: &Device, x: ViewMut<'_>, value: f32) -> Result<(), KernelError> {
     match device.backend() {
+        Backend::Wgpu(g) => Err(super::not_on_device("fill", g)),
         Backend::Cpu(_) => {
             x.host_f32("fill", "x")?.fill(value);
             Ok(())
@@ -142,6 +152,7 @@ pub fn concat_cols(
 ) -> Result<(), KernelError> {
     const OP: &str = "concat_cols";
     match device.backend() {
+        Backend::Wgpu(g) => Err(super::not_on_device("concat_cols", g)),
         Backend::Cpu(_) => {
             let rows = out.row_count();
             let mut host = Vec::with_capacity(parts.len());
@@ -171,6 +182,7 @@ pub fn embedding(
 ) -> Result<(), KernelError> {
     const OP: &str = "embedding";
     match device.backend() {
+        Backend::Wgpu(g) => Err(super::not_on_device("embedding", g)),
         Backend::Cpu(_) => {
             let (_, cols) = table.dims();
             cpu::gather_rows(

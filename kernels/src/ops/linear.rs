@@ -4,10 +4,19 @@ use super::host_indices;
 use crate::cpu::gemm::{gated_mlp as cpu_gated_mlp, gated_mlp_packed, gemm, gemm_packed};
 use crate::cpu::gemm::{GateActivation, WeightOperand};
 use crate::device::{Backend, Device};
+use crate::error::check_len;
 use crate::indices::Indices;
 use crate::tensor::{View, ViewMut};
 use crate::weight::{GateUp, Role, Weight};
+use crate::wgpu::{self as gpu, GemmWeight, Kept};
 use crate::KernelError;
+
+fn not_a_gemm_operand(w: &Weight, role: Role) -> KernelError {
+    KernelError::Weight {
+        name: crate::weight::Param::name(w).to_string(),
+        detail: format!("a {role:?} weight is not a GEMM operand"),
+    }
+}
 
 /// `y[m × n] = x[m × k] · Wᵀ (+ bias)`, overwriting `y` (`m` = rows of `x`).
 ///
@@ -26,6 +35,33 @@ pub fn linear(
 ) -> Result<(), KernelError> {
     const OP: &str = "linear";
     match device.backend() {
+        Backend::Wgpu(g) => {
+            let (rows, cols) = w.dims();
+            let transposed = match w.role() {
+                Role::Linear => false,
+                Role::LinearTransposed => true,
+                role => return Err(not_a_gemm_operand(w, role)),
+            };
+            let gw = GemmWeight {
+                w: w.gpu_form(g, OP)?,
+                rows,
+                cols,
+                transposed,
+            };
+            let bias = bias.map(|b| b.gpu_form(g, OP)).transpose()?;
+            let kept = kept
+                .map(|k| {
+                    Ok::<_, KernelError>(Kept {
+                        host: k.host(),
+                        device: k.gpu(g, OP)?,
+                    })
+                })
+                .transpose()?;
+            let m = x.row_count();
+            let xs = x.gpu_f32(g, OP, "x")?;
+            let ys = y.gpu_f32(g, OP, "y")?;
+            gpu::linear(g, &xs, m, gw, bias, kept, ys)
+        }
         Backend::Cpu(c) => {
             let cpu = &c.cpu;
             let m = x.row_count();
@@ -48,12 +84,7 @@ pub fn linear(
                     wt: mat,
                     kept_cols: kept,
                 },
-                role => {
-                    return Err(KernelError::Weight {
-                        name: crate::weight::Param::name(w).to_string(),
-                        detail: format!("a {role:?} weight is not a GEMM operand"),
-                    })
-                }
+                role => return Err(not_a_gemm_operand(w, role)),
             };
             gemm(cpu, xs, m, operand, bias, ys)
         }
@@ -73,6 +104,28 @@ pub fn gated_mlp(
 ) -> Result<(), KernelError> {
     const OP: &str = "gated_mlp";
     match device.backend() {
+        Backend::Wgpu(g) => {
+            let kept = kept
+                .map(|k| {
+                    Ok::<_, KernelError>(Kept {
+                        host: k.host(),
+                        device: k.gpu(g, OP)?,
+                    })
+                })
+                .transpose()?;
+            let m = x.row_count();
+            let xs = x.gpu_f32(g, OP, "x")?;
+            let hs = h.gpu_f32(g, OP, "h")?;
+            let (gate, up) = (w.gate().gpu_form(g, OP)?, w.up().gpu_form(g, OP)?);
+            gpu::gated_mlp(g, &xs, m, gate, up, w.dims(), kept, act, &hs)?;
+            if let Some(e) = energy {
+                let es = e.gpu_f32(g, OP, "energy")?;
+                check_len(OP, "energy", hs.len / m.max(1), es.len)?;
+                gpu::channel_energy(g, &hs.as_input(), m, &es)?;
+                es.finish(g)?;
+            }
+            hs.finish(g)
+        }
         Backend::Cpu(c) => {
             let cpu = &c.cpu;
             let m = x.row_count();

@@ -28,6 +28,7 @@ pub fn rms_norm(
 ) -> Result<(), KernelError> {
     const OP: &str = "rms_norm";
     match device.backend() {
+        Backend::Wgpu(g) => Err(super::not_on_device("rms_norm", g)),
         Backend::Cpu(c) => {
             let dim = x.cols();
             let weight = match gain {
@@ -53,6 +54,7 @@ pub fn layer_norm(
 ) -> Result<(), KernelError> {
     const OP: &str = "layer_norm";
     match device.backend() {
+        Backend::Wgpu(g) => Err(super::not_on_device("layer_norm", g)),
         Backend::Cpu(c) => {
             let dim = x.cols();
             let w = weight.map(|w| w.cpu_view(OP)).transpose()?;
@@ -75,6 +77,7 @@ pub fn ada_rms_norm(
 ) -> Result<(), KernelError> {
     const OP: &str = "ada_rms_norm";
     match device.backend() {
+        Backend::Wgpu(g) => Err(super::not_on_device("ada_rms_norm", g)),
         Backend::Cpu(c) => {
             let dim = x.cols();
             let (xs, ys) = (x.host_f32(OP, "x")?, y.host_f32(OP, "y")?);
@@ -93,6 +96,7 @@ pub fn modulate(
 ) -> Result<(), KernelError> {
     const OP: &str = "modulate";
     match device.backend() {
+        Backend::Wgpu(g) => Err(super::not_on_device("modulate", g)),
         Backend::Cpu(c) => {
             let dim = x.cols();
             let xs = x.host_f32(OP, "x")?;
@@ -111,6 +115,7 @@ pub fn gated_residual_add(
 ) -> Result<(), KernelError> {
     const OP: &str = "gated_residual_add";
     match device.backend() {
+        Backend::Wgpu(g) => Err(super::not_on_device("gated_residual_add", g)),
         Backend::Cpu(c) => {
             let dim = h.cols();
             let hs = h.host_f32(OP, "h")?;

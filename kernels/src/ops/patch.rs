@@ -19,6 +19,7 @@ pub fn patch_embed(
 ) -> Result<(), KernelError> {
     const OP: &str = "patch_embed";
     match device.backend() {
+        Backend::Wgpu(g) => Err(super::not_on_device("patch_embed", g)),
         Backend::Cpu(c) => {
             let w = weight.cpu_mat(OP)?;
             let b = bias.map(|b| b.cpu_view(OP)).transpose()?;

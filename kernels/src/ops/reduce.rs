@@ -9,6 +9,12 @@ use crate::KernelError;
 pub fn channel_energy(device: &Device, x: View<'_>, out: ViewMut<'_>) -> Result<(), KernelError> {
     const OP: &str = "channel_energy";
     match device.backend() {
+        Backend::Wgpu(g) => {
+            let rows = x.row_count();
+            let (xs, os) = (x.gpu_f32(g, OP, "x")?, out.gpu_f32(g, OP, "out")?);
+            crate::wgpu::channel_energy(g, &xs, rows, &os)?;
+            os.finish(g)
+        }
         Backend::Cpu(c) => {
             let (xs, os) = (x.host_f32(OP, "x")?, out.host_f32(OP, "out")?);
             cpu_channel_energy(&c.cpu, xs, os)
@@ -29,6 +35,7 @@ pub fn token_cosine(
     let (n, dim) = a.shape();
     scratch.resize(device, &[n])?;
     match device.backend() {
+        Backend::Wgpu(g) => Err(super::not_on_device("token_cosine", g)),
         Backend::Cpu(c) => {
             let (asl, bsl) = (a.host_f32(OP, "a")?, b.host_f32(OP, "b")?);
             let out = scratch.view_mut().host_f32(OP, "scratch")?;

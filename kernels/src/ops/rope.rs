@@ -61,6 +61,7 @@ pub fn apply_rope(
     rope: &Rope,
 ) -> Result<(), KernelError> {
     match device.backend() {
+        Backend::Wgpu(g) => Err(super::not_on_device("apply_rope", g)),
         Backend::Cpu(c) => {
             let xs = x.host_f32("apply_rope", "x")?;
             cpu_apply_rope(&c.cpu, xs, n_heads, &rope.table)

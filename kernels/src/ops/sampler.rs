@@ -32,6 +32,7 @@ pub fn ddim_step(
     const OP: &str = "ddim_step";
     let c = coefficients;
     match device.backend() {
+        Backend::Wgpu(g) => Err(super::not_on_device("ddim_step", g)),
         Backend::Cpu(_) => cpu::ddim_step(
             c.sqrt_recip_alpha_bar,
             c.sqrt_recipm1_alpha_bar,
@@ -54,6 +55,7 @@ pub fn cfg_combine(
 ) -> Result<(), KernelError> {
     const OP: &str = "cfg_combine";
     match device.backend() {
+        Backend::Wgpu(g) => Err(super::not_on_device("cfg_combine", g)),
         Backend::Cpu(_) => cpu::cfg_combine(
             scale,
             cond.host_f32(OP, "cond")?,

@@ -1,14 +1,16 @@
 //! [`Tensor`]: shape, dtype and storage. No autograd; ops over tensors are the functions of the
 //! `ops` module, run on a [`Device`].
 //!
-//! Data is little-endian, row-major (C order) and contiguous. Two storages, decided here:
+//! Data is little-endian, row-major (C order) and contiguous. Three storages, decided here:
 //! - **owned f32** — activations, results, anything an op writes: a tensor owns its elements
 //!   alone, is writable through [`Tensor::view_mut`] and is copied by `clone`;
 //! - **shared bytes** — checkpoint data in its stored dtype (a bf16 checkpoint stays bf16),
-//!   a range of a memory map or of an owned buffer, read-only and shared by `clone`.
+//!   a range of a memory map or of an owned buffer, read-only and shared by `clone`;
+//! - **GPU f32** — owned f32 in a wgpu device's memory, with the semantics of owned f32
+//!   (writable, copied by `clone`, on the GPU).
 //!
-//! Both live in host memory, which is the CPU device's memory; a GPU backend adds its own
-//! storage, reached through the same accessors (which is why host access is fallible).
+//! The first two live in host memory, which is the CPU device's memory. Host access is
+//! fallible because of the third: [`Tensor::to_host`] reads a GPU tensor back.
 
 mod view;
 
@@ -18,10 +20,12 @@ use std::sync::Arc;
 
 use memmap2::Mmap;
 
-use crate::device::Device;
+use crate::device::{Backend, Device};
 pub use crate::dtype::DType;
 pub use crate::error::TensorError;
 use crate::stored::WeightView;
+use crate::wgpu::GpuTensor;
+use crate::KernelError;
 
 pub use view::{View, ViewMut};
 
@@ -53,6 +57,8 @@ pub(crate) enum Storage {
         offset: usize,
         len: usize,
     },
+    /// f32 elements in GPU memory, owned by this tensor alone (as `F32`).
+    Gpu(GpuTensor),
 }
 
 /// A contiguous, row-major tensor (see the module docs for its two storages).
@@ -185,30 +191,79 @@ impl Tensor {
     /// (a workspace buffer reused from call to call): elements it already held keep their
     /// values, new ones are zero. A read-only or non-f32 tensor is replaced by zeros.
     pub fn resize(&mut self, device: &Device, shape: &[usize]) -> Result<(), TensorError> {
-        let _ = device; // every current device keeps tensors in host memory
         let n = byte_len("Tensor::resize", shape, DType::F32)? / 4;
-        match &mut self.storage {
-            Storage::F32(v) => v.resize(n, 0.0),
-            Storage::Shared { .. } => {
-                self.storage = Storage::F32(vec![0.0; n]);
-                self.dtype = DType::F32;
+        match (device.backend(), &mut self.storage) {
+            (Backend::Cpu(_), Storage::F32(v)) => v.resize(n, 0.0),
+            (Backend::Wgpu(g), Storage::Gpu(t)) if Arc::ptr_eq(g, &t.gpu) => {
+                t.resize(n).map_err(|e| device_error("Tensor::resize", e))?
+            }
+            (Backend::Cpu(_), _) => {
+                let mut v = if self.dtype == DType::F32
+                    && !matches!(self.storage, Storage::Shared { .. })
+                {
+                    self.to_f32_vec()?
+                } else {
+                    Vec::new()
+                };
+                v.resize(n, 0.0);
+                self.storage = Storage::F32(v);
+            }
+            (Backend::Wgpu(g), _) => {
+                let mut t = match &self.storage {
+                    Storage::F32(v) => GpuTensor::from_host(g, v),
+                    _ => GpuTensor::zeros(g, 0),
+                }
+                .map_err(|e| device_error("Tensor::resize", e))?;
+                t.resize(n).map_err(|e| device_error("Tensor::resize", e))?;
+                self.storage = Storage::Gpu(t);
             }
         }
+        self.dtype = DType::F32;
         self.shape.clear();
         self.shape.extend_from_slice(shape);
         Ok(())
     }
 
-    /// This tensor where `device` can use it: host tensors are already there (a clone:
-    /// shared bytes are shared, owned f32 copied).
-    pub fn to_device(&self, device: &Device) -> Tensor {
-        let _ = device;
-        self.clone()
+    /// This tensor where `device` can use it: host tensors are already where the CPU can
+    /// use them (a clone: shared bytes are shared, owned f32 copied); a GPU gets an f32
+    /// copy in its memory; a GPU tensor going to the CPU is read back.
+    pub fn to_device(&self, device: &Device) -> Result<Tensor, TensorError> {
+        match (device.backend(), &self.storage) {
+            (Backend::Cpu(_), Storage::Gpu(_)) => self.to_host(),
+            (Backend::Cpu(_), _) => Ok(self.clone()),
+            (Backend::Wgpu(g), Storage::Gpu(t)) if Arc::ptr_eq(g, &t.gpu) => Ok(self.clone()),
+            (Backend::Wgpu(g), _) => {
+                let data = self.to_f32_vec()?;
+                let t = GpuTensor::from_host(g, &data)
+                    .map_err(|e| device_error("Tensor::to_device", e))?;
+                Ok(Tensor {
+                    shape: self.shape.clone(),
+                    dtype: DType::F32,
+                    storage: Storage::Gpu(t),
+                })
+            }
+        }
     }
 
-    /// This tensor's data in host memory (what dumps and reports read).
+    /// This tensor's data in host memory (what dumps and reports read): a GPU tensor is
+    /// read back, a host one cloned.
     pub fn to_host(&self) -> Result<Tensor, TensorError> {
-        Ok(self.clone())
+        match &self.storage {
+            Storage::Gpu(t) => Ok(Tensor {
+                shape: self.shape.clone(),
+                dtype: DType::F32,
+                storage: Storage::F32(
+                    t.read(0..t.len)
+                        .map_err(|e| device_error("Tensor::to_host", e))?,
+                ),
+            }),
+            _ => Ok(self.clone()),
+        }
+    }
+
+    /// Whether the elements are in GPU memory.
+    pub fn is_on_gpu(&self) -> bool {
+        matches!(self.storage, Storage::Gpu(_))
     }
 
     pub fn shape(&self) -> &[usize] {
@@ -229,6 +284,7 @@ impl Tensor {
         match &self.storage {
             Storage::F32(v) => v.len(),
             Storage::Shared { len, .. } => len / self.dtype.size_bytes(),
+            Storage::Gpu(t) => t.len,
         }
     }
 
@@ -239,7 +295,7 @@ impl Tensor {
 
     /// Whether ops may write it ([`Tensor::view_mut`]): an owned f32 tensor.
     pub fn is_writable(&self) -> bool {
-        matches!(self.storage, Storage::F32(_))
+        matches!(self.storage, Storage::F32(_) | Storage::Gpu(_))
     }
 
     pub(crate) fn storage(&self) -> &Storage {
@@ -250,9 +306,17 @@ impl Tensor {
         &mut self.storage
     }
 
-    /// The raw little-endian bytes, in the stored dtype (host memory).
+    /// The raw little-endian bytes, in the stored dtype (host memory; a GPU tensor is an
+    /// error: read it back with [`Tensor::to_host`]).
     pub fn bytes(&self) -> Result<&[u8], TensorError> {
         Ok(match &self.storage {
+            Storage::Gpu(_) => {
+                return Err(TensorError::Device {
+                    op: "Tensor::bytes",
+                    detail: "the tensor is in GPU memory (read it back with Tensor::to_host)"
+                        .into(),
+                })
+            }
             Storage::F32(v) => f32_bytes(v),
             Storage::Shared {
                 buffer,
@@ -282,8 +346,14 @@ impl Tensor {
     /// All elements converted to f32 (any dtype; integers and bools by value, which is
     /// exact for integers up to 2^24 in magnitude).
     pub fn to_f32_vec(&self) -> Result<Vec<f32>, TensorError> {
-        if let Storage::F32(v) = &self.storage {
-            return Ok(v.clone());
+        match &self.storage {
+            Storage::F32(v) => return Ok(v.clone()),
+            Storage::Gpu(t) => {
+                return t
+                    .read(0..t.len)
+                    .map_err(|e| device_error("Tensor::to_f32_vec", e))
+            }
+            Storage::Shared { .. } => {}
         }
         let b = self.bytes()?;
         Ok(match self.dtype {
@@ -386,6 +456,10 @@ impl Tensor {
         shape[0] = rows.len();
         let storage = match &self.storage {
             Storage::F32(v) => Storage::F32(v[rows.start * per_row..rows.end * per_row].to_vec()),
+            Storage::Gpu(t) => Storage::Gpu(
+                t.slice(rows.start * per_row..rows.end * per_row)
+                    .map_err(|e| device_error("Tensor::narrow_rows", e))?,
+            ),
             Storage::Shared { buffer, offset, .. } => {
                 let row_bytes = per_row * self.dtype.size_bytes();
                 Storage::Shared {
@@ -424,6 +498,14 @@ impl Tensor {
     /// Rows `rows` of [`Tensor::view_mut`].
     pub fn rows_mut(&mut self, rows: Range<usize>) -> Result<ViewMut<'_>, TensorError> {
         self.view_mut().rows(rows)
+    }
+}
+
+/// A GPU failure while moving or resizing a tensor.
+fn device_error(op: &'static str, e: KernelError) -> TensorError {
+    TensorError::Device {
+        op,
+        detail: e.to_string(),
     }
 }
 

@@ -5,8 +5,10 @@
 //! when it is not.
 
 use std::ops::Range;
+use std::sync::Arc;
 
 use super::{Storage, Tensor, TensorError};
+use crate::wgpu::{Gpu, GpuIn, GpuOut, GpuTensor};
 use crate::KernelError;
 
 #[derive(Clone, Copy)]
@@ -88,6 +90,52 @@ fn bad(op: &'static str, operand: &'static str, detail: String) -> KernelError {
     }
 }
 
+/// A GPU tensor given to an op of a host device.
+fn on_gpu(op: &'static str, operand: &'static str) -> KernelError {
+    bad(
+        op,
+        operand,
+        "a tensor in GPU memory where the op runs on the CPU (move it with Tensor::to_device)"
+            .into(),
+    )
+}
+
+/// Checks that a GPU tensor lives on the device the op runs on.
+fn same_gpu(
+    t: &GpuTensor,
+    gpu: &Arc<Gpu>,
+    op: &'static str,
+    operand: &'static str,
+) -> Result<(), KernelError> {
+    if Arc::ptr_eq(&t.gpu, gpu) {
+        Ok(())
+    } else {
+        Err(bad(op, operand, "a tensor of another GPU device".into()))
+    }
+}
+
+/// The elements `offset .. offset + len` of a source of `available` elements.
+fn check_range(
+    op: &'static str,
+    operand: &'static str,
+    offset: usize,
+    len: usize,
+    available: usize,
+) -> Result<(), KernelError> {
+    if offset + len <= available {
+        Ok(())
+    } else {
+        Err(bad(
+            op,
+            operand,
+            format!(
+                "elements {offset}..{} of a buffer of {available} (a stale view)",
+                offset + len
+            ),
+        ))
+    }
+}
+
 impl<'a> View<'a> {
     pub(super) fn of_tensor(t: &'a Tensor, rows: usize, cols: usize) -> Self {
         View {
@@ -163,6 +211,7 @@ impl<'a> View<'a> {
             Src::Host(d) => d,
             Src::Tensor(t) => match t.storage() {
                 Storage::F32(v) => v,
+                Storage::Gpu(_) => return Err(on_gpu(op, operand)),
                 Storage::Shared { .. } => {
                     let bytes = t.bytes().map_err(|e| bad(op, operand, e.to_string()))?;
                     if t.dtype() != super::DType::F32 {
@@ -199,6 +248,52 @@ impl<'a> View<'a> {
                 ),
             )
         })
+    }
+}
+
+impl View<'_> {
+    /// The region as a GPU operand of an op on `gpu`: a GPU tensor in place, host data
+    /// uploaded for the op.
+    pub(crate) fn gpu_f32(
+        self,
+        gpu: &Arc<Gpu>,
+        op: &'static str,
+        operand: &'static str,
+    ) -> Result<GpuIn, KernelError> {
+        let len = self.rows * self.cols;
+        if let Src::Tensor(t) = self.src {
+            if let Storage::Gpu(g) = t.storage() {
+                same_gpu(g, gpu, op, operand)?;
+                check_range(op, operand, self.offset, len, g.len)?;
+                return Ok(GpuIn {
+                    buffer: g.buffer.clone(),
+                    offset: self.offset,
+                    len,
+                });
+            }
+        }
+        GpuIn::upload(gpu, self.host_f32(op, operand)?)
+    }
+}
+
+impl<'a> ViewMut<'a> {
+    /// The region as a written GPU operand of an op on `gpu`: a GPU tensor in place; host
+    /// memory is uploaded and read back by [`GpuOut::finish`].
+    pub(crate) fn gpu_f32(
+        self,
+        gpu: &Arc<Gpu>,
+        op: &'static str,
+        operand: &'static str,
+    ) -> Result<GpuOut<'a>, KernelError> {
+        let (offset, len) = (self.offset, self.rows * self.cols);
+        if let SrcMut::Tensor(t) = &self.src {
+            if let Storage::Gpu(g) = t.storage() {
+                same_gpu(g, gpu, op, operand)?;
+                check_range(op, operand, offset, len, g.len)?;
+                return Ok(GpuOut::device(g.buffer.clone(), offset, len));
+            }
+        }
+        GpuOut::host(gpu, self.host_f32(op, operand)?)
     }
 }
 
@@ -296,6 +391,7 @@ impl<'a> ViewMut<'a> {
             SrcMut::Host(d) => d,
             SrcMut::Tensor(t) => match t.storage_mut() {
                 Storage::F32(v) => v,
+                Storage::Gpu(_) => return Err(on_gpu(op, operand)),
                 Storage::Shared { .. } => {
                     return Err(bad(
                         op,

@@ -1,0 +1,316 @@
+//! [`Gpu`]: one wgpu device and queue, the kernels' pipelines, and the batch of recorded
+//! work.
+//!
+//! **How work reaches the GPU.** Ops do not submit: each records its dispatch (or copy)
+//! into the current batch's command encoder and writes its parameters into the batch's
+//! parameter arena (one 256-byte slot per dispatch, bound with a dynamic offset). The batch
+//! is submitted when a stage ends ([`crate::Device::install`]), when the host reads a
+//! result, or when the arena is full. wgpu orders the dispatches of one encoder and inserts
+//! the barriers between a dispatch that writes a buffer and one that reads it, so a stage
+//! of ops runs on the GPU with no CPU round trip between them.
+//!
+//! **Uploads are ordered with the ops.** `Queue::write_buffer` would land before the whole
+//! pending batch, so host data goes into a staging buffer whose copy is recorded in the
+//! encoder, after the ops recorded before it.
+//!
+//! **Errors.** wgpu reports validation and out-of-memory errors asynchronously; they are
+//! caught here and returned as [`KernelError::Gpu`] by the next submission, never a panic.
+
+use std::collections::HashMap;
+use std::sync::{Arc, Mutex, MutexGuard};
+
+use super::adapter::{self, AdapterEntry, AdapterRequest};
+use super::kernel::{Kernel, KernelSpec};
+use crate::KernelError;
+
+/// Bytes of one dispatch's parameter slot (the uniform-offset alignment every adapter
+/// accepts).
+pub(crate) const PARAM_SLOT: usize = 256;
+/// Dispatches per batch before it is submitted.
+const PARAM_SLOTS: usize = 1024;
+
+pub(crate) struct Gpu {
+    pub(crate) device: wgpu::Device,
+    pub(crate) queue: wgpu::Queue,
+    pub(crate) entry: AdapterEntry,
+    pub(crate) limits: wgpu::Limits,
+    kernels: Mutex<HashMap<(&'static str, String), Arc<Kernel>>>,
+    batch: Mutex<Batch>,
+    params: wgpu::Buffer,
+    /// A 16-byte buffer bound where a kernel's optional operand is absent.
+    pub(crate) dummy: wgpu::Buffer,
+    error: Arc<Mutex<Option<String>>>,
+}
+
+struct Batch {
+    encoder: Option<wgpu::CommandEncoder>,
+    params: Vec<u8>,
+}
+
+impl Gpu {
+    /// Opens the adapter `request` selects.
+    pub(crate) fn open(request: &AdapterRequest) -> Result<Gpu, KernelError> {
+        let instance = adapter::instance();
+        let chosen = adapter::select(adapter::enumerate(&instance), request)?;
+        let entry = AdapterEntry::new(&chosen);
+        let supported = chosen.limits();
+        // The kernels need the adapter's own buffer limits (a 7B layer's weight is ~90 MB);
+        // the rest stays at the portable defaults.
+        let limits = wgpu::Limits {
+            max_storage_buffer_binding_size: supported.max_storage_buffer_binding_size,
+            max_buffer_size: supported.max_buffer_size,
+            max_storage_buffers_per_shader_stage: supported
+                .max_storage_buffers_per_shader_stage
+                .min(16),
+            max_compute_workgroup_storage_size: supported.max_compute_workgroup_storage_size,
+            ..wgpu::Limits::default().using_resolution(supported.clone())
+        };
+        let (device, queue) = pollster::block_on(chosen.request_device(&wgpu::DeviceDescriptor {
+            label: Some("ecovla"),
+            required_features: wgpu::Features::empty(),
+            required_limits: limits.clone(),
+            experimental_features: wgpu::ExperimentalFeatures::disabled(),
+            memory_hints: wgpu::MemoryHints::Performance,
+            trace: wgpu::Trace::Off,
+        }))
+        .map_err(|e| KernelError::Gpu {
+            op: "Device::wgpu",
+            detail: format!("opening {}: {e}", entry.name),
+        })?;
+        let error = Arc::new(Mutex::new(None::<String>));
+        let sink = error.clone();
+        device.on_uncaptured_error(Arc::new(move |e: wgpu::Error| {
+            let mut slot = sink.lock().unwrap_or_else(|p| p.into_inner());
+            slot.get_or_insert_with(|| e.to_string());
+        }));
+        let params = device.create_buffer(&wgpu::BufferDescriptor {
+            label: Some("ecovla params"),
+            size: (PARAM_SLOT * PARAM_SLOTS) as u64,
+            usage: wgpu::BufferUsages::UNIFORM | wgpu::BufferUsages::COPY_DST,
+            mapped_at_creation: false,
+        });
+        let dummy = device.create_buffer(&wgpu::BufferDescriptor {
+            label: Some("ecovla absent operand"),
+            size: 16,
+            usage: wgpu::BufferUsages::STORAGE,
+            mapped_at_creation: false,
+        });
+        Ok(Gpu {
+            device,
+            queue,
+            entry,
+            limits,
+            kernels: Mutex::new(HashMap::new()),
+            batch: Mutex::new(Batch {
+                encoder: None,
+                params: Vec::with_capacity(PARAM_SLOT * PARAM_SLOTS),
+            }),
+            params,
+            dummy,
+            error,
+        })
+    }
+
+    fn lock_batch(&self) -> MutexGuard<'_, Batch> {
+        self.batch.lock().unwrap_or_else(|p| p.into_inner())
+    }
+
+    /// The compiled kernel of `spec` specialized by `variant` (a dtype, a mask), made on
+    /// first use.
+    pub(crate) fn kernel(
+        &self,
+        spec: &'static KernelSpec,
+        variant: &str,
+    ) -> Result<Arc<Kernel>, KernelError> {
+        let mut kernels = self.kernels.lock().unwrap_or_else(|p| p.into_inner());
+        if let Some(k) = kernels.get(&(spec.name, variant.to_string())) {
+            return Ok(k.clone());
+        }
+        let k = Arc::new(Kernel::compile(self, spec, variant)?);
+        kernels.insert((spec.name, variant.to_string()), k.clone());
+        Ok(k)
+    }
+
+    /// Records into the batch's encoder; `record` gets the encoder and, for dispatches, the
+    /// dynamic offset of `params` in the arena. Submits first when the arena is full.
+    pub(crate) fn record<R>(
+        &self,
+        params: Option<&[u8]>,
+        record: impl FnOnce(&mut wgpu::CommandEncoder, &wgpu::Buffer, u32) -> R,
+    ) -> Result<R, KernelError> {
+        let mut batch = self.lock_batch();
+        if params.is_some() && batch.params.len() + PARAM_SLOT > PARAM_SLOT * PARAM_SLOTS {
+            self.submit_locked(&mut batch);
+        }
+        let offset = batch.params.len() as u32;
+        if let Some(p) = params {
+            debug_assert!(p.len() <= PARAM_SLOT);
+            batch.params.extend_from_slice(p);
+            batch.params.resize(offset as usize + PARAM_SLOT, 0);
+        }
+        let encoder = batch.encoder.get_or_insert_with(|| {
+            self.device
+                .create_command_encoder(&wgpu::CommandEncoderDescriptor {
+                    label: Some("ecovla batch"),
+                })
+        });
+        Ok(record(encoder, &self.params, offset))
+    }
+
+    /// Submits the recorded batch (nothing when it is empty) and reports any error wgpu
+    /// raised since the last submission.
+    pub(crate) fn submit(&self) -> Result<(), KernelError> {
+        self.flush();
+        self.take_error("submit")
+    }
+
+    /// Submits the recorded batch; an error it raises stays for the next
+    /// [`Gpu::submit`] or [`Gpu::wait`] to report.
+    pub(crate) fn flush(&self) {
+        let mut batch = self.lock_batch();
+        self.submit_locked(&mut batch);
+    }
+
+    fn submit_locked(&self, batch: &mut Batch) {
+        if let Some(encoder) = batch.encoder.take() {
+            if !batch.params.is_empty() {
+                self.queue.write_buffer(&self.params, 0, &batch.params);
+                batch.params.clear();
+            }
+            self.queue.submit([encoder.finish()]);
+        }
+    }
+
+    /// Waits until the GPU has run everything submitted.
+    pub(crate) fn wait(&self) -> Result<(), KernelError> {
+        self.device
+            .poll(wgpu::PollType::wait_indefinitely())
+            .map_err(|e| KernelError::Gpu {
+                op: "wait",
+                detail: e.to_string(),
+            })?;
+        self.take_error("wait")
+    }
+
+    pub(crate) fn take_error(&self, op: &'static str) -> Result<(), KernelError> {
+        let mut slot = self.error.lock().unwrap_or_else(|p| p.into_inner());
+        match slot.take() {
+            None => Ok(()),
+            Some(detail) => Err(KernelError::Gpu { op, detail }),
+        }
+    }
+
+    /// A zero-filled storage buffer of `bytes` (at least 16), usable as an op's operand,
+    /// copy source and copy target.
+    pub(crate) fn storage_buffer(
+        &self,
+        label: &str,
+        bytes: u64,
+    ) -> Result<wgpu::Buffer, KernelError> {
+        let size = bytes.max(16).next_multiple_of(4);
+        if size > self.limits.max_storage_buffer_binding_size {
+            return Err(KernelError::Gpu {
+                op: "allocate",
+                detail: format!(
+                    "{label}: {size} bytes exceed the adapter's largest storage binding ({} bytes, {})",
+                    self.limits.max_storage_buffer_binding_size, self.entry.name
+                ),
+            });
+        }
+        Ok(self.raw_storage_buffer(label, size))
+    }
+
+    /// [`Gpu::storage_buffer`] without the size check (a size accepted before).
+    pub(crate) fn raw_storage_buffer(&self, label: &str, bytes: u64) -> wgpu::Buffer {
+        self.device.create_buffer(&wgpu::BufferDescriptor {
+            label: Some(label),
+            size: bytes.max(16).next_multiple_of(4),
+            usage: wgpu::BufferUsages::STORAGE
+                | wgpu::BufferUsages::COPY_SRC
+                | wgpu::BufferUsages::COPY_DST,
+            mapped_at_creation: false,
+        })
+    }
+
+    /// Records a copy of `bytes` into `dst` at `offset` (both multiples of 4), ordered after
+    /// the work recorded before it.
+    pub(crate) fn upload(
+        &self,
+        dst: &wgpu::Buffer,
+        offset: u64,
+        bytes: &[u8],
+    ) -> Result<(), KernelError> {
+        if bytes.is_empty() {
+            return Ok(());
+        }
+        let padded = (bytes.len() as u64).next_multiple_of(4);
+        let staging = self.device.create_buffer(&wgpu::BufferDescriptor {
+            label: Some("ecovla upload"),
+            size: padded,
+            usage: wgpu::BufferUsages::COPY_SRC | wgpu::BufferUsages::MAP_WRITE,
+            mapped_at_creation: true,
+        });
+        {
+            let mut view =
+                staging
+                    .slice(..)
+                    .get_mapped_range_mut()
+                    .map_err(|e| KernelError::Gpu {
+                        op: "upload",
+                        detail: e.to_string(),
+                    })?;
+            view.slice(..bytes.len()).copy_from_slice(bytes);
+        }
+        staging.unmap();
+        self.record(None, |enc, _, _| {
+            enc.copy_buffer_to_buffer(&staging, 0, dst, offset, padded)
+        })
+    }
+
+    /// Reads `bytes` bytes of `src` from `offset` (multiples of 4) after everything recorded
+    /// so far has run.
+    pub(crate) fn download(
+        &self,
+        src: &wgpu::Buffer,
+        offset: u64,
+        bytes: u64,
+    ) -> Result<Vec<u8>, KernelError> {
+        if bytes == 0 {
+            return Ok(Vec::new());
+        }
+        let staging = self.device.create_buffer(&wgpu::BufferDescriptor {
+            label: Some("ecovla download"),
+            size: bytes,
+            usage: wgpu::BufferUsages::COPY_DST | wgpu::BufferUsages::MAP_READ,
+            mapped_at_creation: false,
+        });
+        self.record(None, |enc, _, _| {
+            enc.copy_buffer_to_buffer(src, offset, &staging, 0, bytes)
+        })?;
+        self.submit()?;
+        let (tx, rx) = std::sync::mpsc::channel();
+        staging.map_async(wgpu::MapMode::Read, .., move |r| {
+            let _ = tx.send(r);
+        });
+        self.wait()?;
+        rx.recv()
+            .map_err(|_| KernelError::Gpu {
+                op: "download",
+                detail: "the map callback was dropped".into(),
+            })?
+            .map_err(|e| KernelError::Gpu {
+                op: "download",
+                detail: e.to_string(),
+            })?;
+        let out = staging
+            .slice(..)
+            .get_mapped_range()
+            .map_err(|e| KernelError::Gpu {
+                op: "download",
+                detail: e.to_string(),
+            })?
+            .to_vec();
+        staging.unmap();
+        Ok(out)
+    }
+}

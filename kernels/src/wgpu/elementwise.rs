@@ -1,0 +1,1 @@
+//! Elementwise ops, row moves, the sampler updates and the token cosine on the GPU.

@@ -1,0 +1,1 @@
+//! Norms, RoPE and the patch embedding on the GPU.

@@ -1,0 +1,130 @@
+// h[m × c'] = act(x · gateᵀ) ⊙ (x · upᵀ) over the kept channels (rows of gate and up,
+// [C, k] as nn.Linear stores them). Prepended constants: W_DTYPE (as gemm.wgsl), HAS_KEPT,
+// ACT (0 SiLU, 1 tanh-GELU). The tiling is gemm.wgsl's, with two weight tiles and two
+// accumulators per output.
+
+struct Params {
+    m: u32,
+    n: u32,
+    k: u32,
+    x_off: u32,
+    h_off: u32,
+    _pad0: u32,
+    _pad1: u32,
+    _pad2: u32,
+}
+
+@group(0) @binding(0) var<uniform> p: Params;
+@group(0) @binding(1) var<storage, read> x: array<f32>;
+@group(0) @binding(2) var<storage, read> wg_: array<u32>;
+@group(0) @binding(3) var<storage, read> wu: array<u32>;
+@group(0) @binding(4) var<storage, read> kept: array<u32>;
+@group(0) @binding(5) var<storage, read_write> h: array<f32>;
+
+fn half_bits(word: u32, i: u32) -> u32 {
+    return select(word & 0xffffu, word >> 16u, (i & 1u) == 1u);
+}
+
+fn load_gate(i: u32) -> f32 {
+    if (W_DTYPE == 0u) {
+        return bitcast<f32>(wg_[i]);
+    }
+    let bits = half_bits(wg_[i >> 1u], i);
+    if (W_DTYPE == 1u) {
+        return bitcast<f32>(bits << 16u);
+    }
+    return unpack2x16float(bits).x;
+}
+
+fn load_up(i: u32) -> f32 {
+    if (W_DTYPE == 0u) {
+        return bitcast<f32>(wu[i]);
+    }
+    let bits = half_bits(wu[i >> 1u], i);
+    if (W_DTYPE == 1u) {
+        return bitcast<f32>(bits << 16u);
+    }
+    return unpack2x16float(bits).x;
+}
+
+fn act(v: f32) -> f32 {
+    if (ACT == 0u) {
+        return v / (1.0 + exp(-v));
+    }
+    let inner = 0.7978845608028654 * (v + 0.044715 * v * v * v);
+    return 0.5 * v * (1.0 + tanh(inner));
+}
+
+const BM: u32 = 64u;
+const BN: u32 = 64u;
+const BK: u32 = 16u;
+
+var<workgroup> xs: array<array<f32, 64>, 16>;
+var<workgroup> gs: array<array<f32, 64>, 16>;
+var<workgroup> us: array<array<f32, 64>, 16>;
+
+@compute @workgroup_size(16, 16)
+fn main(
+    @builtin(workgroup_id) wid: vec3<u32>,
+    @builtin(local_invocation_id) lid: vec3<u32>,
+    @builtin(local_invocation_index) li: u32,
+) {
+    let row0 = wid.y * BM;
+    let col0 = wid.x * BN;
+    var acc_g: array<array<f32, 4>, 4>;
+    var acc_u: array<array<f32, 4>, 4>;
+    for (var k0 = 0u; k0 < p.k; k0 += BK) {
+        for (var t = 0u; t < 4u; t++) {
+            let e = li + 256u * t;
+            let r = e / BK;
+            let c = e % BK;
+            let gr = row0 + r;
+            let gk = k0 + c;
+            var v = 0.0;
+            if (gr < p.m && gk < p.k) {
+                v = x[p.x_off + gr * p.k + gk];
+            }
+            xs[c][r] = v;
+            let gn = col0 + r;
+            var g = 0.0;
+            var u = 0.0;
+            if (gn < p.n && gk < p.k) {
+                var row = gn;
+                if (HAS_KEPT) {
+                    row = kept[gn];
+                }
+                g = load_gate(row * p.k + gk);
+                u = load_up(row * p.k + gk);
+            }
+            gs[c][r] = g;
+            us[c][r] = u;
+        }
+        workgroupBarrier();
+        for (var kk = 0u; kk < BK; kk++) {
+            var a: array<f32, 4>;
+            var bg: array<f32, 4>;
+            var bu: array<f32, 4>;
+            for (var i = 0u; i < 4u; i++) {
+                a[i] = xs[kk][lid.y + 16u * i];
+                bg[i] = gs[kk][lid.x + 16u * i];
+                bu[i] = us[kk][lid.x + 16u * i];
+            }
+            for (var i = 0u; i < 4u; i++) {
+                for (var j = 0u; j < 4u; j++) {
+                    acc_g[i][j] = fma(a[i], bg[j], acc_g[i][j]);
+                    acc_u[i][j] = fma(a[i], bu[j], acc_u[i][j]);
+                }
+            }
+        }
+        workgroupBarrier();
+    }
+    for (var i = 0u; i < 4u; i++) {
+        let r = row0 + lid.y + 16u * i;
+        for (var j = 0u; j < 4u; j++) {
+            let c = col0 + lid.x + 16u * j;
+            if (r < p.m && c < p.n) {
+                h[p.h_off + r * p.n + c] = act(acc_g[i][j]) * acc_u[i][j];
+            }
+        }
+    }
+}

@@ -1,0 +1,136 @@
+// y[m × n] = x[m × k] · Wᵀ (+ bias), with copy-free structured sparsity.
+//
+// Prepended constants (the variant): W_DTYPE (0 f32, 1 bf16, 2 f16: the weight is read as
+// stored, two 16-bit elements per u32 word, and converted while the tile is loaded),
+// TRANSPOSED, HAS_KEPT, HAS_BIAS.
+// - TRANSPOSED = false: W is [N_full, k] as nn.Linear stores it; output column j reads
+//   weight row kept[j] (all rows in order without HAS_KEPT) and bias[kept[j]].
+// - TRANSPOSED = true: W is stored [K_full, n]; reduction index t reads weight row kept[t]
+//   (x holds only the kept channels, in list order) and output column j reads bias[j].
+// Tiling: a 16 × 16 workgroup computes a 64 × 64 block of y, each thread 4 × 4 outputs
+// strided by 16 (conflict-free reads of the shared tiles), over k in steps of 16.
+
+struct Params {
+    m: u32,
+    n: u32,
+    k: u32,
+    x_off: u32,
+    y_off: u32,
+    w_cols: u32,
+    bias_off: u32,
+    _pad: u32,
+}
+
+@group(0) @binding(0) var<uniform> p: Params;
+@group(0) @binding(1) var<storage, read> x: array<f32>;
+@group(0) @binding(2) var<storage, read> w: array<u32>;
+@group(0) @binding(3) var<storage, read> kept: array<u32>;
+@group(0) @binding(4) var<storage, read> bias: array<f32>;
+@group(0) @binding(5) var<storage, read_write> y: array<f32>;
+
+fn load_w(i: u32) -> f32 {
+    if (W_DTYPE == 0u) {
+        return bitcast<f32>(w[i]);
+    }
+    let word = w[i >> 1u];
+    let bits = select(word & 0xffffu, word >> 16u, (i & 1u) == 1u);
+    if (W_DTYPE == 1u) {
+        return bitcast<f32>(bits << 16u);
+    }
+    return unpack2x16float(bits).x;
+}
+
+const BM: u32 = 64u;
+const BN: u32 = 64u;
+const BK: u32 = 16u;
+
+var<workgroup> xs: array<array<f32, 64>, 16>;
+var<workgroup> ws: array<array<f32, 64>, 16>;
+
+@compute @workgroup_size(16, 16)
+fn main(
+    @builtin(workgroup_id) wg: vec3<u32>,
+    @builtin(local_invocation_id) lid: vec3<u32>,
+    @builtin(local_invocation_index) li: u32,
+) {
+    let row0 = wg.y * BM;
+    let col0 = wg.x * BN;
+    var acc: array<array<f32, 4>, 4>;
+    for (var k0 = 0u; k0 < p.k; k0 += BK) {
+        for (var t = 0u; t < 4u; t++) {
+            let e = li + 256u * t;
+            let r = e / BK;
+            let c = e % BK;
+            let gr = row0 + r;
+            let gk = k0 + c;
+            var v = 0.0;
+            if (gr < p.m && gk < p.k) {
+                v = x[p.x_off + gr * p.k + gk];
+            }
+            xs[c][r] = v;
+        }
+        for (var t = 0u; t < 4u; t++) {
+            let e = li + 256u * t;
+            var kk: u32;
+            var nn: u32;
+            if (TRANSPOSED) {
+                kk = e / BN;
+                nn = e % BN;
+            } else {
+                nn = e / BK;
+                kk = e % BK;
+            }
+            let gk = k0 + kk;
+            let gn = col0 + nn;
+            var v = 0.0;
+            if (gk < p.k && gn < p.n) {
+                if (TRANSPOSED) {
+                    var row = gk;
+                    if (HAS_KEPT) {
+                        row = kept[gk];
+                    }
+                    v = load_w(row * p.w_cols + gn);
+                } else {
+                    var row = gn;
+                    if (HAS_KEPT) {
+                        row = kept[gn];
+                    }
+                    v = load_w(row * p.w_cols + gk);
+                }
+            }
+            ws[kk][nn] = v;
+        }
+        workgroupBarrier();
+        for (var kk = 0u; kk < BK; kk++) {
+            var a: array<f32, 4>;
+            var b: array<f32, 4>;
+            for (var i = 0u; i < 4u; i++) {
+                a[i] = xs[kk][lid.y + 16u * i];
+                b[i] = ws[kk][lid.x + 16u * i];
+            }
+            for (var i = 0u; i < 4u; i++) {
+                for (var j = 0u; j < 4u; j++) {
+                    acc[i][j] = fma(a[i], b[j], acc[i][j]);
+                }
+            }
+        }
+        workgroupBarrier();
+    }
+    for (var i = 0u; i < 4u; i++) {
+        let r = row0 + lid.y + 16u * i;
+        for (var j = 0u; j < 4u; j++) {
+            let c = col0 + lid.x + 16u * j;
+            if (r < p.m && c < p.n) {
+                var v = acc[i][j];
+                if (HAS_BIAS) {
+                    var bi = c;
+                    if (HAS_KEPT && !TRANSPOSED) {
+                        bi = kept[c];
+                    }
+                    v += bias[p.bias_off + bi];
+                }
+                y[p.y_off + r * p.n + c] = v;
+            }
+        }
+    }
+}

@@ -1,0 +1,257 @@
+//! The GPU kernels against the CPU ones on awkward shapes, and the GPU tensor's storage.
+//!
+//! They run on the adapter wgpu picks (see [`super::testing`]).
+
+use super::testing::{assert_close, gpu, prepared, stored, values};
+use super::AdapterRequest;
+use crate::ops::{self, GateActivation};
+use crate::{DType, Device, GateUp, Indices, KernelError, Tensor, Weight};
+
+#[test]
+fn linear_matches_the_cpu_for_every_role_dtype_and_kept_list() {
+    let Some(gpu) = gpu() else { return };
+    let cpu = Device::cpu(Some(1));
+    // Odd M, K off the 16-wide tile, N = 7 and past one 64-wide block.
+    for &(m, k, n) in &[(1, 1, 7), (7, 17, 7), (65, 63, 65), (3, 130, 129)] {
+        let x = Tensor::from_f32(vec![m, k], &values(m * k, 1)).unwrap();
+        let w_vals = values(n * k, 2);
+        let b_vals = values(n.max(k), 3);
+        for dtype in [DType::F32, DType::BF16, DType::F16] {
+            for transposed in [false, true] {
+                let w = stored(vec![n, k], &w_vals, dtype);
+                let make = || {
+                    if transposed {
+                        Weight::linear_transposed("w", w.clone()).unwrap()
+                    } else {
+                        Weight::linear("w", w.clone()).unwrap()
+                    }
+                };
+                let (wc, wg) = (prepared(make(), &cpu), prepared(make(), gpu));
+                // A linear weight keeps output rows; a transposed one input channels.
+                let (dim, out_full) = if transposed { (k, n) } else { (n, n) };
+                let bias_of = |d: &Device| {
+                    prepared(
+                        Weight::values(
+                            "b",
+                            Tensor::from_f32(vec![out_full], &b_vals[..out_full]).unwrap(),
+                        )
+                        .unwrap(),
+                        d,
+                    )
+                };
+                let (bc, bg) = (bias_of(&cpu), bias_of(gpu));
+                let kept_list: Vec<u32> = (0..dim as u32).rev().filter(|i| i % 3 != 1).collect();
+                for kept in [None, Some(kept_list.clone())] {
+                    for with_bias in [false, true] {
+                        let cols_in = if transposed {
+                            kept.as_ref().map_or(k, Vec::len)
+                        } else {
+                            k
+                        };
+                        let cols_out = if transposed {
+                            n
+                        } else {
+                            kept.as_ref().map_or(n, Vec::len)
+                        };
+                        let xin = if cols_in == k {
+                            x.clone()
+                        } else {
+                            Tensor::from_f32(vec![m, cols_in], &values(m * cols_in, 4)).unwrap()
+                        };
+                        let run = |d: &Device, w: &Weight, b: &Weight| {
+                            let idx = kept.as_ref().map(|k| Indices::new(d, k));
+                            let xd = xin.to_device(d).unwrap();
+                            let mut y = Tensor::zeros(d, &[m, cols_out]).unwrap();
+                            ops::linear(
+                                d,
+                                xd.view(),
+                                w,
+                                with_bias.then_some(b),
+                                idx.as_ref(),
+                                y.view_mut(),
+                            )
+                            .unwrap();
+                            y.to_f32_vec().unwrap()
+                        };
+                        let want = run(&cpu, &wc, &bc);
+                        let got = run(gpu, &wg, &bg);
+                        assert_close(
+                            &got,
+                            &want,
+                            1e-5,
+                            &format!(
+                                "m{m} k{k} n{n} {dtype} transposed={transposed} kept={} bias={with_bias}",
+                                kept.is_some()
+                            ),
+                        );
+                    }
+                }
+            }
+        }
+    }
+}
+
+#[test]
+fn gated_mlp_and_its_energies_match_the_cpu() {
+    let Some(gpu) = gpu() else { return };
+    let cpu = Device::cpu(Some(1));
+    for &(m, d, c) in &[(1, 7, 9), (17, 33, 70), (66, 64, 130)] {
+        let x = Tensor::from_f32(vec![m, d], &values(m * d, 11)).unwrap();
+        let (gv, uv) = (values(c * d, 12), values(c * d, 13));
+        for dtype in [DType::F32, DType::BF16] {
+            let make = |dev: &Device| {
+                prepared(
+                    GateUp::new(
+                        Weight::linear("gate", stored(vec![c, d], &gv, dtype)).unwrap(),
+                        Weight::linear("up", stored(vec![c, d], &uv, dtype)).unwrap(),
+                    )
+                    .unwrap(),
+                    dev,
+                )
+            };
+            let (wc, wg) = (make(&cpu), make(gpu));
+            let kept_list: Vec<u32> = (0..c as u32).filter(|i| i % 4 != 2).collect();
+            for act in [GateActivation::Silu, GateActivation::GeluTanh] {
+                for kept in [None, Some(kept_list.clone())] {
+                    let cols = kept.as_ref().map_or(c, Vec::len);
+                    let run = |dev: &Device, w: &GateUp| {
+                        let idx = kept.as_ref().map(|k| Indices::new(dev, k));
+                        let xd = x.to_device(dev).unwrap();
+                        let mut h = Tensor::zeros(dev, &[m, cols]).unwrap();
+                        // Energies accumulate into host memory the engine owns.
+                        let mut energy = vec![0.5f32; cols];
+                        ops::gated_mlp(
+                            dev,
+                            xd.view(),
+                            w,
+                            act,
+                            idx.as_ref(),
+                            h.view_mut(),
+                            Some(crate::ViewMut::host(&mut energy, cols).unwrap()),
+                        )
+                        .unwrap();
+                        (h.to_f32_vec().unwrap(), energy)
+                    };
+                    let (hc, ec) = run(&cpu, &wc);
+                    let (hg, eg) = run(gpu, &wg);
+                    let what = format!("m{m} d{d} c{c} {dtype} {act:?} kept={}", kept.is_some());
+                    assert_close(&hg, &hc, 1e-5, &format!("{what}: h"));
+                    assert_close(&eg, &ec, 1e-4, &format!("{what}: energy"));
+                }
+            }
+        }
+    }
+}
+
+#[test]
+fn channel_energy_adds_to_a_device_tensor_and_to_rows_of_one() {
+    let Some(gpu) = gpu() else { return };
+    let cpu = Device::cpu(Some(1));
+    let (rows, cols) = (37, 65);
+    let x = Tensor::from_f32(vec![rows, cols], &values(rows * cols, 21)).unwrap();
+    let run = |dev: &Device| {
+        let xd = x.to_device(dev).unwrap();
+        let mut e = Tensor::from_f32(vec![3, cols], &values(3 * cols, 22))
+            .unwrap()
+            .to_device(dev)
+            .unwrap();
+        // Rows 5.. of x into row 1 of e: offsets on both sides.
+        ops::channel_energy(dev, xd.rows(5..rows).unwrap(), e.rows_mut(1..2).unwrap()).unwrap();
+        e.to_f32_vec().unwrap()
+    };
+    assert_close(&run(gpu), &run(&cpu), 1e-5, "energy");
+}
+
+#[test]
+fn a_gpu_tensor_resizes_clones_narrows_and_comes_back() {
+    let Some(gpu) = gpu() else { return };
+    let v = values(40, 31);
+    let mut t = Tensor::from_f32(vec![4, 10], &v)
+        .unwrap()
+        .to_device(gpu)
+        .unwrap();
+    assert!(t.is_on_gpu() && t.is_writable());
+    assert_eq!(t.to_f32_vec().unwrap(), v);
+    // Down and up within the buffer: kept elements keep their values, new ones are zero.
+    t.resize(gpu, &[2, 10]).unwrap();
+    t.resize(gpu, &[3, 10]).unwrap();
+    let mut want = v[..20].to_vec();
+    want.extend([0.0; 10]);
+    assert_eq!(t.to_f32_vec().unwrap(), want);
+    // Past the buffer: a new one, with the old elements copied.
+    t.resize(gpu, &[5, 10]).unwrap();
+    want.extend([0.0; 20]);
+    assert_eq!(t.to_f32_vec().unwrap(), want);
+    // A clone is a copy: clearing one (down to nothing and up again) leaves the other.
+    let c = t.clone();
+    t.resize(gpu, &[0]).unwrap();
+    t.resize(gpu, &[5, 10]).unwrap();
+    assert_eq!(t.to_f32_vec().unwrap(), vec![0.0; 50]);
+    assert_eq!(c.to_f32_vec().unwrap(), want);
+    let rows = c.narrow_rows(1..3).unwrap();
+    assert_eq!(rows.to_f32_vec().unwrap(), want[10..30]);
+    assert_eq!(rows.to_host().unwrap().shape(), &[2, 10]);
+    assert!(!rows.to_device(&Device::cpu(Some(1))).unwrap().is_on_gpu());
+}
+
+#[test]
+fn ops_refuse_what_is_not_on_their_device_by_name() {
+    let Some(gpu) = gpu() else { return };
+    let cpu = Device::cpu(Some(1));
+    let w_cpu = prepared(
+        Weight::linear(
+            "layers.0.q_proj.weight",
+            Tensor::from_f32(vec![3, 2], &[0.0; 6]).unwrap(),
+        )
+        .unwrap(),
+        &cpu,
+    );
+    let x = Tensor::from_f32(vec![1, 2], &[1.0, 2.0])
+        .unwrap()
+        .to_device(gpu)
+        .unwrap();
+    let mut y = Tensor::zeros(gpu, &[1, 3]).unwrap();
+    // A weight prepared for the CPU only.
+    let e = ops::linear(gpu, x.view(), &w_cpu, None, None, y.view_mut()).unwrap_err();
+    assert!(matches!(e, KernelError::NotPrepared { .. }), "{e}");
+    assert!(e.to_string().contains("layers.0.q_proj.weight"), "{e}");
+    // A GPU tensor given to a CPU op.
+    let mut yc = Tensor::zeros(&cpu, &[1, 3]).unwrap();
+    let e = ops::linear(&cpu, x.view(), &w_cpu, None, None, yc.view_mut()).unwrap_err();
+    assert!(e.to_string().contains("GPU memory"), "{e}");
+    // A kept list built for the CPU, used on the GPU.
+    let w_gpu = prepared(
+        Weight::linear("w", Tensor::from_f32(vec![3, 2], &[0.0; 6]).unwrap()).unwrap(),
+        gpu,
+    );
+    let kept = Indices::new(&cpu, &[0, 2]);
+    let mut y2 = Tensor::zeros(gpu, &[1, 2]).unwrap();
+    let e = ops::linear(gpu, x.view(), &w_gpu, None, Some(&kept), y2.view_mut()).unwrap_err();
+    assert!(e.to_string().contains("kept"), "{e}");
+    // An index out of range is checked before anything runs.
+    let kept = Indices::new(gpu, &[0, 3]);
+    let e = ops::linear(gpu, x.view(), &w_gpu, None, Some(&kept), y2.view_mut()).unwrap_err();
+    assert!(
+        matches!(e, KernelError::IndexOutOfRange { index: 3, .. }),
+        "{e}"
+    );
+    // A wrong output shape.
+    let mut bad = Tensor::zeros(gpu, &[1, 4]).unwrap();
+    let e = ops::linear(gpu, x.view(), &w_gpu, None, None, bad.view_mut()).unwrap_err();
+    assert!(matches!(e, KernelError::Length { operand: "y", .. }), "{e}");
+    gpu.synchronize().unwrap();
+}
+
+#[test]
+fn an_adapter_name_that_matches_nothing_lists_what_was_found() {
+    let e = Device::wgpu(&AdapterRequest {
+        name_contains: Some("no such adapter 1234".into()),
+        ..Default::default()
+    })
+    .unwrap_err();
+    let msg = e.to_string();
+    assert!(
+        msg.contains("no such adapter 1234") && msg.contains("wgpu found"),
+        "{msg}"
+    );
+}
