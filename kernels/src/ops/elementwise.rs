@@ -6,12 +6,13 @@ use crate::cpu::elementwise as cpu;
 use crate::device::{Backend, Device};
 use crate::tensor::{View, ViewMut};
 use crate::weight::Weight;
+use crate::wgpu::elementwise as gpu;
 use crate::KernelError;
 
 /// `x = act(x)`, in place.
 pub fn activate(device: &Device, act: Activation, x: ViewMut<'_>) -> Result<(), KernelError> {
     match device.backend() {
-        Backend::Wgpu(g) => Err(super::not_on_device("activate", g)),
+        Backend::Wgpu(g) => gpu::activate(g, act, x.gpu_f32(g, "activate", "x")?),
         Backend::Cpu(c) => {
             cpu_activate(&c.cpu, act, x.host_f32("activate", "x")?);
             Ok(())
@@ -23,7 +24,10 @@ pub fn activate(device: &Device, act: Activation, x: ViewMut<'_>) -> Result<(), 
 pub fn add(device: &Device, x: ViewMut<'_>, y: View<'_>) -> Result<(), KernelError> {
     const OP: &str = "add";
     match device.backend() {
-        Backend::Wgpu(g) => Err(super::not_on_device("add", g)),
+        Backend::Wgpu(g) => {
+            let xs = x.gpu_f32(g, OP, "x")?;
+            gpu::add(g, xs, &y.gpu_f32(g, OP, "y")?)
+        }
         Backend::Cpu(_) => cpu::add(x.host_f32(OP, "x")?, y.host_f32(OP, "y")?),
     }
 }
@@ -38,7 +42,19 @@ pub fn add_scaled(
 ) -> Result<(), KernelError> {
     const OP: &str = "add_scaled";
     match device.backend() {
-        Backend::Wgpu(g) => Err(super::not_on_device("add_scaled", g)),
+        Backend::Wgpu(g) => {
+            let s = gpu::values_operand(scale, g, OP)?;
+            if s.len != x.cols() {
+                return Err(KernelError::Length {
+                    op: OP,
+                    operand: "scale",
+                    expected: x.cols(),
+                    found: s.len,
+                });
+            }
+            let xs = x.gpu_f32(g, OP, "x")?;
+            gpu::add_scaled(g, xs, &y.gpu_f32(g, OP, "y")?, &s)
+        }
         Backend::Cpu(_) => {
             let s = scale.cpu_f32(OP)?;
             if s.len() != x.cols() {
@@ -58,7 +74,10 @@ pub fn add_scaled(
 pub fn add_values(device: &Device, x: ViewMut<'_>, w: &Weight) -> Result<(), KernelError> {
     const OP: &str = "add_values";
     match device.backend() {
-        Backend::Wgpu(g) => Err(super::not_on_device("add_values", g)),
+        Backend::Wgpu(g) => {
+            let xs = x.gpu_f32(g, OP, "x")?;
+            gpu::add(g, xs, &gpu::values_operand(w, g, OP)?)
+        }
         Backend::Cpu(_) => cpu::add(x.host_f32(OP, "x")?, w.cpu_f32(OP)?),
     }
 }
@@ -67,7 +86,10 @@ pub fn add_values(device: &Device, x: ViewMut<'_>, w: &Weight) -> Result<(), Ker
 pub fn axpy(device: &Device, alpha: f32, x: View<'_>, y: ViewMut<'_>) -> Result<(), KernelError> {
     const OP: &str = "axpy";
     match device.backend() {
-        Backend::Wgpu(g) => Err(super::not_on_device("axpy", g)),
+        Backend::Wgpu(g) => {
+            let xs = x.gpu_f32(g, OP, "x")?;
+            gpu::axpy(g, alpha, &xs, y.gpu_f32(g, OP, "y")?)
+        }
         Backend::Cpu(_) => cpu::axpy(alpha, x.host_f32(OP, "x")?, y.host_f32(OP, "y")?),
     }
 }
@@ -75,7 +97,7 @@ pub fn axpy(device: &Device, alpha: f32, x: View<'_>, y: ViewMut<'_>) -> Result<
 /// `x = alpha · x`.
 pub fn scale(device: &Device, x: ViewMut<'_>, alpha: f32) -> Result<(), KernelError> {
     match device.backend() {
-        Backend::Wgpu(g) => Err(super::not_on_device("scale", g)),
+        Backend::Wgpu(g) => gpu::scale(g, x.gpu_f32(g, "scale", "x")?, alpha),
         Backend::Cpu(_) => {
             cpu::scale(x.host_f32("scale", "x")?, alpha);
             Ok(())
@@ -87,7 +109,10 @@ pub fn scale(device: &Device, x: ViewMut<'_>, alpha: f32) -> Result<(), KernelEr
 pub fn copy(device: &Device, src: View<'_>, dst: ViewMut<'_>) -> Result<(), KernelError> {
     const OP: &str = "copy";
     match device.backend() {
-        Backend::Wgpu(g) => Err(super::not_on_device("copy", g)),
+        Backend::Wgpu(g) => {
+            let s = src.gpu_f32(g, OP, "src")?;
+            gpu::copy(g, &s, dst.gpu_f32(g, OP, "dst")?)
+        }
         Backend::Cpu(_) => cpu::copy(src.host_f32(OP, "src")?, dst.host_f32(OP, "dst")?),
     }
 }
@@ -96,7 +121,10 @@ pub fn copy(device: &Device, src: View<'_>, dst: ViewMut<'_>) -> Result<(), Kern
 pub fn copy_values(device: &Device, w: &Weight, dst: ViewMut<'_>) -> Result<(), KernelError> {
     const OP: &str = "copy_values";
     match device.backend() {
-        Backend::Wgpu(g) => Err(super::not_on_device("copy_values", g)),
+        Backend::Wgpu(g) => {
+            let s = gpu::values_operand(w, g, OP)?;
+            gpu::copy(g, &s, dst.gpu_f32(g, OP, "dst")?)
+        }
         Backend::Cpu(_) => cpu::copy(w.cpu_f32(OP)?, dst.host_f32(OP, "dst")?),
     }
 }
@@ -122,7 +150,10 @@ pub fn select_rows(
     }
     let cols = src.cols();
     match device.backend() {
-        Backend::Wgpu(g) => Err(super::not_on_device("select_rows", g)),
+        Backend::Wgpu(g) => {
+            let s = src.gpu_f32(g, OP, "src")?;
+            gpu::select_rows(g, &s, cols, rows, out.gpu_f32(g, OP, "out")?)
+        }
         Backend::Cpu(_) => cpu::select_rows(
             src.host_f32(OP, "src")?,
             cols,
@@ -135,7 +166,7 @@ pub fn select_rows(
 /// Every element of `x` set to `value`.
 pub fn fill(device: &Device, x: ViewMut<'_>, value: f32) -> Result<(), KernelError> {
     match device.backend() {
-        Backend::Wgpu(g) => Err(super::not_on_device("fill", g)),
+        Backend::Wgpu(g) => gpu::fill(g, x.gpu_f32(g, "fill", "x")?, value),
         Backend::Cpu(_) => {
             x.host_f32("fill", "x")?.fill(value);
             Ok(())
@@ -152,7 +183,20 @@ pub fn concat_cols(
 ) -> Result<(), KernelError> {
     const OP: &str = "concat_cols";
     match device.backend() {
-        Backend::Wgpu(g) => Err(super::not_on_device("concat_cols", g)),
+        Backend::Wgpu(g) => {
+            let rows = out.row_count();
+            let mut resolved = Vec::with_capacity(parts.len());
+            for p in parts {
+                if p.row_count() != rows {
+                    return Err(KernelError::Shape {
+                        op: OP,
+                        detail: format!("a part of {} rows for an output of {rows}", p.row_count()),
+                    });
+                }
+                resolved.push((p.gpu_f32(g, OP, "part")?, p.cols()));
+            }
+            gpu::concat_cols(g, &resolved, out.gpu_f32(g, OP, "out")?)
+        }
         Backend::Cpu(_) => {
             let rows = out.row_count();
             let mut host = Vec::with_capacity(parts.len());
@@ -182,7 +226,11 @@ pub fn embedding(
 ) -> Result<(), KernelError> {
     const OP: &str = "embedding";
     match device.backend() {
-        Backend::Wgpu(g) => Err(super::not_on_device("embedding", g)),
+        Backend::Wgpu(g) => {
+            let (_, cols) = table.dims();
+            let t = table.gpu_form(g, OP)?;
+            gpu::embedding(g, t, cols, ids, scale, out.gpu_f32(g, OP, "out")?)
+        }
         Backend::Cpu(_) => {
             let (_, cols) = table.dims();
             cpu::gather_rows(

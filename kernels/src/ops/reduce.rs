@@ -35,7 +35,11 @@ pub fn token_cosine(
     let (n, dim) = a.shape();
     scratch.resize(device, &[n])?;
     match device.backend() {
-        Backend::Wgpu(g) => Err(super::not_on_device("token_cosine", g)),
+        Backend::Wgpu(g) => {
+            let (asl, bsl) = (a.gpu_f32(g, OP, "a")?, b.gpu_f32(g, OP, "b")?);
+            let out = scratch.view_mut().gpu_f32(g, OP, "scratch")?;
+            crate::wgpu::elementwise::token_cosine(g, &asl, &bsl, dim, out)
+        }
         Backend::Cpu(c) => {
             let (asl, bsl) = (a.host_f32(OP, "a")?, b.host_f32(OP, "b")?);
             let out = scratch.view_mut().host_f32(OP, "scratch")?;

@@ -5,6 +5,7 @@
 use crate::cpu::sampler as cpu;
 use crate::device::{Backend, Device};
 use crate::tensor::{View, ViewMut};
+use crate::wgpu::elementwise as gpu;
 use crate::KernelError;
 
 /// The four scalars of one DDIM step with η = 0 from timestep `t` to the previous one, as
@@ -32,7 +33,16 @@ pub fn ddim_step(
     const OP: &str = "ddim_step";
     let c = coefficients;
     match device.backend() {
-        Backend::Wgpu(g) => Err(super::not_on_device("ddim_step", g)),
+        Backend::Wgpu(g) => {
+            let e = eps.gpu_f32(g, OP, "eps")?;
+            let coefficients = [
+                c.sqrt_recip_alpha_bar,
+                c.sqrt_recipm1_alpha_bar,
+                c.sqrt_alpha_bar_prev,
+                c.sqrt_one_minus_alpha_bar_prev,
+            ];
+            gpu::ddim_step(g, coefficients, &e, x.gpu_f32(g, OP, "x")?)
+        }
         Backend::Cpu(_) => cpu::ddim_step(
             c.sqrt_recip_alpha_bar,
             c.sqrt_recipm1_alpha_bar,
@@ -55,7 +65,13 @@ pub fn cfg_combine(
 ) -> Result<(), KernelError> {
     const OP: &str = "cfg_combine";
     match device.backend() {
-        Backend::Wgpu(g) => Err(super::not_on_device("cfg_combine", g)),
+        Backend::Wgpu(g) => {
+            let (c, u) = (
+                cond.gpu_f32(g, OP, "cond")?,
+                uncond.gpu_f32(g, OP, "uncond")?,
+            );
+            gpu::cfg_combine(g, scale, &c, &u, out.gpu_f32(g, OP, "out")?)
+        }
         Backend::Cpu(_) => cpu::cfg_combine(
             scale,
             cond.host_f32(OP, "cond")?,
