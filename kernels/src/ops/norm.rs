@@ -5,6 +5,7 @@ use crate::cpu::norm::{self as cpu_norm, RmsWeight};
 use crate::device::{Backend, Device};
 use crate::tensor::{View, ViewMut};
 use crate::weight::Weight;
+use crate::wgpu::norm::{self as gpu_norm, RmsGain};
 use crate::KernelError;
 
 /// The per-channel gain of an RMSNorm.
@@ -28,7 +29,16 @@ pub fn rms_norm(
 ) -> Result<(), KernelError> {
     const OP: &str = "rms_norm";
     match device.backend() {
-        Backend::Wgpu(g) => Err(super::not_on_device("rms_norm", g)),
+        Backend::Wgpu(g) => {
+            let dim = x.cols();
+            let gain = match gain {
+                Gain::None => RmsGain::None,
+                Gain::Mul(w) => RmsGain::Mul(w.gpu_form(g, OP)?),
+                Gain::OnePlus(w) => RmsGain::OnePlus(w.gpu_form(g, OP)?),
+            };
+            let (xs, ys) = (x.gpu_f32(g, OP, "x")?, y.gpu_f32(g, OP, "y")?);
+            gpu_norm::rms_norm(g, &xs, dim, gain, eps, ys)
+        }
         Backend::Cpu(c) => {
             let dim = x.cols();
             let weight = match gain {
@@ -54,7 +64,13 @@ pub fn layer_norm(
 ) -> Result<(), KernelError> {
     const OP: &str = "layer_norm";
     match device.backend() {
-        Backend::Wgpu(g) => Err(super::not_on_device("layer_norm", g)),
+        Backend::Wgpu(g) => {
+            let dim = x.cols();
+            let w = weight.map(|w| w.gpu_form(g, OP)).transpose()?;
+            let b = bias.map(|b| b.gpu_form(g, OP)).transpose()?;
+            let (xs, ys) = (x.gpu_f32(g, OP, "x")?, y.gpu_f32(g, OP, "y")?);
+            gpu_norm::layer_norm(g, &xs, dim, w, b, eps, ys)
+        }
         Backend::Cpu(c) => {
             let dim = x.cols();
             let w = weight.map(|w| w.cpu_view(OP)).transpose()?;
@@ -77,7 +93,15 @@ pub fn ada_rms_norm(
 ) -> Result<(), KernelError> {
     const OP: &str = "ada_rms_norm";
     match device.backend() {
-        Backend::Wgpu(g) => Err(super::not_on_device("ada_rms_norm", g)),
+        Backend::Wgpu(g) => {
+            let dim = x.cols();
+            let (xs, ys) = (x.gpu_f32(g, OP, "x")?, y.gpu_f32(g, OP, "y")?);
+            let (sc, sh) = (
+                scale.gpu_f32(g, OP, "scale")?,
+                shift.gpu_f32(g, OP, "shift")?,
+            );
+            gpu_norm::ada_rms_norm(g, &xs, dim, &sc, &sh, eps, ys)
+        }
         Backend::Cpu(c) => {
             let dim = x.cols();
             let (xs, ys) = (x.host_f32(OP, "x")?, y.host_f32(OP, "y")?);
@@ -96,7 +120,15 @@ pub fn modulate(
 ) -> Result<(), KernelError> {
     const OP: &str = "modulate";
     match device.backend() {
-        Backend::Wgpu(g) => Err(super::not_on_device("modulate", g)),
+        Backend::Wgpu(g) => {
+            let dim = x.cols();
+            let xs = x.gpu_f32(g, OP, "x")?;
+            let (sc, sh) = (
+                scale.gpu_f32(g, OP, "scale")?,
+                shift.gpu_f32(g, OP, "shift")?,
+            );
+            gpu_norm::modulate(g, xs, dim, &sc, &sh)
+        }
         Backend::Cpu(c) => {
             let dim = x.cols();
             let xs = x.host_f32(OP, "x")?;
@@ -115,7 +147,15 @@ pub fn gated_residual_add(
 ) -> Result<(), KernelError> {
     const OP: &str = "gated_residual_add";
     match device.backend() {
-        Backend::Wgpu(g) => Err(super::not_on_device("gated_residual_add", g)),
+        Backend::Wgpu(g) => {
+            let dim = h.cols();
+            let hs = h.gpu_f32(g, OP, "h")?;
+            let (bs, gs) = (
+                branch.gpu_f32(g, OP, "branch")?,
+                gate.gpu_f32(g, OP, "gate")?,
+            );
+            gpu_norm::gated_residual_add(g, hs, &bs, &gs, dim)
+        }
         Backend::Cpu(c) => {
             let dim = h.cols();
             let hs = h.host_f32(OP, "h")?;

@@ -19,7 +19,12 @@ pub fn patch_embed(
 ) -> Result<(), KernelError> {
     const OP: &str = "patch_embed";
     match device.backend() {
-        Backend::Wgpu(g) => Err(super::not_on_device("patch_embed", g)),
+        Backend::Wgpu(g) => {
+            let w = weight.gpu_form(g, OP)?;
+            let b = bias.map(|b| b.gpu_form(g, OP)).transpose()?;
+            let (img, o) = (image.gpu_f32(g, OP, "image")?, out.gpu_f32(g, OP, "out")?);
+            crate::wgpu::patch::patch_embed(g, &img, grid, w, weight.dims(), b, o)
+        }
         Backend::Cpu(c) => {
             let w = weight.cpu_mat(OP)?;
             let b = bias.map(|b| b.cpu_view(OP)).transpose()?;
