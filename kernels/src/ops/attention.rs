@@ -12,6 +12,7 @@ use crate::cpu::attention::{
 use crate::device::{Backend, Device};
 use crate::indices::Indices;
 use crate::tensor::{View, ViewMut};
+use crate::wgpu::attention::{self as gpu_attention, GpuKv};
 use crate::KernelError;
 
 /// The head structure of one call: the unpruned model's heads, the present query heads
@@ -85,11 +86,21 @@ pub struct ReceivedAttention<'a> {
 /// each Euler step of a flow-matching expert reads).
 #[derive(Clone, Debug)]
 pub struct KvCache {
-    cpu: PackedKv,
+    form: KvForm,
+}
+
+/// A cache in the form of the device it was packed for: the CPU microkernel's panels, or
+/// GPU copies of `k` and `v` as given (token-major), which the GPU kernel reads in place.
+#[derive(Clone, Debug)]
+enum KvForm {
+    Cpu(PackedKv),
+    Gpu(GpuKv),
 }
 
 impl KvCache {
-    /// Packs `k`, `v` (`[Sk × (n_kv_heads · head_dim)]` each) for `device`.
+    /// Packs `k`, `v` (`[Sk × (n_kv_heads · head_dim)]` each) for `device`: the CPU's
+    /// microkernel panels, or on a GPU copies in device memory that the kernel reads in
+    /// place (the cache does not borrow `k` and `v`).
     pub fn pack(
         device: &Device,
         n_kv_heads: usize,
@@ -99,12 +110,18 @@ impl KvCache {
     ) -> Result<KvCache, KernelError> {
         const OP: &str = "KvCache::pack";
         match device.backend() {
-            Backend::Wgpu(g) => Err(super::not_on_device("pack", g)),
+            Backend::Wgpu(g) => {
+                let sk = k.row_count();
+                let (ks, vs) = (k.gpu_f32(g, OP, "k")?, v.gpu_f32(g, OP, "v")?);
+                Ok(KvCache {
+                    form: KvForm::Gpu(GpuKv::pack(g, n_kv_heads, head_dim, &ks, &vs, sk)?),
+                })
+            }
             Backend::Cpu(c) => {
                 let sk = k.row_count();
                 let (ks, vs) = (k.host_f32(OP, "k")?, v.host_f32(OP, "v")?);
                 Ok(KvCache {
-                    cpu: PackedKv::pack(&c.cpu, n_kv_heads, head_dim, ks, vs, sk)?,
+                    form: KvForm::Cpu(PackedKv::pack(&c.cpu, n_kv_heads, head_dim, ks, vs, sk)?),
                 })
             }
         }
@@ -112,7 +129,21 @@ impl KvCache {
 
     /// Keys held.
     pub fn tokens(&self) -> usize {
-        self.cpu.tokens()
+        match &self.form {
+            KvForm::Cpu(p) => p.tokens(),
+            KvForm::Gpu(p) => p.tokens(),
+        }
+    }
+}
+
+/// A cache packed for another kind of device than the one the call runs on.
+fn cache_elsewhere(op: &'static str, packed_for: &str, runs_on: &str) -> KernelError {
+    KernelError::Operand {
+        op,
+        operand: "prefix",
+        detail: format!(
+            "a KvCache packed for {packed_for} where the op runs on {runs_on} (pack it with the call's device)"
+        ),
     }
 }
 
@@ -140,7 +171,11 @@ pub fn attention(
     received: Option<ReceivedAttention<'_>>,
 ) -> Result<(), KernelError> {
     match device.backend() {
-        Backend::Wgpu(g) => Err(super::not_on_device("attention", g)),
+        Backend::Wgpu(g) => {
+            const OP: &str = "attention";
+            let o = gpu_operands(g, OP, q, k, v, out, energy, received)?;
+            gpu_attention::attention(g, OP, &cpu_params(params), None, o)
+        }
         Backend::Cpu(c) => {
             let h = HostOperands::of("attention", q, k, v, out, energy, received)?;
             let p = cpu_params(params);
@@ -167,11 +202,20 @@ pub fn attention_with_prefix(
     received: Option<ReceivedAttention<'_>>,
 ) -> Result<(), KernelError> {
     match device.backend() {
-        Backend::Wgpu(g) => Err(super::not_on_device("attention_with_prefix", g)),
+        Backend::Wgpu(g) => {
+            const OP: &str = "attention_with_prefix";
+            let o = gpu_operands(g, OP, q, k, v, out, energy, received)?;
+            let KvForm::Gpu(kv) = &prefix.form else {
+                return Err(cache_elsewhere(OP, "the CPU", "a GPU"));
+            };
+            gpu_attention::attention(g, OP, &cpu_params(params), Some(kv), o)
+        }
         Backend::Cpu(c) => {
             let h = HostOperands::of("attention_with_prefix", q, k, v, out, energy, received)?;
             let p = cpu_params(params);
-            let kv = &prefix.cpu;
+            let KvForm::Cpu(kv) = &prefix.form else {
+                return Err(cache_elsewhere("attention_with_prefix", "a GPU", "the CPU"));
+            };
             let (qs, ks, vs) = (h.q, h.k, h.v);
             cpu_attention_with_prefix(
                 &c.cpu, &p, qs, kv, ks, vs, h.sq, h.sk, h.out, h.energy, h.received,
@@ -222,4 +266,31 @@ impl<'a> HostOperands<'a> {
                 .transpose()?,
         })
     }
+}
+
+/// One attention call's operands on a GPU: device tensors in place, host data uploaded
+/// (host outputs are read back when the op finishes).
+#[allow(clippy::too_many_arguments)]
+fn gpu_operands<'a>(
+    g: &std::sync::Arc<crate::wgpu::Gpu>,
+    op: &'static str,
+    q: View<'a>,
+    k: View<'a>,
+    v: View<'a>,
+    out: ViewMut<'a>,
+    energy: Option<ViewMut<'a>>,
+    received: Option<ReceivedAttention<'a>>,
+) -> Result<gpu_attention::Operands<'a>, KernelError> {
+    Ok(gpu_attention::Operands {
+        sq: q.row_count(),
+        sk: k.row_count(),
+        q: q.gpu_f32(g, op, "q")?,
+        k: k.gpu_f32(g, op, "k")?,
+        v: v.gpu_f32(g, op, "v")?,
+        out: out.gpu_f32(g, op, "out")?,
+        energy: energy.map(|e| e.gpu_f32(g, op, "energy")).transpose()?,
+        received: received
+            .map(|r| Ok::<_, KernelError>((r.query, r.out.gpu_f32(g, op, "received")?)))
+            .transpose()?,
+    })
 }

@@ -1,1 +1,454 @@
-//! Attention on the GPU.
+//! Attention on the GPU (`shaders/attention.wgsl`, `shaders/attention_received.wgsl`): the
+//! CPU kernel's contract (`crate::cpu::attention`) — head layouts, masks, padding, an
+//! all-zero row for a query with no admissible key, the EAP energy of the output and
+//! FastV's received attention — with the keys of an optional prefix cache ([`GpuKv`]) read
+//! in place before the call's own keys.
+//!
+//! Every operand check of the CPU kernel is made here, in the same order and with the same
+//! errors, before anything is dispatched.
+
+use std::sync::Arc;
+
+use super::kernel::{Access, Kernel, KernelSpec, Params};
+use super::{channel_energy, Gpu, GpuIn, GpuOut, GpuTensor};
+use crate::cpu::attention::{AttentionParams, HeadLayout, KvHeads, Mask};
+use crate::error::{check_indices, check_len};
+use crate::KernelError;
+
+static ATTENTION: KernelSpec = KernelSpec {
+    name: "attention",
+    source: include_str!("shaders/attention.wgsl"),
+    buffers: &[
+        Access::Read,
+        Access::Read,
+        Access::Read,
+        Access::Read,
+        Access::Read,
+        Access::Read,
+        Access::ReadWrite,
+    ],
+};
+
+static RECEIVED: KernelSpec = KernelSpec {
+    name: "attention_received",
+    source: include_str!("shaders/attention_received.wgsl"),
+    buffers: &[
+        Access::Read,
+        Access::Read,
+        Access::Read,
+        Access::Read,
+        Access::ReadWrite,
+        Access::ReadWrite,
+    ],
+};
+
+/// Threads of one workgroup of `attention_received.wgsl` (its `WG`).
+const RECEIVED_WG: usize = 64;
+
+/// Keys and values of a prefix cache on the GPU: copies of `k` and `v` in their
+/// token-major layout (`[sk × (n_kv · d)]`), read in place by every call.
+#[derive(Clone)]
+pub(crate) struct GpuKv {
+    k: GpuTensor,
+    v: GpuTensor,
+    n_kv: usize,
+    d: usize,
+    sk: usize,
+}
+
+impl std::fmt::Debug for GpuKv {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("GpuKv")
+            .field("n_kv", &self.n_kv)
+            .field("d", &self.d)
+            .field("sk", &self.sk)
+            .finish()
+    }
+}
+
+/// A device copy of `len` elements of `x`.
+fn copy_of(gpu: &Arc<Gpu>, x: &GpuIn) -> Result<GpuTensor, KernelError> {
+    let t = GpuTensor::zeros(gpu, x.len)?;
+    if x.len > 0 {
+        gpu.record(None, |enc, _, _| {
+            enc.copy_buffer_to_buffer(
+                &x.buffer,
+                4 * x.offset as u64,
+                &t.buffer,
+                0,
+                4 * x.len as u64,
+            )
+        })?;
+    }
+    Ok(t)
+}
+
+impl GpuKv {
+    /// Keeps copies of `sk` keys and values (`[sk × (n_kv_heads · head_dim)]` each), with
+    /// the checks of the CPU's `PackedKv::pack`.
+    pub(crate) fn pack(
+        gpu: &Arc<Gpu>,
+        n_kv_heads: usize,
+        head_dim: usize,
+        k: &GpuIn,
+        v: &GpuIn,
+        sk: usize,
+    ) -> Result<GpuKv, KernelError> {
+        const OP: &str = "PackedKv::pack";
+        validate(&HeadLayout::dense(n_kv_heads, n_kv_heads, head_dim))?;
+        let stride = n_kv_heads * head_dim;
+        check_len(OP, "k", sk * stride, k.len)?;
+        check_len(OP, "v", sk * stride, v.len)?;
+        Ok(GpuKv {
+            k: copy_of(gpu, k)?,
+            v: copy_of(gpu, v)?,
+            n_kv: n_kv_heads,
+            d: head_dim,
+            sk,
+        })
+    }
+
+    /// Keys held.
+    pub(crate) fn tokens(&self) -> usize {
+        self.sk
+    }
+
+    /// That a call on `gpu` with `layout` can read it.
+    fn check(
+        &self,
+        op: &'static str,
+        gpu: &Arc<Gpu>,
+        layout: &HeadLayout<'_>,
+    ) -> Result<(), KernelError> {
+        let detail = if !Arc::ptr_eq(&self.k.gpu, gpu) {
+            "keys packed for another GPU device".to_string()
+        } else if (self.n_kv, self.d) != (layout.n_kv_present(), layout.head_dim) {
+            format!(
+                "keys packed with {} kv heads of {}, the call has {} of {}",
+                self.n_kv,
+                self.d,
+                layout.n_kv_present(),
+                layout.head_dim
+            )
+        } else {
+            return Ok(());
+        };
+        Err(KernelError::Shape { op, detail })
+    }
+}
+
+/// The head-layout checks of the CPU kernel, with its errors.
+fn validate(layout: &HeadLayout<'_>) -> Result<(), KernelError> {
+    let shape = |detail: String| KernelError::Shape {
+        op: "attention",
+        detail,
+    };
+    if layout.n_q_heads == 0 || layout.n_kv_heads == 0 || layout.head_dim == 0 {
+        return Err(shape(format!(
+            "heads and head_dim must be positive (q {}, kv {}, d {})",
+            layout.n_q_heads, layout.n_kv_heads, layout.head_dim
+        )));
+    }
+    if !layout.n_q_heads.is_multiple_of(layout.n_kv_heads) {
+        return Err(shape(format!(
+            "{} query heads are not a multiple of {} kv heads",
+            layout.n_q_heads, layout.n_kv_heads
+        )));
+    }
+    if layout.kv == KvHeads::SameAsQuery && layout.n_kv_heads != layout.n_q_heads {
+        return Err(shape(format!(
+            "KvHeads::SameAsQuery needs MHA, got {} query and {} kv heads",
+            layout.n_q_heads, layout.n_kv_heads
+        )));
+    }
+    if let Some(h) = layout.q_heads {
+        check_indices("attention", h, layout.n_q_heads)?;
+        if h.windows(2).any(|w| w[0] >= w[1]) {
+            return Err(shape("q_heads must be strictly ascending".into()));
+        }
+    }
+    Ok(())
+}
+
+/// Position in the k/v buffers of the kv head present query head `p` reads.
+fn kv_slot(layout: &HeadLayout<'_>, p: usize) -> usize {
+    match layout.kv {
+        KvHeads::SameAsQuery => p,
+        KvHeads::All => {
+            let h = layout.q_heads.map_or(p, |h| h[p] as usize);
+            h / (layout.n_q_heads / layout.n_kv_heads)
+        }
+    }
+}
+
+/// The operands of one call on the GPU (`sq` = rows of `q`, `sk` = the call's own keys).
+pub(crate) struct Operands<'a> {
+    pub(crate) q: GpuIn,
+    pub(crate) k: GpuIn,
+    pub(crate) v: GpuIn,
+    pub(crate) out: GpuOut<'a>,
+    pub(crate) energy: Option<GpuOut<'a>>,
+    /// The query row and the output of the received attention.
+    pub(crate) received: Option<(usize, GpuOut<'a>)>,
+    pub(crate) sq: usize,
+    pub(crate) sk: usize,
+}
+
+/// Query rows and keys per tile for `d`-wide heads within `limit` bytes of workgroup
+/// memory (the query block, one key/value tile, and three `BQ × (BK + 1)` score arrays).
+fn tiles(d: usize, limit: usize) -> Option<(usize, usize)> {
+    #[cfg(test)]
+    if let Some(forced) = KNOBS.with(std::cell::Cell::get).tiles {
+        return Some(forced);
+    }
+    TILE_CHOICES
+        .into_iter()
+        .find(|&(bq, bk)| 4 * ((bq + bk) * (d + 1) + 3 * bq * (bk + 1)) <= limit)
+}
+
+/// The `(BQ, BK)` tiles, largest first.
+const TILE_CHOICES: [(usize, usize); 9] = [
+    (16, 32),
+    (16, 16),
+    (8, 16),
+    (8, 8),
+    (4, 8),
+    (4, 4),
+    (2, 4),
+    (1, 4),
+    (1, 1),
+];
+
+/// What a test can force on the calls of its thread: the tiles (every choice runs on any
+/// adapter whose limit fits the test's head_dim), and fewer workgroups per dispatch (the
+/// split of a long grid, without a long grid).
+#[cfg(test)]
+#[derive(Clone, Copy, Default)]
+struct Knobs {
+    tiles: Option<(usize, usize)>,
+    per_dispatch: Option<usize>,
+}
+
+#[cfg(test)]
+thread_local! {
+    static KNOBS: std::cell::Cell<Knobs> = const {
+        std::cell::Cell::new(Knobs { tiles: None, per_dispatch: None })
+    };
+}
+
+/// Runs `f` with `knobs` in force (tests).
+#[cfg(test)]
+fn with_knobs<R>(knobs: Knobs, f: impl FnOnce() -> R) -> R {
+    KNOBS.with(|k| k.set(knobs));
+    let r = f();
+    KNOBS.with(|k| k.set(Knobs::default()));
+    r
+}
+
+/// Workgroups one dispatch may span in x.
+fn per_dispatch(gpu: &Gpu) -> usize {
+    #[cfg(test)]
+    if let Some(n) = KNOBS.with(std::cell::Cell::get).per_dispatch {
+        return n;
+    }
+    gpu.limits.max_compute_workgroups_per_dimension as usize
+}
+
+fn mask_code(mask: &Mask<'_>) -> u32 {
+    match mask {
+        Mask::Full => 0,
+        Mask::Causal { .. } => 1,
+        Mask::Block { .. } => 2,
+    }
+}
+
+/// `out = softmax(scale · q kᵀ + mask) v` per present head over the keys of `prefix`
+/// (when given) followed by the call's own; the CPU kernel's contract and checks (`op`
+/// names the caller in the errors). Finishes every output.
+pub(crate) fn attention(
+    gpu: &Arc<Gpu>,
+    op: &'static str,
+    params: &AttentionParams<'_>,
+    prefix: Option<&GpuKv>,
+    o: Operands<'_>,
+) -> Result<(), KernelError> {
+    let layout = &params.layout;
+    validate(layout)?;
+    if let Some(pre) = prefix {
+        pre.check(op, gpu, layout)?;
+    }
+    let d = layout.head_dim;
+    let n_q = layout.n_q_present();
+    let kv_stride = layout.n_kv_present() * d;
+    let (sq, own) = (o.sq, o.sk);
+    check_len(op, "k", own * kv_stride, o.k.len)?;
+    check_len(op, "v", own * kv_stride, o.v.len)?;
+    let sp = prefix.map_or(0, GpuKv::tokens);
+    let sk = sp + own;
+    let q_stride = n_q * d;
+    check_len(op, "q", sq * q_stride, o.q.len)?;
+    check_len(op, "out", sq * q_stride, o.out.len)?;
+    if let Mask::Block { q_groups, k_groups } = params.mask {
+        check_len(op, "q_groups", sq, q_groups.len())?;
+        check_len(op, "k_groups", sk, k_groups.len())?;
+    }
+    if let Some(kv) = params.key_valid {
+        check_len(op, "key_valid", sk, kv.len())?;
+    }
+    if let Some(e) = &o.energy {
+        check_len(op, "energy", q_stride, e.len)?;
+    }
+    if let Some((query, r)) = &o.received {
+        check_len(op, "received", sk, r.len)?;
+        if *query >= sq {
+            return Err(KernelError::Shape {
+                op,
+                detail: format!("received attention of query {query} of {sq}"),
+            });
+        }
+    }
+    let scale = params.scale.unwrap_or(1.0 / (d as f32).sqrt());
+    if !scale.is_finite() {
+        return Err(KernelError::Shape {
+            op,
+            detail: format!("scale must be finite, got {scale}"),
+        });
+    }
+    if q_stride == 0 || sq == 0 {
+        return Ok(());
+    }
+    let limit = gpu.limits.max_compute_workgroup_storage_size as usize;
+    let Some((bq, bk)) = tiles(d, limit) else {
+        return Err(KernelError::Gpu {
+            op,
+            detail: format!(
+                "head_dim {d} needs more workgroup memory than the adapter's {limit} bytes"
+            ),
+        });
+    };
+
+    // The host side of the masks: kv slots of the present heads, key validity, groups.
+    let mut info: Vec<u32> = (0..n_q).map(|p| kv_slot(layout, p) as u32).collect();
+    let valid_off = info.len();
+    if let Some(kv) = params.key_valid {
+        info.extend(kv.iter().map(|&b| u32::from(b)));
+    }
+    let qg_off = info.len();
+    let mut kg_off = qg_off;
+    if let Mask::Block { q_groups, k_groups } = params.mask {
+        info.extend_from_slice(q_groups);
+        kg_off = info.len();
+        info.extend_from_slice(k_groups);
+    }
+    let info = GpuIn::upload(gpu, bytemuck::cast_slice(&info))?;
+    // Keys `j ≤ offset + i` with `j < sk`: an offset past `sk` admits every key.
+    let causal = match params.mask {
+        Mask::Causal { offset } => offset.min(sk),
+        _ => 0,
+    };
+    let flags = format!(
+        "const D: u32 = {d}u;\nconst MASK: u32 = {}u;\nconst HAS_VALID: bool = {};\n",
+        mask_code(&params.mask),
+        params.key_valid.is_some()
+    );
+    let (pk, pv) = prefix.map_or((&gpu.dummy, &gpu.dummy), |p| (&p.k.buffer, &p.v.buffer));
+
+    let kernel = gpu.kernel(
+        &ATTENTION,
+        &format!("{flags}const BQ: u32 = {bq}u;\nconst BK: u32 = {bk}u;\n"),
+    )?;
+    let blocks = sq.div_ceil(bq);
+    let per_dispatch = per_dispatch(gpu);
+    let heads = u32::try_from(n_q).unwrap_or(u32::MAX);
+    for block0 in (0..blocks).step_by(per_dispatch) {
+        let n = (blocks - block0).min(per_dispatch);
+        let params = Params::new()
+            .u(sq)?
+            .u(sk)?
+            .u(sp)?
+            .u(q_stride)?
+            .u(kv_stride)?
+            .u(o.q.offset)?
+            .u(o.k.offset)?
+            .u(o.v.offset)?
+            .u(o.out.offset)?
+            .u(block0)?
+            .u(causal)?
+            .u(valid_off)?
+            .u(qg_off)?
+            .u(kg_off)?
+            .f(scale)
+            .u(0)?;
+        gpu.dispatch(
+            &kernel,
+            &params,
+            &[
+                &o.q.buffer,
+                pk,
+                pv,
+                &o.k.buffer,
+                &o.v.buffer,
+                &info.buffer,
+                &o.out.buffer,
+            ],
+            [n as u32, heads, 1],
+        )?;
+    }
+    if sk == 0 {
+        // No keys at all: every row is zero, and nothing else is written.
+        return o.out.finish(gpu);
+    }
+    if let Some(e) = o.energy {
+        channel_energy(gpu, &o.out.as_input(), sq, &e)?;
+        e.finish(gpu)?;
+    }
+    if let Some((query, r)) = o.received {
+        let stats = gpu.storage_buffer("ecovla attention stats", 8 * n_q as u64)?;
+        let base =
+            |phase: u32| gpu.kernel(&RECEIVED, &format!("{flags}const PHASE: u32 = {phase}u;\n"));
+        let run = |kernel: &Kernel, first: usize, groups: u32| {
+            let params = Params::new()
+                .u(sk)?
+                .u(sp)?
+                .u(q_stride)?
+                .u(kv_stride)?
+                .u(o.q.offset)?
+                .u(o.k.offset)?
+                .u(r.offset)?
+                .u(query)?
+                .u(causal)?
+                .u(valid_off)?
+                .u(qg_off)?
+                .u(kg_off)?
+                .u(n_q)?
+                .u(first)?
+                .f(scale)
+                .u(0)?;
+            gpu.dispatch(
+                kernel,
+                &params,
+                &[
+                    &o.q.buffer,
+                    pk,
+                    &o.k.buffer,
+                    &info.buffer,
+                    &stats,
+                    &r.buffer,
+                ],
+                [groups, 1, 1],
+            )
+        };
+        run(&*base(0)?, 0, heads)?;
+        let probs = base(1)?;
+        let key_groups = sk.div_ceil(RECEIVED_WG);
+        for first in (0..key_groups).step_by(per_dispatch) {
+            let n = (key_groups - first).min(per_dispatch);
+            run(&probs, first, n as u32)?;
+        }
+        r.finish(gpu)?;
+    }
+    o.out.finish(gpu)
+}
+
+#[cfg(test)]
+mod tests;
