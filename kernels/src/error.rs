@@ -85,9 +85,6 @@ pub enum KernelError {
     /// the adapter was exceeded.
     #[error("{op} on the GPU: {detail}")]
     Gpu { op: &'static str, detail: String },
-    /// An op the device's backend does not provide yet.
-    #[error("{op} is not implemented on {device} yet")]
-    NotOnDevice { op: &'static str, device: String },
     #[error(transparent)]
     Tensor(#[from] TensorError),
 }

@@ -256,6 +256,26 @@ impl Weight {
         }
     }
 
+    /// The values as f32 in `gpu`'s memory ([`Role::Values`], prepared for it): the GPU
+    /// form of [`Weight::cpu_f32`].
+    pub(crate) fn gpu_values(
+        &self,
+        gpu: &Arc<Gpu>,
+        op: &'static str,
+    ) -> Result<&GpuWeight, KernelError> {
+        let w = self.gpu_form(gpu, op)?;
+        if self.role != Role::Values {
+            return Err(operand_error(
+                &self.name,
+                format!(
+                    "{op} reads it as values, but it is a {:?} weight",
+                    self.role
+                ),
+            ));
+        }
+        Ok(w)
+    }
+
     /// The stored elements in their dtype (prepared for the CPU).
     pub(crate) fn cpu_view(&self, op: &'static str) -> Result<WeightView<'_>, KernelError> {
         match self.cpu_form(op)? {

@@ -48,7 +48,7 @@ pub fn linear(
                 cols,
                 transposed,
             };
-            let bias = bias.map(|b| b.gpu_form(g, OP)).transpose()?;
+            let bias = bias.map(|b| b.gpu_values(g, OP)).transpose()?;
             let kept = kept
                 .map(|k| {
                     Ok::<_, KernelError>(Kept {

@@ -54,14 +54,6 @@ use crate::indices::Indices;
 #[cfg(test)]
 mod tests;
 
-/// The error of an op the GPU backend does not provide yet.
-fn not_on_device(op: &'static str, gpu: &crate::wgpu::Gpu) -> crate::KernelError {
-    crate::KernelError::NotOnDevice {
-        op,
-        device: format!("wgpu ({})", gpu.entry.name),
-    }
-}
-
 /// The kept indices in host memory (a host backend reads them in place).
 fn host_indices(kept: Option<&Indices>) -> Option<&[u32]> {
     kept.map(Indices::host)

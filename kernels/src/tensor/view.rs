@@ -195,8 +195,15 @@ impl<'a> View<'a> {
     }
 
     /// A host copy of the region's elements, row-major (a read-back for traces and
-    /// dumps, not for hot paths).
+    /// dumps, not for hot paths; a GPU tensor's region is read back).
     pub fn to_f32_vec(self) -> Result<Vec<f32>, KernelError> {
+        if let Src::Tensor(t) = self.src {
+            if let Storage::Gpu(g) = t.storage() {
+                let len = self.rows * self.cols;
+                check_range("View::to_f32_vec", "view", self.offset, len, g.len)?;
+                return g.read(self.offset..self.offset + len);
+            }
+        }
         Ok(self.host_f32("View::to_f32_vec", "view")?.to_vec())
     }
 

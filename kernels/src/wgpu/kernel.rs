@@ -122,7 +122,6 @@ impl Params {
         Ok(self)
     }
 
-    #[allow(dead_code)] // the norm and elementwise kernels take f32 parameters
     pub(crate) fn f(mut self, v: f32) -> Params {
         self.0.push(v.to_bits());
         self

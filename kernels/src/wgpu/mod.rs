@@ -22,7 +22,9 @@ pub(crate) mod elementwise;
 mod gemm;
 mod kernel;
 pub(crate) mod norm;
+pub(crate) mod patch;
 mod reduce;
+pub(crate) mod rope;
 mod tensor;
 #[cfg(test)]
 pub(crate) mod testing;

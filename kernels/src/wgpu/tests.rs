@@ -235,6 +235,20 @@ fn ops_refuse_what_is_not_on_their_device_by_name() {
         matches!(e, KernelError::IndexOutOfRange { index: 3, .. }),
         "{e}"
     );
+    // A bias that is not a values parameter (it would stay bf16 on the GPU).
+    let not_values = prepared(
+        Weight::linear(
+            "layers.0.q_proj.bias",
+            Tensor::from_f32(vec![1, 3], &[0.0; 3]).unwrap(),
+        )
+        .unwrap(),
+        gpu,
+    );
+    let e = ops::linear(gpu, x.view(), &w_gpu, Some(&not_values), None, y.view_mut()).unwrap_err();
+    assert!(
+        e.to_string().contains("layers.0.q_proj.bias") && e.to_string().contains("values"),
+        "{e}"
+    );
     // A wrong output shape.
     let mut bad = Tensor::zeros(gpu, &[1, 4]).unwrap();
     let e = ops::linear(gpu, x.view(), &w_gpu, None, None, bad.view_mut()).unwrap_err();
