@@ -1,9 +1,11 @@
-//! `ecovla devices`: what this build can compute on. Today that is the CPU; the entry names
-//! the machine as `lscpu` does, so that benchmark figures can quote it.
+//! `ecovla devices`: what this build can compute on — the CPU, named as `lscpu` names it so
+//! that benchmark figures can quote it, and every GPU adapter wgpu finds (name, backend,
+//! driver, the limits and features the kernels use).
 
 use std::path::PathBuf;
 
 use ecovla_kernels::cpu::{Cpu, CpuInfo};
+use ecovla_kernels::wgpu::{adapters, AdapterEntry};
 use serde::Serialize;
 
 #[derive(clap::Args, Debug)]
@@ -40,6 +42,8 @@ impl CpuEntry {
 #[derive(Serialize)]
 struct Devices {
     cpu: CpuEntry,
+    /// What `device = "wgpu"` can open, in the order wgpu lists them.
+    gpus: Vec<AdapterEntry>,
 }
 
 pub fn run(args: &DevicesArgs) -> anyhow::Result<()> {
@@ -51,9 +55,17 @@ pub fn run(args: &DevicesArgs) -> anyhow::Result<()> {
         cpu.isa(),
         cpu.threads()
     );
+    let gpus = adapters();
+    if gpus.is_empty() {
+        println!("wgpu: no adapter (no Vulkan, Metal or DX12 driver answered)");
+    }
+    for (i, g) in gpus.iter().enumerate() {
+        println!("wgpu {i}: {}", g.summary());
+    }
     if let Some(path) = &args.json {
         let devices = Devices {
             cpu: CpuEntry::new(&info, &cpu),
+            gpus,
         };
         let text = serde_json::to_string_pretty(&devices)?;
         std::fs::write(path, text + "\n")
@@ -82,6 +94,21 @@ mod tests {
         assert_eq!(cpu["threads"], 2);
         assert_eq!(cpu["isa"], ecovla_kernels::Isa::detect().name());
         assert!(cpu["features"].is_array());
+        // Every adapter wgpu sees, each with the fields the kernels depend on.
+        let gpus = v["gpus"].as_array().unwrap();
+        assert_eq!(gpus.len(), adapters().len());
+        for g in gpus {
+            for key in [
+                "name",
+                "backend",
+                "driver",
+                "max_storage_buffer_binding_size",
+                "subgroups",
+                "shader_f16",
+            ] {
+                assert!(!g[key].is_null(), "{key} in {g}");
+            }
+        }
         for c in cpu["caches"].as_array().unwrap() {
             for key in ["level", "kind", "size_bytes", "shared_by"] {
                 assert!(!c[key].is_null(), "{key} in {c}");

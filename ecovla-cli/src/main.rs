@@ -41,11 +41,11 @@ enum Command {
     /// Compute the calibration energies E^(0) per prunable block over an episode.
     Calibrate(calibrate::CalibrateArgs),
     /// Measure performance: pruning methods side by side (`--config`), or the kernels.
-    Bench(BenchArgs),
+    Bench(Box<BenchArgs>),
     /// List the model adapters this build can run.
     Models(models::ModelsArgs),
     /// The compute devices this build can run on: the CPU (name, SIMD features, caches, the
-    /// instruction set and thread count the kernels use).
+    /// instruction set and thread count the kernels use) and the GPU adapters wgpu finds.
     Devices(devices::DevicesArgs),
     /// A run's JSON (and its pruning dump, a benchmark) as one self-contained HTML page:
     /// trigger timeline, stage latencies, kept-group maps, pattern overlap, speedups.
@@ -64,7 +64,7 @@ struct BenchArgs {
 #[derive(Subcommand, Debug)]
 enum BenchCommand {
     /// GEMM and fused gated-MLP kernels on Llama-2-block shapes: dense, rows-kept and
-    /// columns-kept sparsity, f32 and bf16 weights.
+    /// columns-kept sparsity, f32 and bf16 weights; attention; on the CPU or a GPU.
     Kernels(bench_kernels::BenchKernelsArgs),
 }
 
@@ -76,11 +76,13 @@ fn main() -> std::process::ExitCode {
         Command::Forward(args) => forward::run(args),
         Command::Serve(args) => serve::run(args),
         Command::Calibrate(args) => calibrate::run(args),
-        Command::Bench(BenchArgs {
-            kernels: Some(BenchCommand::Kernels(args)),
-            ..
-        }) => bench_kernels::run(args),
-        Command::Bench(BenchArgs { policy, .. }) => bench_policy::run(policy),
+        Command::Bench(bench) => match &**bench {
+            BenchArgs {
+                kernels: Some(BenchCommand::Kernels(args)),
+                ..
+            } => bench_kernels::run(args),
+            BenchArgs { policy, .. } => bench_policy::run(policy),
+        },
         Command::Models(args) => models::run(args),
         Command::Devices(args) => devices::run(args),
         Command::Report(args) => report::run(args),
@@ -109,19 +111,19 @@ mod tests {
         let cli = Cli::try_parse_from(["ecovla", "bench", "kernels", "--quick"]).unwrap();
         assert!(matches!(
             cli.command,
-            Command::Bench(BenchArgs {
-                kernels: Some(_),
-                ..
-            })
+            Command::Bench(ref b) if matches!(**b, BenchArgs { kernels: Some(_), .. })
         ));
         let cli =
             Cli::try_parse_from(["ecovla", "bench", "--config", "c.toml", "--ratios", "0.25"])
                 .unwrap();
         match cli.command {
-            Command::Bench(BenchArgs {
-                kernels: None,
-                policy,
-            }) => assert_eq!(policy.ratios, [0.25]),
+            Command::Bench(b) => match *b {
+                BenchArgs {
+                    kernels: None,
+                    policy,
+                } => assert_eq!(policy.ratios, [0.25]),
+                other => panic!("{other:?}"),
+            },
             other => panic!("{other:?}"),
         }
     }

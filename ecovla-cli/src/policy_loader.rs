@@ -10,7 +10,7 @@ use std::path::{Path, PathBuf};
 use std::sync::OnceLock;
 
 use anyhow::{anyhow, Context};
-use ecovla_core::config::{Config, DeviceKind};
+use ecovla_core::config::Config;
 use ecovla_core::model::Policy;
 use ecovla_core::registry::{AdapterEntry, AdapterOrigin, AdapterRegistry};
 use ecovla_kernels::Device;
@@ -84,15 +84,12 @@ pub fn load_policy(path: &Path) -> anyhow::Result<LoadedPolicy> {
 
 /// Builds the policy of an already loaded (possibly modified) config.
 pub fn build_policy(config: Config) -> anyhow::Result<LoadedPolicy> {
-    if config.model.device != DeviceKind::Cpu {
-        return Err(anyhow!(
-            "`model.device = \"wgpu\"`: this build runs on the CPU only (the wgpu backend is not part of it yet); use device = \"cpu\""
-        ));
-    }
     let adapters = adapters(config.plugin.as_ref().map(|p| p.path.as_path()))?;
     let entry = adapters.registry.get(&config.model.adapter)?;
-    let threads = (config.model.threads > 0).then_some(config.model.threads);
-    let device = Device::cpu(threads);
+    let device = config
+        .model
+        .open_device()
+        .with_context(|| format!("opening `model.device = {:?}`", config.model.device))?;
     let policy: Box<dyn Policy> = match &entry.origin {
         AdapterOrigin::Static => {
             let build = entry
@@ -107,7 +104,7 @@ pub fn build_policy(config: Config) -> anyhow::Result<LoadedPolicy> {
                 .iter()
                 .find(|p| p.path() == path)
                 .expect("every plugin entry comes from a loaded library");
-            // The plugin builds its own kernel context with `model.threads` workers.
+            // The plugin opens its own device from the same `[model]` keys.
             Box::new(plugin.create(&config)?)
         }
     };

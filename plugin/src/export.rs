@@ -285,8 +285,10 @@ unsafe extern "C" fn create<P: PluginExport>(
                 adapter.descriptor.name
             )
         })?;
-        let threads = (config.model.threads > 0).then_some(config.model.threads);
-        let device = ecovla_kernels::Device::cpu(threads);
+        let device = config
+            .model
+            .open_device()
+            .map_err(|e| format!("opening the device of [model]: {e}"))?;
         let policy = build(&config, device).map_err(|e| error_chain(&e))?;
         let g = Box::new(GuestPolicy {
             policy,

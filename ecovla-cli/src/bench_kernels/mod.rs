@@ -21,6 +21,9 @@
 //! only those channels). A dense case is measured for each layout so that every sparse
 //! case has its dense baseline in the same run.
 //!
+//! `--device wgpu` runs the same cases (but `packed`) through the device ops on a GPU
+//! ([`gpu`]), with the adapter in the report.
+//!
 //! `--compare numpy` times numpy/OpenBLAS on each dense f32 GEMM shape in a child process
 //! right after ecovla's own cases of that shape ([`crate::numpy_reference`]) and prints
 //! `ecovla / numpy` in the relative column.
@@ -41,6 +44,8 @@ use ecovla_kernels::{FloatDType as DType, MatRef, WeightView};
 use serde::Serialize;
 
 use crate::numpy_reference::{NumpyFigure, NumpyReference};
+
+mod gpu;
 
 #[derive(clap::Args, Debug)]
 pub struct BenchKernelsArgs {
@@ -72,6 +77,12 @@ pub struct BenchKernelsArgs {
     /// 128-wide ViT), repeatable, instead of the π0.5 and Llama-2 shapes
     #[arg(long = "attention", value_parser = parse_attention)]
     pub attention: Vec<[usize; 5]>,
+    /// where the kernels run: `cpu`, or `wgpu` (a GPU through Vulkan, Metal or DX12)
+    #[arg(long, value_enum, default_value = "cpu")]
+    pub device: BenchDevice,
+    /// with `--device wgpu`: only adapters whose name contains this (see `ecovla devices`)
+    #[arg(long)]
+    pub adapter: Option<String>,
     /// also time each dense f32 GEMM shape with this reference, alternating shape by shape
     #[arg(long, value_enum)]
     pub compare: Option<Reference>,
@@ -110,6 +121,19 @@ fn parse_attention(s: &str) -> Result<[usize; 5], String> {
         return Err(bad("the query heads must be a multiple of the K/V heads"));
     }
     Ok(dims)
+}
+
+/// `--device`.
+#[derive(clap::ValueEnum, Clone, Copy, Debug, PartialEq, Eq)]
+pub enum BenchDevice {
+    Cpu,
+    Wgpu,
+}
+
+/// What the cases run on: the CPU kernels directly, or the device ops of a GPU.
+enum Target<'a> {
+    Cpu(&'a Cpu),
+    Gpu(ecovla_kernels::Device),
 }
 
 /// A library to compare against.
@@ -169,6 +193,11 @@ impl Case {
 
 #[derive(Serialize, Debug)]
 struct Report {
+    /// `cpu`, or `wgpu (<adapter>, <backend>)`.
+    device: String,
+    /// The GPU adapter, with `--device wgpu`.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    gpu: Option<ecovla_kernels::wgpu::AdapterEntry>,
     threads: usize,
     isa: String,
     /// The machine (`ecovla devices`' CPU entry), so a figure names where it came from.
@@ -544,17 +573,19 @@ fn prepare<'a>(
 
 /// Times a group of cases round-robin (one run of each, `runs` times, after a warm-up),
 /// so that a sparse case and its dense baseline see the same machine load.
-fn run_group(cpu: &Cpu, cases: &mut [Case], sh: &Shapes, runs: usize) -> Result<()> {
+fn run_group(target: &Target<'_>, cases: &mut [Case], sh: &Shapes, runs: usize) -> Result<()> {
     let mut cache = WeightCache::default();
     let mut runners = Vec::with_capacity(cases.len());
     for c in cases.iter() {
-        let r = prepare(cpu, c, sh, &mut cache).with_context(|| format!("case {}", c.name()))?;
+        let r = match target {
+            Target::Cpu(cpu) => prepare(cpu, c, sh, &mut cache),
+            Target::Gpu(device) => gpu::prepare(device, c, sh),
+        }
+        .with_context(|| format!("case {}", c.name()))?;
         runners.push(r);
     }
     drop(cache);
-    // On a pool worker, as the engine runs its stages (`Device::install`): a kernel called
-    // from outside the pool would also time handing its work over and waking up again.
-    let mut times = cpu.pool().install(|| -> Result<Vec<Vec<f64>>> {
+    let mut time_all = || -> Result<Vec<Vec<f64>>> {
         for r in runners.iter_mut() {
             r()?;
         }
@@ -567,7 +598,13 @@ fn run_group(cpu: &Cpu, cases: &mut [Case], sh: &Shapes, runs: usize) -> Result<
             }
         }
         Ok(times)
-    })?;
+    };
+    // On a pool worker, as the engine runs its stages (`Device::install`): a kernel called
+    // from outside the pool would also time handing its work over and waking up again.
+    let mut times = match target {
+        Target::Cpu(cpu) => cpu.pool().install(time_all)?,
+        Target::Gpu(_) => time_all()?,
+    };
     for (case, t) in cases.iter_mut().zip(&mut times) {
         t.sort_by(f64::total_cmp);
         let (m, k, n) = (case.m, case.k, case.n);
@@ -659,8 +696,25 @@ pub fn run(args: &BenchKernelsArgs) -> Result<()> {
     let sh = shapes_for(args);
     let mut plans = plan(args, &sh);
     let info = ecovla_kernels::cpu::CpuInfo::detect();
+    let target = match args.device {
+        BenchDevice::Cpu => Target::Cpu(&cpu),
+        BenchDevice::Wgpu => {
+            let device = ecovla_kernels::Device::wgpu(&ecovla_kernels::wgpu::AdapterRequest {
+                name_contains: args.adapter.clone(),
+                ..Default::default()
+            })
+            .context("--device wgpu")?;
+            // The GPU kernels read the stored layout; there is nothing to pack.
+            plans.retain(|p| p.case.layout != "packed");
+            Target::Gpu(device)
+        }
+    };
+    let device_name = match &target {
+        Target::Cpu(_) => "cpu".to_string(),
+        Target::Gpu(d) => d.describe(),
+    };
     println!(
-        "ecovla bench kernels: {} threads, isa {}, {} cases, median of {} runs\ncpu: {}",
+        "ecovla bench kernels on {device_name}: {} threads, isa {}, {} cases, median of {} runs\ncpu: {}",
         cpu.threads(),
         cpu.isa(),
         plans.len(),
@@ -707,7 +761,7 @@ pub fn run(args: &BenchKernelsArgs) -> Result<()> {
         }
         last_block = group[0].block;
         let mut cases: Vec<Case> = group.iter().map(|p| p.case.clone()).collect();
-        run_group(&cpu, &mut cases, &sh, args.runs)?;
+        run_group(&target, &mut cases, &sh, args.runs)?;
         if let Some(reference) = &numpy {
             for c in cases.iter_mut().filter(|c| c.has_numpy_twin()) {
                 let figure = reference.gemm(c.m, c.k, c.n)?;
@@ -730,6 +784,11 @@ pub fn run(args: &BenchKernelsArgs) -> Result<()> {
         pb.finish_and_clear();
     }
     let report = Report {
+        device: device_name,
+        gpu: match &target {
+            Target::Gpu(d) => d.gpu_adapter().cloned(),
+            Target::Cpu(_) => None,
+        },
         threads: cpu.threads(),
         isa: cpu.isa().to_string(),
         cpu: crate::devices::CpuEntry::new(&info, &cpu),
@@ -815,6 +874,49 @@ mod tests {
         assert!(cases
             .iter()
             .any(|c| c["layout"] == "mha2" && c["ratio"] == 0.4 && c["kept"] == 1));
+    }
+
+    #[test]
+    fn wgpu_runs_every_case_but_packed_and_names_the_adapter() {
+        if ecovla_kernels::wgpu::adapters().is_empty() {
+            assert!(
+                std::env::var_os("ECOVLA_REQUIRE_WGPU").is_none(),
+                "ECOVLA_REQUIRE_WGPU is set but wgpu finds no adapter"
+            );
+            eprintln!("SKIPPED: no wgpu adapter on this machine");
+            return;
+        }
+        let path =
+            std::env::temp_dir().join(format!("ecovla-bench-gpu-{}.json", std::process::id()));
+        let w = Wrap::parse_from([
+            "x",
+            "--quick",
+            "--runs",
+            "1",
+            "--device",
+            "wgpu",
+            "--filter",
+            "k64 n96",
+            "--json",
+            path.to_str().unwrap(),
+        ]);
+        run(&w.args).unwrap();
+        let v: serde_json::Value =
+            serde_json::from_str(&std::fs::read_to_string(&path).unwrap()).unwrap();
+        std::fs::remove_file(&path).ok();
+        assert!(
+            v["device"].as_str().unwrap().starts_with("wgpu ("),
+            "{}",
+            v["device"]
+        );
+        assert!(v["gpu"]["name"].is_string() && v["gpu"]["backend"].is_string());
+        let cases = v["cases"].as_array().unwrap();
+        // The 64 → 96 GEMM (2 dtypes × (2 dense + 4 sparse), no packed) and the gated MLP
+        // (2 dtypes × 3).
+        assert_eq!(cases.len(), 2 * 6 + 2 * 3, "{cases:?}");
+        assert!(cases
+            .iter()
+            .all(|c| c["layout"] != "packed" && c["median_s"].as_f64().unwrap() > 0.0));
     }
 
     #[test]

@@ -47,6 +47,9 @@ pub struct ModelConfig {
     pub unnorm_key: Option<String>,
     #[serde(default)]
     pub device: DeviceKind,
+    /// `[model.wgpu]`: which GPU `device = "wgpu"` opens (ignored on the CPU).
+    #[serde(default, skip_serializing_if = "WgpuConfig::is_default")]
+    pub wgpu: WgpuConfig,
     /// Seeds every random number generator of the run (iterative experts, demo weights).
     #[serde(default, deserialize_with = "bounded::seed")]
     pub seed: u64,
@@ -192,9 +195,63 @@ impl TransformerSize {
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Deserialize, Serialize)]
 #[serde(rename_all = "lowercase")]
 pub enum DeviceKind {
+    /// The CPU: SIMD kernels on `threads` workers.
     #[default]
     Cpu,
+    /// A GPU through wgpu (Vulkan, Metal, DX12), chosen by `[model.wgpu]`.
     Wgpu,
+}
+
+/// `[model.wgpu]`: which adapter `device = "wgpu"` opens. (`[model] adapter` already names
+/// the model's architecture adapter, hence the table.)
+#[derive(Debug, Clone, PartialEq, Eq, Default, Deserialize, Serialize)]
+#[serde(deny_unknown_fields)]
+pub struct WgpuConfig {
+    /// Only adapters whose name contains this (case-insensitive), e.g. `"RTX 4090"`.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub adapter: Option<String>,
+    /// Which power class to prefer among the matches.
+    #[serde(default)]
+    pub power: GpuPower,
+}
+
+impl WgpuConfig {
+    fn is_default(&self) -> bool {
+        *self == WgpuConfig::default()
+    }
+}
+
+/// `[model.wgpu] power`.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Deserialize, Serialize)]
+#[serde(rename_all = "lowercase")]
+pub enum GpuPower {
+    /// A discrete GPU first.
+    #[default]
+    High,
+    /// An integrated GPU first.
+    Low,
+}
+
+impl ModelConfig {
+    /// Opens the device `[model]` asks for: the CPU with `threads` workers, or the GPU
+    /// `[model.wgpu]` selects (an error that lists the adapters found when none matches).
+    pub fn open_device(&self) -> Result<ecovla_kernels::Device, ecovla_kernels::KernelError> {
+        match self.device {
+            DeviceKind::Cpu => Ok(ecovla_kernels::Device::cpu(
+                (self.threads > 0).then_some(self.threads),
+            )),
+            DeviceKind::Wgpu => {
+                use ecovla_kernels::wgpu::{AdapterRequest, PowerPreference};
+                ecovla_kernels::Device::wgpu(&AdapterRequest {
+                    name_contains: self.wgpu.adapter.clone(),
+                    power: match self.wgpu.power {
+                        GpuPower::High => PowerPreference::High,
+                        GpuPower::Low => PowerPreference::Low,
+                    },
+                })
+            }
+        }
+    }
 }
 
 /// `[pruning]`: the method and the amount.

@@ -313,3 +313,41 @@ fn tokens_take_fastv_with_its_defaults_and_name_bad_values() {
     let text = toml::to_string(&parse("[model]\nadapter = \"x\"\n").unwrap()).unwrap();
     assert!(!text.contains("tokens"), "{text}");
 }
+
+#[test]
+fn model_wgpu_picks_the_adapter_and_power_and_rejects_unknown_keys() {
+    let c = parse(
+        "[model]\nadapter = \"openvla-oft\"\ndevice = \"wgpu\"\n[model.wgpu]\nadapter = \"RTX\"\npower = \"low\"\n",
+    )
+    .unwrap();
+    assert_eq!(c.model.device, DeviceKind::Wgpu);
+    assert_eq!(c.model.wgpu.adapter.as_deref(), Some("RTX"));
+    assert_eq!(c.model.wgpu.power, GpuPower::Low);
+    // The defaults: any adapter, a discrete GPU first.
+    let c = parse("[model]\nadapter = \"x\"\ndevice = \"wgpu\"\n").unwrap();
+    assert_eq!(c.model.wgpu, WgpuConfig::default());
+    assert_eq!(c.model.wgpu.power, GpuPower::High);
+
+    let (line, msg) = invalid("[model]\nadapter = \"x\"\n[model.wgpu]\npower = \"max\"\n");
+    assert_eq!(line, 4);
+    assert!(
+        msg.contains("max") && msg.contains("high") && msg.contains("low"),
+        "{msg}"
+    );
+    let (line, msg) = invalid("[model]\nadapter = \"x\"\n[model.wgpu]\nbackend = \"vulkan\"\n");
+    assert_eq!(line, 4);
+    assert!(msg.contains("backend"), "{msg}");
+}
+
+#[test]
+fn a_gpu_that_matches_nothing_is_an_error_that_lists_what_was_found() {
+    let c = parse(
+        "[model]\nadapter = \"x\"\ndevice = \"wgpu\"\n[model.wgpu]\nadapter = \"no such gpu 9876\"\n",
+    )
+    .unwrap();
+    let msg = c.model.open_device().unwrap_err().to_string();
+    assert!(
+        msg.contains("no such gpu 9876") && msg.contains("wgpu found"),
+        "{msg}"
+    );
+}

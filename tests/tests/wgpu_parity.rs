@@ -1,0 +1,113 @@
+//! Every seed adapter's built-in demo model on a GPU (`device = "wgpu"`) against the CPU:
+//! the same config, the same synthetic episode, with EAP pruning — the same dense/sparse
+//! step sequence and pruning patterns, and actions within 1e-4.
+//!
+//! They run on the adapter wgpu picks (lavapipe on a machine without a GPU). Where wgpu
+//! finds none the tests say so on stderr and return, unless `ECOVLA_REQUIRE_WGPU` is set
+//! (as CI sets it), where that is a failure.
+
+use std::path::Path;
+
+use ecovla_core::config::Config;
+use ecovla_core::engine::EngineError;
+use ecovla_core::model::Policy;
+use ecovla_core::report::PassMode;
+use ecovla_episode::{SyntheticConfig, SyntheticEpisode};
+use ecovla_kernels::Device;
+
+type Build = fn(&Config, Device) -> Result<Box<dyn Policy>, EngineError>;
+
+fn config(adapter: &str, device: &str) -> Config {
+    let text = format!(
+        "[model]\nadapter = \"{adapter}\"\nseed = 3\nthreads = 2\ndevice = \"{device}\"\n\
+         [pruning]\nmethod = \"eap\"\nratio = 0.25\nchannel_multiple = 1\n\
+         [pruning.eap]\nsensitivity = 20\nwindow = 8\n"
+    );
+    Config::parse(&text, Path::new("parity.toml")).unwrap()
+}
+
+/// Opens the GPU of `config`, or `None` where this machine has none.
+fn gpu(config: &Config) -> Option<Device> {
+    match config.model.open_device() {
+        Ok(d) => Some(d),
+        Err(e) if std::env::var_os("ECOVLA_REQUIRE_WGPU").is_some() => {
+            panic!("ECOVLA_REQUIRE_WGPU is set but no wgpu device opened: {e}")
+        }
+        Err(e) => {
+            eprintln!("SKIPPED: no wgpu device on this machine ({e})");
+            None
+        }
+    }
+}
+
+/// Two scene phases of four steps, with the cameras the model reads.
+fn episode(cameras: usize) -> SyntheticEpisode {
+    let mut c = SyntheticConfig::standard(5);
+    c.cameras = cameras;
+    c.phases.truncate(2);
+    for p in &mut c.phases {
+        p.steps = 4;
+    }
+    SyntheticEpisode::new(c)
+}
+
+fn assert_parity(adapter: &str, build: Build) {
+    let on_gpu = config(adapter, "wgpu");
+    let Some(device) = gpu(&on_gpu) else { return };
+    let mut cpu = build(&config(adapter, "cpu"), Device::cpu(Some(2))).unwrap();
+    let mut gpu = build(&on_gpu, device).unwrap();
+    assert_eq!(cpu.summary(), gpu.summary());
+    let e = episode(cpu.summary().dim("cameras").unwrap_or(2));
+    let mut worst = 0.0f32;
+    let mut sparse = 0;
+    for t in 0..e.len() {
+        let frame = e.frame(t);
+        let a = cpu.step(&frame).unwrap();
+        let b = gpu.step(&frame).unwrap();
+        assert_eq!(
+            a.report.mode, b.report.mode,
+            "{adapter}: pass mode at step {t}"
+        );
+        assert_eq!(
+            a.report.triggered, b.report.triggered,
+            "{adapter}: trigger at step {t}"
+        );
+        assert_eq!(
+            cpu.pattern(),
+            gpu.pattern(),
+            "{adapter}: pattern after step {t}"
+        );
+        sparse += usize::from(a.report.mode == PassMode::Sparse);
+        let (x, y) = (&a.actions.actions, &b.actions.actions);
+        assert_eq!(x.len(), y.len());
+        for (i, (p, q)) in x.iter().zip(y).enumerate() {
+            let d = (p - q).abs();
+            worst = worst.max(d);
+            assert!(
+                d <= 1e-4 * (1.0 + p.abs()),
+                "{adapter}: step {t} action {i}: cpu {p}, gpu {q}"
+            );
+        }
+    }
+    // The pruned path ran, not only the dense one.
+    assert!(sparse > 0, "{adapter}: no sparse step in {} steps", e.len());
+    eprintln!(
+        "{adapter}: {} steps ({sparse} sparse) on wgpu, largest action difference {worst:e}",
+        e.len()
+    );
+}
+
+#[test]
+fn openvla_oft_on_wgpu_matches_the_cpu() {
+    assert_parity("openvla-oft", ecovla_openvla_oft::build_policy);
+}
+
+#[test]
+fn pi05_on_wgpu_matches_the_cpu() {
+    assert_parity("pi05", ecovla_pi05::build_policy);
+}
+
+#[test]
+fn cogact_on_wgpu_matches_the_cpu() {
+    assert_parity("cogact", ecovla_cogact::build_policy);
+}
