@@ -9,7 +9,7 @@
 use std::path::PathBuf;
 
 use anyhow::Context;
-use ecovla_core::config::{Config, OrchestrationMode, PruningMethod, TokenMethodName};
+use ecovla_core::config::{Config, DeviceKind, OrchestrationMode, PruningMethod, TokenMethodName};
 use ecovla_core::record::{BenchRecord, BenchRow};
 use ecovla_core::report::{median_f64, RunSummary, StepReport};
 
@@ -45,6 +45,13 @@ pub struct BenchPolicyArgs {
     /// Write the results as JSON.
     #[arg(long)]
     pub json: Option<PathBuf>,
+    /// Run every row on this device instead of the config's `[model] device`.
+    #[arg(long, value_enum)]
+    pub device: Option<crate::bench_kernels::BenchDevice>,
+    /// With `--device wgpu`: only GPU adapters whose name contains this (`[model.wgpu]
+    /// adapter`).
+    #[arg(long)]
+    pub adapter: Option<String>,
 }
 
 /// One bench row's settings.
@@ -171,7 +178,15 @@ pub fn run(args: &BenchPolicyArgs) -> anyhow::Result<()> {
         .config
         .as_ref()
         .context("`ecovla bench` needs --config PATH (or use `ecovla bench kernels`)")?;
-    let base = Config::load(path)?;
+    let mut base = Config::load(path)?;
+    match args.device {
+        Some(crate::bench_kernels::BenchDevice::Cpu) => base.model.device = DeviceKind::Cpu,
+        Some(crate::bench_kernels::BenchDevice::Wgpu) => base.model.device = DeviceKind::Wgpu,
+        None => {}
+    }
+    if args.adapter.is_some() {
+        base.model.wgpu.adapter.clone_from(&args.adapter);
+    }
     let rows = plan(args)?;
     let mut policies = Vec::with_capacity(rows.len());
     for row in &rows {
@@ -190,6 +205,9 @@ pub fn run(args: &BenchPolicyArgs) -> anyhow::Result<()> {
         .map(|t| episode.frame(t))
         .collect::<anyhow::Result<_>>()?;
     let threads = policies.first().map_or(0, |p| p.device.threads());
+    let device = policies
+        .first()
+        .map_or_else(String::new, |p| p.device.describe());
     // Each round resets every policy and steps them in lockstep over the same frames (frame
     // t through every row, then frame t + 1): the rows' latencies are measured seconds
     // apart, so a shared machine's drifts hit them alike. Each policy keeps its own state.
@@ -298,8 +316,8 @@ pub fn run(args: &BenchPolicyArgs) -> anyhow::Result<()> {
     }
     bar.finish_and_clear();
     println!(
-        "ecovla bench: {} ({} threads, {} steps per row, {} rounds; medians)",
-        base.model.adapter, threads, args.steps, args.rounds
+        "ecovla bench: {} on {device} ({} steps per row, {} rounds; medians)",
+        base.model.adapter, args.steps, args.rounds
     );
     print!("{}", render(&results));
     if let Some(path) = &args.json {
@@ -307,6 +325,7 @@ pub fn run(args: &BenchPolicyArgs) -> anyhow::Result<()> {
             path,
             &BenchRecord {
                 adapter: base.model.adapter.clone(),
+                device,
                 threads,
                 steps: args.steps,
                 rounds: args.rounds,

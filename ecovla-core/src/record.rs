@@ -81,6 +81,10 @@ pub struct BenchRow {
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct BenchRecord {
     pub adapter: String,
+    /// Where the rows ran: `cpu (avx2+fma, 2 threads)`, `wgpu (<adapter>, vulkan)` (empty in
+    /// records written before it was recorded).
+    #[serde(default)]
+    pub device: String,
     pub threads: usize,
     pub steps: usize,
     pub rounds: u32,

@@ -146,6 +146,15 @@ impl Device {
         }
     }
 
+    /// What has crossed between the host and a GPU device since it was opened (`None` on
+    /// the CPU, whose tensors are host memory).
+    pub fn transfer_counts(&self) -> Option<crate::wgpu::TransferCounts> {
+        match &self.backend {
+            Backend::Cpu(_) => None,
+            Backend::Wgpu(g) => Some(g.transfer_counts()),
+        }
+    }
+
     /// Waits until everything the device was given has run, and reports a GPU error that
     /// happened meanwhile (the CPU runs ops synchronously: nothing to wait for).
     pub fn synchronize(&self) -> Result<(), KernelError> {

@@ -1,6 +1,7 @@
 //! Every seed adapter's built-in demo model on a GPU (`device = "wgpu"`) against the CPU:
 //! the same config, the same synthetic episode, with EAP pruning — the same dense/sparse
-//! step sequence and pruning patterns, and actions within 1e-4.
+//! step sequence and pruning patterns, actions within 1e-4, and no read-back to the host
+//! between layers on a step that does not trigger.
 //!
 //! They run on the adapter wgpu picks (lavapipe on a machine without a GPU). Where wgpu
 //! finds none the tests say so on stderr and return, unless `ECOVLA_REQUIRE_WGPU` is set
@@ -51,11 +52,15 @@ fn episode(cameras: usize) -> SyntheticEpisode {
     SyntheticEpisode::new(c)
 }
 
-fn assert_parity(adapter: &str, build: Build) {
+/// `read_backs`: the GPU → host reads a step that does not trigger may make: the trigger's
+/// token similarity and the action chunk, in the adapter's few reads (CogACT also reads its
+/// sampling trajectory, which `ecovla forward` dumps) — none between layers. The bounds
+/// are what the adapters do today; a new read-back in a step fails here.
+fn assert_parity(adapter: &str, build: Build, read_backs: u64) {
     let on_gpu = config(adapter, "wgpu");
     let Some(device) = gpu(&on_gpu) else { return };
     let mut cpu = build(&config(adapter, "cpu"), Device::cpu(Some(2))).unwrap();
-    let mut gpu = build(&on_gpu, device).unwrap();
+    let mut gpu = build(&on_gpu, device.clone()).unwrap();
     assert_eq!(cpu.summary(), gpu.summary());
     let e = episode(cpu.summary().dim("cameras").unwrap_or(2));
     let mut worst = 0.0f32;
@@ -63,7 +68,27 @@ fn assert_parity(adapter: &str, build: Build) {
     for t in 0..e.len() {
         let frame = e.frame(t);
         let a = cpu.step(&frame).unwrap();
+        let before = device.transfer_counts().unwrap();
         let b = gpu.step(&frame).unwrap();
+        let after = device.transfer_counts().unwrap();
+        eprintln!(
+            "{adapter} step {t} ({:?}{}): {} dispatches, {} submissions, {} uploads ({} B), {} downloads ({} B)",
+            b.report.mode,
+            if b.report.triggered { ", triggered" } else { "" },
+            after.dispatches - before.dispatches,
+            after.submissions - before.submissions,
+            after.uploads - before.uploads,
+            after.upload_bytes - before.upload_bytes,
+            after.downloads - before.downloads,
+            after.download_bytes - before.download_bytes,
+        );
+        if !b.report.triggered {
+            assert!(
+                after.downloads - before.downloads <= read_backs,
+                "{adapter}: step {t} read back {} times (at most {read_backs})",
+                after.downloads - before.downloads
+            );
+        }
         assert_eq!(
             a.report.mode, b.report.mode,
             "{adapter}: pass mode at step {t}"
@@ -99,15 +124,15 @@ fn assert_parity(adapter: &str, build: Build) {
 
 #[test]
 fn openvla_oft_on_wgpu_matches_the_cpu() {
-    assert_parity("openvla-oft", ecovla_openvla_oft::build_policy);
+    assert_parity("openvla-oft", ecovla_openvla_oft::build_policy, 2);
 }
 
 #[test]
 fn pi05_on_wgpu_matches_the_cpu() {
-    assert_parity("pi05", ecovla_pi05::build_policy);
+    assert_parity("pi05", ecovla_pi05::build_policy, 3);
 }
 
 #[test]
 fn cogact_on_wgpu_matches_the_cpu() {
-    assert_parity("cogact", ecovla_cogact::build_policy);
+    assert_parity("cogact", ecovla_cogact::build_policy, 4);
 }

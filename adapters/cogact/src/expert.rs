@@ -91,6 +91,9 @@ pub struct CogactExpert {
     timestep_embeddings: Vec<Tensor>,
     pair: Tensor,
     ws: DitWorkspace,
+    /// x before each sampling step, and the first step's `[ε pair; ε]`, on the device.
+    trace_xs: Tensor,
+    trace_first: Tensor,
     last: Option<Trace>,
 }
 
@@ -142,6 +145,8 @@ impl CogactExpert {
             timestep_embeddings: Vec::new(),
             pair: Tensor::default(),
             ws: DitWorkspace::default(),
+            trace_xs: Tensor::default(),
+            trace_first: Tensor::default(),
             last: None,
         })
     }
@@ -199,11 +204,12 @@ impl CogactExpert {
                 .collect::<Result<_, _>>()?;
         }
         self.pair.resize(&device, &[n * t_len, a])?;
-        let mut x = Tensor::from_f32(vec![t_len, a], &noise)?;
-        let mut trace = Trace {
-            noise,
-            ..Trace::default()
-        };
+        // The sample stays on the device; the trace is recorded there by copies (x before
+        // each step, the first step's ε) and read back once, after the loop.
+        let steps = self.sampler.schedule().len();
+        self.trace_xs.resize(&device, &[steps * t_len, a])?;
+        self.trace_first.resize(&device, &[(n + 1) * t_len, a])?;
+        let mut x = Tensor::from_f32(vec![t_len, a], &noise)?.to_device(&device)?;
         let (dit, guidance, ws, pair, embedded, t_embs) = (
             &self.dit,
             self.guidance,
@@ -212,12 +218,11 @@ impl CogactExpert {
             &self.embedded,
             &self.timestep_embeddings,
         );
+        let (trace_xs, trace_first) = (&mut self.trace_xs, &mut self.trace_first);
         self.sampler
             .sample(&device, &mut x, |s, _t, x_t, mut eps| {
-                trace.xs.extend(
-                    x_t.to_f32_vec()
-                        .map_err(ModelError::kernel("cogact.trace"))?,
-                );
+                ops::copy(&device, x_t, trace_xs.rows_mut(s * t_len..(s + 1) * t_len)?)
+                    .map_err(ModelError::kernel("cogact.trace"))?;
                 dit.eps(
                     &device,
                     t_embs[s].view(),
@@ -233,22 +238,32 @@ impl CogactExpert {
                         .map_err(ModelError::kernel("cogact.eps"))?;
                 }
                 if s == 0 {
-                    let p = pair.to_f32_vec()?;
-                    trace.eps_cond_first = p[..t_len * a].to_vec();
-                    trace.eps_uncond_first = if n == 2 {
-                        p[t_len * a..].to_vec()
-                    } else {
-                        Vec::new()
-                    };
-                    trace.eps_first = eps
-                        .as_view()
-                        .to_f32_vec()
+                    ops::copy(&device, pair.view(), trace_first.rows_mut(0..n * t_len)?)
                         .map_err(ModelError::kernel("cogact.trace"))?;
+                    ops::copy(
+                        &device,
+                        eps.as_view(),
+                        trace_first.rows_mut(n * t_len..(n + 1) * t_len)?,
+                    )
+                    .map_err(ModelError::kernel("cogact.trace"))?;
                 }
                 Ok(())
             })?;
-        trace.xs.extend(x.to_f32_vec()?);
-        Ok(trace)
+        let size = t_len * a;
+        let mut xs = self.trace_xs.to_f32_vec()?;
+        xs.extend(x.to_f32_vec()?);
+        let first = self.trace_first.to_f32_vec()?;
+        Ok(Trace {
+            noise,
+            eps_cond_first: first[..size].to_vec(),
+            eps_uncond_first: if n == 2 {
+                first[size..2 * size].to_vec()
+            } else {
+                Vec::new()
+            },
+            eps_first: first[n * size..].to_vec(),
+            xs,
+        })
     }
 
     /// The chunk of a final sample: clip, gripper binarization, un-normalization.

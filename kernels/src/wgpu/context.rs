@@ -17,6 +17,7 @@
 //! caught here and returned as [`KernelError::Gpu`] by the next submission, never a panic.
 
 use std::collections::HashMap;
+use std::sync::atomic::{AtomicU64, Ordering};
 use std::sync::{Arc, Mutex, MutexGuard};
 
 use super::adapter::{self, AdapterEntry, AdapterRequest};
@@ -40,6 +41,32 @@ pub(crate) struct Gpu {
     /// A 16-byte buffer bound where a kernel's optional operand is absent.
     pub(crate) dummy: wgpu::Buffer,
     error: Arc<Mutex<Option<String>>>,
+    counts: Counters,
+}
+
+/// What crossed between the host and the GPU since the device was opened.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq)]
+pub struct TransferCounts {
+    /// Compute dispatches recorded.
+    pub dispatches: u64,
+    /// Batches submitted.
+    pub submissions: u64,
+    /// Host → GPU copies, and their bytes.
+    pub uploads: u64,
+    pub upload_bytes: u64,
+    /// GPU → host read-backs (each one waits for the GPU), and their bytes.
+    pub downloads: u64,
+    pub download_bytes: u64,
+}
+
+#[derive(Default)]
+struct Counters {
+    dispatches: AtomicU64,
+    submissions: AtomicU64,
+    uploads: AtomicU64,
+    upload_bytes: AtomicU64,
+    downloads: AtomicU64,
+    download_bytes: AtomicU64,
 }
 
 struct Batch {
@@ -108,7 +135,21 @@ impl Gpu {
             params,
             dummy,
             error,
+            counts: Counters::default(),
         })
+    }
+
+    pub(crate) fn transfer_counts(&self) -> TransferCounts {
+        let c = &self.counts;
+        let get = |a: &AtomicU64| a.load(Ordering::Relaxed);
+        TransferCounts {
+            dispatches: get(&c.dispatches),
+            submissions: get(&c.submissions),
+            uploads: get(&c.uploads),
+            upload_bytes: get(&c.upload_bytes),
+            downloads: get(&c.downloads),
+            download_bytes: get(&c.download_bytes),
+        }
     }
 
     fn lock_batch(&self) -> MutexGuard<'_, Batch> {
@@ -144,6 +185,7 @@ impl Gpu {
         }
         let offset = batch.params.len() as u32;
         if let Some(p) = params {
+            self.counts.dispatches.fetch_add(1, Ordering::Relaxed);
             debug_assert!(p.len() <= PARAM_SLOT);
             batch.params.extend_from_slice(p);
             batch.params.resize(offset as usize + PARAM_SLOT, 0);
@@ -178,6 +220,7 @@ impl Gpu {
                 batch.params.clear();
             }
             self.queue.submit([encoder.finish()]);
+            self.counts.submissions.fetch_add(1, Ordering::Relaxed);
         }
     }
 
@@ -243,6 +286,10 @@ impl Gpu {
         if bytes.is_empty() {
             return Ok(());
         }
+        self.counts.uploads.fetch_add(1, Ordering::Relaxed);
+        self.counts
+            .upload_bytes
+            .fetch_add(bytes.len() as u64, Ordering::Relaxed);
         let padded = (bytes.len() as u64).next_multiple_of(4);
         let staging = self.device.create_buffer(&wgpu::BufferDescriptor {
             label: Some("ecovla upload"),
@@ -278,6 +325,10 @@ impl Gpu {
         if bytes == 0 {
             return Ok(Vec::new());
         }
+        self.counts.downloads.fetch_add(1, Ordering::Relaxed);
+        self.counts
+            .download_bytes
+            .fetch_add(bytes, Ordering::Relaxed);
         let staging = self.device.create_buffer(&wgpu::BufferDescriptor {
             label: Some("ecovla download"),
             size: bytes,

@@ -33,6 +33,7 @@ use std::sync::Arc;
 
 pub use adapter::{adapters, AdapterEntry, AdapterRequest, PowerPreference};
 pub(crate) use context::Gpu;
+pub use context::TransferCounts;
 pub(crate) use gemm::{gated_mlp, linear, GemmWeight, Kept};
 pub(crate) use reduce::channel_energy;
 pub(crate) use tensor::{GpuIn, GpuOut, GpuTensor};

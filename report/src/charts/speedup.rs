@@ -150,6 +150,7 @@ mod tests {
     #[test]
     fn rows_without_a_sparse_step_are_left_out() {
         let bench = BenchRecord {
+            device: "cpu (avx2+fma, 2 threads)".into(),
             adapter: "a".into(),
             threads: 2,
             steps: 10,
