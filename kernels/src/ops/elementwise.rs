@@ -7,6 +7,7 @@ use crate::device::{Backend, Device};
 use crate::tensor::{View, ViewMut};
 use crate::weight::Weight;
 use crate::wgpu::elementwise as gpu;
+use crate::wgpu::GpuIn;
 use crate::KernelError;
 
 /// `x = act(x)`, in place.
@@ -43,7 +44,7 @@ pub fn add_scaled(
     const OP: &str = "add_scaled";
     match device.backend() {
         Backend::Wgpu(g) => {
-            let s = gpu::values_operand(scale, g, OP)?;
+            let s = GpuIn::of_weight(scale.gpu_values(g, OP)?);
             if s.len != x.cols() {
                 return Err(KernelError::Length {
                     op: OP,
@@ -76,7 +77,7 @@ pub fn add_values(device: &Device, x: ViewMut<'_>, w: &Weight) -> Result<(), Ker
     match device.backend() {
         Backend::Wgpu(g) => {
             let xs = x.gpu_f32(g, OP, "x")?;
-            gpu::add(g, xs, &gpu::values_operand(w, g, OP)?)
+            gpu::add(g, xs, &GpuIn::of_weight(w.gpu_values(g, OP)?))
         }
         Backend::Cpu(_) => cpu::add(x.host_f32(OP, "x")?, w.cpu_f32(OP)?),
     }
@@ -122,7 +123,7 @@ pub fn copy_values(device: &Device, w: &Weight, dst: ViewMut<'_>) -> Result<(), 
     const OP: &str = "copy_values";
     match device.backend() {
         Backend::Wgpu(g) => {
-            let s = gpu::values_operand(w, g, OP)?;
+            let s = GpuIn::of_weight(w.gpu_values(g, OP)?);
             gpu::copy(g, &s, dst.gpu_f32(g, OP, "dst")?)
         }
         Backend::Cpu(_) => cpu::copy(w.cpu_f32(OP)?, dst.host_f32(OP, "dst")?),

@@ -52,6 +52,8 @@ pub use crate::cpu::patch_embed::PatchGrid;
 use crate::indices::Indices;
 
 #[cfg(test)]
+mod gpu_tests;
+#[cfg(test)]
 mod tests;
 
 /// The kept indices in host memory (a host backend reads them in place).

@@ -196,7 +196,7 @@ pub(crate) struct Operands<'a> {
 
 /// Query rows and keys per tile for `d`-wide heads within `limit` bytes of workgroup
 /// memory (the query block, one key/value tile, and three `BQ × (BK + 1)` score arrays).
-fn tiles(d: usize, limit: usize) -> Option<(usize, usize)> {
+pub(crate) fn tiles(d: usize, limit: usize) -> Option<(usize, usize)> {
     #[cfg(test)]
     if let Some(forced) = KNOBS.with(std::cell::Cell::get).tiles {
         return Some(forced);
@@ -207,7 +207,7 @@ fn tiles(d: usize, limit: usize) -> Option<(usize, usize)> {
 }
 
 /// The `(BQ, BK)` tiles, largest first.
-const TILE_CHOICES: [(usize, usize); 9] = [
+pub(crate) const TILE_CHOICES: [(usize, usize); 9] = [
     (16, 32),
     (16, 16),
     (8, 16),
@@ -224,9 +224,9 @@ const TILE_CHOICES: [(usize, usize); 9] = [
 /// split of a long grid, without a long grid).
 #[cfg(test)]
 #[derive(Clone, Copy, Default)]
-struct Knobs {
-    tiles: Option<(usize, usize)>,
-    per_dispatch: Option<usize>,
+pub(crate) struct Knobs {
+    pub(crate) tiles: Option<(usize, usize)>,
+    pub(crate) per_dispatch: Option<usize>,
 }
 
 #[cfg(test)]
@@ -238,7 +238,7 @@ thread_local! {
 
 /// Runs `f` with `knobs` in force (tests).
 #[cfg(test)]
-fn with_knobs<R>(knobs: Knobs, f: impl FnOnce() -> R) -> R {
+pub(crate) fn with_knobs<R>(knobs: Knobs, f: impl FnOnce() -> R) -> R {
     KNOBS.with(|k| k.set(knobs));
     let r = f();
     KNOBS.with(|k| k.set(Knobs::default()));
@@ -449,6 +449,3 @@ pub(crate) fn attention(
     }
     o.out.finish(gpu)
 }
-
-#[cfg(test)]
-mod tests;

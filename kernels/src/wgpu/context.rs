@@ -21,12 +21,9 @@ use std::sync::atomic::{AtomicU64, Ordering};
 use std::sync::{Arc, Mutex, MutexGuard};
 
 use super::adapter::{self, AdapterEntry, AdapterRequest};
-use super::kernel::{Kernel, KernelSpec};
+use super::kernel::{Kernel, KernelSpec, Params, PARAM_SLOT};
 use crate::KernelError;
 
-/// Bytes of one dispatch's parameter slot (the uniform-offset alignment every adapter
-/// accepts).
-pub(crate) const PARAM_SLOT: usize = 256;
 /// Dispatches per batch before it is submitted.
 const PARAM_SLOTS: usize = 1024;
 
@@ -167,7 +164,7 @@ impl Gpu {
         if let Some(k) = kernels.get(&(spec.name, variant.to_string())) {
             return Ok(k.clone());
         }
-        let k = Arc::new(Kernel::compile(self, spec, variant)?);
+        let k = Arc::new(Kernel::compile(&self.device, spec, variant)?);
         kernels.insert((spec.name, variant.to_string()), k.clone());
         Ok(k)
     }
@@ -363,5 +360,64 @@ impl Gpu {
             .to_vec();
         staging.unmap();
         Ok(out)
+    }
+}
+
+impl Gpu {
+    /// Records one dispatch of `kernel` over `groups` workgroups, with `buffers` bound in
+    /// the kernel's order.
+    pub(crate) fn dispatch(
+        &self,
+        kernel: &Kernel,
+        params: &Params,
+        buffers: &[&wgpu::Buffer],
+        groups: [u32; 3],
+    ) -> Result<(), KernelError> {
+        if params.bytes().len() > PARAM_SLOT {
+            return Err(KernelError::Gpu {
+                op: kernel.name,
+                detail: format!("{} parameter bytes exceed a slot", params.bytes().len()),
+            });
+        }
+        let max = self.limits.max_compute_workgroups_per_dimension;
+        if groups.iter().any(|&g| g > max) {
+            return Err(KernelError::Gpu {
+                op: kernel.name,
+                detail: format!(
+                    "a grid of {groups:?} workgroups exceeds the adapter's {max} per dimension"
+                ),
+            });
+        }
+        if groups.contains(&0) {
+            return Ok(());
+        }
+        self.record(Some(params.bytes()), |encoder, arena, offset| {
+            let mut entries = vec![wgpu::BindGroupEntry {
+                binding: 0,
+                resource: wgpu::BindingResource::Buffer(wgpu::BufferBinding {
+                    buffer: arena,
+                    offset: 0,
+                    size: wgpu::BufferSize::new(PARAM_SLOT as u64),
+                }),
+            }];
+            for (i, b) in buffers.iter().enumerate() {
+                entries.push(wgpu::BindGroupEntry {
+                    binding: i as u32 + 1,
+                    resource: b.as_entire_binding(),
+                });
+            }
+            let group = self.device.create_bind_group(&wgpu::BindGroupDescriptor {
+                label: Some(kernel.name),
+                layout: &kernel.layout,
+                entries: &entries,
+            });
+            let mut pass = encoder.begin_compute_pass(&wgpu::ComputePassDescriptor {
+                label: Some(kernel.name),
+                timestamp_writes: None,
+            });
+            pass.set_pipeline(&kernel.pipeline);
+            pass.set_bind_group(0, &group, &[offset]);
+            pass.dispatch_workgroups(groups[0], groups[1], groups[2]);
+        })
     }
 }

@@ -7,13 +7,10 @@
 //! in the CPU kernels' operation order; a GPU compiler may still fuse a multiply and an
 //! add, so results agree with the CPU to rounding, not bit for bit.
 
-use std::sync::Arc;
-
 use super::kernel::{groups_for, Access, KernelSpec, Params};
 use super::{Gpu, GpuIn, GpuOut, GpuWeight};
 use crate::cpu::activation::Activation;
 use crate::error::check_len;
-use crate::weight::{Param, Role, Weight};
 use crate::KernelError;
 
 static ELEMENTWISE: KernelSpec = KernelSpec {
@@ -120,27 +117,6 @@ fn map(
         &[a_buf, b_buf, o.0],
         grid(gpu, groups_for(n, WG) as usize),
     )
-}
-
-/// A [`Role::Values`] weight as a read operand (f32 on the GPU); any other role is the
-/// error the CPU gives for it.
-pub(crate) fn values_operand(
-    w: &Weight,
-    gpu: &Arc<Gpu>,
-    op: &'static str,
-) -> Result<GpuIn, KernelError> {
-    let g = w.gpu_form(gpu, op)?;
-    if w.role() != Role::Values {
-        return Err(KernelError::Weight {
-            name: w.name().to_string(),
-            detail: format!("{op} reads it as values, but it is a {:?} weight", w.role()),
-        });
-    }
-    Ok(GpuIn {
-        buffer: g.buffer.clone(),
-        offset: 0,
-        len: g.len,
-    })
 }
 
 /// `x = act(x)`.
@@ -485,6 +461,3 @@ pub(crate) fn token_cosine(
     out.finish(gpu)?;
     Ok(mean)
 }
-
-#[cfg(test)]
-mod tests;

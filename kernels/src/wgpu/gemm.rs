@@ -4,8 +4,8 @@ use std::sync::Arc;
 
 use super::kernel::{groups_for, Access, KernelSpec, Params};
 use super::{Gpu, GpuIn, GpuIndices, GpuOut, GpuWeight};
+use crate::cpu::gemm::GateActivation;
 use crate::error::{check_indices, check_len};
-use crate::ops::GateActivation;
 use crate::KernelError;
 
 static GEMM: KernelSpec = KernelSpec {

@@ -7,8 +7,11 @@
 //! prepended to the source (`const W_DTYPE = 1u;`), so a dtype or a mask is a constant the
 //! compiler folds, not a branch per element.
 
-use super::context::{Gpu, PARAM_SLOT};
 use crate::KernelError;
+
+/// Bytes of one dispatch's parameter slot (the uniform-offset alignment every adapter
+/// accepts).
+pub(crate) const PARAM_SLOT: usize = 256;
 
 /// How a kernel reads a storage operand.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -24,14 +27,14 @@ pub(crate) struct KernelSpec {
 }
 
 pub(crate) struct Kernel {
-    pipeline: wgpu::ComputePipeline,
-    layout: wgpu::BindGroupLayout,
-    name: &'static str,
+    pub(crate) pipeline: wgpu::ComputePipeline,
+    pub(crate) layout: wgpu::BindGroupLayout,
+    pub(crate) name: &'static str,
 }
 
 impl Kernel {
     pub(crate) fn compile(
-        gpu: &Gpu,
+        device: &wgpu::Device,
         spec: &KernelSpec,
         variant: &str,
     ) -> Result<Kernel, KernelError> {
@@ -59,37 +62,29 @@ impl Kernel {
                 count: None,
             });
         }
-        let scope = gpu.device.push_error_scope(wgpu::ErrorFilter::Validation);
-        let layout = gpu
-            .device
-            .create_bind_group_layout(&wgpu::BindGroupLayoutDescriptor {
-                label: Some(spec.name),
-                entries: &entries,
-            });
-        let pipeline_layout = gpu
-            .device
-            .create_pipeline_layout(&wgpu::PipelineLayoutDescriptor {
-                label: Some(spec.name),
-                bind_group_layouts: &[Some(&layout)],
-                immediate_size: 0,
-            });
+        let scope = device.push_error_scope(wgpu::ErrorFilter::Validation);
+        let layout = device.create_bind_group_layout(&wgpu::BindGroupLayoutDescriptor {
+            label: Some(spec.name),
+            entries: &entries,
+        });
+        let pipeline_layout = device.create_pipeline_layout(&wgpu::PipelineLayoutDescriptor {
+            label: Some(spec.name),
+            bind_group_layouts: &[Some(&layout)],
+            immediate_size: 0,
+        });
         let source = format!("{variant}\n{}", spec.source);
-        let module = gpu
-            .device
-            .create_shader_module(wgpu::ShaderModuleDescriptor {
-                label: Some(spec.name),
-                source: wgpu::ShaderSource::Wgsl(source.into()),
-            });
-        let pipeline = gpu
-            .device
-            .create_compute_pipeline(&wgpu::ComputePipelineDescriptor {
-                label: Some(spec.name),
-                layout: Some(&pipeline_layout),
-                module: &module,
-                entry_point: Some("main"),
-                compilation_options: Default::default(),
-                cache: None,
-            });
+        let module = device.create_shader_module(wgpu::ShaderModuleDescriptor {
+            label: Some(spec.name),
+            source: wgpu::ShaderSource::Wgsl(source.into()),
+        });
+        let pipeline = device.create_compute_pipeline(&wgpu::ComputePipelineDescriptor {
+            label: Some(spec.name),
+            layout: Some(&pipeline_layout),
+            module: &module,
+            entry_point: Some("main"),
+            compilation_options: Default::default(),
+            cache: None,
+        });
         if let Some(e) = pollster::block_on(scope.pop()) {
             return Err(KernelError::Gpu {
                 op: spec.name,
@@ -127,67 +122,8 @@ impl Params {
         self
     }
 
-    fn bytes(&self) -> &[u8] {
+    pub(crate) fn bytes(&self) -> &[u8] {
         bytemuck::cast_slice(&self.0)
-    }
-}
-
-impl Gpu {
-    /// Records one dispatch of `kernel` over `groups` workgroups, with `buffers` bound in
-    /// the kernel's order.
-    pub(crate) fn dispatch(
-        &self,
-        kernel: &Kernel,
-        params: &Params,
-        buffers: &[&wgpu::Buffer],
-        groups: [u32; 3],
-    ) -> Result<(), KernelError> {
-        if params.bytes().len() > PARAM_SLOT {
-            return Err(KernelError::Gpu {
-                op: kernel.name,
-                detail: format!("{} parameter bytes exceed a slot", params.bytes().len()),
-            });
-        }
-        let max = self.limits.max_compute_workgroups_per_dimension;
-        if groups.iter().any(|&g| g > max) {
-            return Err(KernelError::Gpu {
-                op: kernel.name,
-                detail: format!(
-                    "a grid of {groups:?} workgroups exceeds the adapter's {max} per dimension"
-                ),
-            });
-        }
-        if groups.contains(&0) {
-            return Ok(());
-        }
-        self.record(Some(params.bytes()), |encoder, arena, offset| {
-            let mut entries = vec![wgpu::BindGroupEntry {
-                binding: 0,
-                resource: wgpu::BindingResource::Buffer(wgpu::BufferBinding {
-                    buffer: arena,
-                    offset: 0,
-                    size: wgpu::BufferSize::new(PARAM_SLOT as u64),
-                }),
-            }];
-            for (i, b) in buffers.iter().enumerate() {
-                entries.push(wgpu::BindGroupEntry {
-                    binding: i as u32 + 1,
-                    resource: b.as_entire_binding(),
-                });
-            }
-            let group = self.device.create_bind_group(&wgpu::BindGroupDescriptor {
-                label: Some(kernel.name),
-                layout: &kernel.layout,
-                entries: &entries,
-            });
-            let mut pass = encoder.begin_compute_pass(&wgpu::ComputePassDescriptor {
-                label: Some(kernel.name),
-                timestamp_writes: None,
-            });
-            pass.set_pipeline(&kernel.pipeline);
-            pass.set_bind_group(0, &group, &[offset]);
-            pass.dispatch_workgroups(groups[0], groups[1], groups[2]);
-        })
     }
 }
 

@@ -11,8 +11,8 @@
 //!   (1 − r) of the work and never copies a weight;
 //! - work is recorded into one command encoder per stage and submitted when the stage ends
 //!   or the host reads a result ([`context`]);
-//! - every kernel is tested against the CPU kernels on awkward shapes
-//!   (`kernels/src/wgpu/tests.rs`), on any adapter wgpu finds (lavapipe on a machine
+//! - every kernel is tested through the ops against the CPU kernels on awkward shapes
+//!   (`kernels/src/ops/gpu_tests/`), on any adapter wgpu finds (lavapipe on a machine
 //!   without a GPU).
 
 pub mod adapter;
@@ -26,8 +26,6 @@ pub(crate) mod patch;
 mod reduce;
 pub(crate) mod rope;
 mod tensor;
-#[cfg(test)]
-pub(crate) mod testing;
 
 use std::sync::Arc;
 
@@ -111,6 +109,3 @@ impl GpuIndices {
         gpu.upload(&s.buffer, 0, bytemuck::cast_slice(indices))
     }
 }
-
-#[cfg(test)]
-mod tests;

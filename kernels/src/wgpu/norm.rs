@@ -265,6 +265,3 @@ pub(crate) fn gated_residual_add(
     per_channel(gpu, true, &h, dim, branch, gate)?;
     h.finish(gpu)
 }
-
-#[cfg(test)]
-mod tests;

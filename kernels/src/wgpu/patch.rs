@@ -92,6 +92,3 @@ pub(crate) fn patch_embed(
     )?;
     out.finish(gpu)
 }
-
-#[cfg(test)]
-mod tests;

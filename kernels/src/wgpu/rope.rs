@@ -87,6 +87,3 @@ pub(crate) fn apply_rope(
     )?;
     x.finish(gpu)
 }
-
-#[cfg(test)]
-mod tests;

@@ -119,6 +119,15 @@ pub(crate) struct GpuIn {
 }
 
 impl GpuIn {
+    /// A parameter's elements (a values weight is f32 on the GPU).
+    pub(crate) fn of_weight(w: &super::GpuWeight) -> GpuIn {
+        GpuIn {
+            buffer: w.buffer.clone(),
+            offset: 0,
+            len: w.len,
+        }
+    }
+
     pub(crate) fn upload(gpu: &Gpu, data: &[f32]) -> Result<GpuIn, KernelError> {
         let buffer = gpu.storage_buffer("ecovla host operand", 4 * data.len() as u64)?;
         gpu.upload(&buffer, 0, bytemuck::cast_slice(data))?;

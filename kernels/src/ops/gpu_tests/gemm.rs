@@ -1,10 +1,9 @@
-//! The GPU kernels against the CPU ones on awkward shapes, and the GPU tensor's storage.
-//!
-//! They run on the adapter wgpu picks (see [`super::testing`]).
+//! The GEMM, the gated MLP and the channel energy on the GPU against the CPU on awkward
+//! shapes; the GPU tensor's storage; the errors for operands of another device.
 
-use super::testing::{assert_close, gpu, prepared, stored, values};
-use super::AdapterRequest;
+use super::{assert_close, gpu, prepared, stored, values};
 use crate::ops::{self, GateActivation};
+use crate::wgpu::AdapterRequest;
 use crate::{DType, Device, GateUp, Indices, KernelError, Tensor, Weight};
 
 #[test]

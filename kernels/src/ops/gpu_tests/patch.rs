@@ -2,8 +2,8 @@
 //! patches, a full 224² image, D off the 64-wide block, weights in every dtype, biases as
 //! f32 values and in their stored dtype, row ranges on both sides, and the CPU's errors.
 
+use super::{assert_close, gpu, prepared, stored, values};
 use crate::ops::{self, PatchGrid};
-use crate::wgpu::testing::{assert_close, gpu, prepared, stored, values};
 use crate::{DType, Device, KernelError, Tensor, Weight};
 
 fn on(d: &Device, shape: &[usize], v: &[f32]) -> Tensor {

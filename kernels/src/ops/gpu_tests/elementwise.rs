@@ -5,9 +5,9 @@
 //! a GPU compiler may fuse a multiply and an add, which moves a result by an ulp or so);
 //! exact equality for pure moves (copies, gathers, fills), which must not change a bit.
 
+use super::{assert_close, gpu, prepared, stored, values};
 use crate::cpu::activation::tests::erfc_f64;
 use crate::ops::{self, Activation, DdimCoefficients};
-use crate::wgpu::testing::{assert_close, gpu, prepared, stored, values};
 use crate::{DType, Device, KernelError, Tensor, View, ViewMut, Weight};
 
 /// Rows × columns the tests walk: 1, 7, 63, 65 and 257 on both axes, not every pair.

@@ -2,8 +2,8 @@
 //! ranges of larger tensors on both sides, gains in every dtype (as f32 values and in their
 //! stored dtype), more rows than one grid dimension holds, and the CPU's errors.
 
+use super::{assert_close, gpu, prepared, stored, values};
 use crate::ops::{self, Gain};
-use crate::wgpu::testing::{assert_close, gpu, prepared, stored, values};
 use crate::{DType, Device, KernelError, Tensor, ViewMut, Weight};
 
 const DIMS: [usize; 6] = [1, 7, 63, 65, 257, 1000];

@@ -1,4 +1,6 @@
-//! What the GPU kernel tests share: the device, inputs, and the comparison with the CPU.
+//! Every op on a GPU (the wgpu backend) against the CPU, on awkward shapes, with the
+//! errors for bad operands; one file per kernel family. This module holds what they share:
+//! the device, inputs, and the comparison with the CPU.
 //!
 //! The tests run on the adapter wgpu picks (lavapipe, Mesa's Vulkan software device, on a
 //! machine without a GPU). Where wgpu finds no adapter they say so on stderr and return —
@@ -6,11 +8,11 @@
 
 use std::sync::OnceLock;
 
-use super::AdapterRequest;
+use crate::wgpu::AdapterRequest;
 use crate::{DType, Device, Packing, Param, Tensor};
 
 /// The shared GPU device, or `None` (with the reason printed) where there is none.
-pub(crate) fn gpu() -> Option<&'static Device> {
+pub(super) fn gpu() -> Option<&'static Device> {
     static GPU: OnceLock<Result<Device, String>> = OnceLock::new();
     let dev =
         GPU.get_or_init(|| Device::wgpu(&AdapterRequest::default()).map_err(|e| e.to_string()));
@@ -26,7 +28,7 @@ pub(crate) fn gpu() -> Option<&'static Device> {
     }
 }
 
-pub(crate) fn values(n: usize, seed: u64) -> Vec<f32> {
+pub(super) fn values(n: usize, seed: u64) -> Vec<f32> {
     let mut s = seed.wrapping_mul(0x9E37_79B9_7F4A_7C15) | 1;
     (0..n)
         .map(|_| {
@@ -38,7 +40,7 @@ pub(crate) fn values(n: usize, seed: u64) -> Vec<f32> {
         .collect()
 }
 
-pub(crate) fn stored(shape: Vec<usize>, v: &[f32], dtype: DType) -> Tensor {
+pub(super) fn stored(shape: Vec<usize>, v: &[f32], dtype: DType) -> Tensor {
     match dtype {
         DType::F32 => Tensor::from_f32(shape, v).unwrap(),
         DType::BF16 => {
@@ -52,13 +54,13 @@ pub(crate) fn stored(shape: Vec<usize>, v: &[f32], dtype: DType) -> Tensor {
     }
 }
 
-pub(crate) fn prepared<P: Param>(mut p: P, dev: &Device) -> P {
+pub(super) fn prepared<P: Param>(mut p: P, dev: &Device) -> P {
     p.prepare(dev, Packing::InPlace).unwrap();
     p
 }
 
 /// `|a − b| ≤ tol · (1 + |b|)` everywhere: f32 sums in another order.
-pub(crate) fn assert_close(got: &[f32], want: &[f32], tol: f32, what: &str) {
+pub(super) fn assert_close(got: &[f32], want: &[f32], tol: f32, what: &str) {
     assert_eq!(got.len(), want.len(), "{what}: length");
     for (i, (g, w)) in got.iter().zip(want).enumerate() {
         assert!(
@@ -67,3 +69,10 @@ pub(crate) fn assert_close(got: &[f32], want: &[f32], tol: f32, what: &str) {
         );
     }
 }
+
+mod attention;
+mod elementwise;
+mod gemm;
+mod norm;
+mod patch;
+mod rope;

@@ -2,8 +2,8 @@
 //! from explicit frequencies, q/k as column-blocks of a row range, a table built for another
 //! device, and the CPU's errors.
 
+use super::{assert_close, gpu, values};
 use crate::ops::{self, Rope};
-use crate::wgpu::testing::{assert_close, gpu, values};
 use crate::{Device, KernelError, Tensor};
 
 fn on(d: &Device, shape: &[usize], v: &[f32]) -> Tensor {

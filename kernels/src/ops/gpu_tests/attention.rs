@@ -1,11 +1,11 @@
 //! The GPU attention against the CPU device: shapes around the tiles, head layouts, masks,
 //! padding, the prefix cache, the energy and received-attention outputs, and errors.
 
+use super::{assert_close, gpu, values};
 use crate::ops::{
     attention, attention_with_prefix, AttentionParams, Heads, KvCache, KvHeads, Mask,
     ReceivedAttention,
 };
-use crate::wgpu::testing::{assert_close, gpu, values};
 use crate::{Device, Indices, KernelError, Tensor, View};
 
 const TOL: f32 = 1e-5;
@@ -666,7 +666,7 @@ fn every_tile_shape_matches_the_cpu() {
     let cpu = Device::cpu(Some(1));
     let (sq, sk) = (17, 65);
     let valid = padding(sk + 7, 6, 4);
-    for tiles in super::TILE_CHOICES {
+    for tiles in crate::wgpu::attention::TILE_CHOICES {
         for (d, sp, mask) in [
             (32, 0, Mask::Causal { offset: 40 }),
             (80, 7, Mask::Causal { offset: 7 }),
@@ -678,11 +678,11 @@ fn every_tile_shape_matches_the_cpu() {
                 received: Some(9),
                 ..Case::new(sq, sk, 4, 2, d)
             };
-            let knobs = super::Knobs {
+            let knobs = crate::wgpu::attention::Knobs {
                 tiles: Some(tiles),
                 per_dispatch: None,
             };
-            super::with_knobs(knobs, || compare(gpu, &cpu, &c));
+            crate::wgpu::attention::with_knobs(knobs, || compare(gpu, &cpu, &c));
         }
     }
 }
@@ -692,7 +692,7 @@ fn grids_split_over_several_dispatches_match_the_cpu() {
     let Some(gpu) = gpu() else { return };
     let cpu = Device::cpu(Some(1));
     // 65 query rows in blocks of 4 and 257 keys in groups of 64, 2 workgroups a dispatch.
-    let knobs = super::Knobs {
+    let knobs = crate::wgpu::attention::Knobs {
         tiles: Some((4, 8)),
         per_dispatch: Some(2),
     };
@@ -703,7 +703,7 @@ fn grids_split_over_several_dispatches_match_the_cpu() {
             received: Some(64),
             ..Case::new(65, 257, 2, 1, 32)
         };
-        super::with_knobs(knobs, || compare(gpu, &cpu, &c));
+        crate::wgpu::attention::with_knobs(knobs, || compare(gpu, &cpu, &c));
     }
 }
 
@@ -723,13 +723,13 @@ fn wide_heads_match_the_cpu() {
 fn tiles_fit_the_workgroup_memory() {
     for d in [1, 32, 64, 80, 128, 256, 512, 1000] {
         for limit in [16_384, 32_768, 49_152] {
-            if let Some((bq, bk)) = super::tiles(d, limit) {
+            if let Some((bq, bk)) = crate::wgpu::attention::tiles(d, limit) {
                 assert!(4 * ((bq + bk) * (d + 1) + 3 * bq * (bk + 1)) <= limit);
             }
         }
     }
-    assert_eq!(super::tiles(64, 32_768), Some((16, 32)));
-    assert_eq!(super::tiles(256, 16_384), Some((4, 8)));
-    assert_eq!(super::tiles(256, 49_152), Some((16, 16)));
-    assert_eq!(super::tiles(4096, 16_384), None);
+    assert_eq!(crate::wgpu::attention::tiles(64, 32_768), Some((16, 32)));
+    assert_eq!(crate::wgpu::attention::tiles(256, 16_384), Some((4, 8)));
+    assert_eq!(crate::wgpu::attention::tiles(256, 49_152), Some((16, 16)));
+    assert_eq!(crate::wgpu::attention::tiles(4096, 16_384), None);
 }
