@@ -388,6 +388,8 @@ mod tests {
             steps: 4,
             rounds: 1,
             json: None,
+            device: None,
+            adapter: None,
         }
     }
 

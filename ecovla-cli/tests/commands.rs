@@ -237,6 +237,11 @@ fn run_calibrate_and_bench_on_the_demo_write_their_reports() {
     let b: serde_json::Value =
         serde_json::from_str(&std::fs::read_to_string(&bench).unwrap()).unwrap();
     assert_eq!(b["adapter"], "openvla-oft");
+    assert!(
+        b["device"].as_str().unwrap().starts_with("cpu ("),
+        "{}",
+        b["device"]
+    );
     assert_eq!(b["rounds"], 2);
     let rows = b["results"].as_array().unwrap();
     assert_eq!(rows.len(), 2);
@@ -260,6 +265,69 @@ fn run_calibrate_and_bench_on_the_demo_write_their_reports() {
     // One speedup per round (steps 1 and 2 are sparse after the step-0 trigger).
     let per_round = rows[1]["speedup_sparse_rounds"].as_array().unwrap();
     assert_eq!(per_round.len(), 2, "{per_round:?}");
+}
+
+/// `device = "wgpu"` end to end: `run` from the config, `bench --device wgpu`, and the
+/// error for a GPU that is not there. Skipped (loudly) where wgpu finds no adapter, unless
+/// `ECOVLA_REQUIRE_WGPU` is set, as CI sets it.
+#[test]
+fn run_and_bench_on_a_gpu_name_it_and_a_missing_gpu_is_an_error() {
+    if ecovla_kernels::wgpu::adapters().is_empty() {
+        assert!(
+            std::env::var_os("ECOVLA_REQUIRE_WGPU").is_none(),
+            "ECOVLA_REQUIRE_WGPU is set but wgpu finds no adapter"
+        );
+        eprintln!("SKIPPED: no wgpu adapter on this machine");
+        return;
+    }
+    let dir = tempfile::tempdir().unwrap();
+    let config = write_config(
+        dir.path(),
+        "[model]\nadapter = \"openvla-oft\"\ndevice = \"wgpu\"\n[pruning]\nmethod = \"eap\"\n",
+    );
+    let json = dir.path().join("run.json");
+    ok(ecovla()
+        .args(["run", "--config"])
+        .arg(&config)
+        .args(["--steps", "2", "--json"])
+        .arg(&json));
+    let report: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(&json).unwrap()).unwrap();
+    assert_eq!(report["steps"].as_array().unwrap().len(), 2);
+
+    let bench = dir.path().join("bench.json");
+    ok(ecovla()
+        .args(["bench", "--config"])
+        .arg(repo().join("configs/openvla-oft-demo.toml"))
+        .args([
+            "--device",
+            "wgpu",
+            "--methods",
+            "none",
+            "--steps",
+            "1",
+            "--rounds",
+            "1",
+        ])
+        .arg("--json")
+        .arg(&bench));
+    let b: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(&bench).unwrap()).unwrap();
+    assert!(
+        b["device"].as_str().unwrap().starts_with("wgpu ("),
+        "{}",
+        b["device"]
+    );
+
+    let config = write_config(
+        dir.path(),
+        "[model]\nadapter = \"openvla-oft\"\ndevice = \"wgpu\"\n[model.wgpu]\nadapter = \"no such gpu 4321\"\n",
+    );
+    let err = fails(ecovla().args(["run", "--config"]).arg(&config));
+    assert!(
+        err.contains("no such gpu 4321") && err.contains("wgpu found"),
+        "{err}"
+    );
 }
 
 #[test]
