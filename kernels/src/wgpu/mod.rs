@@ -80,8 +80,8 @@ impl GpuWeight {
     }
 }
 
-/// A kept-index list in GPU memory (its host copy stays in [`crate::Indices`]).
-#[derive(Clone)]
+/// A kept-index list in GPU memory (its host copy stays in [`crate::Indices`]). Owned by
+/// its list alone: `clone` copies it on the GPU, so setting a clone leaves the original.
 pub(crate) struct GpuIndices {
     pub(crate) gpu: Arc<Gpu>,
     pub(crate) buffer: wgpu::Buffer,
@@ -107,5 +107,27 @@ impl GpuIndices {
         }
         let s = slot.as_ref().expect("set above");
         gpu.upload(&s.buffer, 0, bytemuck::cast_slice(indices))
+    }
+}
+
+impl Clone for GpuIndices {
+    /// A copy in a buffer of its own. Its size was accepted when this list was made; an
+    /// out-of-memory is reported by the device's next submission, as every asynchronous
+    /// wgpu error is.
+    fn clone(&self) -> Self {
+        let buffer = self
+            .gpu
+            .raw_storage_buffer("ecovla kept indices", 4 * self.capacity as u64);
+        let bytes = (4 * self.capacity as u64).max(4);
+        // Recording only fails when the batch cannot be submitted, which the next
+        // submission reports too.
+        let _ = self.gpu.record(None, |enc, _, _| {
+            enc.copy_buffer_to_buffer(&self.buffer, 0, &buffer, 0, bytes)
+        });
+        GpuIndices {
+            gpu: self.gpu.clone(),
+            buffer,
+            capacity: self.capacity,
+        }
     }
 }

@@ -268,3 +268,34 @@ fn an_adapter_name_that_matches_nothing_lists_what_was_found() {
         "{msg}"
     );
 }
+
+#[test]
+fn a_cloned_kept_list_is_a_copy_on_the_gpu_too() {
+    let Some(gpu) = gpu() else { return };
+    let (m, k, n) = (3, 5, 6);
+    let w = prepared(
+        Weight::linear(
+            "w",
+            Tensor::from_f32(vec![n, k], &values(n * k, 41)).unwrap(),
+        )
+        .unwrap(),
+        gpu,
+    );
+    let x = Tensor::from_f32(vec![m, k], &values(m * k, 42))
+        .unwrap()
+        .to_device(gpu)
+        .unwrap();
+    let run = |kept: &Indices| {
+        let mut y = Tensor::zeros(gpu, &[m, kept.len()]).unwrap();
+        ops::linear(gpu, x.view(), &w, None, Some(kept), y.view_mut()).unwrap();
+        y.to_f32_vec().unwrap()
+    };
+    let original = Indices::new(gpu, &[5, 0, 2]);
+    let want = run(&original);
+    // Setting a clone (as a pattern double buffer does) must not change the original's
+    // device copy.
+    let mut copy = original.clone();
+    copy.set(gpu, &[1, 3, 4]);
+    assert_eq!(run(&original), want);
+    assert_ne!(run(&copy), want);
+}
