@@ -10,8 +10,9 @@
 //! of ops runs on the GPU with no CPU round trip between them.
 //!
 //! **Uploads are ordered with the ops.** `Queue::write_buffer` would land before the whole
-//! pending batch, so host data goes into a staging buffer whose copy is recorded in the
-//! encoder, after the ops recorded before it.
+//! pending batch, so host data goes into staging memory (a reused belt of 4 MiB chunks; a
+//! buffer of its own for a larger upload) whose copy is recorded in the encoder, after the
+//! ops recorded before it.
 //!
 //! **Errors.** wgpu reports validation and out-of-memory errors asynchronously; they are
 //! caught here and returned as [`KernelError::Gpu`] by the next submission, never a panic.
@@ -69,7 +70,14 @@ struct Counters {
 struct Batch {
     encoder: Option<wgpu::CommandEncoder>,
     params: Vec<u8>,
+    /// Staging memory for uploads of up to [`BELT_CHUNK`] bytes, reused once the GPU has
+    /// read it (so a step's observation and small operands allocate nothing).
+    belt: wgpu::util::StagingBelt,
 }
+
+/// Bytes of one staging-belt chunk; larger uploads (weights, at load) get a staging buffer
+/// of their own, which is freed after its copy.
+const BELT_CHUNK: u64 = 4 << 20;
 
 impl Gpu {
     /// Opens the adapter `request` selects.
@@ -119,6 +127,7 @@ impl Gpu {
             usage: wgpu::BufferUsages::STORAGE,
             mapped_at_creation: false,
         });
+        let belt = wgpu::util::StagingBelt::new(device.clone(), BELT_CHUNK);
         Ok(Gpu {
             device,
             queue,
@@ -128,6 +137,7 @@ impl Gpu {
             batch: Mutex::new(Batch {
                 encoder: None,
                 params: Vec::with_capacity(PARAM_SLOT * PARAM_SLOTS),
+                belt,
             }),
             params,
             dummy,
@@ -216,7 +226,11 @@ impl Gpu {
                 self.queue.write_buffer(&self.params, 0, &batch.params);
                 batch.params.clear();
             }
+            batch.belt.finish();
             self.queue.submit([encoder.finish()]);
+            // The chunks come back for reuse when the GPU has copied from them (seen at the
+            // next poll of the device).
+            batch.belt.recall();
             self.counts.submissions.fetch_add(1, Ordering::Relaxed);
         }
     }
@@ -283,11 +297,34 @@ impl Gpu {
         if bytes.is_empty() {
             return Ok(());
         }
+        if !offset.is_multiple_of(4) {
+            return Err(KernelError::Gpu {
+                op: "upload",
+                detail: format!("offset {offset} is not a whole 4-byte word"),
+            });
+        }
         self.counts.uploads.fetch_add(1, Ordering::Relaxed);
         self.counts
             .upload_bytes
             .fetch_add(bytes.len() as u64, Ordering::Relaxed);
         let padded = (bytes.len() as u64).next_multiple_of(4);
+        if padded <= BELT_CHUNK {
+            let mut batch = self.lock_batch();
+            let Batch { encoder, belt, .. } = &mut *batch;
+            let encoder = encoder.get_or_insert_with(|| {
+                self.device
+                    .create_command_encoder(&wgpu::CommandEncoderDescriptor {
+                        label: Some("ecovla batch"),
+                    })
+            });
+            let size = wgpu::BufferSize::new(padded).expect("a non-empty upload");
+            let mut view = belt.write_buffer(encoder, dst, offset, size);
+            view.slice(..bytes.len()).copy_from_slice(bytes);
+            // A reused chunk holds old bytes: the padding to a whole word is zeroed.
+            let tail = padded as usize - bytes.len();
+            view.slice(bytes.len()..).copy_from_slice(&[0u8; 3][..tail]);
+            return Ok(());
+        }
         let staging = self.device.create_buffer(&wgpu::BufferDescriptor {
             label: Some("ecovla upload"),
             size: padded,
