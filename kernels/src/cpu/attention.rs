@@ -87,19 +87,19 @@ impl<'a> HeadLayout<'a> {
     }
 
     /// Original index of present query head `p`.
-    fn q_head(&self, p: usize) -> usize {
+    pub(crate) fn q_head(&self, p: usize) -> usize {
         self.q_heads.map_or(p, |h| h[p] as usize)
     }
 
     /// Position in the k/v buffers of the kv head that present query head `p` reads.
-    fn kv_slot(&self, p: usize) -> usize {
+    pub(crate) fn kv_slot(&self, p: usize) -> usize {
         match self.kv {
             KvHeads::SameAsQuery => p,
             KvHeads::All => self.q_head(p) / (self.n_q_heads / self.n_kv_heads),
         }
     }
 
-    fn validate(&self) -> Result<(), KernelError> {
+    pub(crate) fn validate(&self) -> Result<(), KernelError> {
         let shape = |detail: String| KernelError::Shape {
             op: "attention",
             detail,

@@ -11,8 +11,8 @@ use std::sync::Arc;
 
 use super::kernel::{Access, Kernel, KernelSpec, Params};
 use super::{channel_energy, Gpu, GpuIn, GpuOut, GpuTensor};
-use crate::cpu::attention::{AttentionParams, HeadLayout, KvHeads, Mask};
-use crate::error::{check_indices, check_len};
+use crate::cpu::attention::{AttentionParams, HeadLayout, Mask};
+use crate::error::check_len;
 use crate::KernelError;
 
 static ATTENTION: KernelSpec = KernelSpec {
@@ -95,7 +95,7 @@ impl GpuKv {
         sk: usize,
     ) -> Result<GpuKv, KernelError> {
         const OP: &str = "PackedKv::pack";
-        validate(&HeadLayout::dense(n_kv_heads, n_kv_heads, head_dim))?;
+        HeadLayout::dense(n_kv_heads, n_kv_heads, head_dim).validate()?;
         let stride = n_kv_heads * head_dim;
         check_len(OP, "k", sk * stride, k.len)?;
         check_len(OP, "v", sk * stride, v.len)?;
@@ -134,50 +134,6 @@ impl GpuKv {
             return Ok(());
         };
         Err(KernelError::Shape { op, detail })
-    }
-}
-
-/// The head-layout checks of the CPU kernel, with its errors.
-fn validate(layout: &HeadLayout<'_>) -> Result<(), KernelError> {
-    let shape = |detail: String| KernelError::Shape {
-        op: "attention",
-        detail,
-    };
-    if layout.n_q_heads == 0 || layout.n_kv_heads == 0 || layout.head_dim == 0 {
-        return Err(shape(format!(
-            "heads and head_dim must be positive (q {}, kv {}, d {})",
-            layout.n_q_heads, layout.n_kv_heads, layout.head_dim
-        )));
-    }
-    if !layout.n_q_heads.is_multiple_of(layout.n_kv_heads) {
-        return Err(shape(format!(
-            "{} query heads are not a multiple of {} kv heads",
-            layout.n_q_heads, layout.n_kv_heads
-        )));
-    }
-    if layout.kv == KvHeads::SameAsQuery && layout.n_kv_heads != layout.n_q_heads {
-        return Err(shape(format!(
-            "KvHeads::SameAsQuery needs MHA, got {} query and {} kv heads",
-            layout.n_q_heads, layout.n_kv_heads
-        )));
-    }
-    if let Some(h) = layout.q_heads {
-        check_indices("attention", h, layout.n_q_heads)?;
-        if h.windows(2).any(|w| w[0] >= w[1]) {
-            return Err(shape("q_heads must be strictly ascending".into()));
-        }
-    }
-    Ok(())
-}
-
-/// Position in the k/v buffers of the kv head present query head `p` reads.
-fn kv_slot(layout: &HeadLayout<'_>, p: usize) -> usize {
-    match layout.kv {
-        KvHeads::SameAsQuery => p,
-        KvHeads::All => {
-            let h = layout.q_heads.map_or(p, |h| h[p] as usize);
-            h / (layout.n_q_heads / layout.n_kv_heads)
-        }
     }
 }
 
@@ -273,7 +229,7 @@ pub(crate) fn attention(
     o: Operands<'_>,
 ) -> Result<(), KernelError> {
     let layout = &params.layout;
-    validate(layout)?;
+    layout.validate()?;
     if let Some(pre) = prefix {
         pre.check(op, gpu, layout)?;
     }
@@ -328,7 +284,7 @@ pub(crate) fn attention(
     };
 
     // The host side of the masks: kv slots of the present heads, key validity, groups.
-    let mut info: Vec<u32> = (0..n_q).map(|p| kv_slot(layout, p) as u32).collect();
+    let mut info: Vec<u32> = (0..n_q).map(|p| layout.kv_slot(p) as u32).collect();
     let valid_off = info.len();
     if let Some(kv) = params.key_valid {
         info.extend(kv.iter().map(|&b| u32::from(b)));
