@@ -20,6 +20,10 @@ pub(crate) enum Access {
     ReadWrite,
 }
 
+/// The stored-dtype decoding every kernel may call (`shaders/stored.wgsl`), prepended to
+/// each source.
+const STORED: &str = include_str!("shaders/stored.wgsl");
+
 pub(crate) struct KernelSpec {
     pub(crate) name: &'static str,
     pub(crate) source: &'static str,
@@ -72,7 +76,7 @@ impl Kernel {
             bind_group_layouts: &[Some(&layout)],
             immediate_size: 0,
         });
-        let source = format!("{variant}\n{}", spec.source);
+        let source = format!("{variant}\n{STORED}\n{}", spec.source);
         let module = device.create_shader_module(wgpu::ShaderModuleDescriptor {
             label: Some(spec.name),
             source: wgpu::ShaderSource::Wgsl(source.into()),

@@ -21,30 +21,12 @@ struct Params {
 @group(0) @binding(4) var<storage, read> kept: array<u32>;
 @group(0) @binding(5) var<storage, read_write> h: array<f32>;
 
-fn half_bits(word: u32, i: u32) -> u32 {
-    return select(word & 0xffffu, word >> 16u, (i & 1u) == 1u);
-}
-
 fn load_gate(i: u32) -> f32 {
-    if (W_DTYPE == 0u) {
-        return bitcast<f32>(wg_[i]);
-    }
-    let bits = half_bits(wg_[i >> 1u], i);
-    if (W_DTYPE == 1u) {
-        return bitcast<f32>(bits << 16u);
-    }
-    return unpack2x16float(bits).x;
+    return decode(wg_[stored_word(i, W_DTYPE)], i, W_DTYPE);
 }
 
 fn load_up(i: u32) -> f32 {
-    if (W_DTYPE == 0u) {
-        return bitcast<f32>(wu[i]);
-    }
-    let bits = half_bits(wu[i >> 1u], i);
-    if (W_DTYPE == 1u) {
-        return bitcast<f32>(bits << 16u);
-    }
-    return unpack2x16float(bits).x;
+    return decode(wu[stored_word(i, W_DTYPE)], i, W_DTYPE);
 }
 
 fn act(v: f32) -> f32 {

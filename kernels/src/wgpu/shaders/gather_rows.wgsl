@@ -23,15 +23,7 @@ struct Params {
 @group(0) @binding(3) var<storage, read_write> out: array<f32>;
 
 fn load(i: u32) -> f32 {
-    if (SRC_DTYPE == 0u) {
-        return bitcast<f32>(src[i]);
-    }
-    let word = src[i >> 1u];
-    let bits = select(word & 0xffffu, word >> 16u, (i & 1u) == 1u);
-    if (SRC_DTYPE == 1u) {
-        return bitcast<f32>(bits << 16u);
-    }
-    return unpack2x16float(bits).x;
+    return decode(src[stored_word(i, SRC_DTYPE)], i, SRC_DTYPE);
 }
 
 @compute @workgroup_size(256)

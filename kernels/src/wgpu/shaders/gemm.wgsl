@@ -29,15 +29,7 @@ struct Params {
 @group(0) @binding(5) var<storage, read_write> y: array<f32>;
 
 fn load_w(i: u32) -> f32 {
-    if (W_DTYPE == 0u) {
-        return bitcast<f32>(w[i]);
-    }
-    let word = w[i >> 1u];
-    let bits = select(word & 0xffffu, word >> 16u, (i & 1u) == 1u);
-    if (W_DTYPE == 1u) {
-        return bitcast<f32>(bits << 16u);
-    }
-    return unpack2x16float(bits).x;
+    return decode(w[stored_word(i, W_DTYPE)], i, W_DTYPE);
 }
 
 const BM: u32 = 64u;

@@ -31,29 +31,12 @@ const WG: u32 = 256u;
 
 var<workgroup> partial: array<f32, 256>;
 
-fn decode(buf_word: u32, i: u32, dtype: u32) -> f32 {
-    if (dtype == 0u) {
-        return bitcast<f32>(buf_word);
-    }
-    let bits = select(buf_word & 0xffffu, buf_word >> 16u, (i & 1u) == 1u);
-    if (dtype == 1u) {
-        return bitcast<f32>(bits << 16u);
-    }
-    return unpack2x16float(bits).x;
-}
-
 fn load_gain(i: u32) -> f32 {
-    if (G_DTYPE == 0u) {
-        return bitcast<f32>(gain[i]);
-    }
-    return decode(gain[i >> 1u], i, G_DTYPE);
+    return decode(gain[stored_word(i, G_DTYPE)], i, G_DTYPE);
 }
 
 fn load_bias(i: u32) -> f32 {
-    if (B_DTYPE == 0u) {
-        return bitcast<f32>(bias[i]);
-    }
-    return decode(bias[i >> 1u], i, B_DTYPE);
+    return decode(bias[stored_word(i, B_DTYPE)], i, B_DTYPE);
 }
 
 // The sum of every thread's `v` (all threads call it; every thread gets the result).

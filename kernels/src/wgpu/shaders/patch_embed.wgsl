@@ -29,29 +29,12 @@ struct Params {
 @group(0) @binding(3) var<storage, read> bias: array<u32>;
 @group(0) @binding(4) var<storage, read_write> y: array<f32>;
 
-fn decode(word: u32, i: u32, dtype: u32) -> f32 {
-    if (dtype == 0u) {
-        return bitcast<f32>(word);
-    }
-    let bits = select(word & 0xffffu, word >> 16u, (i & 1u) == 1u);
-    if (dtype == 1u) {
-        return bitcast<f32>(bits << 16u);
-    }
-    return unpack2x16float(bits).x;
-}
-
 fn load_w(i: u32) -> f32 {
-    if (W_DTYPE == 0u) {
-        return bitcast<f32>(w[i]);
-    }
-    return decode(w[i >> 1u], i, W_DTYPE);
+    return decode(w[stored_word(i, W_DTYPE)], i, W_DTYPE);
 }
 
 fn load_bias(i: u32) -> f32 {
-    if (B_DTYPE == 0u) {
-        return bitcast<f32>(bias[i]);
-    }
-    return decode(bias[i >> 1u], i, B_DTYPE);
+    return decode(bias[stored_word(i, B_DTYPE)], i, B_DTYPE);
 }
 
 // Element t of patch `n`'s flattened C × p × p window.
