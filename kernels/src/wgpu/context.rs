@@ -33,6 +33,9 @@ pub(crate) struct Gpu {
     pub(crate) queue: wgpu::Queue,
     pub(crate) entry: AdapterEntry,
     pub(crate) limits: wgpu::Limits,
+    /// Whether the device was opened with subgroup operations (`entry.subgroups`), and
+    /// whether kernels may use them (`ECOVLA_WGPU_SUBGROUPS=0` turns them off, to compare).
+    pub(crate) subgroups: bool,
     kernels: Mutex<HashMap<(&'static str, String), Arc<Kernel>>>,
     batch: Mutex<Batch>,
     params: wgpu::Buffer,
@@ -99,7 +102,8 @@ impl Gpu {
         };
         let (device, queue) = pollster::block_on(chosen.request_device(&wgpu::DeviceDescriptor {
             label: Some("ecovla"),
-            required_features: wgpu::Features::empty(),
+            // Subgroup operations where the adapter has them (the GEMM's subgroup path).
+            required_features: chosen.features() & wgpu::Features::SUBGROUP,
             required_limits: limits.clone(),
             experimental_features: wgpu::ExperimentalFeatures::disabled(),
             memory_hints: wgpu::MemoryHints::Performance,
@@ -128,11 +132,14 @@ impl Gpu {
             mapped_at_creation: false,
         });
         let belt = wgpu::util::StagingBelt::new(device.clone(), BELT_CHUNK);
+        let subgroups = entry.subgroups
+            && std::env::var("ECOVLA_WGPU_SUBGROUPS").map_or(true, |v| v != "0");
         Ok(Gpu {
             device,
             queue,
             entry,
             limits,
+            subgroups,
             kernels: Mutex::new(HashMap::new()),
             batch: Mutex::new(Batch {
                 encoder: None,
