@@ -1,7 +1,8 @@
 //! Every seed adapter's built-in demo model on a GPU (`device = "wgpu"`) against the CPU:
 //! the same config, the same synthetic episode, with EAP pruning — the same dense/sparse
-//! step sequence and pruning patterns, actions within 1e-4, and no read-back to the host
-//! between layers on a step that does not trigger.
+//! step sequence and pruning patterns, actions within 1e-4, no read-back to the host
+//! between layers on a step that does not trigger, and no buffer created once a kind of
+//! step has run twice (the buffer pool serves them all).
 //!
 //! They run on the adapter wgpu picks (lavapipe on a machine without a GPU). Where wgpu
 //! finds none the tests say so on stderr and return, unless `ECOVLA_REQUIRE_WGPU` is set
@@ -65,6 +66,7 @@ fn assert_parity(adapter: &str, build: Build, read_backs: u64) {
     let e = episode(cpu.summary().dim("cameras").unwrap_or(2));
     let mut worst = 0.0f32;
     let mut sparse = 0;
+    let mut seen: Vec<(PassMode, bool)> = Vec::new();
     for t in 0..e.len() {
         let frame = e.frame(t);
         let a = cpu.step(&frame).unwrap();
@@ -72,7 +74,7 @@ fn assert_parity(adapter: &str, build: Build, read_backs: u64) {
         let b = gpu.step(&frame).unwrap();
         let after = device.transfer_counts().unwrap();
         eprintln!(
-            "{adapter} step {t} ({:?}{}): {} dispatches, {} submissions, {} uploads ({} B), {} downloads ({} B)",
+            "{adapter} step {t} ({:?}{}): {} dispatches, {} submissions, {} uploads ({} B), {} downloads ({} B), {} buffers and {} bind groups created",
             b.report.mode,
             if b.report.triggered { ", triggered" } else { "" },
             after.dispatches - before.dispatches,
@@ -81,7 +83,18 @@ fn assert_parity(adapter: &str, build: Build, read_backs: u64) {
             after.upload_bytes - before.upload_bytes,
             after.downloads - before.downloads,
             after.download_bytes - before.download_bytes,
+            after.buffers_created - before.buffers_created,
+            after.bind_groups_created - before.bind_groups_created,
         );
+        let kind = (b.report.mode, b.report.triggered);
+        if seen.iter().filter(|&&k| k == kind).count() >= 2 {
+            assert_eq!(
+                after.buffers_created - before.buffers_created,
+                0,
+                "{adapter}: step {t} ({kind:?}, run twice before) created GPU buffers"
+            );
+        }
+        seen.push(kind);
         if !b.report.triggered {
             assert!(
                 after.downloads - before.downloads <= read_backs,

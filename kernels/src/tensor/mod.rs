@@ -209,12 +209,16 @@ impl Tensor {
                 self.storage = Storage::F32(v);
             }
             (Backend::Wgpu(g), _) => {
-                let mut t = match &self.storage {
-                    Storage::F32(v) => GpuTensor::from_host(g, v),
-                    _ => GpuTensor::zeros(g, 0),
+                let t = match &self.storage {
+                    Storage::F32(v) if !v.is_empty() => {
+                        GpuTensor::from_host(g, v).and_then(|mut t| {
+                            t.resize(n)?;
+                            Ok(t)
+                        })
+                    }
+                    _ => GpuTensor::zeros(g, n),
                 }
                 .map_err(|e| device_error("Tensor::resize", e))?;
-                t.resize(n).map_err(|e| device_error("Tensor::resize", e))?;
                 self.storage = Storage::Gpu(t);
             }
         }

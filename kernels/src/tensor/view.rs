@@ -272,11 +272,7 @@ impl View<'_> {
             if let Storage::Gpu(g) = t.storage() {
                 same_gpu(g, gpu, op, operand)?;
                 check_range(op, operand, self.offset, len, g.len)?;
-                return Ok(GpuIn {
-                    buffer: g.buffer.clone(),
-                    offset: self.offset,
-                    len,
-                });
+                return Ok(GpuIn::region(&g.buffer, self.offset, len));
             }
         }
         GpuIn::upload(gpu, self.host_f32(op, operand)?)

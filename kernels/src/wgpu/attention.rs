@@ -296,7 +296,8 @@ pub(crate) fn attention(
         kg_off = info.len();
         info.extend_from_slice(k_groups);
     }
-    let info = GpuIn::upload(gpu, bytemuck::cast_slice(&info))?;
+    // The same for every step of a pattern: uploaded once, then shared.
+    let info = GpuIn::region(&gpu.constant_table(&info)?, 0, info.len());
     // Keys `j ≤ offset + i` with `j < sk`: an offset past `sk` admits every key.
     let causal = match params.mask {
         Mask::Causal { offset } => offset.min(sk),

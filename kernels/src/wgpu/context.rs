@@ -22,7 +22,9 @@ use std::sync::atomic::{AtomicU64, Ordering};
 use std::sync::{Arc, Mutex, MutexGuard};
 
 use super::adapter::{self, AdapterEntry, AdapterRequest};
+use super::bind_groups::BindGroupCache;
 use super::kernel::{Kernel, KernelSpec, Params, PARAM_SLOT};
+use super::pool::{BufferKind, BufferPool, PooledBuffer};
 use crate::KernelError;
 
 /// Dispatches per batch before it is submitted.
@@ -39,6 +41,9 @@ pub(crate) struct Gpu {
     kernels: Mutex<HashMap<(&'static str, String), Arc<Kernel>>>,
     batch: Mutex<Batch>,
     params: wgpu::Buffer,
+    pool: Arc<BufferPool>,
+    bind_groups: Arc<BindGroupCache>,
+    constants: Mutex<Constants>,
     /// A 16-byte buffer bound where a kernel's optional operand is absent.
     pub(crate) dummy: wgpu::Buffer,
     error: Arc<Mutex<Option<String>>>,
@@ -58,6 +63,10 @@ pub struct TransferCounts {
     /// GPU → host read-backs (each one waits for the GPU), and their bytes.
     pub downloads: u64,
     pub download_bytes: u64,
+    /// GPU buffers created (weights at load, pooled buffers until the pool has them all).
+    pub buffers_created: u64,
+    /// Bind groups created (one per new combination of a kernel and its buffers).
+    pub bind_groups_created: u64,
 }
 
 #[derive(Default)]
@@ -68,7 +77,18 @@ struct Counters {
     upload_bytes: AtomicU64,
     downloads: AtomicU64,
     download_bytes: AtomicU64,
+    dedicated_buffers: AtomicU64,
 }
+
+/// Read-only `u32` tables (an attention head map, gather row ids) by content, uploaded once
+/// and shared by every op that passes the same table. Emptied past [`CONSTANT_LIMIT`]
+/// tables.
+#[derive(Default)]
+struct Constants {
+    map: HashMap<Vec<u32>, wgpu::Buffer>,
+}
+
+const CONSTANT_LIMIT: usize = 4096;
 
 struct Batch {
     encoder: Option<wgpu::CommandEncoder>,
@@ -132,8 +152,14 @@ impl Gpu {
             mapped_at_creation: false,
         });
         let belt = wgpu::util::StagingBelt::new(device.clone(), BELT_CHUNK);
-        let subgroups = entry.subgroups
-            && std::env::var("ECOVLA_WGPU_SUBGROUPS").map_or(true, |v| v != "0");
+        let bind_groups = Arc::new(BindGroupCache::default());
+        let pool = Arc::new(BufferPool::new(
+            device.clone(),
+            limits.max_storage_buffer_binding_size,
+            bind_groups.clone(),
+        ));
+        let subgroups =
+            entry.subgroups && std::env::var("ECOVLA_WGPU_SUBGROUPS").map_or(true, |v| v != "0");
         Ok(Gpu {
             device,
             queue,
@@ -147,6 +173,9 @@ impl Gpu {
                 belt,
             }),
             params,
+            pool,
+            bind_groups,
+            constants: Mutex::new(Constants::default()),
             dummy,
             error,
             counts: Counters::default(),
@@ -163,6 +192,8 @@ impl Gpu {
             upload_bytes: get(&c.upload_bytes),
             downloads: get(&c.downloads),
             download_bytes: get(&c.download_bytes),
+            buffers_created: get(&c.dedicated_buffers) + self.pool.created(),
+            bind_groups_created: self.bind_groups.created(),
         }
     }
 
@@ -261,13 +292,9 @@ impl Gpu {
         }
     }
 
-    /// A zero-filled storage buffer of `bytes` (at least 16), usable as an op's operand,
-    /// copy source and copy target.
-    pub(crate) fn storage_buffer(
-        &self,
-        label: &str,
-        bytes: u64,
-    ) -> Result<wgpu::Buffer, KernelError> {
+    /// The size check every storage buffer passes: kernels bind whole buffers, so none may
+    /// exceed the adapter's largest storage binding.
+    fn check_binding(&self, label: &str, bytes: u64) -> Result<(), KernelError> {
         let size = bytes.max(16).next_multiple_of(4);
         if size > self.limits.max_storage_buffer_binding_size {
             return Err(KernelError::Gpu {
@@ -278,11 +305,57 @@ impl Gpu {
                 ),
             });
         }
-        Ok(self.raw_storage_buffer(label, size))
+        Ok(())
     }
 
-    /// [`Gpu::storage_buffer`] without the size check (a size accepted before).
-    pub(crate) fn raw_storage_buffer(&self, label: &str, bytes: u64) -> wgpu::Buffer {
+    /// A zero-filled storage buffer of at least `bytes` from the pool, usable as an op's
+    /// operand, copy source and copy target; handed back to the pool when dropped.
+    pub(crate) fn storage_buffer(
+        &self,
+        label: &str,
+        bytes: u64,
+    ) -> Result<PooledBuffer, KernelError> {
+        self.check_binding(label, bytes)?;
+        let (buffer, fresh) = self.pool.take(BufferKind::Storage, label, bytes);
+        if !fresh {
+            self.record(None, |enc, _, _| enc.clear_buffer(&buffer, 0, None))?;
+        }
+        Ok(buffer)
+    }
+
+    /// A pooled storage buffer of a size accepted before, holding whatever its last user
+    /// left (the caller overwrites what it reads).
+    pub(crate) fn pooled_buffer(&self, label: &str, bytes: u64) -> PooledBuffer {
+        self.pool.take(BufferKind::Storage, label, bytes).0
+    }
+
+    /// [`Gpu::pooled_buffer`] with the size check.
+    pub(crate) fn checked_pooled_buffer(
+        &self,
+        label: &str,
+        bytes: u64,
+    ) -> Result<PooledBuffer, KernelError> {
+        self.check_binding(label, bytes)?;
+        Ok(self.pooled_buffer(label, bytes))
+    }
+
+    /// A zero-filled storage buffer of exactly `bytes` (at least 16), not pooled: for what
+    /// lives as long as a model (weights, tables, kept lists). Its owner calls
+    /// [`Gpu::retire`] when it drops it.
+    pub(crate) fn dedicated_buffer(
+        &self,
+        label: &str,
+        bytes: u64,
+    ) -> Result<wgpu::Buffer, KernelError> {
+        self.check_binding(label, bytes)?;
+        Ok(self.raw_dedicated_buffer(label, bytes))
+    }
+
+    /// [`Gpu::dedicated_buffer`] without the size check (a size accepted before).
+    pub(crate) fn raw_dedicated_buffer(&self, label: &str, bytes: u64) -> wgpu::Buffer {
+        self.counts
+            .dedicated_buffers
+            .fetch_add(1, Ordering::Relaxed);
         self.device.create_buffer(&wgpu::BufferDescriptor {
             label: Some(label),
             size: bytes.max(16).next_multiple_of(4),
@@ -291,6 +364,36 @@ impl Gpu {
                 | wgpu::BufferUsages::COPY_DST,
             mapped_at_creation: false,
         })
+    }
+
+    /// Bind groups in the cache (tests).
+    #[cfg(test)]
+    pub(crate) fn cached_bind_groups(&self) -> usize {
+        self.bind_groups.len()
+    }
+
+    /// Says that a dedicated buffer is being dropped, so no cached bind group keeps it.
+    pub(crate) fn retire(&self, buffer: &wgpu::Buffer) {
+        self.bind_groups.forget(buffer);
+    }
+
+    /// The device copy of the read-only table `data`, uploaded on first use (ordered before
+    /// the work recorded after this call) and shared by every later call with the same
+    /// contents.
+    pub(crate) fn constant_table(&self, data: &[u32]) -> Result<wgpu::Buffer, KernelError> {
+        let mut constants = self.constants.lock().unwrap_or_else(|p| p.into_inner());
+        if let Some(b) = constants.map.get(data) {
+            return Ok(b.clone());
+        }
+        if constants.map.len() >= CONSTANT_LIMIT {
+            for buffer in std::mem::take(&mut constants.map).into_values() {
+                self.retire(&buffer);
+            }
+        }
+        let buffer = self.dedicated_buffer("ecovla table", 4 * data.len() as u64)?;
+        self.upload(&buffer, 0, bytemuck::cast_slice(data))?;
+        constants.map.insert(data.to_vec(), buffer.clone());
+        Ok(buffer)
     }
 
     /// Records a copy of `bytes` into `dst` at `offset` (both multiples of 4), ordered after
@@ -370,12 +473,9 @@ impl Gpu {
         self.counts
             .download_bytes
             .fetch_add(bytes, Ordering::Relaxed);
-        let staging = self.device.create_buffer(&wgpu::BufferDescriptor {
-            label: Some("ecovla download"),
-            size: bytes,
-            usage: wgpu::BufferUsages::COPY_DST | wgpu::BufferUsages::MAP_READ,
-            mapped_at_creation: false,
-        });
+        let (staging, _) = self
+            .pool
+            .take(BufferKind::ReadBack, "ecovla download", bytes);
         self.record(None, |enc, _, _| {
             enc.copy_buffer_to_buffer(src, offset, &staging, 0, bytes)
         })?;
@@ -395,7 +495,7 @@ impl Gpu {
                 detail: e.to_string(),
             })?;
         let out = staging
-            .slice(..)
+            .slice(..bytes)
             .get_mapped_range()
             .map_err(|e| KernelError::Gpu {
                 op: "download",
@@ -408,6 +508,33 @@ impl Gpu {
 }
 
 impl Gpu {
+    /// The bind group of `kernel` over the parameter arena and `buffers`, made once per
+    /// combination.
+    fn bind_group(&self, kernel: &Kernel, buffers: &[&wgpu::Buffer]) -> wgpu::BindGroup {
+        let address = kernel as *const Kernel as usize;
+        self.bind_groups.get_or_make(address, buffers, || {
+            let mut entries = vec![wgpu::BindGroupEntry {
+                binding: 0,
+                resource: wgpu::BindingResource::Buffer(wgpu::BufferBinding {
+                    buffer: &self.params,
+                    offset: 0,
+                    size: wgpu::BufferSize::new(PARAM_SLOT as u64),
+                }),
+            }];
+            for (i, b) in buffers.iter().enumerate() {
+                entries.push(wgpu::BindGroupEntry {
+                    binding: i as u32 + 1,
+                    resource: b.as_entire_binding(),
+                });
+            }
+            self.device.create_bind_group(&wgpu::BindGroupDescriptor {
+                label: Some(kernel.name),
+                layout: &kernel.layout,
+                entries: &entries,
+            })
+        })
+    }
+
     /// Records one dispatch of `kernel` over `groups` workgroups, with `buffers` bound in
     /// the kernel's order.
     pub(crate) fn dispatch(
@@ -435,26 +562,8 @@ impl Gpu {
         if groups.contains(&0) {
             return Ok(());
         }
-        self.record(Some(params.bytes()), |encoder, arena, offset| {
-            let mut entries = vec![wgpu::BindGroupEntry {
-                binding: 0,
-                resource: wgpu::BindingResource::Buffer(wgpu::BufferBinding {
-                    buffer: arena,
-                    offset: 0,
-                    size: wgpu::BufferSize::new(PARAM_SLOT as u64),
-                }),
-            }];
-            for (i, b) in buffers.iter().enumerate() {
-                entries.push(wgpu::BindGroupEntry {
-                    binding: i as u32 + 1,
-                    resource: b.as_entire_binding(),
-                });
-            }
-            let group = self.device.create_bind_group(&wgpu::BindGroupDescriptor {
-                label: Some(kernel.name),
-                layout: &kernel.layout,
-                entries: &entries,
-            });
+        let group = self.bind_group(kernel, buffers);
+        self.record(Some(params.bytes()), |encoder, _, offset| {
             let mut pass = encoder.begin_compute_pass(&wgpu::ComputePassDescriptor {
                 label: Some(kernel.name),
                 timestamp_writes: None,

@@ -237,7 +237,8 @@ fn gather(
     if total == 0 {
         return Ok(());
     }
-    let ids_buf = gpu.storage_buffer("ecovla row ids", 4 * ids.len() as u64)?;
+    // Row ids change per step (token ids, kept tokens): uploaded per call, pooled.
+    let ids_buf = gpu.checked_pooled_buffer("ecovla row ids", 4 * ids.len() as u64)?;
     gpu.upload(&ids_buf, 0, bytemuck::cast_slice(ids))?;
     let variant = format!(
         "const SRC_DTYPE: u32 = {src_dtype}u;\nconst HAS_SCALE: bool = {};\n",

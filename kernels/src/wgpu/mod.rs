@@ -17,12 +17,14 @@
 
 pub mod adapter;
 pub(crate) mod attention;
+mod bind_groups;
 mod context;
 pub(crate) mod elementwise;
 mod gemm;
 mod kernel;
 pub(crate) mod norm;
 pub(crate) mod patch;
+mod pool;
 mod reduce;
 pub(crate) mod rope;
 mod tensor;
@@ -55,12 +57,12 @@ impl GpuWeight {
         bytes: &[u8],
         dtype: FloatDType,
     ) -> Result<GpuWeight, KernelError> {
-        let buffer =
-            gpu.storage_buffer(name, bytes.len() as u64)
-                .map_err(|e| KernelError::Weight {
-                    name: name.to_string(),
-                    detail: e.to_string(),
-                })?;
+        let buffer = gpu
+            .dedicated_buffer(name, bytes.len() as u64)
+            .map_err(|e| KernelError::Weight {
+                name: name.to_string(),
+                detail: e.to_string(),
+            })?;
         gpu.upload(&buffer, 0, bytes)?;
         Ok(GpuWeight {
             gpu: gpu.clone(),
@@ -101,12 +103,24 @@ impl GpuIndices {
         if !reusable {
             *slot = Some(GpuIndices {
                 gpu: gpu.clone(),
-                buffer: gpu.storage_buffer("ecovla kept indices", 4 * indices.len() as u64)?,
+                buffer: gpu.dedicated_buffer("ecovla kept indices", 4 * indices.len() as u64)?,
                 capacity: indices.len(),
             });
         }
         let s = slot.as_ref().expect("set above");
         gpu.upload(&s.buffer, 0, bytemuck::cast_slice(indices))
+    }
+}
+
+impl Drop for GpuWeight {
+    fn drop(&mut self) {
+        self.gpu.retire(&self.buffer);
+    }
+}
+
+impl Drop for GpuIndices {
+    fn drop(&mut self) {
+        self.gpu.retire(&self.buffer);
     }
 }
 
@@ -117,7 +131,7 @@ impl Clone for GpuIndices {
     fn clone(&self) -> Self {
         let buffer = self
             .gpu
-            .raw_storage_buffer("ecovla kept indices", 4 * self.capacity as u64);
+            .raw_dedicated_buffer("ecovla kept indices", 4 * self.capacity as u64);
         let bytes = (4 * self.capacity as u64).max(4);
         // Recording only fails when the batch cannot be submitted, which the next
         // submission reports too.

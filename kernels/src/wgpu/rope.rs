@@ -4,6 +4,7 @@ use std::sync::Arc;
 
 use super::kernel::{Access, KernelSpec, Params};
 use super::norm::flat_grid;
+use super::pool::PooledBuffer;
 use super::{Gpu, GpuOut};
 use crate::cpu::rope::RopeTable;
 use crate::error::check_len;
@@ -15,11 +16,12 @@ static ROPE: KernelSpec = KernelSpec {
     buffers: &[Access::ReadWrite, Access::Read],
 };
 
-/// A [`RopeTable`] uploaded once: `positions × half` cos values, then as many sin values.
+/// A [`RopeTable`] uploaded once: `positions × half` cos values, then as many sin values,
+/// in a pooled buffer (a model that builds its table per step allocates nothing).
 #[derive(Clone)]
 pub(crate) struct GpuRopeTable {
     pub(crate) gpu: Arc<Gpu>,
-    buffer: wgpu::Buffer,
+    buffer: Arc<PooledBuffer>,
     positions: usize,
     half: usize,
 }
@@ -48,7 +50,7 @@ impl GpuRopeTable {
         gpu.upload(&buffer, 0, bytemuck::cast_slice(&data))?;
         Ok(GpuRopeTable {
             gpu: gpu.clone(),
-            buffer,
+            buffer: Arc::new(buffer),
             positions,
             half,
         })

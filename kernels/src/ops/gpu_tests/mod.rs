@@ -73,6 +73,7 @@ pub(super) fn assert_close(got: &[f32], want: &[f32], tol: f32, what: &str) {
 mod attention;
 mod elementwise;
 mod gemm;
+mod memory;
 mod norm;
 mod patch;
 mod rope;
