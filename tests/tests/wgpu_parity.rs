@@ -55,8 +55,10 @@ fn episode(cameras: usize) -> SyntheticEpisode {
 
 /// `read_backs`: the GPU → host reads a step that does not trigger may make: the trigger's
 /// token similarity and the action chunk, in the adapter's few reads (CogACT also reads its
-/// sampling trajectory, which `ecovla forward` dumps) — none between layers. The bounds
-/// are what the adapters do today; a new read-back in a step fails here.
+/// sampling trajectory, which `ecovla forward` dumps) — none between layers. A step that
+/// triggers reads once more: every block's channel energies, accumulated on the device, in
+/// one read. The bounds are what the adapters do today; a new read-back in a step fails
+/// here.
 fn assert_parity(adapter: &str, build: Build, read_backs: u64) {
     let on_gpu = config(adapter, "wgpu");
     let Some(device) = gpu(&on_gpu) else { return };
@@ -95,13 +97,12 @@ fn assert_parity(adapter: &str, build: Build, read_backs: u64) {
             );
         }
         seen.push(kind);
-        if !b.report.triggered {
-            assert!(
-                after.downloads - before.downloads <= read_backs,
-                "{adapter}: step {t} read back {} times (at most {read_backs})",
-                after.downloads - before.downloads
-            );
-        }
+        let allowed = read_backs + u64::from(b.report.triggered);
+        assert!(
+            after.downloads - before.downloads <= allowed,
+            "{adapter}: step {t} read back {} times (at most {allowed})",
+            after.downloads - before.downloads
+        );
         assert_eq!(
             a.report.mode, b.report.mode,
             "{adapter}: pass mode at step {t}"

@@ -4,7 +4,7 @@
 //! buffers are sized once from the block structures; updating them never allocates, so
 //! they can travel between the inference stream and the pruning stream by move.
 
-use ecovla_kernels::ViewMut;
+use ecovla_kernels::{Device, Tensor, TensorError, ViewMut};
 
 use super::temporal::GroupStructure;
 
@@ -82,16 +82,78 @@ impl PruningPattern {
 
 /// Per-block channel energies `ε_k = Σ_j X_int[j,k]²` accumulated by a dense pass
 /// (MLP: down_proj input channels; attention: o_proj input channels, heads × head_dim).
-#[derive(Debug, Clone, PartialEq)]
+///
+/// The pruning stream reads them on the CPU. A set made [`EnergySet::on`] a GPU has the
+/// pass accumulate in device memory instead — every block's channels end to end in one
+/// tensor — and [`EnergySet::read_back`] brings them all up in one read after the pass,
+/// rather than a read per block.
+#[derive(Debug, Clone)]
 pub struct EnergySet {
     energies: Vec<Vec<f32>>,
+    device: Option<DeviceEnergies>,
+}
+
+/// The device accumulator, `[channels of every block × 1]`: block `b` is rows
+/// `offsets[b]..offsets[b + 1]`; `pending`
+/// says a pass may have written it since the last read-back.
+#[derive(Debug, Clone)]
+struct DeviceEnergies {
+    device: Device,
+    sums: Tensor,
+    offsets: Vec<usize>,
+    pending: bool,
+}
+
+impl PartialEq for EnergySet {
+    /// The energies (wherever they were accumulated).
+    fn eq(&self, other: &Self) -> bool {
+        self.energies == other.energies
+    }
 }
 
 impl EnergySet {
     pub fn new(structures: &[GroupStructure]) -> Self {
         Self {
             energies: structures.iter().map(|s| vec![0.0; s.channels()]).collect(),
+            device: None,
         }
+    }
+
+    /// A set that a pass on `device` accumulates into where it runs: host memory for the
+    /// CPU, device memory (read back by [`EnergySet::read_back`]) for a GPU.
+    pub fn on(device: &Device, structures: &[GroupStructure]) -> Result<Self, TensorError> {
+        let mut set = Self::new(structures);
+        if device.gpu_adapter().is_some() {
+            let mut offsets = vec![0];
+            for e in &set.energies {
+                offsets.push(offsets.last().copied().unwrap_or(0) + e.len());
+            }
+            let total = offsets.last().copied().unwrap_or(0);
+            set.device = Some(DeviceEnergies {
+                device: device.clone(),
+                sums: Tensor::zeros(device, &[total, 1])?,
+                offsets,
+                pending: false,
+            });
+        }
+        Ok(set)
+    }
+
+    /// Brings what a pass accumulated on the device into the host energies (one read; none
+    /// for a host set or when no pass ran since the last read-back).
+    pub fn read_back(&mut self) -> Result<(), TensorError> {
+        let Some(d) = &mut self.device else {
+            return Ok(());
+        };
+        if !d.pending {
+            return Ok(());
+        }
+        let all = d.sums.to_f32_vec()?;
+        for (b, e) in self.energies.iter_mut().enumerate() {
+            e.copy_from_slice(&all[d.offsets[b]..d.offsets[b + 1]]);
+        }
+        d.pending = false;
+        Ok(())
     }
 
     pub fn blocks(&self) -> usize {
@@ -99,6 +161,10 @@ impl EnergySet {
     }
 
     pub fn block(&self, b: usize) -> &[f32] {
+        debug_assert!(
+            !self.device.as_ref().is_some_and(|d| d.pending),
+            "energies read before EnergySet::read_back"
+        );
         &self.energies[b]
     }
 
@@ -107,19 +173,36 @@ impl EnergySet {
         &mut self.energies[b]
     }
 
-    /// [`EnergySet::block_mut`] as the output an op accumulates into (one row of the
-    /// block's channels, in host memory: the pruning stream reads it on the CPU).
+    /// [`EnergySet::block_mut`] as the output an op accumulates into: one row of the
+    /// block's channels, in host memory, or for a set made on a GPU its range of the
+    /// device accumulator.
     pub fn view_mut(&mut self, b: usize) -> ViewMut<'_> {
+        if let Some(d) = &mut self.device {
+            d.pending = true;
+            let range = d.offsets[b]..d.offsets[b + 1];
+            return d
+                .sums
+                .rows_mut(range)
+                .expect("the block's range of the accumulator");
+        }
         let e = &mut self.energies[b];
         let cols = e.len().max(1);
         ViewMut::host(e, cols).expect("one row of the block's channels")
     }
 
-    /// Zeroes every block (before a dense pass accumulates).
-    pub fn clear(&mut self) {
+    /// Zeroes every block (before a dense pass accumulates); on a GPU the accumulator is
+    /// cleared on the device.
+    pub fn clear(&mut self) -> Result<(), TensorError> {
         for e in &mut self.energies {
             e.fill(0.0);
         }
+        if let Some(d) = &mut self.device {
+            let total = d.offsets.last().copied().unwrap_or(0);
+            d.sums.resize(&d.device, &[0, 1])?;
+            d.sums.resize(&d.device, &[total, 1])?;
+            d.pending = false;
+        }
+        Ok(())
     }
 
     /// Adds `other` into `self` (calibration sums over frames).
@@ -184,7 +267,7 @@ mod tests {
         sum.accumulate(&e);
         sum.scale(0.5);
         assert_eq!(sum.block(1)[3], 2.0);
-        e.clear();
+        e.clear().unwrap();
         assert_eq!(e.block(1)[3], 0.0);
     }
 }

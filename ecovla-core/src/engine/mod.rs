@@ -141,7 +141,7 @@ impl<B: Backbone, E: ActionExpert<Input = B::Output>> EcoPolicy<B, E> {
                 }
                 None => Strategy::Wanda {
                     ready: false,
-                    energies: EnergySet::new(&self.structures),
+                    energies: EnergySet::on(&self.device, &self.structures)?,
                 },
             },
             PruningMethod::Eap => {
@@ -154,7 +154,7 @@ impl<B: Backbone, E: ActionExpert<Input = B::Output>> EcoPolicy<B, E> {
                 Strategy::Eap {
                     orchestrator: Orchestrator::new(s.mode, pruner),
                     spare: Some(PruningJob {
-                        energies: EnergySet::new(&self.structures),
+                        energies: EnergySet::on(&self.device, &self.structures)?,
                         pattern: PruningPattern::dense(&self.structures),
                         device_pattern: DevicePattern::dense(&self.device, &self.structures),
                         record: s
@@ -263,14 +263,19 @@ impl<B: Backbone, E: ActionExpert<Input = B::Output>> Policy for EcoPolicy<B, E>
                 ready: false,
                 energies,
             } => {
-                energies.clear();
-                forward(LlmPass::Collect(energies))?
+                energies.clear()?;
+                let out = forward(LlmPass::Collect(energies))?;
+                energies.read_back()?;
+                out
             }
             Strategy::Wanda { ready: true, .. } => forward(LlmPass::Sparse(&self.current_device))?,
             Strategy::Eap { spare, .. } if dense => {
                 let mut j = spare.take().expect("a spare job between updates");
-                j.energies.clear();
+                j.energies.clear()?;
                 let out = forward(LlmPass::Collect(&mut j.energies))?;
+                // One read of every block's energies (a GPU accumulated them), before the
+                // pruning stream takes the job.
+                j.energies.read_back()?;
                 job = Some(j);
                 out
             }
@@ -437,16 +442,17 @@ impl<B: Backbone, E: ActionExpert<Input = B::Output>> Policy for EcoPolicy<B, E>
         observations: &mut dyn Iterator<Item = Observation>,
     ) -> Result<(EnergySet, usize), EngineError> {
         let mut sum = EnergySet::new(&self.structures);
-        let mut frame = EnergySet::new(&self.structures);
+        let mut frame = EnergySet::on(&self.device, &self.structures)?;
         let mut n = 0usize;
         for obs in observations {
             let prepared = self.backbone.prepare(&obs)?;
-            frame.clear();
+            frame.clear()?;
             // With the configured token reduction, so that E^(0) sums over the tokens each
             // layer will run on.
             let mut tokens = self.token_reduction(&prepared)?;
             self.backbone
                 .forward_tokens(&prepared, LlmPass::Collect(&mut frame), &mut tokens)?;
+            frame.read_back()?;
             sum.accumulate(&frame);
             n += 1;
         }
