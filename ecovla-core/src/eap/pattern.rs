@@ -90,7 +90,7 @@ impl PruningPattern {
 #[derive(Debug, Clone)]
 pub struct EnergySet {
     energies: Vec<Vec<f32>>,
-    device: Option<DeviceEnergies>,
+    device: Option<Box<DeviceEnergies>>,
 }
 
 /// The device accumulator, `[channels of every block × 1]`: block `b` is rows
@@ -129,12 +129,12 @@ impl EnergySet {
                 offsets.push(offsets.last().copied().unwrap_or(0) + e.len());
             }
             let total = offsets.last().copied().unwrap_or(0);
-            set.device = Some(DeviceEnergies {
+            set.device = Some(Box::new(DeviceEnergies {
                 device: device.clone(),
                 sums: Tensor::zeros(device, &[total, 1])?,
                 offsets,
                 pending: false,
-            });
+            }));
         }
         Ok(set)
     }
