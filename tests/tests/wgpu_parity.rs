@@ -30,16 +30,8 @@ fn config(adapter: &str, device: &str) -> Config {
 
 /// Opens the GPU of `config`, or `None` where this machine has none.
 fn gpu(config: &Config) -> Option<Device> {
-    match config.model.open_device() {
-        Ok(d) => Some(d),
-        Err(e) if std::env::var_os("ECOVLA_REQUIRE_WGPU").is_some() => {
-            panic!("ECOVLA_REQUIRE_WGPU is set but no wgpu device opened: {e}")
-        }
-        Err(e) => {
-            eprintln!("SKIPPED: no wgpu device on this machine ({e})");
-            None
-        }
-    }
+    ecovla_kernels::wgpu::testing::device_or_skip("the wgpu parity tests")?;
+    Some(config.model.open_device().unwrap())
 }
 
 /// Two scene phases of four steps, with the cameras the model reads.

@@ -8,7 +8,7 @@ mod common;
 
 use ecovla_checkpoint::Checkpoint;
 use ecovla_core::model::Policy;
-use ecovla_kernels::Tensor;
+use ecovla_kernels::{Device, Tensor};
 
 use common::*;
 
@@ -25,8 +25,12 @@ fn max_err(a: &[f32], b: &[f32]) -> f32 {
 }
 
 fn policy(model_extra: &str) -> Box<dyn Policy> {
+    policy_on(model_extra, cpu())
+}
+
+fn policy_on(model_extra: &str, device: Device) -> Box<dyn Policy> {
     let cfg = config(Some(&release()), model_extra, "");
-    ecovla_cogact::build_policy(&cfg, cpu()).unwrap()
+    ecovla_cogact::build_policy(&cfg, device).unwrap()
 }
 
 /// The reference's initial noise of `expected`.
@@ -36,7 +40,21 @@ fn noise(expected: &Checkpoint) -> Tensor {
 
 #[test]
 fn every_intermediate_matches_the_pytorch_reference() {
-    let mut p = policy("");
+    every_intermediate_matches_on(cpu());
+}
+
+/// The same release and limit on a GPU: the reference, not the CPU port, is the bar.
+#[test]
+fn every_intermediate_on_wgpu_matches_the_pytorch_reference() {
+    let Some(gpu) = ecovla_kernels::wgpu::testing::device_or_skip("the CogACT fixture on wgpu")
+    else {
+        return;
+    };
+    every_intermediate_matches_on(gpu);
+}
+
+fn every_intermediate_matches_on(device: Device) {
+    let mut p = policy_on("", device);
     for obs_path in observations() {
         let stem = obs_path.file_stem().unwrap().to_string_lossy().into_owned();
         let want = expected(&stem);

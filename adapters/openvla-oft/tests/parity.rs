@@ -26,6 +26,8 @@ use std::path::Path;
 use ecovla_checkpoint::Checkpoint;
 use ecovla_core::model::Policy;
 use ecovla_kernels::tensor::{DType, Tensor};
+use ecovla_kernels::wgpu::testing::device_or_skip;
+use ecovla_kernels::Device;
 
 use common::*;
 
@@ -58,14 +60,15 @@ fn max_err(a: &[f32], b: &[f32]) -> f32 {
         .fold(0.0f32, |m, (x, y)| m.max((x - y).abs()))
 }
 
-/// Runs every observation of `fixture` and checks each tensor; returns the report lines.
-fn check_fixture(fixture: &str, tol: Tol) -> Vec<String> {
+/// Runs every observation of `fixture` on `device` and checks each tensor; returns the
+/// report lines.
+fn check_fixture(fixture: &str, tol: Tol, device: Device) -> Vec<String> {
     let dir = fixtures().join(fixture);
     if !dir.is_dir() {
         panic!("fixture {} is missing", dir.display());
     }
     let cfg = config(Some(&dir), "[pruning]\nmethod = \"none\"");
-    let mut policy = ecovla_openvla_oft::build_oft_policy(&cfg, cpu()).unwrap();
+    let mut policy = ecovla_openvla_oft::build_oft_policy(&cfg, device).unwrap();
     let mut report = Vec::new();
     let mut failures = Vec::new();
     let obs_files = observations(&fixtures().join("obs"));
@@ -142,7 +145,24 @@ fn check_fixture(fixture: &str, tol: Tol) -> Vec<String> {
 
 #[test]
 fn fp32_fixture_matches_the_pytorch_reference() {
-    check_fixture("tiny-oft", FP32);
+    check_fixture("tiny-oft", FP32, cpu());
+}
+
+/// The same checkpoint and limits on a GPU: the reference, not the CPU port, is the bar.
+#[test]
+fn fp32_fixture_on_wgpu_matches_the_pytorch_reference() {
+    let Some(gpu) = device_or_skip("the OFT fixture on wgpu") else {
+        return;
+    };
+    check_fixture("tiny-oft", FP32, gpu);
+}
+
+#[test]
+fn bf16_fixture_on_wgpu_matches_the_pytorch_reference() {
+    let Some(gpu) = device_or_skip("the OFT bf16 fixture on wgpu") else {
+        return;
+    };
+    check_fixture("tiny-oft-bf16", BF16, gpu);
 }
 
 #[test]
@@ -150,5 +170,5 @@ fn bf16_fixture_matches_the_pytorch_reference() {
     if !Path::new(&fixtures().join("tiny-oft-bf16")).is_dir() {
         panic!("fixture tiny-oft-bf16 is missing");
     }
-    check_fixture("tiny-oft-bf16", BF16);
+    check_fixture("tiny-oft-bf16", BF16, cpu());
 }

@@ -61,8 +61,21 @@ fn check(name: &str, got: &Tensor, want: &Tensor, tol: f32, relative: bool) -> f
 
 #[test]
 fn inspect_matches_lerobot_on_the_tiny_checkpoint() {
-    let cpu = Device::cpu(Some(2));
-    let mut policy = ecovla_pi05::build_policy(&config(), cpu).unwrap();
+    inspect_matches_lerobot_on(Device::cpu(Some(2)));
+}
+
+/// The same checkpoint and limits on a GPU: the reference, not the CPU port, is the bar.
+#[test]
+fn inspect_on_wgpu_matches_lerobot_on_the_tiny_checkpoint() {
+    let Some(gpu) = ecovla_kernels::wgpu::testing::device_or_skip("the π0.5 fixture on wgpu")
+    else {
+        return;
+    };
+    inspect_matches_lerobot_on(gpu);
+}
+
+fn inspect_matches_lerobot_on(device: Device) {
+    let mut policy = ecovla_pi05::build_policy(&config(), device).unwrap();
     for n in 0..2 {
         let obs = read_observation(&fixtures().join(format!("obs/obs{n}.json"))).unwrap();
         let noise = Checkpoint::open(fixtures().join(format!("obs/noise{n}.safetensors")))

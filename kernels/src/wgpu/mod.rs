@@ -28,6 +28,7 @@ mod pool;
 mod reduce;
 pub(crate) mod rope;
 mod tensor;
+pub mod testing;
 
 use std::sync::Arc;
 

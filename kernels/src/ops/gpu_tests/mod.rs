@@ -8,24 +8,13 @@
 
 use std::sync::OnceLock;
 
-use crate::wgpu::AdapterRequest;
 use crate::{DType, Device, Packing, Param, Tensor};
 
 /// The shared GPU device, or `None` (with the reason printed) where there is none.
 pub(super) fn gpu() -> Option<&'static Device> {
-    static GPU: OnceLock<Result<Device, String>> = OnceLock::new();
-    let dev =
-        GPU.get_or_init(|| Device::wgpu(&AdapterRequest::default()).map_err(|e| e.to_string()));
-    match dev {
-        Ok(d) => Some(d),
-        Err(e) if std::env::var_os("ECOVLA_REQUIRE_WGPU").is_some() => {
-            panic!("ECOVLA_REQUIRE_WGPU is set but no wgpu device opened: {e}")
-        }
-        Err(e) => {
-            eprintln!("SKIPPED: no wgpu device on this machine ({e})");
-            None
-        }
-    }
+    static GPU: OnceLock<Option<Device>> = OnceLock::new();
+    GPU.get_or_init(|| crate::wgpu::testing::device_or_skip("the GPU kernel tests"))
+        .as_ref()
 }
 
 pub(super) fn values(n: usize, seed: u64) -> Vec<f32> {
