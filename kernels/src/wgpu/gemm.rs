@@ -1,4 +1,10 @@
 //! GEMM and the fused gated MLP on the GPU (`shaders/gemm.wgsl`, `shaders/gated_mlp.wgsl`).
+//!
+//! Where the device was opened with subgroup operations ([`Gpu::subgroups`]) the GEMM runs
+//! `shaders/gemm_subgroup.wgsl`: the same contract, block and variants, with the x values
+//! shared between lanes by subgroup shuffles instead of a workgroup tile. It is correct for
+//! any power-of-two subgroup size the device picks at run time (the shader reads it), so no
+//! size is required of the adapter.
 
 use std::sync::Arc;
 
@@ -18,6 +24,12 @@ static GEMM: KernelSpec = KernelSpec {
         Access::Read,
         Access::ReadWrite,
     ],
+};
+
+static GEMM_SUBGROUP: KernelSpec = KernelSpec {
+    name: "gemm_subgroup",
+    source: include_str!("shaders/gemm_subgroup.wgsl"),
+    buffers: GEMM.buffers,
 };
 
 static GATED_MLP: KernelSpec = KernelSpec {
@@ -47,6 +59,84 @@ pub(crate) struct GemmWeight<'a> {
 pub(crate) struct Kept<'a> {
     pub(crate) host: &'a [u32],
     pub(crate) device: &'a GpuIndices,
+}
+
+/// Which shader a GEMM runs.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub(crate) enum Path {
+    /// Workgroup-shared x and weight tiles (`gemm.wgsl`), on every device.
+    Shared,
+    /// x shared through subgroup shuffles (`gemm_subgroup.wgsl`), on a device opened with
+    /// subgroup operations.
+    Subgroup,
+    /// The subgroup shader's path for partial subgroups, taken whatever the subgroups
+    /// (tests: no adapter at hand runs partial subgroups on demand).
+    #[cfg(test)]
+    SubgroupPartial,
+}
+
+#[cfg(test)]
+thread_local! {
+    static FORCED: std::cell::Cell<Option<Path>> = const { std::cell::Cell::new(None) };
+}
+
+/// The test knob, on [`GemmWeight`] because the tests reach it but not this module
+/// (private to `wgpu`).
+#[cfg(test)]
+impl GemmWeight<'_> {
+    pub(crate) const SHARED: Path = Path::Shared;
+    pub(crate) const SUBGROUP: Path = Path::Subgroup;
+    pub(crate) const SUBGROUP_PARTIAL: Path = Path::SubgroupPartial;
+
+    /// Runs `f` with this thread's GEMMs on `path`. The subgroup paths need a device
+    /// opened with subgroup operations (`AdapterEntry::subgroups`), whatever
+    /// `ECOVLA_WGPU_SUBGROUPS` says.
+    pub(crate) fn with_path<R>(path: Path, f: impl FnOnce() -> R) -> R {
+        struct Reset;
+        impl Drop for Reset {
+            fn drop(&mut self) {
+                FORCED.with(|c| c.set(None));
+            }
+        }
+        FORCED.with(|c| c.set(Some(path)));
+        let _reset = Reset;
+        f()
+    }
+}
+
+/// The path of a GEMM on `gpu`.
+fn path(gpu: &Gpu, op: &'static str) -> Result<Path, KernelError> {
+    #[cfg(test)]
+    if let Some(path) = FORCED.with(std::cell::Cell::get) {
+        if path != Path::Shared && !gpu.entry.subgroups {
+            return Err(KernelError::Gpu {
+                op,
+                detail: format!("{} was opened without subgroup operations", gpu.entry.name),
+            });
+        }
+        return Ok(path);
+    }
+    let _ = op;
+    Ok(if gpu.subgroups {
+        Path::Subgroup
+    } else {
+        Path::Shared
+    })
+}
+
+/// The shader of `path` (`shared` or `subgroup`) and the variant constant the subgroup
+/// shader takes besides the others.
+fn shader(
+    path: Path,
+    shared: &'static KernelSpec,
+    subgroup: &'static KernelSpec,
+) -> (&'static KernelSpec, String) {
+    match path {
+        Path::Shared => (shared, String::new()),
+        Path::Subgroup => (subgroup, bool_const("FORCE_PARTIAL", false)),
+        #[cfg(test)]
+        Path::SubgroupPartial => (subgroup, bool_const("FORCE_PARTIAL", true)),
+    }
 }
 
 fn bool_const(name: &str, v: bool) -> String {
@@ -81,14 +171,15 @@ pub(crate) fn linear(
     if let Some(b) = bias {
         check_len(OP, "bias", full_n, b.len)?;
     }
+    let (spec, path_const) = shader(path(gpu, OP)?, &GEMM, &GEMM_SUBGROUP);
     let variant = format!(
-        "const W_DTYPE: u32 = {}u;\n{}{}{}",
+        "const W_DTYPE: u32 = {}u;\n{}{}{}{path_const}",
         w.w.dtype_code(),
         bool_const("TRANSPOSED", w.transposed),
         bool_const("HAS_KEPT", kept.is_some()),
         bool_const("HAS_BIAS", bias.is_some()),
     );
-    let kernel = gpu.kernel(&GEMM, &variant)?;
+    let kernel = gpu.kernel(spec, &variant)?;
     let params = Params::new()
         .u(m)?
         .u(n)?

@@ -3,90 +3,134 @@
 
 use super::{assert_close, gpu, prepared, stored, values};
 use crate::ops::{self, GateActivation};
-use crate::wgpu::AdapterRequest;
+use crate::wgpu::{AdapterRequest, GemmWeight};
 use crate::{DType, Device, GateUp, Indices, KernelError, Tensor, Weight};
+
+/// Odd M, K off the 16-wide tile, N = 7 and past one 64-wide block.
+const LINEAR_SHAPES: &[(usize, usize, usize)] =
+    &[(1, 1, 7), (7, 17, 7), (65, 63, 65), (3, 130, 129)];
+
+/// `linear` on `gpu` against the CPU for `(m, k, n)` in every role, dtype, kept form and
+/// with and without bias; x read from row `x_at` of its tensor and y written from row
+/// `y_at` of one whose other rows must keep their values.
+fn check_linear(
+    gpu: &Device,
+    (m, k, n): (usize, usize, usize),
+    (x_at, y_at): (usize, usize),
+    what: &str,
+) {
+    let cpu = Device::cpu(Some(1));
+    let w_vals = values(n * k, 2);
+    let b_vals = values(n.max(k), 3);
+    for dtype in [DType::F32, DType::BF16, DType::F16] {
+        for transposed in [false, true] {
+            let w = stored(vec![n, k], &w_vals, dtype);
+            let make = || {
+                if transposed {
+                    Weight::linear_transposed("w", w.clone()).unwrap()
+                } else {
+                    Weight::linear("w", w.clone()).unwrap()
+                }
+            };
+            let (wc, wg) = (prepared(make(), &cpu), prepared(make(), gpu));
+            // A linear weight keeps output rows; a transposed one input channels.
+            let (dim, out_full) = if transposed { (k, n) } else { (n, n) };
+            let bias_of = |d: &Device| {
+                prepared(
+                    Weight::values(
+                        "b",
+                        Tensor::from_f32(vec![out_full], &b_vals[..out_full]).unwrap(),
+                    )
+                    .unwrap(),
+                    d,
+                )
+            };
+            let (bc, bg) = (bias_of(&cpu), bias_of(gpu));
+            let kept_list: Vec<u32> = (0..dim as u32).rev().filter(|i| i % 3 != 1).collect();
+            for kept in [None, Some(kept_list.clone())] {
+                for with_bias in [false, true] {
+                    let cols_in = if transposed {
+                        kept.as_ref().map_or(k, Vec::len)
+                    } else {
+                        k
+                    };
+                    let cols_out = if transposed {
+                        n
+                    } else {
+                        kept.as_ref().map_or(n, Vec::len)
+                    };
+                    let x_rows = x_at + m + 1;
+                    let xin = Tensor::from_f32(vec![x_rows, cols_in], &values(x_rows * cols_in, 4))
+                        .unwrap();
+                    let y_rows = y_at + m + 1;
+                    let y0 =
+                        Tensor::from_f32(vec![y_rows, cols_out], &values(y_rows * cols_out, 5))
+                            .unwrap();
+                    let run = |d: &Device, w: &Weight, b: &Weight| {
+                        let idx = kept.as_ref().map(|k| Indices::new(d, k));
+                        let xd = xin.to_device(d).unwrap();
+                        let mut y = y0.to_device(d).unwrap();
+                        ops::linear(
+                            d,
+                            xd.rows(x_at..x_at + m).unwrap(),
+                            w,
+                            with_bias.then_some(b),
+                            idx.as_ref(),
+                            y.rows_mut(y_at..y_at + m).unwrap(),
+                        )
+                        .unwrap();
+                        y.to_f32_vec().unwrap()
+                    };
+                    let want = run(&cpu, &wc, &bc);
+                    let got = run(gpu, &wg, &bg);
+                    assert_close(
+                        &got,
+                        &want,
+                        1e-5,
+                        &format!(
+                            "{what}m{m} k{k} n{n} {dtype} transposed={transposed} kept={} bias={with_bias}",
+                            kept.is_some()
+                        ),
+                    );
+                }
+            }
+        }
+    }
+}
 
 #[test]
 fn linear_matches_the_cpu_for_every_role_dtype_and_kept_list() {
     let Some(gpu) = gpu() else { return };
-    let cpu = Device::cpu(Some(1));
-    // Odd M, K off the 16-wide tile, N = 7 and past one 64-wide block.
-    for &(m, k, n) in &[(1, 1, 7), (7, 17, 7), (65, 63, 65), (3, 130, 129)] {
-        let x = Tensor::from_f32(vec![m, k], &values(m * k, 1)).unwrap();
-        let w_vals = values(n * k, 2);
-        let b_vals = values(n.max(k), 3);
-        for dtype in [DType::F32, DType::BF16, DType::F16] {
-            for transposed in [false, true] {
-                let w = stored(vec![n, k], &w_vals, dtype);
-                let make = || {
-                    if transposed {
-                        Weight::linear_transposed("w", w.clone()).unwrap()
-                    } else {
-                        Weight::linear("w", w.clone()).unwrap()
-                    }
-                };
-                let (wc, wg) = (prepared(make(), &cpu), prepared(make(), gpu));
-                // A linear weight keeps output rows; a transposed one input channels.
-                let (dim, out_full) = if transposed { (k, n) } else { (n, n) };
-                let bias_of = |d: &Device| {
-                    prepared(
-                        Weight::values(
-                            "b",
-                            Tensor::from_f32(vec![out_full], &b_vals[..out_full]).unwrap(),
-                        )
-                        .unwrap(),
-                        d,
-                    )
-                };
-                let (bc, bg) = (bias_of(&cpu), bias_of(gpu));
-                let kept_list: Vec<u32> = (0..dim as u32).rev().filter(|i| i % 3 != 1).collect();
-                for kept in [None, Some(kept_list.clone())] {
-                    for with_bias in [false, true] {
-                        let cols_in = if transposed {
-                            kept.as_ref().map_or(k, Vec::len)
-                        } else {
-                            k
-                        };
-                        let cols_out = if transposed {
-                            n
-                        } else {
-                            kept.as_ref().map_or(n, Vec::len)
-                        };
-                        let xin = if cols_in == k {
-                            x.clone()
-                        } else {
-                            Tensor::from_f32(vec![m, cols_in], &values(m * cols_in, 4)).unwrap()
-                        };
-                        let run = |d: &Device, w: &Weight, b: &Weight| {
-                            let idx = kept.as_ref().map(|k| Indices::new(d, k));
-                            let xd = xin.to_device(d).unwrap();
-                            let mut y = Tensor::zeros(d, &[m, cols_out]).unwrap();
-                            ops::linear(
-                                d,
-                                xd.view(),
-                                w,
-                                with_bias.then_some(b),
-                                idx.as_ref(),
-                                y.view_mut(),
-                            )
-                            .unwrap();
-                            y.to_f32_vec().unwrap()
-                        };
-                        let want = run(&cpu, &wc, &bc);
-                        let got = run(gpu, &wg, &bg);
-                        assert_close(
-                            &got,
-                            &want,
-                            1e-5,
-                            &format!(
-                                "m{m} k{k} n{n} {dtype} transposed={transposed} kept={} bias={with_bias}",
-                                kept.is_some()
-                            ),
-                        );
-                    }
-                }
+    for &shape in LINEAR_SHAPES {
+        check_linear(gpu, shape, (0, 0), "");
+    }
+}
+
+#[test]
+fn linear_matches_the_cpu_on_the_subgroup_and_the_shared_memory_path() {
+    let Some(gpu) = gpu() else { return };
+    let entry = gpu.gpu_adapter().expect("a wgpu device");
+    if !entry.subgroups {
+        eprintln!(
+            "SKIPPED: {} was opened without subgroup operations (no GEMM subgroup path)",
+            entry.name
+        );
+        return;
+    }
+    for (path, what) in [
+        (GemmWeight::SUBGROUP, "subgroup: "),
+        (
+            GemmWeight::SUBGROUP_PARTIAL,
+            "subgroup, partial-subgroup path: ",
+        ),
+        (GemmWeight::SHARED, "shared: "),
+    ] {
+        GemmWeight::with_path(path, || {
+            // M past two blocks, and K past several tiles off their multiple.
+            for &shape in LINEAR_SHAPES.iter().chain(&[(129, 47, 70)]) {
+                check_linear(gpu, shape, (3, 2), what);
             }
-        }
+        });
     }
 }
 
