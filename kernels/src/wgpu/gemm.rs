@@ -1,10 +1,11 @@
 //! GEMM and the fused gated MLP on the GPU (`shaders/gemm.wgsl`, `shaders/gated_mlp.wgsl`).
 //!
-//! Where the device was opened with subgroup operations ([`Gpu::subgroups`]) the GEMM runs
-//! `shaders/gemm_subgroup.wgsl`: the same contract, block and variants, with the x values
-//! shared between lanes by subgroup shuffles instead of a workgroup tile. It is correct for
-//! any power-of-two subgroup size the device picks at run time (the shader reads it), so no
-//! size is required of the adapter.
+//! Where the device was opened with subgroup operations ([`Gpu::subgroups`]) both run their
+//! subgroup shader (`shaders/gemm_subgroup.wgsl`, `shaders/gated_mlp_subgroup.wgsl`): the
+//! same contract, block and variants, with the x values shared between lanes by subgroup
+//! shuffles instead of a workgroup tile. They are correct for any power-of-two subgroup
+//! size the device picks at run time (the shaders read it), so no size is required of the
+//! adapter.
 
 use std::sync::Arc;
 
@@ -44,6 +45,12 @@ static GATED_MLP: KernelSpec = KernelSpec {
     ],
 };
 
+static GATED_MLP_SUBGROUP: KernelSpec = KernelSpec {
+    name: "gated_mlp_subgroup",
+    source: include_str!("shaders/gated_mlp_subgroup.wgsl"),
+    buffers: GATED_MLP.buffers,
+};
+
 /// Rows and columns of one workgroup's output block (the shaders' `BM`, `BN`).
 const BLOCK: usize = 64;
 
@@ -61,13 +68,14 @@ pub(crate) struct Kept<'a> {
     pub(crate) device: &'a GpuIndices,
 }
 
-/// Which shader a GEMM runs.
+/// Which shader a GEMM or gated MLP runs.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub(crate) enum Path {
-    /// Workgroup-shared x and weight tiles (`gemm.wgsl`), on every device.
+    /// Workgroup-shared x and weight tiles (`gemm.wgsl`, `gated_mlp.wgsl`), on every
+    /// device.
     Shared,
-    /// x shared through subgroup shuffles (`gemm_subgroup.wgsl`), on a device opened with
-    /// subgroup operations.
+    /// x shared through subgroup shuffles (the `_subgroup` shaders), on a device opened
+    /// with subgroup operations.
     Subgroup,
     /// The subgroup shader's path for partial subgroups, taken whatever the subgroups
     /// (tests: no adapter at hand runs partial subgroups on demand).
@@ -88,8 +96,8 @@ impl GemmWeight<'_> {
     pub(crate) const SUBGROUP: Path = Path::Subgroup;
     pub(crate) const SUBGROUP_PARTIAL: Path = Path::SubgroupPartial;
 
-    /// Runs `f` with this thread's GEMMs on `path`. The subgroup paths need a device
-    /// opened with subgroup operations (`AdapterEntry::subgroups`), whatever
+    /// Runs `f` with this thread's GEMMs and gated MLPs on `path`. The subgroup paths need
+    /// a device opened with subgroup operations (`AdapterEntry::subgroups`), whatever
     /// `ECOVLA_WGPU_SUBGROUPS` says.
     pub(crate) fn with_path<R>(path: Path, f: impl FnOnce() -> R) -> R {
         struct Reset;
@@ -104,7 +112,7 @@ impl GemmWeight<'_> {
     }
 }
 
-/// The path of a GEMM on `gpu`.
+/// The path of a GEMM or gated MLP on `gpu`.
 fn path(gpu: &Gpu, op: &'static str) -> Result<Path, KernelError> {
     #[cfg(test)]
     if let Some(path) = FORCED.with(std::cell::Cell::get) {
@@ -233,8 +241,9 @@ pub(crate) fn gated_mlp(
             ),
         });
     }
+    let (spec, path_const) = shader(path(gpu, OP)?, &GATED_MLP, &GATED_MLP_SUBGROUP);
     let variant = format!(
-        "const W_DTYPE: u32 = {}u;\n{}const ACT: u32 = {}u;\n",
+        "const W_DTYPE: u32 = {}u;\n{}const ACT: u32 = {}u;\n{path_const}",
         gate.dtype_code(),
         bool_const("HAS_KEPT", kept.is_some()),
         match act {
@@ -242,7 +251,7 @@ pub(crate) fn gated_mlp(
             GateActivation::GeluTanh => 1,
         }
     );
-    let kernel = gpu.kernel(&GATED_MLP, &variant)?;
+    let kernel = gpu.kernel(spec, &variant)?;
     let params = Params::new()
         .u(m)?
         .u(n)?

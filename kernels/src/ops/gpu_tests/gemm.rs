@@ -6,6 +6,27 @@ use crate::ops::{self, GateActivation};
 use crate::wgpu::{AdapterRequest, GemmWeight};
 use crate::{DType, Device, GateUp, Indices, KernelError, Tensor, Weight};
 
+/// Runs `check` (given the path's name for messages) on the subgroup path, its
+/// partial-subgroup fallback and the shared-memory path; says SKIPPED on stderr and runs
+/// nothing where `gpu` was opened without subgroup operations.
+fn on_every_path(gpu: &Device, op: &str, check: impl Fn(&str)) {
+    let entry = gpu.gpu_adapter().expect("a wgpu device");
+    if !entry.subgroups {
+        eprintln!(
+            "SKIPPED: {} was opened without subgroup operations (no {op} subgroup path)",
+            entry.name
+        );
+        return;
+    }
+    for (path, what) in [
+        (GemmWeight::SUBGROUP, "subgroup: "),
+        (GemmWeight::SUBGROUP_PARTIAL, "partial-subgroup fallback: "),
+        (GemmWeight::SHARED, "shared: "),
+    ] {
+        GemmWeight::with_path(path, || check(what));
+    }
+}
+
 /// Odd M, K off the 16-wide tile, N = 7 and past one 64-wide block.
 const LINEAR_SHAPES: &[(usize, usize, usize)] =
     &[(1, 1, 7), (7, 17, 7), (65, 63, 65), (3, 130, 129)];
@@ -109,39 +130,24 @@ fn linear_matches_the_cpu_for_every_role_dtype_and_kept_list() {
 #[test]
 fn linear_matches_the_cpu_on_the_subgroup_and_the_shared_memory_path() {
     let Some(gpu) = gpu() else { return };
-    let entry = gpu.gpu_adapter().expect("a wgpu device");
-    if !entry.subgroups {
-        eprintln!(
-            "SKIPPED: {} was opened without subgroup operations (no GEMM subgroup path)",
-            entry.name
-        );
-        return;
-    }
-    for (path, what) in [
-        (GemmWeight::SUBGROUP, "subgroup: "),
-        (
-            GemmWeight::SUBGROUP_PARTIAL,
-            "subgroup, partial-subgroup path: ",
-        ),
-        (GemmWeight::SHARED, "shared: "),
-    ] {
-        GemmWeight::with_path(path, || {
-            // M past two blocks, and K past several tiles off their multiple.
-            for &shape in LINEAR_SHAPES.iter().chain(&[(129, 47, 70)]) {
-                check_linear(gpu, shape, (3, 2), what);
-            }
-        });
-    }
+    on_every_path(gpu, "GEMM", |what| {
+        // M past two blocks, and K past several tiles off their multiple.
+        for &shape in LINEAR_SHAPES.iter().chain(&[(129, 47, 70)]) {
+            check_linear(gpu, shape, (3, 2), what);
+        }
+    });
 }
 
-#[test]
-fn gated_mlp_and_its_energies_match_the_cpu() {
-    let Some(gpu) = gpu() else { return };
+/// `gated_mlp` on `gpu` against the CPU, with its energies, on awkward shapes for every
+/// dtype, activation and kept form; x read from row `x_at` of its tensor and h written
+/// from row `h_at` of one whose other rows must keep their values.
+fn check_gated_mlp(gpu: &Device, (x_at, h_at): (usize, usize), what: &str) {
     let cpu = Device::cpu(Some(1));
     for &(m, d, c) in &[(1, 7, 9), (17, 33, 70), (66, 64, 130)] {
-        let x = Tensor::from_f32(vec![m, d], &values(m * d, 11)).unwrap();
+        let x_rows = x_at + m + 1;
+        let x = Tensor::from_f32(vec![x_rows, d], &values(x_rows * d, 11)).unwrap();
         let (gv, uv) = (values(c * d, 12), values(c * d, 13));
-        for dtype in [DType::F32, DType::BF16] {
+        for dtype in [DType::F32, DType::BF16, DType::F16] {
             let make = |dev: &Device| {
                 prepared(
                     GateUp::new(
@@ -157,19 +163,22 @@ fn gated_mlp_and_its_energies_match_the_cpu() {
             for act in [GateActivation::Silu, GateActivation::GeluTanh] {
                 for kept in [None, Some(kept_list.clone())] {
                     let cols = kept.as_ref().map_or(c, Vec::len);
+                    let h_rows = h_at + m + 1;
+                    let h0 =
+                        Tensor::from_f32(vec![h_rows, cols], &values(h_rows * cols, 14)).unwrap();
                     let run = |dev: &Device, w: &GateUp| {
                         let idx = kept.as_ref().map(|k| Indices::new(dev, k));
                         let xd = x.to_device(dev).unwrap();
-                        let mut h = Tensor::zeros(dev, &[m, cols]).unwrap();
+                        let mut h = h0.to_device(dev).unwrap();
                         // Energies accumulate into host memory the engine owns.
                         let mut energy = vec![0.5f32; cols];
                         ops::gated_mlp(
                             dev,
-                            xd.view(),
+                            xd.rows(x_at..x_at + m).unwrap(),
                             w,
                             act,
                             idx.as_ref(),
-                            h.view_mut(),
+                            h.rows_mut(h_at..h_at + m).unwrap(),
                             Some(crate::ViewMut::host(&mut energy, cols).unwrap()),
                         )
                         .unwrap();
@@ -177,13 +186,28 @@ fn gated_mlp_and_its_energies_match_the_cpu() {
                     };
                     let (hc, ec) = run(&cpu, &wc);
                     let (hg, eg) = run(gpu, &wg);
-                    let what = format!("m{m} d{d} c{c} {dtype} {act:?} kept={}", kept.is_some());
+                    let what = format!(
+                        "{what}m{m} d{d} c{c} {dtype} {act:?} kept={}",
+                        kept.is_some()
+                    );
                     assert_close(&hg, &hc, 1e-5, &format!("{what}: h"));
                     assert_close(&eg, &ec, 1e-4, &format!("{what}: energy"));
                 }
             }
         }
     }
+}
+
+#[test]
+fn gated_mlp_and_its_energies_match_the_cpu() {
+    let Some(gpu) = gpu() else { return };
+    check_gated_mlp(gpu, (0, 0), "");
+}
+
+#[test]
+fn gated_mlp_matches_the_cpu_on_the_subgroup_and_the_shared_memory_path() {
+    let Some(gpu) = gpu() else { return };
+    on_every_path(gpu, "gated-MLP", |what| check_gated_mlp(gpu, (2, 3), what));
 }
 
 #[test]
