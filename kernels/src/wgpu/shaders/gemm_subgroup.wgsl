@@ -5,17 +5,18 @@
 //
 // Compiled only for a device opened with wgpu::Features::SUBGROUP; naga 30 validates
 // subgroup builtins and operations under that capability and rejects `enable subgroups;`
-// (naga/src/front/wgsl/parse/directive/enable_extension.rs lists it as not implemented), so
-// the source has no enable directive.
+// (gfx-rs/wgpu, naga/src/front/wgsl/parse/directive/enable_extension.rs, lists it as not
+// implemented), so the source has no enable directive.
 //
 // Subgroups. A thread's place in the block is t = subgroup_id · S + lane (S the subgroup
-// size, lane its subgroup_invocation_id), tx = t % 16 its columns, ty = t / 16 its rows.
-// For S a power of two, the G = min(S, 16) lanes base .. base + G − 1 (base = lane − lane
-// % G) hold the same ty. Per step of 16 along k, in chunks of G: lane base + l loads
-// x[rows ty + 16i][k0 + c + l] for its 4 rows into registers, and every lane of the group
-// takes the value of column c + j from lane base + j with subgroupShuffle; the gathered
-// weight tile stays in workgroup memory. The shuffles run in subgroup-uniform control flow:
-// only the loads and stores are guarded, and every trip count is uniform (p.k, S).
+// size, taken to be one for the whole workgroup; lane its subgroup_invocation_id), tx =
+// t % 16 its columns, ty = t / 16 its rows. For S a power of two, the G = min(S, 16)
+// lanes base .. base + G − 1 (base = lane − lane % G) hold the same ty. Per step of 16
+// along k, in chunks of G: lane base + l loads x[rows ty + 16i][k0 + c + l] for its 4 rows
+// into registers, and every lane of the group takes the value of column c + j from lane
+// base + j with subgroupShuffle; the gathered weight tile stays in workgroup memory. The
+// shuffles run in subgroup-uniform control flow: only the loads and stores are guarded,
+// and every trip count is uniform (p.k, S).
 // This needs every subgroup full (num_subgroups · S = 256, so t covers the block once);
 // where a device runs partial subgroups the workgroup takes gemm.wgsl's path instead (a
 // workgroup-shared x tile, t = local_invocation_index), the same in every subgroup size.
