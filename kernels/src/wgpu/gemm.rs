@@ -1,4 +1,11 @@
 //! GEMM and the fused gated MLP on the GPU (`shaders/gemm.wgsl`, `shaders/gated_mlp.wgsl`).
+//!
+//! Where the device was opened with subgroup operations ([`Gpu::subgroups`]) both run their
+//! subgroup shader (`shaders/gemm_subgroup.wgsl`, `shaders/gated_mlp_subgroup.wgsl`): the
+//! same contract, block and variants, with the x values shared between lanes by subgroup
+//! shuffles instead of a workgroup tile. They are correct for any power-of-two subgroup
+//! size the device picks at run time (the shaders read it), so no size is required of the
+//! adapter.
 
 use std::sync::Arc;
 
@@ -20,6 +27,12 @@ static GEMM: KernelSpec = KernelSpec {
     ],
 };
 
+static GEMM_SUBGROUP: KernelSpec = KernelSpec {
+    name: "gemm_subgroup",
+    source: include_str!("shaders/gemm_subgroup.wgsl"),
+    buffers: GEMM.buffers,
+};
+
 static GATED_MLP: KernelSpec = KernelSpec {
     name: "gated_mlp",
     source: include_str!("shaders/gated_mlp.wgsl"),
@@ -30,6 +43,12 @@ static GATED_MLP: KernelSpec = KernelSpec {
         Access::Read,
         Access::ReadWrite,
     ],
+};
+
+static GATED_MLP_SUBGROUP: KernelSpec = KernelSpec {
+    name: "gated_mlp_subgroup",
+    source: include_str!("shaders/gated_mlp_subgroup.wgsl"),
+    buffers: GATED_MLP.buffers,
 };
 
 /// Rows and columns of one workgroup's output block (the shaders' `BM`, `BN`).
@@ -47,6 +66,85 @@ pub(crate) struct GemmWeight<'a> {
 pub(crate) struct Kept<'a> {
     pub(crate) host: &'a [u32],
     pub(crate) device: &'a GpuIndices,
+}
+
+/// Which shader a GEMM or gated MLP runs.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub(crate) enum Path {
+    /// Workgroup-shared x and weight tiles (`gemm.wgsl`, `gated_mlp.wgsl`), on every
+    /// device.
+    Shared,
+    /// x shared through subgroup shuffles (the `_subgroup` shaders), on a device opened
+    /// with subgroup operations.
+    Subgroup,
+    /// The subgroup shader's path for partial subgroups, taken whatever the subgroups
+    /// (tests: no adapter at hand runs partial subgroups on demand).
+    #[cfg(test)]
+    SubgroupPartial,
+}
+
+#[cfg(test)]
+thread_local! {
+    static FORCED: std::cell::Cell<Option<Path>> = const { std::cell::Cell::new(None) };
+}
+
+/// The test knob, on [`GemmWeight`] because the tests reach it but not this module
+/// (private to `wgpu`).
+#[cfg(test)]
+impl GemmWeight<'_> {
+    pub(crate) const SHARED: Path = Path::Shared;
+    pub(crate) const SUBGROUP: Path = Path::Subgroup;
+    pub(crate) const SUBGROUP_PARTIAL: Path = Path::SubgroupPartial;
+
+    /// Runs `f` with this thread's GEMMs and gated MLPs on `path`. The subgroup paths need
+    /// a device opened with subgroup operations (`AdapterEntry::subgroups`), whatever
+    /// `ECOVLA_WGPU_SUBGROUPS` says.
+    pub(crate) fn with_path<R>(path: Path, f: impl FnOnce() -> R) -> R {
+        struct Reset;
+        impl Drop for Reset {
+            fn drop(&mut self) {
+                FORCED.with(|c| c.set(None));
+            }
+        }
+        FORCED.with(|c| c.set(Some(path)));
+        let _reset = Reset;
+        f()
+    }
+}
+
+/// The path of a GEMM or gated MLP on `gpu`.
+fn path(gpu: &Gpu, op: &'static str) -> Result<Path, KernelError> {
+    #[cfg(test)]
+    if let Some(path) = FORCED.with(std::cell::Cell::get) {
+        if path != Path::Shared && !gpu.entry.subgroups {
+            return Err(KernelError::Gpu {
+                op,
+                detail: format!("{} was opened without subgroup operations", gpu.entry.name),
+            });
+        }
+        return Ok(path);
+    }
+    let _ = op;
+    Ok(if gpu.subgroups {
+        Path::Subgroup
+    } else {
+        Path::Shared
+    })
+}
+
+/// The shader of `path` (`shared` or `subgroup`) and the variant constant the subgroup
+/// shader takes besides the others.
+fn shader(
+    path: Path,
+    shared: &'static KernelSpec,
+    subgroup: &'static KernelSpec,
+) -> (&'static KernelSpec, String) {
+    match path {
+        Path::Shared => (shared, String::new()),
+        Path::Subgroup => (subgroup, bool_const("FORCE_PARTIAL", false)),
+        #[cfg(test)]
+        Path::SubgroupPartial => (subgroup, bool_const("FORCE_PARTIAL", true)),
+    }
 }
 
 fn bool_const(name: &str, v: bool) -> String {
@@ -81,14 +179,15 @@ pub(crate) fn linear(
     if let Some(b) = bias {
         check_len(OP, "bias", full_n, b.len)?;
     }
+    let (spec, path_const) = shader(path(gpu, OP)?, &GEMM, &GEMM_SUBGROUP);
     let variant = format!(
-        "const W_DTYPE: u32 = {}u;\n{}{}{}",
+        "const W_DTYPE: u32 = {}u;\n{}{}{}{path_const}",
         w.w.dtype_code(),
         bool_const("TRANSPOSED", w.transposed),
         bool_const("HAS_KEPT", kept.is_some()),
         bool_const("HAS_BIAS", bias.is_some()),
     );
-    let kernel = gpu.kernel(&GEMM, &variant)?;
+    let kernel = gpu.kernel(spec, &variant)?;
     let params = Params::new()
         .u(m)?
         .u(n)?
@@ -142,8 +241,9 @@ pub(crate) fn gated_mlp(
             ),
         });
     }
+    let (spec, path_const) = shader(path(gpu, OP)?, &GATED_MLP, &GATED_MLP_SUBGROUP);
     let variant = format!(
-        "const W_DTYPE: u32 = {}u;\n{}const ACT: u32 = {}u;\n",
+        "const W_DTYPE: u32 = {}u;\n{}const ACT: u32 = {}u;\n{path_const}",
         gate.dtype_code(),
         bool_const("HAS_KEPT", kept.is_some()),
         match act {
@@ -151,7 +251,7 @@ pub(crate) fn gated_mlp(
             GateActivation::GeluTanh => 1,
         }
     );
-    let kernel = gpu.kernel(&GATED_MLP, &variant)?;
+    let kernel = gpu.kernel(spec, &variant)?;
     let params = Params::new()
         .u(m)?
         .u(n)?
