@@ -88,28 +88,20 @@ thread_local! {
     static FORCED: std::cell::Cell<Option<Path>> = const { std::cell::Cell::new(None) };
 }
 
-/// The test knob, on [`GemmWeight`] because the tests reach it but not this module
-/// (private to `wgpu`).
+/// Runs `f` with this thread's GEMMs and gated MLPs on `path` (the tests' knob). The
+/// subgroup paths need a device opened with subgroup operations
+/// (`AdapterEntry::subgroups`), whatever `ECOVLA_WGPU_SUBGROUPS` says.
 #[cfg(test)]
-impl GemmWeight<'_> {
-    pub(crate) const SHARED: Path = Path::Shared;
-    pub(crate) const SUBGROUP: Path = Path::Subgroup;
-    pub(crate) const SUBGROUP_PARTIAL: Path = Path::SubgroupPartial;
-
-    /// Runs `f` with this thread's GEMMs and gated MLPs on `path`. The subgroup paths need
-    /// a device opened with subgroup operations (`AdapterEntry::subgroups`), whatever
-    /// `ECOVLA_WGPU_SUBGROUPS` says.
-    pub(crate) fn with_path<R>(path: Path, f: impl FnOnce() -> R) -> R {
-        struct Reset;
-        impl Drop for Reset {
-            fn drop(&mut self) {
-                FORCED.with(|c| c.set(None));
-            }
+pub(crate) fn with_path<R>(path: Path, f: impl FnOnce() -> R) -> R {
+    struct Reset;
+    impl Drop for Reset {
+        fn drop(&mut self) {
+            FORCED.with(|c| c.set(None));
         }
-        FORCED.with(|c| c.set(Some(path)));
-        let _reset = Reset;
-        f()
     }
+    FORCED.with(|c| c.set(Some(path)));
+    let _reset = Reset;
+    f()
 }
 
 /// The path of a GEMM or gated MLP on `gpu`.

@@ -20,7 +20,7 @@ pub(crate) mod attention;
 mod bind_groups;
 mod context;
 pub(crate) mod elementwise;
-mod gemm;
+pub(crate) mod gemm;
 mod kernel;
 pub(crate) mod norm;
 pub(crate) mod patch;

@@ -3,7 +3,8 @@
 
 use super::{assert_close, gpu, prepared, stored, values};
 use crate::ops::{self, GateActivation};
-use crate::wgpu::{AdapterRequest, GemmWeight};
+use crate::wgpu::gemm::{with_path, Path};
+use crate::wgpu::AdapterRequest;
 use crate::{DType, Device, GateUp, Indices, KernelError, Tensor, Weight};
 
 /// Runs `check` (given the path's name for messages) on the subgroup path, its
@@ -19,11 +20,11 @@ fn on_every_path(gpu: &Device, op: &str, check: impl Fn(&str)) {
         return;
     }
     for (path, what) in [
-        (GemmWeight::SUBGROUP, "subgroup: "),
-        (GemmWeight::SUBGROUP_PARTIAL, "partial-subgroup fallback: "),
-        (GemmWeight::SHARED, "shared: "),
+        (Path::Subgroup, "subgroup: "),
+        (Path::SubgroupPartial, "partial-subgroup fallback: "),
+        (Path::Shared, "shared: "),
     ] {
-        GemmWeight::with_path(path, || check(what));
+        with_path(path, || check(what));
     }
 }
 
