@@ -99,7 +99,8 @@ impl Device {
         }
     }
 
-    /// One line for logs and reports: `cpu (avx512f, 2 threads)`, `wgpu (NVIDIA …, vulkan)`.
+    /// One line for logs and reports: `cpu (avx512f, 2 threads)`, `wgpu (NVIDIA …, vulkan,
+    /// subgroup GEMM)` (the last where the GEMM runs its subgroup path).
     pub fn describe(&self) -> String {
         match &self.backend {
             Backend::Cpu(c) => format!(
@@ -108,7 +109,12 @@ impl Device {
                 c.cpu.threads(),
                 if c.cpu.threads() == 1 { "" } else { "s" }
             ),
-            Backend::Wgpu(g) => format!("wgpu ({}, {})", g.entry.name, g.entry.backend),
+            Backend::Wgpu(g) => format!(
+                "wgpu ({}, {}{})",
+                g.entry.name,
+                g.entry.backend,
+                if g.subgroups { ", subgroup GEMM" } else { "" }
+            ),
         }
     }
 

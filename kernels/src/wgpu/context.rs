@@ -476,34 +476,37 @@ impl Gpu {
         let (staging, _) = self
             .pool
             .take(BufferKind::ReadBack, "ecovla download", bytes);
-        self.record(None, |enc, _, _| {
-            enc.copy_buffer_to_buffer(src, offset, &staging, 0, bytes)
-        })?;
-        self.submit()?;
-        let (tx, rx) = std::sync::mpsc::channel();
-        staging.map_async(wgpu::MapMode::Read, .., move |r| {
-            let _ = tx.send(r);
-        });
-        self.wait()?;
-        rx.recv()
-            .map_err(|_| KernelError::Gpu {
-                op: "download",
-                detail: "the map callback was dropped".into(),
-            })?
-            .map_err(|e| KernelError::Gpu {
-                op: "download",
-                detail: e.to_string(),
+        let read = || -> Result<Vec<u8>, KernelError> {
+            self.record(None, |enc, _, _| {
+                enc.copy_buffer_to_buffer(src, offset, &staging, 0, bytes)
             })?;
-        let out = staging
-            .slice(..bytes)
-            .get_mapped_range()
-            .map_err(|e| KernelError::Gpu {
+            self.submit()?;
+            let (tx, rx) = std::sync::mpsc::channel();
+            staging.map_async(wgpu::MapMode::Read, .., move |r| {
+                let _ = tx.send(r);
+            });
+            self.wait()?;
+            let failed = |detail: String| KernelError::Gpu {
                 op: "download",
-                detail: e.to_string(),
-            })?
-            .to_vec();
-        staging.unmap();
-        Ok(out)
+                detail,
+            };
+            rx.recv()
+                .map_err(|_| failed("the map callback was dropped".into()))?
+                .map_err(|e| failed(e.to_string()))?;
+            let out = staging
+                .slice(..bytes)
+                .get_mapped_range()
+                .map_err(|e| failed(e.to_string()))?
+                .to_vec();
+            staging.unmap();
+            Ok(out)
+        };
+        let out = read();
+        if out.is_err() {
+            // Its mapping may be pending or held: not for reuse.
+            staging.discard();
+        }
+        out
     }
 }
 

@@ -66,6 +66,16 @@ pub(crate) struct PooledBuffer {
     buffer: wgpu::Buffer,
     kind: BufferKind,
     pool: Arc<BufferPool>,
+    /// False for a buffer left in an unknown state (a failed read-back's mapping): it is
+    /// released, not handed back.
+    reusable: bool,
+}
+
+impl PooledBuffer {
+    /// Releases the buffer instead of handing it back.
+    pub(crate) fn discard(mut self) {
+        self.reusable = false;
+    }
 }
 
 impl std::ops::Deref for PooledBuffer {
@@ -77,7 +87,11 @@ impl std::ops::Deref for PooledBuffer {
 
 impl Drop for PooledBuffer {
     fn drop(&mut self) {
-        self.pool.give_back(self.kind, self.buffer.clone());
+        if self.reusable {
+            self.pool.give_back(self.kind, self.buffer.clone());
+        } else {
+            self.pool.bind_groups.forget(&self.buffer);
+        }
     }
 }
 
@@ -145,6 +159,7 @@ impl BufferPool {
             buffer,
             kind,
             pool: self.clone(),
+            reusable: true,
         };
         (pooled, fresh)
     }
