@@ -6,6 +6,11 @@
 //! shuffles instead of a workgroup tile. They are correct for any power-of-two subgroup
 //! size the device picks at run time (the shaders read it), so no size is required of the
 //! adapter.
+//!
+//! Both shaders read their tiles 4 elements at a time where the alignment allows it
+//! ([`VecLoads`]: x as `vec4<f32>` where k and x's offset are multiples of 4, the weight
+//! 4 elements of a stored row at once where its rows are), and element by element
+//! otherwise.
 
 use std::sync::Arc;
 
@@ -15,10 +20,14 @@ use crate::cpu::gemm::GateActivation;
 use crate::error::{check_indices, check_len};
 use crate::KernelError;
 
+// x, x as vec4 (x's buffer again where VEC_X, else the dummy), w, w as vectors (likewise
+// for VEC_W), kept, bias, y.
 static GEMM: KernelSpec = KernelSpec {
     name: "gemm",
     source: include_str!("shaders/gemm.wgsl"),
     buffers: &[
+        Access::Read,
+        Access::Read,
         Access::Read,
         Access::Read,
         Access::Read,
@@ -33,10 +42,15 @@ static GEMM_SUBGROUP: KernelSpec = KernelSpec {
     buffers: GEMM.buffers,
 };
 
+// x, x as vec4, gate, gate as vectors, up, up as vectors (the vector bindings as GEMM's),
+// kept, h.
 static GATED_MLP: KernelSpec = KernelSpec {
     name: "gated_mlp",
     source: include_str!("shaders/gated_mlp.wgsl"),
     buffers: &[
+        Access::Read,
+        Access::Read,
+        Access::Read,
         Access::Read,
         Access::Read,
         Access::Read,
@@ -143,6 +157,58 @@ fn bool_const(name: &str, v: bool) -> String {
     format!("const {name}: bool = {v};\n")
 }
 
+/// Which tile loads of a GEMM or gated MLP read 4 elements at once (the shaders' `VEC_X`,
+/// `VEC_W`): only where every vector the tile reads is aligned and whole.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+struct VecLoads {
+    /// x as `vec4<f32>`: rows `k` long from element `x_off`, both multiples of 4, so a
+    /// vector starting in bounds at a multiple of 4 along a row ends in it.
+    x: bool,
+    /// The weight as 4-element vectors along its stored rows (k, or n where transposed):
+    /// rows `w_cols` long, a multiple of 4 (the tiles start vectors at multiples of 4).
+    w: bool,
+}
+
+impl VecLoads {
+    /// For `m` rows of x, `k` long from element `x_off`, and a weight of `w_rows` stored
+    /// rows `w_cols` long. Empty operands stay scalar: a vector binding needs at least one
+    /// whole vector in its buffer.
+    fn choose(m: usize, k: usize, x_off: usize, w_rows: usize, w_cols: usize) -> VecLoads {
+        VecLoads {
+            x: m > 0 && k > 0 && k.is_multiple_of(4) && x_off.is_multiple_of(4),
+            w: w_rows > 0 && w_cols > 0 && w_cols.is_multiple_of(4),
+        }
+    }
+
+    /// The variant constants, and the weight's vector type with its decoding (4 elements:
+    /// f32 in a `vec4<u32>`, bf16 and f16 in a `vec2<u32>`, the even element in the low
+    /// half of a word as `stored.wgsl` has it).
+    fn variant(self, dtype_code: u32) -> String {
+        let wvec = match dtype_code {
+            0 => {
+                "alias WVec = vec4<u32>;\n\
+                 fn decode4(v: WVec) -> vec4<f32> { return bitcast<vec4<f32>>(v); }\n"
+            }
+            1 => {
+                "alias WVec = vec2<u32>;\n\
+                 fn decode4(v: WVec) -> vec4<f32> {\n\
+                 return bitcast<vec4<f32>>(vec4<u32>(v.x << 16u, v.x & 0xffff0000u, \
+                 v.y << 16u, v.y & 0xffff0000u));\n}\n"
+            }
+            _ => {
+                "alias WVec = vec2<u32>;\n\
+                 fn decode4(v: WVec) -> vec4<f32> {\n\
+                 return vec4<f32>(unpack2x16float(v.x), unpack2x16float(v.y));\n}\n"
+            }
+        };
+        format!(
+            "{}{}{wvec}",
+            bool_const("VEC_X", self.x),
+            bool_const("VEC_W", self.w)
+        )
+    }
+}
+
 /// `y[m × n] = x[m × k] · Wᵀ (+ bias)`, the CPU `gemm`'s contract (see `ops::linear`).
 pub(crate) fn linear(
     gpu: &Arc<Gpu>,
@@ -172,12 +238,14 @@ pub(crate) fn linear(
         check_len(OP, "bias", full_n, b.len)?;
     }
     let (spec, path_const) = shader(path(gpu, OP)?, &GEMM, &GEMM_SUBGROUP);
+    let vec = VecLoads::choose(m, k, x.offset, w.rows, w.cols);
     let variant = format!(
-        "const W_DTYPE: u32 = {}u;\n{}{}{}{path_const}",
+        "const W_DTYPE: u32 = {}u;\n{}{}{}{path_const}{}",
         w.w.dtype_code(),
         bool_const("TRANSPOSED", w.transposed),
         bool_const("HAS_KEPT", kept.is_some()),
         bool_const("HAS_BIAS", bias.is_some()),
+        vec.variant(w.w.dtype_code()),
     );
     let kernel = gpu.kernel(spec, &variant)?;
     let params = Params::new()
@@ -194,7 +262,15 @@ pub(crate) fn linear(
     gpu.dispatch(
         &kernel,
         &params,
-        &[&x.buffer, &w.w.buffer, kept_buf, bias_buf, &y.buffer],
+        &[
+            &x.buffer,
+            if vec.x { &x.buffer } else { &gpu.dummy },
+            &w.w.buffer,
+            if vec.w { &w.w.buffer } else { &gpu.dummy },
+            kept_buf,
+            bias_buf,
+            &y.buffer,
+        ],
         [groups_for(n, BLOCK), groups_for(m, BLOCK), 1],
     )?;
     y.finish(gpu)
@@ -234,14 +310,16 @@ pub(crate) fn gated_mlp(
         });
     }
     let (spec, path_const) = shader(path(gpu, OP)?, &GATED_MLP, &GATED_MLP_SUBGROUP);
+    let vec = VecLoads::choose(m, k, x.offset, channels, k);
     let variant = format!(
-        "const W_DTYPE: u32 = {}u;\n{}const ACT: u32 = {}u;\n{path_const}",
+        "const W_DTYPE: u32 = {}u;\n{}const ACT: u32 = {}u;\n{path_const}{}",
         gate.dtype_code(),
         bool_const("HAS_KEPT", kept.is_some()),
         match act {
             GateActivation::Silu => 0,
             GateActivation::GeluTanh => 1,
-        }
+        },
+        vec.variant(gate.dtype_code()),
     );
     let kernel = gpu.kernel(spec, &variant)?;
     let params = Params::new()
@@ -257,7 +335,57 @@ pub(crate) fn gated_mlp(
     gpu.dispatch(
         &kernel,
         &params,
-        &[&x.buffer, &gate.buffer, &up.buffer, kept_buf, &h.buffer],
+        &[
+            &x.buffer,
+            if vec.x { &x.buffer } else { &gpu.dummy },
+            &gate.buffer,
+            if vec.w { &gate.buffer } else { &gpu.dummy },
+            &up.buffer,
+            if vec.w { &up.buffer } else { &gpu.dummy },
+            kept_buf,
+            &h.buffer,
+        ],
         [groups_for(n, BLOCK), groups_for(m, BLOCK), 1],
     )
+}
+
+#[cfg(test)]
+mod tests {
+    use super::VecLoads;
+
+    fn choose(m: usize, k: usize, x_off: usize, w_rows: usize, w_cols: usize) -> (bool, bool) {
+        let v = VecLoads::choose(m, k, x_off, w_rows, w_cols);
+        (v.x, v.w)
+    }
+
+    #[test]
+    fn vector_loads_are_chosen_only_where_aligned_and_whole() {
+        // k, x_off and the stored rows all multiples of 4.
+        assert_eq!(choose(5, 64, 0, 68, 64), (true, true));
+        assert_eq!(choose(5, 64, 128, 68, 64), (true, true));
+        // x from an odd element (a row offset of an odd-width tensor): x scalar, w vector.
+        assert_eq!(choose(5, 64, 3, 68, 64), (false, true));
+        assert_eq!(choose(5, 64, 66, 68, 64), (false, true));
+        // k off a multiple of 4: neither x nor a weight whose rows are k long.
+        assert_eq!(choose(5, 66, 0, 68, 66), (false, false));
+        // A transposed weight's rows are n long: w follows n, x follows k.
+        assert_eq!(choose(65, 132, 0, 132, 36), (true, true));
+        assert_eq!(choose(65, 132, 0, 132, 37), (true, false));
+        assert_eq!(choose(65, 130, 0, 130, 36), (false, true));
+        // Empty operands stay scalar.
+        assert_eq!(choose(0, 64, 0, 68, 64), (false, true));
+        assert_eq!(choose(5, 0, 0, 68, 0), (false, false));
+        assert_eq!(choose(5, 64, 0, 0, 64), (true, false));
+    }
+
+    #[test]
+    fn every_dtype_has_a_vector_type_and_decoder() {
+        for (code, ty) in [(0, "vec4<u32>"), (1, "vec2<u32>"), (2, "vec2<u32>")] {
+            let v = VecLoads { x: true, w: false }.variant(code);
+            assert!(v.contains("const VEC_X: bool = true;"), "{v}");
+            assert!(v.contains("const VEC_W: bool = false;"), "{v}");
+            assert!(v.contains(&format!("alias WVec = {ty};")), "{v}");
+            assert!(v.contains("fn decode4(v: WVec) -> vec4<f32>"), "{v}");
+        }
+    }
 }

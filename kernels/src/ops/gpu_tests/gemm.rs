@@ -33,12 +33,13 @@ const LINEAR_SHAPES: &[(usize, usize, usize)] =
     &[(1, 1, 7), (7, 17, 7), (65, 63, 65), (3, 130, 129)];
 
 /// `linear` on `gpu` against the CPU for `(m, k, n)` in every role, dtype, kept form and
-/// with and without bias; x read from row `x_at` of its tensor and y written from row
+/// with and without bias; x read from row `x_at` of its tensor, shifted `x_shift` elements
+/// further (x's element offset need not be a multiple of its row), and y written from row
 /// `y_at` of one whose other rows must keep their values.
 fn check_linear(
     gpu: &Device,
     (m, k, n): (usize, usize, usize),
-    (x_at, y_at): (usize, usize),
+    (x_at, x_shift, y_at): (usize, usize, usize),
     what: &str,
 ) {
     let cpu = Device::cpu(Some(1));
@@ -81,9 +82,10 @@ fn check_linear(
                     } else {
                         kept.as_ref().map_or(n, Vec::len)
                     };
-                    let x_rows = x_at + m + 1;
-                    let xin = Tensor::from_f32(vec![x_rows, cols_in], &values(x_rows * cols_in, 4))
-                        .unwrap();
+                    // x flat, one element a row, so its region may start anywhere.
+                    let x_len = (x_at + m + 1) * cols_in + x_shift;
+                    let x_from = x_at * cols_in + x_shift;
+                    let xin = Tensor::from_f32(vec![x_len, 1], &values(x_len, 4)).unwrap();
                     let y_rows = y_at + m + 1;
                     let y0 =
                         Tensor::from_f32(vec![y_rows, cols_out], &values(y_rows * cols_out, 5))
@@ -94,7 +96,10 @@ fn check_linear(
                         let mut y = y0.to_device(d).unwrap();
                         ops::linear(
                             d,
-                            xd.rows(x_at..x_at + m).unwrap(),
+                            xd.rows(x_from..x_from + m * cols_in)
+                                .unwrap()
+                                .reshape(m, cols_in)
+                                .unwrap(),
                             w,
                             with_bias.then_some(b),
                             idx.as_ref(),
@@ -110,7 +115,7 @@ fn check_linear(
                         &want,
                         1e-5,
                         &format!(
-                            "{what}m{m} k{k} n{n} {dtype} transposed={transposed} kept={} bias={with_bias}",
+                            "{what}m{m} k{k} n{n} x at {x_from} {dtype} transposed={transposed} kept={} bias={with_bias}",
                             kept.is_some()
                         ),
                     );
@@ -124,7 +129,7 @@ fn check_linear(
 fn linear_matches_the_cpu_for_every_role_dtype_and_kept_list() {
     let Some(gpu) = gpu() else { return };
     for &shape in LINEAR_SHAPES {
-        check_linear(gpu, shape, (0, 0), "");
+        check_linear(gpu, shape, (0, 0, 0), "");
     }
 }
 
@@ -134,19 +139,54 @@ fn linear_matches_the_cpu_on_the_subgroup_and_the_shared_memory_path() {
     on_every_path(gpu, "GEMM", |what| {
         // M past two blocks, and K past several tiles off their multiple.
         for &shape in LINEAR_SHAPES.iter().chain(&[(129, 47, 70)]) {
-            check_linear(gpu, shape, (3, 2), what);
+            check_linear(gpu, shape, (3, 0, 2), what);
         }
     });
 }
 
-/// `gated_mlp` on `gpu` against the CPU, with its energies, on awkward shapes for every
-/// dtype, activation and kept form; x read from row `x_at` of its tensor and h written
-/// from row `h_at` of one whose other rows must keep their values.
-fn check_gated_mlp(gpu: &Device, (x_at, h_at): (usize, usize), what: &str) {
+/// Where the vector loads are taken: k and n multiples of 4 (x as vec4 from an aligned
+/// offset, the stored rows, k or n long, as 4-element vectors), past one block and tile.
+const VEC_SHAPES: &[(usize, usize, usize)] = &[(5, 64, 68), (65, 132, 36)];
+
+#[test]
+fn linear_with_and_without_vector_loads_matches_the_cpu_on_every_path() {
+    let Some(gpu) = gpu() else { return };
+    on_every_path(gpu, "GEMM", |what| {
+        for &shape in VEC_SHAPES {
+            // x from row 2 (a multiple of 4 elements): vector x and weight loads.
+            check_linear(gpu, shape, (2, 0, 1), what);
+            // x from an odd element, then from one 2 past a multiple of 4: x scalar, the
+            // weight still vectors.
+            check_linear(gpu, shape, (1, 1, 1), what);
+            check_linear(gpu, shape, (0, 2, 3), what);
+        }
+        // k = 66: neither x nor a [n, k] weight vectorized (a transposed one, n = 68, is);
+        // k odd with x from row 3, an odd offset.
+        for &shape in &[(7, 66, 68), (5, 33, 68)] {
+            check_linear(gpu, shape, (3, 0, 2), what);
+        }
+    });
+}
+
+/// Odd M and K, K off the 16-wide tile, C past one 64-wide block.
+const MLP_SHAPES: &[(usize, usize, usize)] = &[(1, 7, 9), (17, 33, 70), (66, 64, 130)];
+
+/// `gated_mlp` on `gpu` against the CPU, with its energies, on `(m, d, c)` for every
+/// dtype, activation and kept form; x read from row `x_at` of its tensor shifted `x_shift`
+/// elements further, and h written from row `h_at` of one whose other rows must keep
+/// their values.
+fn check_gated_mlp(
+    gpu: &Device,
+    shapes: &[(usize, usize, usize)],
+    (x_at, x_shift, h_at): (usize, usize, usize),
+    what: &str,
+) {
     let cpu = Device::cpu(Some(1));
-    for &(m, d, c) in &[(1, 7, 9), (17, 33, 70), (66, 64, 130)] {
-        let x_rows = x_at + m + 1;
-        let x = Tensor::from_f32(vec![x_rows, d], &values(x_rows * d, 11)).unwrap();
+    for &(m, d, c) in shapes {
+        // x flat, one element a row, so its region may start anywhere.
+        let x_len = (x_at + m + 1) * d + x_shift;
+        let x_from = x_at * d + x_shift;
+        let x = Tensor::from_f32(vec![x_len, 1], &values(x_len, 11)).unwrap();
         let (gv, uv) = (values(c * d, 12), values(c * d, 13));
         for dtype in [DType::F32, DType::BF16, DType::F16] {
             let make = |dev: &Device| {
@@ -175,7 +215,10 @@ fn check_gated_mlp(gpu: &Device, (x_at, h_at): (usize, usize), what: &str) {
                         let mut energy = vec![0.5f32; cols];
                         ops::gated_mlp(
                             dev,
-                            xd.rows(x_at..x_at + m).unwrap(),
+                            xd.rows(x_from..x_from + m * d)
+                                .unwrap()
+                                .reshape(m, d)
+                                .unwrap(),
                             w,
                             act,
                             idx.as_ref(),
@@ -188,7 +231,7 @@ fn check_gated_mlp(gpu: &Device, (x_at, h_at): (usize, usize), what: &str) {
                     let (hc, ec) = run(&cpu, &wc);
                     let (hg, eg) = run(gpu, &wg);
                     let what = format!(
-                        "{what}m{m} d{d} c{c} {dtype} {act:?} kept={}",
+                        "{what}m{m} d{d} c{c} x at {x_from} {dtype} {act:?} kept={}",
                         kept.is_some()
                     );
                     assert_close(&hg, &hc, 1e-5, &format!("{what}: h"));
@@ -202,13 +245,28 @@ fn check_gated_mlp(gpu: &Device, (x_at, h_at): (usize, usize), what: &str) {
 #[test]
 fn gated_mlp_and_its_energies_match_the_cpu() {
     let Some(gpu) = gpu() else { return };
-    check_gated_mlp(gpu, (0, 0), "");
+    check_gated_mlp(gpu, MLP_SHAPES, (0, 0, 0), "");
 }
 
 #[test]
 fn gated_mlp_matches_the_cpu_on_the_subgroup_and_the_shared_memory_path() {
     let Some(gpu) = gpu() else { return };
-    on_every_path(gpu, "gated-MLP", |what| check_gated_mlp(gpu, (2, 3), what));
+    on_every_path(gpu, "gated-MLP", |what| {
+        check_gated_mlp(gpu, MLP_SHAPES, (2, 0, 3), what)
+    });
+}
+
+#[test]
+fn gated_mlp_with_and_without_vector_loads_matches_the_cpu_on_every_path() {
+    let Some(gpu) = gpu() else { return };
+    on_every_path(gpu, "gated-MLP", |what| {
+        // d a multiple of 4: vector x (from row 2) and weight loads; then x from an odd
+        // element (x scalar, weights vectors).
+        check_gated_mlp(gpu, VEC_SHAPES, (2, 0, 1), what);
+        check_gated_mlp(gpu, VEC_SHAPES, (1, 1, 1), what);
+        // d = 66: no vectors.
+        check_gated_mlp(gpu, &[(7, 66, 68)], (3, 0, 2), what);
+    });
 }
 
 #[test]

@@ -1,7 +1,8 @@
 // h[m × c'] = act(x · gateᵀ) ⊙ (x · upᵀ) over the kept channels (rows of gate and up,
 // [C, k] as nn.Linear stores them). Prepended constants: W_DTYPE (as gemm.wgsl), HAS_KEPT,
-// ACT (0 SiLU, 1 tanh-GELU). The tiling is gemm.wgsl's, with two weight tiles and two
-// accumulators per output.
+// ACT (0 SiLU, 1 tanh-GELU), VEC_X, VEC_W (gemm.wgsl's vectorized loads; the rows of gate
+// and up are k long, so VEC_W needs k % 4 == 0). The tiling is gemm.wgsl's, with two
+// weight tiles and two accumulators per output.
 
 struct Params {
     m: u32,
@@ -16,10 +17,13 @@ struct Params {
 
 @group(0) @binding(0) var<uniform> p: Params;
 @group(0) @binding(1) var<storage, read> x: array<f32>;
-@group(0) @binding(2) var<storage, read> wg_: array<u32>;
-@group(0) @binding(3) var<storage, read> wu: array<u32>;
-@group(0) @binding(4) var<storage, read> kept: array<u32>;
-@group(0) @binding(5) var<storage, read_write> h: array<f32>;
+@group(0) @binding(2) var<storage, read> x4: array<vec4<f32>>;
+@group(0) @binding(3) var<storage, read> wg_: array<u32>;
+@group(0) @binding(4) var<storage, read> wg4: array<WVec>;
+@group(0) @binding(5) var<storage, read> wu: array<u32>;
+@group(0) @binding(6) var<storage, read> wu4: array<WVec>;
+@group(0) @binding(7) var<storage, read> kept: array<u32>;
+@group(0) @binding(8) var<storage, read_write> h: array<f32>;
 
 fn load_gate(i: u32) -> f32 {
     return decode(wg_[stored_word(i, W_DTYPE)], i, W_DTYPE);
@@ -45,6 +49,83 @@ var<workgroup> xs: array<array<f32, 64>, 16>;
 var<workgroup> gs: array<array<f32, 64>, 16>;
 var<workgroup> us: array<array<f32, 64>, 16>;
 
+// The x tile xs[c][r] = x[row0 + r][k0 + c] (zero outside x), by the 256 threads.
+fn load_x_tile(row0: u32, k0: u32, li: u32) {
+    if (VEC_X) {
+        let r = li / 4u;
+        let c = (li % 4u) * 4u;
+        let gr = row0 + r;
+        let gk = k0 + c;
+        var v = vec4<f32>(0.0);
+        if (gr < p.m && gk < p.k) {
+            v = x4[(p.x_off + gr * p.k + gk) / 4u];
+        }
+        for (var q = 0u; q < 4u; q++) {
+            xs[c + q][r] = v[q];
+        }
+        return;
+    }
+    for (var t = 0u; t < 4u; t++) {
+        let e = li + 256u * t;
+        let r = e / BK;
+        let c = e % BK;
+        let gr = row0 + r;
+        let gk = k0 + c;
+        var v = 0.0;
+        if (gr < p.m && gk < p.k) {
+            v = x[p.x_off + gr * p.k + gk];
+        }
+        xs[c][r] = v;
+    }
+}
+
+
+// The gate and up tiles gs[c][r], us[c][r] = gate, up row kept[col0 + r] (col0 + r without
+// HAS_KEPT) at k0 + c (zero outside), by the 256 threads.
+fn load_gu_tile(col0: u32, k0: u32, li: u32) {
+    if (VEC_W) {
+        let r = li / 4u;
+        let c = (li % 4u) * 4u;
+        let gn = col0 + r;
+        let gk = k0 + c;
+        var g = vec4<f32>(0.0);
+        var u = vec4<f32>(0.0);
+        if (gn < p.n && gk < p.k) {
+            var row = gn;
+            if (HAS_KEPT) {
+                row = kept[gn];
+            }
+            let i = (row * p.k + gk) / 4u;
+            g = decode4(wg4[i]);
+            u = decode4(wu4[i]);
+        }
+        for (var q = 0u; q < 4u; q++) {
+            gs[c + q][r] = g[q];
+            us[c + q][r] = u[q];
+        }
+        return;
+    }
+    for (var t = 0u; t < 4u; t++) {
+        let e = li + 256u * t;
+        let r = e / BK;
+        let c = e % BK;
+        let gk = k0 + c;
+        let gn = col0 + r;
+        var g = 0.0;
+        var u = 0.0;
+        if (gn < p.n && gk < p.k) {
+            var row = gn;
+            if (HAS_KEPT) {
+                row = kept[gn];
+            }
+            g = load_gate(row * p.k + gk);
+            u = load_up(row * p.k + gk);
+        }
+        gs[c][r] = g;
+        us[c][r] = u;
+    }
+}
+
 @compute @workgroup_size(16, 16)
 fn main(
     @builtin(workgroup_id) wid: vec3<u32>,
@@ -56,31 +137,8 @@ fn main(
     var acc_g: array<array<f32, 4>, 4>;
     var acc_u: array<array<f32, 4>, 4>;
     for (var k0 = 0u; k0 < p.k; k0 += BK) {
-        for (var t = 0u; t < 4u; t++) {
-            let e = li + 256u * t;
-            let r = e / BK;
-            let c = e % BK;
-            let gr = row0 + r;
-            let gk = k0 + c;
-            var v = 0.0;
-            if (gr < p.m && gk < p.k) {
-                v = x[p.x_off + gr * p.k + gk];
-            }
-            xs[c][r] = v;
-            let gn = col0 + r;
-            var g = 0.0;
-            var u = 0.0;
-            if (gn < p.n && gk < p.k) {
-                var row = gn;
-                if (HAS_KEPT) {
-                    row = kept[gn];
-                }
-                g = load_gate(row * p.k + gk);
-                u = load_up(row * p.k + gk);
-            }
-            gs[c][r] = g;
-            us[c][r] = u;
-        }
+        load_x_tile(row0, k0, li);
+        load_gu_tile(col0, k0, li);
         workgroupBarrier();
         for (var kk = 0u; kk < BK; kk++) {
             var a: array<f32, 4>;

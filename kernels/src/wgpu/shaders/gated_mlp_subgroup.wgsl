@@ -1,8 +1,9 @@
 // h[m × c'] = act(x · gateᵀ) ⊙ (x · upᵀ): gated_mlp.wgsl's contract (variants W_DTYPE,
-// HAS_KEPT, ACT; parameters; block and thread tile), with the x values shared through the
-// subgroup as gemm_subgroup.wgsl does it (its header states the layout and invariants; the
-// gate and up tiles stay in workgroup memory), and gated_mlp.wgsl's x tile where the
-// device runs partial subgroups (or FORCE_PARTIAL, a test's variant constant, is set).
+// HAS_KEPT, ACT, VEC_X, VEC_W; parameters; block and thread tile), with the x values
+// shared through the subgroup as gemm_subgroup.wgsl does it (its header states the layout
+// and invariants; the gate and up tiles stay in workgroup memory), and gated_mlp.wgsl's x
+// tile where the device runs partial subgroups (or FORCE_PARTIAL, a test's variant
+// constant, is set). VEC_X vectorizes that x tile only, VEC_W the gate and up tiles.
 
 struct Params {
     m: u32,
@@ -17,10 +18,13 @@ struct Params {
 
 @group(0) @binding(0) var<uniform> p: Params;
 @group(0) @binding(1) var<storage, read> x: array<f32>;
-@group(0) @binding(2) var<storage, read> wg_: array<u32>;
-@group(0) @binding(3) var<storage, read> wu: array<u32>;
-@group(0) @binding(4) var<storage, read> kept: array<u32>;
-@group(0) @binding(5) var<storage, read_write> h: array<f32>;
+@group(0) @binding(2) var<storage, read> x4: array<vec4<f32>>;
+@group(0) @binding(3) var<storage, read> wg_: array<u32>;
+@group(0) @binding(4) var<storage, read> wg4: array<WVec>;
+@group(0) @binding(5) var<storage, read> wu: array<u32>;
+@group(0) @binding(6) var<storage, read> wu4: array<WVec>;
+@group(0) @binding(7) var<storage, read> kept: array<u32>;
+@group(0) @binding(8) var<storage, read_write> h: array<f32>;
 
 fn load_gate(i: u32) -> f32 {
     return decode(wg_[stored_word(i, W_DTYPE)], i, W_DTYPE);
@@ -47,6 +51,83 @@ var<workgroup> xs: array<array<f32, 64>, 16>;
 var<workgroup> gs: array<array<f32, 64>, 16>;
 var<workgroup> us: array<array<f32, 64>, 16>;
 
+// The x tile xs[c][r] = x[row0 + r][k0 + c] (zero outside x), by the 256 threads.
+fn load_x_tile(row0: u32, k0: u32, li: u32) {
+    if (VEC_X) {
+        let r = li / 4u;
+        let c = (li % 4u) * 4u;
+        let gr = row0 + r;
+        let gk = k0 + c;
+        var v = vec4<f32>(0.0);
+        if (gr < p.m && gk < p.k) {
+            v = x4[(p.x_off + gr * p.k + gk) / 4u];
+        }
+        for (var q = 0u; q < 4u; q++) {
+            xs[c + q][r] = v[q];
+        }
+        return;
+    }
+    for (var t = 0u; t < 4u; t++) {
+        let e = li + 256u * t;
+        let r = e / BK;
+        let c = e % BK;
+        let gr = row0 + r;
+        let gk = k0 + c;
+        var v = 0.0;
+        if (gr < p.m && gk < p.k) {
+            v = x[p.x_off + gr * p.k + gk];
+        }
+        xs[c][r] = v;
+    }
+}
+
+
+// The gate and up tiles gs[c][r], us[c][r] = gate, up row kept[col0 + r] (col0 + r without
+// HAS_KEPT) at k0 + c (zero outside), by the 256 threads.
+fn load_gu_tile(col0: u32, k0: u32, li: u32) {
+    if (VEC_W) {
+        let r = li / 4u;
+        let c = (li % 4u) * 4u;
+        let gn = col0 + r;
+        let gk = k0 + c;
+        var g = vec4<f32>(0.0);
+        var u = vec4<f32>(0.0);
+        if (gn < p.n && gk < p.k) {
+            var row = gn;
+            if (HAS_KEPT) {
+                row = kept[gn];
+            }
+            let i = (row * p.k + gk) / 4u;
+            g = decode4(wg4[i]);
+            u = decode4(wu4[i]);
+        }
+        for (var q = 0u; q < 4u; q++) {
+            gs[c + q][r] = g[q];
+            us[c + q][r] = u[q];
+        }
+        return;
+    }
+    for (var t = 0u; t < 4u; t++) {
+        let e = li + 256u * t;
+        let r = e / BK;
+        let c = e % BK;
+        let gk = k0 + c;
+        let gn = col0 + r;
+        var g = 0.0;
+        var u = 0.0;
+        if (gn < p.n && gk < p.k) {
+            var row = gn;
+            if (HAS_KEPT) {
+                row = kept[gn];
+            }
+            g = load_gate(row * p.k + gk);
+            u = load_up(row * p.k + gk);
+        }
+        gs[c][r] = g;
+        us[c][r] = u;
+    }
+}
+
 @compute @workgroup_size(256)
 fn main(
     @builtin(workgroup_id) wid: vec3<u32>,
@@ -68,33 +149,10 @@ fn main(
     var acc_g: array<array<f32, 4>, 4>;
     var acc_u: array<array<f32, 4>, 4>;
     for (var k0 = 0u; k0 < p.k; k0 += BK) {
-        for (var s = 0u; s < 4u; s++) {
-            let e = li + 256u * s;
-            let r = e / BK;
-            let c = e % BK;
-            let gk = k0 + c;
-            if (!full) {
-                let gr = row0 + r;
-                var v = 0.0;
-                if (gr < p.m && gk < p.k) {
-                    v = x[p.x_off + gr * p.k + gk];
-                }
-                xs[c][r] = v;
-            }
-            let gn = col0 + r;
-            var gv = 0.0;
-            var uv = 0.0;
-            if (gn < p.n && gk < p.k) {
-                var row = gn;
-                if (HAS_KEPT) {
-                    row = kept[gn];
-                }
-                gv = load_gate(row * p.k + gk);
-                uv = load_up(row * p.k + gk);
-            }
-            gs[c][r] = gv;
-            us[c][r] = uv;
+        if (!full) {
+            load_x_tile(row0, k0, li);
         }
+        load_gu_tile(col0, k0, li);
         workgroupBarrier();
         if (full) {
             for (var c = 0u; c < BK; c += g) {

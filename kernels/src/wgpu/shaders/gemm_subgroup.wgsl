@@ -21,6 +21,9 @@
 // where a device runs partial subgroups the workgroup takes gemm.wgsl's path instead (a
 // workgroup-shared x tile, t = local_invocation_index), the same in every subgroup size.
 // The variant constant FORCE_PARTIAL (set by a test only) takes that path everywhere.
+// VEC_X and VEC_W are gemm.wgsl's vectorized loads: VEC_W for the weight tile, VEC_X for
+// the partial path's x tile (the full path's x loads stay scalar: consecutive lanes read
+// consecutive k, which the shuffles then share).
 
 struct Params {
     m: u32,
@@ -35,10 +38,12 @@ struct Params {
 
 @group(0) @binding(0) var<uniform> p: Params;
 @group(0) @binding(1) var<storage, read> x: array<f32>;
-@group(0) @binding(2) var<storage, read> w: array<u32>;
-@group(0) @binding(3) var<storage, read> kept: array<u32>;
-@group(0) @binding(4) var<storage, read> bias: array<f32>;
-@group(0) @binding(5) var<storage, read_write> y: array<f32>;
+@group(0) @binding(2) var<storage, read> x4: array<vec4<f32>>;
+@group(0) @binding(3) var<storage, read> w: array<u32>;
+@group(0) @binding(4) var<storage, read> w4: array<WVec>;
+@group(0) @binding(5) var<storage, read> kept: array<u32>;
+@group(0) @binding(6) var<storage, read> bias: array<f32>;
+@group(0) @binding(7) var<storage, read_write> y: array<f32>;
 
 fn load_w(i: u32) -> f32 {
     return decode(w[stored_word(i, W_DTYPE)], i, W_DTYPE);
@@ -51,6 +56,110 @@ const BK: u32 = 16u;
 // The x tile of the partial-subgroup path only.
 var<workgroup> xs: array<array<f32, 64>, 16>;
 var<workgroup> ws: array<array<f32, 64>, 16>;
+
+// The x tile xs[c][r] = x[row0 + r][k0 + c] (zero outside x), by the 256 threads.
+fn load_x_tile(row0: u32, k0: u32, li: u32) {
+    if (VEC_X) {
+        let r = li / 4u;
+        let c = (li % 4u) * 4u;
+        let gr = row0 + r;
+        let gk = k0 + c;
+        var v = vec4<f32>(0.0);
+        if (gr < p.m && gk < p.k) {
+            v = x4[(p.x_off + gr * p.k + gk) / 4u];
+        }
+        for (var q = 0u; q < 4u; q++) {
+            xs[c + q][r] = v[q];
+        }
+        return;
+    }
+    for (var t = 0u; t < 4u; t++) {
+        let e = li + 256u * t;
+        let r = e / BK;
+        let c = e % BK;
+        let gr = row0 + r;
+        let gk = k0 + c;
+        var v = 0.0;
+        if (gr < p.m && gk < p.k) {
+            v = x[p.x_off + gr * p.k + gk];
+        }
+        xs[c][r] = v;
+    }
+}
+
+// The weight tile ws[kk][nn] = W's element for reduction index k0 + kk and output column
+// col0 + nn (zero outside), by the 256 threads.
+fn load_w_tile(col0: u32, k0: u32, li: u32) {
+    if (VEC_W) {
+        // One vector of 4 elements contiguous in the stored row per thread.
+        var kk: u32;
+        var nn: u32;
+        if (TRANSPOSED) {
+            kk = li / 16u;
+            nn = (li % 16u) * 4u;
+        } else {
+            nn = li / 4u;
+            kk = (li % 4u) * 4u;
+        }
+        let gk = k0 + kk;
+        let gn = col0 + nn;
+        var v = vec4<f32>(0.0);
+        if (gk < p.k && gn < p.n) {
+            if (TRANSPOSED) {
+                var row = gk;
+                if (HAS_KEPT) {
+                    row = kept[gk];
+                }
+                v = decode4(w4[(row * p.w_cols + gn) / 4u]);
+            } else {
+                var row = gn;
+                if (HAS_KEPT) {
+                    row = kept[gn];
+                }
+                v = decode4(w4[(row * p.w_cols + gk) / 4u]);
+            }
+        }
+        for (var q = 0u; q < 4u; q++) {
+            if (TRANSPOSED) {
+                ws[kk][nn + q] = v[q];
+            } else {
+                ws[kk + q][nn] = v[q];
+            }
+        }
+        return;
+    }
+    for (var t = 0u; t < 4u; t++) {
+        let e = li + 256u * t;
+        var kk: u32;
+        var nn: u32;
+        if (TRANSPOSED) {
+            kk = e / BN;
+            nn = e % BN;
+        } else {
+            nn = e / BK;
+            kk = e % BK;
+        }
+        let gk = k0 + kk;
+        let gn = col0 + nn;
+        var v = 0.0;
+        if (gk < p.k && gn < p.n) {
+            if (TRANSPOSED) {
+                var row = gk;
+                if (HAS_KEPT) {
+                    row = kept[gk];
+                }
+                v = load_w(row * p.w_cols + gn);
+            } else {
+                var row = gn;
+                if (HAS_KEPT) {
+                    row = kept[gn];
+                }
+                v = load_w(row * p.w_cols + gk);
+            }
+        }
+        ws[kk][nn] = v;
+    }
+}
 
 @compute @workgroup_size(256)
 fn main(
@@ -72,50 +181,9 @@ fn main(
     let base = lane - lg;
     var acc: array<array<f32, 4>, 4>;
     for (var k0 = 0u; k0 < p.k; k0 += BK) {
-        for (var s = 0u; s < 4u; s++) {
-            let e = li + 256u * s;
-            var kk: u32;
-            var nn: u32;
-            if (TRANSPOSED) {
-                kk = e / BN;
-                nn = e % BN;
-            } else {
-                nn = e / BK;
-                kk = e % BK;
-            }
-            let gk = k0 + kk;
-            let gn = col0 + nn;
-            var v = 0.0;
-            if (gk < p.k && gn < p.n) {
-                if (TRANSPOSED) {
-                    var row = gk;
-                    if (HAS_KEPT) {
-                        row = kept[gk];
-                    }
-                    v = load_w(row * p.w_cols + gn);
-                } else {
-                    var row = gn;
-                    if (HAS_KEPT) {
-                        row = kept[gn];
-                    }
-                    v = load_w(row * p.w_cols + gk);
-                }
-            }
-            ws[kk][nn] = v;
-        }
+        load_w_tile(col0, k0, li);
         if (!full) {
-            for (var s = 0u; s < 4u; s++) {
-                let e = li + 256u * s;
-                let r = e / BK;
-                let c = e % BK;
-                let gr = row0 + r;
-                let gk = k0 + c;
-                var v = 0.0;
-                if (gr < p.m && gk < p.k) {
-                    v = x[p.x_off + gr * p.k + gk];
-                }
-                xs[c][r] = v;
-            }
+            load_x_tile(row0, k0, li);
         }
         workgroupBarrier();
         if (full) {
