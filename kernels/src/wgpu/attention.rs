@@ -4,6 +4,11 @@
 //! FastV's received attention — with the keys of an optional prefix cache ([`GpuKv`]) read
 //! in place before the call's own keys.
 //!
+//! One workgroup serves a block of (query, head) rows of one GQA group — the present query
+//! heads that read one kv head, all of them for MQA — so each key/value tile is loaded once
+//! for the group; the row layout and the split of a group too wide for one workgroup are
+//! stated in the shader, the tile sizes at [`tiles`].
+//!
 //! Every operand check of the CPU kernel is made here, in the same order and with the same
 //! errors, before anything is dispatched.
 
@@ -150,19 +155,33 @@ pub(crate) struct Operands<'a> {
     pub(crate) sk: usize,
 }
 
-/// Query rows and keys per tile for `d`-wide heads within `limit` bytes of workgroup
-/// memory (the query block, one key/value tile, and three `BQ × (BK + 1)` score arrays).
-pub(crate) fn tiles(d: usize, limit: usize) -> Option<(usize, usize)> {
-    #[cfg(test)]
-    if let Some(forced) = KNOBS.with(std::cell::Cell::get).tiles {
-        return Some(forced);
-    }
-    TILE_CHOICES
-        .into_iter()
-        .find(|&(bq, bk)| 4 * ((bq + bk) * (d + 1) + 3 * bq * (bk + 1)) <= limit)
+/// Bytes of workgroup memory `attention.wgsl` holds with `rows` (query, head) rows and `bk`
+/// keys per tile of `d`-wide heads: the rows' queries, one key/value tile, and three
+/// `rows × (bk + 1)` score arrays.
+pub(crate) fn workgroup_bytes(d: usize, rows: usize, bk: usize) -> usize {
+    4 * ((rows + bk) * (d + 1) + 3 * rows * (bk + 1))
 }
 
-/// The `(BQ, BK)` tiles, largest first.
+/// `(rows, keys)` per workgroup for `d`-wide heads within `limit` bytes of workgroup
+/// memory: the largest of [`TILE_CHOICES`] that fits, its rows cut to the `rows` a call has
+/// at most in one group (queries × the widest group's heads), so that a short call (a
+/// decode step) does not hold dead rows. A workgroup holds one kv head's rows, whatever
+/// mix of queries and heads they are, so the memory is that of `rows` rows either way.
+pub(crate) fn tiles(d: usize, rows: usize, limit: usize) -> Option<(usize, usize)> {
+    #[cfg(test)]
+    let forced = KNOBS.with(std::cell::Cell::get).tiles;
+    #[cfg(not(test))]
+    let forced = None;
+    let (r, bk) = forced.or_else(|| {
+        TILE_CHOICES
+            .into_iter()
+            .find(|&(r, bk)| workgroup_bytes(d, r, bk) <= limit)
+    })?;
+    Some((r.min(rows.max(1)), bk))
+}
+
+/// The `(rows, BK)` tiles, largest first. At most 16 rows: 128 threads, within the
+/// portable limit of 256 invocations per workgroup the device is opened with.
 pub(crate) const TILE_CHOICES: [(usize, usize); 9] = [
     (16, 32),
     (16, 16),
@@ -176,8 +195,9 @@ pub(crate) const TILE_CHOICES: [(usize, usize); 9] = [
 ];
 
 /// What a test can force on the calls of its thread: the tiles (every choice runs on any
-/// adapter whose limit fits the test's head_dim), and fewer workgroups per dispatch (the
-/// split of a long grid, without a long grid).
+/// adapter whose limit fits the test's head_dim; rows fewer than a group's heads split the
+/// group over several workgroups), and fewer workgroups per dispatch (the split of a long
+/// grid, without a long grid).
 #[cfg(test)]
 #[derive(Clone, Copy, Default)]
 pub(crate) struct Knobs {
@@ -273,8 +293,21 @@ pub(crate) fn attention(
     if q_stride == 0 || sq == 0 {
         return Ok(());
     }
+    // The grid's head groups: each run of present heads that read one kv slot, as
+    // (first, count). The slots ascend with the present heads (their original indices
+    // ascend), so a kv head's query heads are one run; pruning may leave runs of different
+    // lengths, and none for a kv head whose query heads are all gone.
+    let slots: Vec<u32> = (0..n_q).map(|p| layout.kv_slot(p) as u32).collect();
+    let mut groups: Vec<[u32; 2]> = Vec::new();
+    for (p, &slot) in slots.iter().enumerate() {
+        match groups.last_mut() {
+            Some(g) if slots[g[0] as usize] == slot => g[1] += 1,
+            _ => groups.push([p as u32, 1]),
+        }
+    }
+    let widest = groups.iter().map(|g| g[1] as usize).max().unwrap_or(0);
     let limit = gpu.limits.max_compute_workgroup_storage_size as usize;
-    let Some((bq, bk)) = tiles(d, limit) else {
+    let Some((rows, bk)) = tiles(d, sq * widest, limit) else {
         return Err(KernelError::Gpu {
             op,
             detail: format!(
@@ -282,9 +315,17 @@ pub(crate) fn attention(
             ),
         });
     };
+    // The shader numbers a group's (query, head) rows in u32, past the last by a block.
+    if u32::try_from(sq * widest + rows).is_err() {
+        return Err(KernelError::Gpu {
+            op,
+            detail: format!("{sq} queries × {widest} heads exceed the kernel's 32-bit rows"),
+        });
+    }
 
-    // The host side of the masks: kv slots of the present heads, key validity, groups.
-    let mut info: Vec<u32> = (0..n_q).map(|p| layout.kv_slot(p) as u32).collect();
+    // The host side of the masks and the grid: kv slots of the present heads, key
+    // validity, query and key groups, head groups.
+    let mut info = slots;
     let valid_off = info.len();
     if let Some(kv) = params.key_valid {
         info.extend(kv.iter().map(|&b| u32::from(b)));
@@ -296,6 +337,8 @@ pub(crate) fn attention(
         kg_off = info.len();
         info.extend_from_slice(k_groups);
     }
+    let group_off = info.len();
+    info.extend(groups.iter().flatten());
     let info = GpuIn::upload(gpu, bytemuck::cast_slice(&info))?;
     // Keys `j ≤ offset + i` with `j < sk`: an offset past `sk` admits every key.
     let causal = match params.mask {
@@ -311,9 +354,11 @@ pub(crate) fn attention(
 
     let kernel = gpu.kernel(
         &ATTENTION,
-        &format!("{flags}const BQ: u32 = {bq}u;\nconst BK: u32 = {bk}u;\n"),
+        &format!("{flags}const ROWS: u32 = {rows}u;\nconst BK: u32 = {bk}u;\n"),
     )?;
-    let blocks = sq.div_ceil(bq);
+    // x: blocks of `rows` rows of the widest group (a narrower group's blocks run out sooner);
+    // y: the head groups.
+    let blocks = (sq * widest).div_ceil(rows);
     let per_dispatch = per_dispatch(gpu);
     let heads = u32::try_from(n_q).unwrap_or(u32::MAX);
     for block0 in (0..blocks).step_by(per_dispatch) {
@@ -334,7 +379,7 @@ pub(crate) fn attention(
             .u(qg_off)?
             .u(kg_off)?
             .f(scale)
-            .u(0)?;
+            .u(group_off)?;
         gpu.dispatch(
             &kernel,
             &params,
@@ -347,7 +392,7 @@ pub(crate) fn attention(
                 &info.buffer,
                 &o.out.buffer,
             ],
-            [n as u32, heads, 1],
+            [n as u32, groups.len() as u32, 1],
         )?;
     }
     if sk == 0 {

@@ -721,15 +721,22 @@ fn wide_heads_match_the_cpu() {
 
 #[test]
 fn tiles_fit_the_workgroup_memory() {
-    for d in [1, 32, 64, 80, 128, 256, 512, 1000] {
-        for limit in [16_384, 32_768, 49_152] {
-            if let Some((bq, bk)) = crate::wgpu::attention::tiles(d, limit) {
-                assert!(4 * ((bq + bk) * (d + 1) + 3 * bq * (bk + 1)) <= limit);
+    use crate::wgpu::attention::{tiles, workgroup_bytes};
+    for d in [1, 32, 33, 64, 80, 128, 256, 512, 1000] {
+        for rows in [1, 3, 8, 16, 1000] {
+            for limit in [16_384, 32_768, 49_152] {
+                if let Some((r, bk)) = tiles(d, rows, limit) {
+                    assert!(r >= 1 && r <= rows, "d {d} rows {rows}: {r}");
+                    assert!(workgroup_bytes(d, r, bk) <= limit);
+                    assert!(4 * ((r + bk) * (d + 1) + 3 * r * (bk + 1)) <= limit);
+                }
             }
         }
     }
-    assert_eq!(crate::wgpu::attention::tiles(64, 32_768), Some((16, 32)));
-    assert_eq!(crate::wgpu::attention::tiles(256, 16_384), Some((4, 8)));
-    assert_eq!(crate::wgpu::attention::tiles(256, 49_152), Some((16, 16)));
-    assert_eq!(crate::wgpu::attention::tiles(4096, 16_384), None);
+    assert_eq!(tiles(64, 605 * 4, 32_768), Some((16, 32)));
+    // A decode step of a 4-head group holds its 4 rows.
+    assert_eq!(tiles(64, 4, 32_768), Some((4, 32)));
+    assert_eq!(tiles(256, 64, 16_384), Some((4, 8)));
+    assert_eq!(tiles(256, 64, 49_152), Some((16, 16)));
+    assert_eq!(tiles(4096, 1, 16_384), None);
 }

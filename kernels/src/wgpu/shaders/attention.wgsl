@@ -1,23 +1,32 @@
-// out = softmax(scale · q kᵀ + mask) v for one block of BQ query rows of one present head,
-// with an online (flash-style) softmax in f32: keys are visited in tiles of BK through
-// workgroup memory, and only the running max, normaliser and output accumulator of each
-// row persist between tiles.
+// out = softmax(scale · q kᵀ + mask) v for one block of ROWS (query, head) rows that read
+// one kv head, with an online (flash-style) softmax in f32: keys are visited in tiles of BK
+// through workgroup memory, and only the running max, normaliser and output accumulator of
+// each row persist between tiles.
 //
-// Prepended constants (the variant): D (head_dim), BQ (query rows per workgroup), BK (keys
-// per tile), MASK (0 full, 1 causal, 2 block groups), HAS_VALID (per-key validity).
+// Rows (the GQA/MQA sharing): workgroup (x, y) serves head group y, the `count` present
+// query heads `first .. first + count` that read kv slot info[first] (a GQA group; every
+// head under MQA). Its rows are the group's (query i, head h) pairs numbered query-major,
+// t = i · count + h, from t0 = (block0 + x) · ROWS to t0 + ROWS: a block of ROWS / count
+// consecutive queries with all the group's heads, which load each K/V tile once. A group
+// wider than ROWS heads is cut the same way: one query's heads run on over several
+// workgroups, each sharing its tile loads among its ROWS rows. A workgroup past its group's
+// sq · count pairs (groups differ once heads are pruned) returns at once.
+//
+// Prepended constants (the variant): D (head_dim), ROWS (rows per workgroup), BK (keys per
+// tile), MASK (0 full, 1 causal, 2 block groups), HAS_VALID (per-key validity).
 //
 // Keys 0 .. sp come from the prefix buffers pk / pv (token-major, offset 0), keys sp .. sk
 // from k / v at their offsets; both have kv_stride floats per token, the kv slot of a head
 // at columns slot·D .. slot·D + D. `info` holds u32 words: the kv slot of every present
-// head (from 0), then, at their offsets, the key validity, the query groups and the key
-// groups.
+// head (from 0), then, at their offsets, the key validity, the query groups, the key groups
+// and the head groups (first, count) of this kernel's grid.
 //
-// Threads: TPR threads per query row; in the score step thread t of a row computes the
-// keys t, t + TPR, …; in the value step it owns the output channels t, t + TPR, ….
+// Threads: TPR threads per row; in the score step thread t of a row computes the keys t,
+// t + TPR, …; in the value step it owns the output channels t, t + TPR, ….
 // A row with no admissible key is written as zeros.
 
 const TPR: u32 = 8u;
-const WG: u32 = BQ * TPR;
+const WG: u32 = ROWS * TPR;
 // Row strides of the tiles, one past the row length so that neighbouring rows fall in
 // different banks.
 const DS: u32 = D + 1u;
@@ -41,7 +50,7 @@ struct Params {
     qg_off: u32,
     kg_off: u32,
     scale: f32,
-    _pad: u32,
+    group_off: u32,
 }
 
 @group(0) @binding(0) var<uniform> p: Params;
@@ -53,11 +62,11 @@ struct Params {
 @group(0) @binding(6) var<storage, read> info: array<u32>;
 @group(0) @binding(7) var<storage, read_write> out: array<f32>;
 
-var<workgroup> qs: array<f32, BQ * DS>;
+var<workgroup> qs: array<f32, ROWS * DS>;
 var<workgroup> kvs: array<f32, BK * DS>;
-var<workgroup> ss: array<f32, BQ * PS>;
-var<workgroup> ok: array<u32, BQ * PS>;
-var<workgroup> ps: array<f32, BQ * PS>;
+var<workgroup> ss: array<f32, ROWS * PS>;
+var<workgroup> ok: array<u32, ROWS * PS>;
+var<workgroup> ps: array<f32, ROWS * PS>;
 
 fn allowed(i: u32, j: u32) -> bool {
     var a = true;
@@ -91,30 +100,35 @@ fn main(
     @builtin(workgroup_id) wg: vec3<u32>,
     @builtin(local_invocation_index) li: u32,
 ) {
-    let head = wg.y;
-    let slot = info[head];
-    let i0 = (p.block0 + wg.x) * BQ;
+    let first = info[p.group_off + 2u * wg.y];
+    let count = info[p.group_off + 2u * wg.y + 1u];
+    let pairs = p.sq * count;
+    let t0 = (p.block0 + wg.x) * ROWS;
+    if (t0 >= pairs) {
+        return;
+    }
+    let slot = info[first];
     let r = li / TPR;
     let t = li % TPR;
-    let i = i0 + r;
-    let live = i < p.sq;
+    let live = t0 + r < pairs;
+    let i = (t0 + r) / count;
+    let head = first + (t0 + r) % count;
 
-    // The block's queries, pre-scaled (rows past sq are zero).
-    for (var e = li; e < BQ * D; e += WG) {
-        let rr = e / D;
+    // The block's queries, pre-scaled (rows past the group's pairs are zero).
+    for (var e = li; e < ROWS * D; e += WG) {
+        let rr = t0 + e / D;
         let c = e % D;
-        let ii = i0 + rr;
         var x = 0.0;
-        if (ii < p.sq) {
-            x = q[p.q_off + ii * p.q_stride + head * D + c] * p.scale;
+        if (rr < pairs) {
+            x = q[p.q_off + (rr / count) * p.q_stride + (first + rr % count) * D + c] * p.scale;
         }
-        qs[rr * DS + c] = x;
+        qs[(e / D) * DS + c] = x;
     }
 
     // Under a causal mask, keys past the block's last query are masked for all its rows.
     var kend = p.sk;
     if (MASK == 1u) {
-        let last = min(i0 + BQ, p.sq) - 1u;
+        let last = (min(t0 + ROWS, pairs) - 1u) / count;
         kend = min(p.causal + last + 1u, p.sk);
     }
 
