@@ -719,6 +719,118 @@ fn wide_heads_match_the_cpu() {
     compare(gpu, &cpu, &c);
 }
 
+/// Every mask over `sq` queries and `sk` keys (`sp` of them a prefix), padding last.
+fn gqa_masks<'a>(sq: usize, sk: usize, qg: &'a [u32], kg: &'a [u32]) -> [Mask<'a>; 4] {
+    [
+        Mask::Full,
+        Mask::Causal {
+            offset: sk.saturating_sub(sq),
+        },
+        Mask::Causal { offset: 2 },
+        Mask::Block {
+            q_groups: qg,
+            k_groups: kg,
+        },
+    ]
+}
+
+/// Groups (query heads per kv head) of 1, 2, 3, 4 and 8 and MQA, dense and pruned to
+/// uneven groups (a kv head left with none), at 1, 7 and 65 queries, head_dim 64 and an odd
+/// one, under every mask with and without padding.
+#[test]
+fn gqa_and_mqa_groups_match_the_cpu() {
+    let Some(gpu) = gpu() else { return };
+    let cpu = Device::cpu(Some(1));
+    let sk = 37;
+    let valid = padding(sk, 4, 1);
+    let kg: Vec<u32> = (0..sk as u32).map(|j| (j * 3) / 7).collect();
+    // (query heads, kv heads, kept query heads).
+    let layouts: [(usize, usize, Option<&[u32]>); 9] = [
+        (3, 3, None),
+        (4, 2, None),
+        (6, 2, None),
+        (8, 2, None),
+        (16, 2, None),
+        (6, 1, None),
+        // Groups of 3 and 1.
+        (8, 2, Some(&[0, 1, 2, 5])),
+        // Groups of 1 and 4; kv head 2 has no query head left.
+        (12, 3, Some(&[1, 4, 5, 6, 7])),
+        // MQA pruned, and a group of 8 beside one of 1.
+        (16, 2, Some(&[0, 1, 2, 3, 4, 5, 6, 7, 15])),
+    ];
+    for (li, (nq, nkv, q_heads)) in layouts.into_iter().enumerate() {
+        for (si, sq) in [1, 7, 65].into_iter().enumerate() {
+            let qg: Vec<u32> = (0..sq as u32).map(|i| 2 + i / 3).collect();
+            for (mi, mask) in gqa_masks(sq, sk, &qg, &kg).into_iter().enumerate() {
+                // Padding and head_dim alternate over the layouts for each mask and sq.
+                let c = Case {
+                    q_heads,
+                    mask,
+                    key_valid: ((li + si + mi) % 2 == 0).then_some(&valid[..]),
+                    received: Some(sq - 1),
+                    ..Case::new(sq, sk, nq, nkv, [64, 33][(li + si + mi / 2) % 2])
+                };
+                compare(gpu, &cpu, &c);
+            }
+        }
+    }
+    // MQA over a prefix cache, pruned to an odd count.
+    for sq in [1, 7, 65] {
+        let c = Case {
+            sp: 20,
+            q_heads: Some(&[0, 2, 3, 4, 6]),
+            mask: Mask::Causal { offset: 20 },
+            key_valid: Some(&valid[..]),
+            received: Some(0),
+            ..Case::new(sq, sk - 20, 8, 1, 33)
+        };
+        compare(gpu, &cpu, &c);
+    }
+}
+
+/// Groups wider than a workgroup's rows: their rows run on over several workgroups (a
+/// query's heads split among them), with grids over several dispatches.
+#[test]
+fn groups_wider_than_a_workgroup_are_split_and_match_the_cpu() {
+    let Some(gpu) = gpu() else { return };
+    let cpu = Device::cpu(Some(1));
+    let sk = 29;
+    let valid = padding(sk, 5, 0);
+    let kg: Vec<u32> = (0..sk as u32).map(|j| j / 4).collect();
+    let layouts: [(usize, usize, Option<&[u32]>); 4] = [
+        (8, 1, None),
+        (8, 2, None),
+        (12, 3, Some(&[1, 4, 5, 6, 7])),
+        (16, 2, Some(&[0, 1, 2, 3, 4, 5, 6, 7, 15])),
+    ];
+    let mut n = 0;
+    for rows in [1, 3] {
+        for per_dispatch in [None, Some(2)] {
+            let knobs = crate::wgpu::attention::Knobs {
+                tiles: Some((rows, 8)),
+                per_dispatch,
+            };
+            for (nq, nkv, q_heads) in layouts {
+                for sq in [1, 7] {
+                    let qg: Vec<u32> = (0..sq as u32).map(|i| 1 + i).collect();
+                    n += 1;
+                    let mask = gqa_masks(sq, sk, &qg, &kg)[n % 4];
+                    let c = Case {
+                        sp: [0, 9][n % 2],
+                        q_heads,
+                        mask,
+                        key_valid: Some(&valid[..]),
+                        received: Some(sq / 2),
+                        ..Case::new(sq, sk - [0, 9][n % 2], nq, nkv, [64, 33][(n / 2) % 2])
+                    };
+                    crate::wgpu::attention::with_knobs(knobs, || compare(gpu, &cpu, &c));
+                }
+            }
+        }
+    }
+}
+
 #[test]
 fn tiles_fit_the_workgroup_memory() {
     use crate::wgpu::attention::{tiles, workgroup_bytes};
