@@ -1,4 +1,7 @@
 //! GEMM and the fused gated MLP on the GPU (`shaders/gemm.wgsl`, `shaders/gated_mlp.wgsl`).
+//! The tile loaders both paths share are one source each, appended to every shader that uses
+//! them: `tile_x.wgsl` (the x tile, all four), `tile_w.wgsl` (the GEMM's weight tile),
+//! `tile_gate_up.wgsl` (the MLP's gate and up tiles).
 //!
 //! Where the device was opened with subgroup operations ([`Gpu::subgroups`]) both run their
 //! subgroup shader (`shaders/gemm_subgroup.wgsl`, `shaders/gated_mlp_subgroup.wgsl`): the
@@ -24,7 +27,11 @@ use crate::KernelError;
 // for VEC_W), kept, bias, y.
 static GEMM: KernelSpec = KernelSpec {
     name: "gemm",
-    source: include_str!("shaders/gemm.wgsl"),
+    source: concat!(
+        include_str!("shaders/gemm.wgsl"),
+        include_str!("shaders/tile_x.wgsl"),
+        include_str!("shaders/tile_w.wgsl"),
+    ),
     buffers: &[
         Access::Read,
         Access::Read,
@@ -38,7 +45,11 @@ static GEMM: KernelSpec = KernelSpec {
 
 static GEMM_SUBGROUP: KernelSpec = KernelSpec {
     name: "gemm_subgroup",
-    source: include_str!("shaders/gemm_subgroup.wgsl"),
+    source: concat!(
+        include_str!("shaders/gemm_subgroup.wgsl"),
+        include_str!("shaders/tile_x.wgsl"),
+        include_str!("shaders/tile_w.wgsl"),
+    ),
     buffers: GEMM.buffers,
 };
 
@@ -46,7 +57,11 @@ static GEMM_SUBGROUP: KernelSpec = KernelSpec {
 // kept, h.
 static GATED_MLP: KernelSpec = KernelSpec {
     name: "gated_mlp",
-    source: include_str!("shaders/gated_mlp.wgsl"),
+    source: concat!(
+        include_str!("shaders/gated_mlp.wgsl"),
+        include_str!("shaders/tile_x.wgsl"),
+        include_str!("shaders/tile_gate_up.wgsl"),
+    ),
     buffers: &[
         Access::Read,
         Access::Read,
@@ -61,7 +76,11 @@ static GATED_MLP: KernelSpec = KernelSpec {
 
 static GATED_MLP_SUBGROUP: KernelSpec = KernelSpec {
     name: "gated_mlp_subgroup",
-    source: include_str!("shaders/gated_mlp_subgroup.wgsl"),
+    source: concat!(
+        include_str!("shaders/gated_mlp_subgroup.wgsl"),
+        include_str!("shaders/tile_x.wgsl"),
+        include_str!("shaders/tile_gate_up.wgsl"),
+    ),
     buffers: GATED_MLP.buffers,
 };
 
