@@ -46,7 +46,8 @@ impl GpuRopeTable {
         for t in 0..positions {
             data.extend_from_slice(table.row(t).1);
         }
-        let buffer = gpu.storage_buffer("ecovla rope table", 4 * data.len() as u64)?;
+        // Overwritten whole by the upload: no clearing.
+        let buffer = gpu.checked_pooled_buffer("ecovla rope table", 4 * data.len() as u64)?;
         gpu.upload(&buffer, 0, bytemuck::cast_slice(&data))?;
         Ok(GpuRopeTable {
             gpu: gpu.clone(),
