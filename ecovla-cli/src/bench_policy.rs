@@ -24,8 +24,9 @@ pub struct BenchPolicyArgs {
     #[arg(long)]
     pub config: Option<PathBuf>,
     /// Methods to compare (`none` always runs first, as the baseline): `none`, `wanda`,
-    /// `eap`, `fastv`, or a pruning method and `fastv` joined by `+` (`eap+fastv`); FastV's
-    /// K and R come from the config's `[tokens.fastv]`.
+    /// `eap`, `fastv`, `vla-cache`, or a pruning method and a token method joined by `+`
+    /// (`eap+fastv`, `eap+vla-cache`); their settings come from the config's
+    /// `[tokens.fastv]` and `[tokens.vla-cache]`.
     #[arg(long, value_delimiter = ',', default_value = "none,wanda,eap")]
     pub methods: Vec<String>,
     /// Pruning ratios for `wanda` and `eap`.
@@ -77,6 +78,8 @@ impl Row {
             (m, TokenMethodName::None) => m.name().to_string(),
             (PruningMethod::None, TokenMethodName::Fastv) => "fastv".into(),
             (m, TokenMethodName::Fastv) => format!("{}+fastv", m.name()),
+            (PruningMethod::None, TokenMethodName::VlaCache) => "vla-cache".into(),
+            (m, TokenMethodName::VlaCache) => format!("{}+vla-cache", m.name()),
         }
     }
 
@@ -95,12 +98,10 @@ fn parse_method(s: &str) -> anyhow::Result<(PruningMethod, TokenMethodName)> {
             "wanda" if method == PruningMethod::None => method = PruningMethod::Wanda,
             "eap" if method == PruningMethod::None => method = PruningMethod::Eap,
             "fastv" if tokens == TokenMethodName::None => tokens = TokenMethodName::Fastv,
-            "vla-cache" => anyhow::bail!(
-                "method `{s}`: VLA-Cache is not implemented yet; token reductions: fastv"
-            ),
+            "vla-cache" if tokens == TokenMethodName::None => tokens = TokenMethodName::VlaCache,
             other => anyhow::bail!(
-                "unknown method `{other}` in `{s}`; expected none, wanda, eap, fastv, or a \
-                 pruning method and a token reduction joined by `+` (eap+fastv)"
+                "unknown method `{other}` in `{s}`; expected none, wanda, eap, fastv, \
+                 vla-cache, or a pruning method and one token method joined by `+` (eap+fastv)"
             ),
         }
     }
@@ -419,6 +420,15 @@ mod tests {
             ["none", "fastv", "eap+fastv", "eap+fastv"]
         );
         assert!(p[1].reduces_every_step() && !p[2].reduces_every_step());
+
+        let p = plan(&args("vla-cache,eap+vla-cache", "0.25", "interleaved")).unwrap();
+        use TokenMethodName::VlaCache;
+        assert_eq!(p[1], r(PruningMethod::None, VlaCache, 0.0, Interleaved));
+        assert_eq!(p[2], r(PruningMethod::Eap, VlaCache, 0.25, Interleaved));
+        assert_eq!(
+            p.iter().map(Row::name).collect::<Vec<_>>(),
+            ["none", "vla-cache", "eap+vla-cache"]
+        );
     }
 
     #[test]
@@ -431,7 +441,7 @@ mod tests {
         assert!(e.to_string().contains("1.5"));
         let e = plan(&args("eap+wanda", "0.25", "sync")).unwrap_err();
         assert!(e.to_string().contains("wanda"), "{e}");
-        let e = plan(&args("eap+vla-cache", "0.25", "sync")).unwrap_err();
-        assert!(e.to_string().contains("VLA-Cache"), "{e}");
+        let e = plan(&args("fastv+vla-cache", "0.25", "sync")).unwrap_err();
+        assert!(e.to_string().contains("vla-cache"), "{e}");
     }
 }

@@ -49,9 +49,25 @@ pub struct AttentionContext<'a> {
     pub prefix_kv: Option<&'a KvCache>,
     /// Softmax scale; `None`: `1/sqrt(head_dim)`.
     pub scale: Option<f32>,
-    /// With `Some(i)`, the call also writes the attention query `i` gives every key,
-    /// averaged over the present heads, into [`AttentionWorkspace::received`].
-    pub received_from: Option<usize>,
+    /// Query rows whose attention to every key, averaged over the present heads, the call
+    /// also writes into [`AttentionWorkspace::received`] (one row of keys each; FastV's
+    /// last position, VLA-Cache's text rows); empty: none.
+    pub received_from: &'a [usize],
+    /// The block's own tokens are some positions of a longer sequence whose keys and values
+    /// are [`AttentionWorkspace::whole_k`] / `whole_v` (VLA-Cache: the other rows are last
+    /// step's): the call writes its tokens' keys and values there and attends them all.
+    /// The mask indexes that whole sequence.
+    pub whole_sequence: Option<WholeSequence<'a>>,
+}
+
+/// Where a block's tokens sit in a whole sequence ([`AttentionContext::whole_sequence`]).
+#[derive(Clone, Copy, Debug)]
+pub struct WholeSequence<'a> {
+    /// The position of each of the block's rows, ascending.
+    pub rows: &'a [usize],
+    /// The whole sequence's length. When `rows` covers it all, the cached keys and values
+    /// are (re)shaped for this call; otherwise they must already have its shape.
+    pub len: usize,
 }
 
 impl<'a> AttentionContext<'a> {
@@ -63,7 +79,8 @@ impl<'a> AttentionContext<'a> {
             key_valid: None,
             prefix_kv: None,
             scale: None,
-            received_from: None,
+            received_from: &[],
+            whole_sequence: None,
         }
     }
 }
@@ -77,8 +94,11 @@ pub struct AttentionWorkspace {
     /// Values of the block's own tokens after a call.
     pub v: Tensor,
     out: Tensor,
-    /// After a call with [`AttentionContext::received_from`]: one value per key.
+    /// After a call with [`AttentionContext::received_from`]: one row of keys per query.
     pub received: Tensor,
+    /// Keys and values of a whole sequence ([`AttentionContext::whole_sequence`]).
+    pub whole_k: Tensor,
+    pub whole_v: Tensor,
 }
 
 /// q/k/v → attention → o over checkpoint weights.
@@ -202,18 +222,47 @@ impl AttentionBlock {
             scale: ctx.scale,
         };
         ws.out.resize(device, &[s, n_q * hd])?;
-        let keys = s + ctx.prefix_kv.map_or(0, KvCache::tokens);
+        if let Some(WholeSequence { rows, len }) = ctx.whole_sequence {
+            if ctx.prefix_kv.is_some() {
+                return Err(ModelError::Unsupported {
+                    what: "attention over a whole cached sequence".into(),
+                    detail: "with a prefix K/V cache too".into(),
+                });
+            }
+            let shape = [len, n_kv * hd];
+            if rows.len() == len {
+                ws.whole_k.resize(device, &shape)?;
+                ws.whole_v.resize(device, &shape)?;
+            }
+            let cached = ws.whole_k.view().shape();
+            if cached != (len, n_kv * hd) || rows.len() != s {
+                return Err(ModelError::Input {
+                    what: format!("layer{} cached keys/values", self.descriptor.layer),
+                    expected: format!("{len} × {} (this pass's heads), {s} rows placed", n_kv * hd),
+                    found: format!("{} × {}, {} rows", cached.0, cached.1, rows.len()),
+                });
+            }
+            ops::scatter_rows(device, ws.k.view(), rows, ws.whole_k.view_mut())
+                .map_err(err("cache(k)"))?;
+            ops::scatter_rows(device, ws.v.view(), rows, ws.whole_v.view_mut())
+                .map_err(err("cache(v)"))?;
+        }
+        let (k, v) = match ctx.whole_sequence {
+            Some(_) => (ws.whole_k.view(), ws.whole_v.view()),
+            None => (ws.k.view(), ws.v.view()),
+        };
+        let keys = k.row_count() + ctx.prefix_kv.map_or(0, KvCache::tokens);
         let received = match ctx.received_from {
-            Some(query) => {
-                ws.received.resize(device, &[keys])?;
+            [] => None,
+            queries => {
+                ws.received.resize(device, &[queries.len(), keys])?;
                 Some(ReceivedAttention {
-                    query,
+                    queries,
                     out: ws.received.view_mut(),
                 })
             }
-            None => None,
         };
-        let (q, k, v) = (ws.q.view(), ws.k.view(), ws.v.view());
+        let q = ws.q.view();
         let out = ws.out.view_mut();
         match ctx.prefix_kv {
             None => ops::attention(device, &params, q, k, v, out, energy, received),

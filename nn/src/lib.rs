@@ -25,10 +25,13 @@ pub mod mlp;
 pub mod openvla;
 pub mod param;
 pub mod preprocess;
+pub mod reuse;
 pub mod sampling;
 pub mod vision;
 
-pub use attention::{AttentionBlock, AttentionConfig, AttentionContext, AttentionWorkspace};
+pub use attention::{
+    AttentionBlock, AttentionConfig, AttentionContext, AttentionWorkspace, WholeSequence,
+};
 pub use decoder::{keep_tokens, DecoderLayer, DecoderLayerConfig, LayerWorkspace, RmsGain};
 pub use files::LoadError;
 pub use layer_norm::LayerNorm;

@@ -4,6 +4,11 @@
 //! between layers on a step that does not trigger, and no buffer created once a kind of
 //! step has run twice (the buffer pool serves them all).
 //!
+//! With VLA-Cache on top the reused tokens must be the same too, and
+//! a step reads back one more thing: the text rows' attention maps. Its sequences change
+//! length from step to step (the cuts follow the frames), so a repeated kind of step may
+//! meet a new buffer size class: there a few buffers per step are allowed.
+//!
 //! They run on the adapter wgpu picks (lavapipe on a machine without a GPU). Where wgpu
 //! finds none the tests say so on stderr and return, unless `ECOVLA_REQUIRE_WGPU` is set
 //! (as CI sets it), where that is a failure.
@@ -19,11 +24,11 @@ use ecovla_kernels::Device;
 
 type Build = fn(&Config, Device) -> Result<Box<dyn Policy>, EngineError>;
 
-fn config(adapter: &str, device: &str) -> Config {
+fn config(adapter: &str, device: &str, extra: &str) -> Config {
     let text = format!(
         "[model]\nadapter = \"{adapter}\"\nseed = 3\nthreads = 2\ndevice = \"{device}\"\n\
          [pruning]\nmethod = \"eap\"\nratio = 0.25\nchannel_multiple = 1\n\
-         [pruning.eap]\nsensitivity = 20\nwindow = 8\n"
+         [pruning.eap]\nsensitivity = 20\nwindow = 8\n{extra}"
     );
     Config::parse(&text, Path::new("parity.toml")).unwrap()
 }
@@ -51,10 +56,12 @@ fn episode(cameras: usize) -> SyntheticEpisode {
 /// triggers reads once more: every block's channel energies, accumulated on the device, in
 /// one read. The bounds are what the adapters do today; a new read-back in a step fails
 /// here.
-fn assert_parity(adapter: &str, build: Build, read_backs: u64) {
-    let on_gpu = config(adapter, "wgpu");
+///
+/// `new_buffers`: the buffers a kind of step run twice before may still create.
+fn assert_parity(adapter: &str, build: Build, read_backs: u64, new_buffers: u64, extra: &str) {
+    let on_gpu = config(adapter, "wgpu", extra);
     let Some(device) = gpu(&on_gpu) else { return };
-    let mut cpu = build(&config(adapter, "cpu"), Device::cpu(Some(2))).unwrap();
+    let mut cpu = build(&config(adapter, "cpu", extra), Device::cpu(Some(2))).unwrap();
     let mut gpu = build(&on_gpu, device.clone()).unwrap();
     assert_eq!(cpu.summary(), gpu.summary());
     let e = episode(cpu.summary().dim("cameras").unwrap_or(2));
@@ -82,10 +89,10 @@ fn assert_parity(adapter: &str, build: Build, read_backs: u64) {
         );
         let kind = (b.report.mode, b.report.triggered);
         if seen.iter().filter(|&&k| k == kind).count() >= 2 {
-            assert_eq!(
-                after.buffers_created - before.buffers_created,
-                0,
-                "{adapter}: step {t} ({kind:?}, run twice before) created GPU buffers"
+            let created = after.buffers_created - before.buffers_created;
+            assert!(
+                created <= new_buffers,
+                "{adapter}: step {t} ({kind:?}, run twice before) created {created} GPU buffers"
             );
         }
         seen.push(kind);
@@ -107,6 +114,10 @@ fn assert_parity(adapter: &str, build: Build, read_backs: u64) {
             cpu.pattern(),
             gpu.pattern(),
             "{adapter}: pattern after step {t}"
+        );
+        assert_eq!(
+            a.report.tokens, b.report.tokens,
+            "{adapter}: kept tokens at step {t}"
         );
         sparse += usize::from(a.report.mode == PassMode::Sparse);
         let (x, y) = (&a.actions.actions, &b.actions.actions);
@@ -130,15 +141,52 @@ fn assert_parity(adapter: &str, build: Build, read_backs: u64) {
 
 #[test]
 fn openvla_oft_on_wgpu_matches_the_cpu() {
-    assert_parity("openvla-oft", ecovla_openvla_oft::build_policy, 2);
+    assert_parity("openvla-oft", ecovla_openvla_oft::build_policy, 2, 0, "");
 }
 
 #[test]
 fn pi05_on_wgpu_matches_the_cpu() {
-    assert_parity("pi05", ecovla_pi05::build_policy, 3);
+    assert_parity("pi05", ecovla_pi05::build_policy, 3, 0, "");
 }
 
 #[test]
 fn cogact_on_wgpu_matches_the_cpu() {
-    assert_parity("cogact", ecovla_cogact::build_policy, 4);
+    assert_parity("cogact", ecovla_cogact::build_policy, 4, 0, "");
+}
+
+/// VLA-Cache reusing from layer 1 of the demo models' LLM (4 layers; π0.5's prefix: 2).
+fn vla_cache(locations: &str, attention_layer: usize) -> String {
+    format!(
+        "[tokens]\nmethod = \"vla-cache\"\n[tokens.vla-cache]\nlocations = {locations}\n\
+         attention_layer = {attention_layer}\nsimilarity = 0.99\n"
+    )
+}
+
+#[test]
+fn openvla_oft_with_vla_cache_on_wgpu_matches_the_cpu() {
+    let tokens = vla_cache("[1, 2]", 2);
+    assert_parity(
+        "openvla-oft",
+        ecovla_openvla_oft::build_policy,
+        3,
+        4,
+        &tokens,
+    );
+}
+
+#[test]
+fn pi05_with_vla_cache_on_wgpu_matches_the_cpu() {
+    assert_parity(
+        "pi05",
+        ecovla_pi05::build_policy,
+        4,
+        4,
+        &vla_cache("[1]", 1),
+    );
+}
+
+#[test]
+fn cogact_with_vla_cache_on_wgpu_matches_the_cpu() {
+    let tokens = vla_cache("[1, 2]", 2);
+    assert_parity("cogact", ecovla_cogact::build_policy, 5, 4, &tokens);
 }

@@ -15,13 +15,15 @@
 //! The trigger's visual tokens ([`Backbone::vision_features`]) are the fused vision features,
 //! before the projector (as for OpenVLA-OFT).
 
+use std::sync::Arc;
+
 use ecovla_core::eap::{BlockDescriptor, PruningPattern};
 use ecovla_core::model::{
     enumerate_blocks, prepare, Backbone, BackboneFlops, LlmPass, ModelError, ModelSummary, Module,
     ModuleVisitor,
 };
-use ecovla_core::observation::Observation;
-use ecovla_core::tokens::{KeptTokens, TokenReduction, VisualTokens};
+use ecovla_core::observation::{Observation, RgbImage};
+use ecovla_core::tokens::{KeptTokens, PatchFrame, TokenReduction, VisualTokens};
 use ecovla_kernels::{ops, Device, Packing, Tensor, View};
 use ecovla_nn::openvla::PrismaticPrompt;
 use ecovla_nn::preprocess::PrismaticImageTransform;
@@ -41,6 +43,8 @@ pub const COGNITION_TOKEN: &str = "</s>";
 pub struct CogactPrepared {
     /// `[BOS, t1 … tn, ▁, </s>]`.
     pub ids: Vec<i64>,
+    /// The image resized to the model input, before normalisation (VLA-Cache).
+    pub frame: Arc<RgbImage>,
     /// `6 × 224 × 224`: `[dino | siglip]`.
     pub pixel_values: Tensor,
     /// Fused features `256 × (D_dino + D_siglip)`.
@@ -229,7 +233,11 @@ impl Backbone for CogactBackbone {
         obs.check_images(false)?;
         let ids = self.token_ids(&obs.prompt)?;
         let mut pixels = Vec::new();
-        self.transform.apply_all(&obs.images, &mut pixels);
+        let frame = Arc::new(
+            self.transform
+                .apply_all_keeping_frames(&obs.images, &mut pixels)
+                .remove(0),
+        );
         let size = self.transform.size;
         let pixel_values = Tensor::from_vec(vec![6, size, size], pixels)?;
         let (mut features, mut projected) = (Tensor::default(), Tensor::default());
@@ -239,6 +247,7 @@ impl Backbone for CogactBackbone {
         })?;
         Ok(CogactPrepared {
             ids,
+            frame,
             pixel_values,
             features,
             projected,
@@ -271,8 +280,20 @@ impl Backbone for CogactBackbone {
 
     /// The patch tokens after BOS; the cognition position (the last) is never visual, so a
     /// reduction keeps it.
+    /// VLA-Cache reads the rows of the prompt after BOS, the last (cognition) one included.
     fn visual_tokens(&self, p: &CogactPrepared) -> Result<VisualTokens, ModelError> {
-        VisualTokens::one_camera(1..1 + p.projected.view().row_count())
+        let patches = p.projected.view().row_count();
+        let frame = PatchFrame {
+            image: Arc::clone(&p.frame),
+            patch: self.vision.config().dino.patch_size,
+        };
+        VisualTokens::one_camera(1..1 + patches)?
+            .with_text(1 + patches..patches + p.ids.len())
+            .with_frames(vec![frame])
+    }
+
+    fn reuses_tokens(&self) -> bool {
+        true
     }
 
     fn forward_tokens(

@@ -9,13 +9,15 @@
 //! features (`256·n_img × (D_dino + D_siglip)`): the paper's "image token features from the
 //! VLA visual encoder", before the projector maps them into the LLM.
 
+use std::sync::Arc;
+
 use ecovla_core::eap::{BlockDescriptor, PruningPattern};
 use ecovla_core::model::{
     enumerate_blocks, prepare, Backbone, BackboneFlops, LlmPass, ModelError, ModelSummary, Module,
     ModuleVisitor,
 };
-use ecovla_core::observation::Observation;
-use ecovla_core::tokens::{KeptTokens, TokenReduction, VisualTokens};
+use ecovla_core::observation::{Observation, RgbImage};
+use ecovla_core::tokens::{KeptTokens, PatchFrame, TokenReduction, VisualTokens};
 use ecovla_kernels::{Device, Packing, Tensor, View};
 use ecovla_nn::openvla::Bounds;
 use ecovla_nn::preprocess::PrismaticImageTransform;
@@ -46,6 +48,8 @@ pub struct OftPrepared {
     pub projected: Tensor,
     /// The normalized proprio (host) and its token (`1 × hidden`), with a proprio projector.
     pub proprio: Option<(Vec<f32>, Tensor)>,
+    /// Each image resized to the model input, before normalisation (VLA-Cache).
+    pub frames: Vec<Arc<RgbImage>>,
 }
 
 impl OftPrepared {
@@ -286,7 +290,12 @@ impl Backbone for OftBackbone {
         obs.check_images(false)?;
         let tokens = self.tokens(&obs.prompt)?;
         let mut pixels = Vec::new();
-        self.transform.apply_all(&obs.images, &mut pixels);
+        let frames = self
+            .transform
+            .apply_all_keeping_frames(&obs.images, &mut pixels)
+            .into_iter()
+            .map(Arc::new)
+            .collect();
         let size = self.transform.size;
         let pixel_values = Tensor::from_vec(vec![6 * n, size, size], pixels)?;
         let (mut features, mut projected) = (Tensor::default(), Tensor::default());
@@ -309,6 +318,7 @@ impl Backbone for OftBackbone {
             features,
             projected,
             proprio,
+            frames,
         })
     }
 
@@ -332,8 +342,25 @@ impl Backbone for OftBackbone {
         true
     }
 
+    fn reuses_tokens(&self) -> bool {
+        true
+    }
+
     fn visual_tokens(&self, p: &OftPrepared) -> Result<VisualTokens, ModelError> {
-        llm_input(p).visual_tokens(self.vision.patches_per_image())
+        let input = llm_input(p);
+        let patch = self.vision.config().dino.patch_size;
+        let frames = p
+            .frames
+            .iter()
+            .map(|image| PatchFrame {
+                image: Arc::clone(image),
+                patch,
+            })
+            .collect();
+        input
+            .visual_tokens(self.vision.patches_per_image())?
+            .with_text(input.text_positions())
+            .with_frames(frames)
     }
 
     fn forward_tokens(

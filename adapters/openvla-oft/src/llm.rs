@@ -67,6 +67,11 @@ impl LlmInput<'_> {
         self.ids.len() + self.num_patches()
     }
 
+    /// The task instruction's positions: the prompt after BOS, up to the first action slot.
+    pub fn text_positions(&self) -> std::ops::Range<usize> {
+        self.num_patches() + 1..self.num_patches() + self.prompt_len
+    }
+
     /// The patch tokens' positions, `per_image` per camera, after BOS.
     pub fn visual_tokens(&self, per_image: usize) -> Result<VisualTokens, ModelError> {
         let n = self.patches.row_count() / per_image.max(1);

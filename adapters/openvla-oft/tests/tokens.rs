@@ -131,3 +131,58 @@ fn calibration_sums_over_the_tokens_each_layer_runs_on() {
         }
     }
 }
+
+const VLA_CACHE: &str = "[tokens]\nmethod = \"vla-cache\"\n[tokens.vla-cache]\nlocations = [1, 2]\nattention_layer = 3\nsimilarity = 0.99\nrelevant_top_k = 20";
+
+#[test]
+fn vla_cache_reuses_static_patches_after_the_first_step_and_costs_fewer_flops() {
+    let dense = run("[pruning]\nmethod = \"none\"");
+    let cached = run(VLA_CACHE);
+    for (t, (c, d)) in cached.iter().zip(&dense).enumerate() {
+        let k = c
+            .report
+            .tokens
+            .as_ref()
+            .expect("every step reports its tokens");
+        assert_eq!((k.visual, k.layer), (512, 2), "step {t}");
+        assert!(k.kept_positions.iter().all(|p| (1..513).contains(p)));
+        assert!(c.actions.actions.iter().all(|v| v.is_finite()));
+        if t == 0 {
+            // Nothing to compare with: every token is computed, as in the dense model.
+            assert_eq!(k.kept, 512);
+            assert_eq!(c.actions, d.actions);
+            // The text rows' attention maps are the only extra work.
+            assert!(c.report.flops > d.report.flops, "step {t}");
+        } else {
+            // The still phase: each camera keeps its relevant patches at least.
+            assert!(k.kept < 512 && k.kept >= 2 * 20, "step {t}: {}", k.kept);
+            assert!(c.report.flops < d.report.flops, "step {t}");
+        }
+    }
+}
+
+#[test]
+fn vla_cache_with_eap_reuses_only_after_a_step_with_the_same_heads() {
+    let both = run(&format!("{EAP}\n{VLA_CACHE}"));
+    let mut changes = 0;
+    for (t, w) in both.windows(2).enumerate() {
+        let (before, after) = (&w[0].report, &w[1].report);
+        let kept = after.tokens.as_ref().unwrap().kept;
+        if before.mode != after.mode || before.pattern_generation != after.pattern_generation {
+            assert_eq!(kept, 512, "step {}: the cache holds other heads", t + 1);
+            changes += 1;
+        }
+    }
+    // The first step is dense (the trigger fires), the next sparse: at least that change.
+    assert!(changes >= 1);
+}
+
+#[test]
+fn vla_cache_locations_beyond_the_llm_are_an_error_naming_the_key() {
+    let cfg = config(None, "[tokens]\nmethod = \"vla-cache\"");
+    let e = ecovla_openvla_oft::build_policy(&cfg, cpu()).err().unwrap();
+    assert!(
+        format!("{e:#}").contains("tokens.vla-cache.locations"),
+        "{e:#}"
+    );
+}

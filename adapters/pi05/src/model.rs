@@ -21,6 +21,10 @@
 //! tokens from the prefix after layer K − 1, ranked by the attention of the last valid
 //! prefix position; from layer K on the prefix layers — and so the K/V caches the expert
 //! reads at those layers — hold only the kept tokens, at their original positions.
+//! VLA-Cache instead keeps every layer's keys over the whole prefix: a reused image token's
+//! keys and values are last step's, so the expert still reads all of them.
+
+use std::sync::Arc;
 
 use ecovla_checkpoint::{Checkpoint, CheckpointError};
 use ecovla_core::eap::{BlockDescriptor, PruningPattern};
@@ -31,11 +35,12 @@ use ecovla_core::model::{
     enumerate_blocks, prepare, ActionChunk, ActionExpert, Backbone, BackboneFlops, BlockPass,
     LlmPass, ModelError, ModelSummary, Module, ModuleVisitor, PrunableBlock,
 };
-use ecovla_core::observation::Observation;
-use ecovla_core::tokens::{KeptTokens, TokenReduction, VisualTokens};
+use ecovla_core::observation::{Observation, RgbImage};
+use ecovla_core::tokens::{KeptTokens, PatchFrame, TokenReduction, VisualTokens};
 use ecovla_kernels::ops::{self, Activation, GateActivation, KvCache, Mask, Rope};
 use ecovla_kernels::{Device, Packing, Role, Tensor, View, ViewMut, Weight};
 use ecovla_nn::preprocess::resize_with_pad_signed;
+use ecovla_nn::reuse::{ReuseSequence, ReuseState};
 use ecovla_nn::sampling::flow::euler_times;
 use ecovla_nn::sampling::{EulerSampler, NoiseSource};
 use ecovla_nn::vision::siglip::SiglipWorkspace;
@@ -79,6 +84,24 @@ pub struct Pi05Prepared {
     pub projected: Tensor,
     /// SigLIP features of the valid cameras only (what the trigger compares).
     pub valid_features: Tensor,
+}
+
+/// A `[3 × size × size]` image in [−1, 1] back to 8-bit RGB (HWC).
+fn signed_chw_to_rgb(pixels: &[f32], size: usize) -> RgbImage {
+    let plane = size * size;
+    let data = (0..plane)
+        .flat_map(|i| (0..3).map(move |c| (i, c)))
+        .map(|(i, c)| {
+            ((pixels[c * plane + i] + 1.0) * 127.5)
+                .round()
+                .clamp(0.0, 255.0) as u8
+        })
+        .collect();
+    RgbImage {
+        width: size,
+        height: size,
+        data,
+    }
 }
 
 /// The backbone's output: post-RoPE K and V of every prefix layer, on the device.
@@ -128,6 +151,8 @@ pub struct Pi05Backbone {
     pub layout: PrefixLayout,
     description: String,
     ws: LayerWorkspace,
+    /// VLA-Cache: the prefix layers' keys and values as the last reusing pass left them.
+    reuse: ReuseState,
     /// One SigLIP workspace and output per image run in parallel.
     vision_parts: Vec<(SiglipWorkspace, Tensor)>,
     /// The robot's action dimension (the expert's output slice), for the summary.
@@ -239,6 +264,7 @@ pub fn build_model(
         layout: PrefixLayout::Compact,
         description,
         ws: LayerWorkspace::default(),
+        reuse: ReuseState::default(),
         vision_parts: Vec::new(),
         robot_dim: expert.robot_dim,
         _keep: ckpt._keep,
@@ -442,20 +468,58 @@ impl Pi05Backbone {
         let mut x = Tensor::default();
         let valid = self.assemble(p, &mut x)?;
         let s = valid.len();
-        let probe = tokens.probe(self.layers.len(), s)?;
         let positions = positions_from_mask(&valid);
+        let padded = self.layout == PrefixLayout::Padded;
+        let n_valid = valid.iter().filter(|v| **v).count();
+        if let Some(plan) = tokens.reuse_plan(self.layers.len(), s)? {
+            // Every layer's keys cover the whole prefix: the expert reads them all.
+            let plan = plan.clone();
+            let seq = ReuseSequence {
+                positions: &positions,
+                head_dim: self.cfg.prefix.head_dim,
+                rope_theta: ROPE_THETA,
+                causal: false,
+                key_valid: padded.then_some(&valid[..]),
+            };
+            let mut layers = Vec::with_capacity(self.layers.len());
+            let (dev, ws) = (&self.device, &mut self.ws);
+            self.reuse.run(
+                dev,
+                &self.layers,
+                ws,
+                &x,
+                seq,
+                pass,
+                tokens,
+                plan,
+                |_, k, v| {
+                    layers.push((k.clone(), v.clone()));
+                    Ok(())
+                },
+            )?;
+            return Ok(PrefixCache {
+                layers,
+                tokens: s,
+                n_valid,
+                key_valid: padded.then_some(valid),
+                reduced: None,
+            });
+        }
+        let probe = tokens.probe(self.layers.len(), s)?;
         let dev = &self.device;
         let rope = Rope::new(dev, &positions, self.cfg.prefix.head_dim, ROPE_THETA)
             .map_err(ModelError::kernel("prefix.rope"))?;
-        let padded = self.layout == PrefixLayout::Padded;
         let mut ctx = AttentionContext::new(Some(&rope), Mask::Full);
         if padded {
             ctx.key_valid = Some(&valid);
         }
         let split = probe.map_or(self.layers.len(), |(l, _)| l + 1);
+        let probe_row = probe.map(|(_, q)| [q]);
         let mut layers = Vec::with_capacity(self.layers.len());
         for (l, layer) in self.layers[..split].iter().enumerate() {
-            ctx.received_from = probe.filter(|&(pl, _)| pl == l).map(|(_, q)| q);
+            if l + 1 == split {
+                ctx.received_from = probe_row.as_ref().map_or(&[], |r| &r[..]);
+            }
             layer.forward(dev, &mut x, &ctx, &mut pass, &mut self.ws)?;
             layers.push((self.ws.attention.k.clone(), self.ws.attention.v.clone()));
         }
@@ -480,7 +544,7 @@ impl Pi05Backbone {
         Ok(PrefixCache {
             layers,
             tokens: s,
-            n_valid: valid.iter().filter(|v| **v).count(),
+            n_valid,
             key_valid: padded.then_some(valid),
             reduced,
         })
@@ -544,10 +608,29 @@ impl Backbone for Pi05Backbone {
             .map(|(i, _)| i * n..(i + 1) * n)
             .collect();
         let visual = VisualTokens::new(cameras)?;
+        // VLA-Cache compares the model-input frames (8-bit, as the original's PIL frames).
+        let (size, px) = (self.cfg.image_size, 3 * self.cfg.image_size.pow(2));
+        let frames = p
+            .computed_slots
+            .iter()
+            .enumerate()
+            .filter(|&(_, &slot)| p.camera_valid[slot])
+            .map(|(i, _)| PatchFrame {
+                image: Arc::new(signed_chw_to_rgb(&p.pixels[i * px..(i + 1) * px], size)),
+                patch: self.cfg.patch_size,
+            })
+            .collect();
+        let visual = visual
+            .with_text(slots * n..slots * n + text_valid)
+            .with_frames(frames)?;
         Ok(match text_valid {
             0 => visual,
             t => visual.with_query(slots * n + t - 1),
         })
+    }
+
+    fn reuses_tokens(&self) -> bool {
+        true
     }
 
     fn forward_tokens(
@@ -673,8 +756,9 @@ pub fn prefix_flops(
             let (heads, channels) = kept(l);
             let heads = heads.unwrap_or(g.heads);
             let seq = tokens.map_or(full, |k| k.seq_at(l));
+            let keys = tokens.map_or(full, |k| k.keys_at(l));
             let probe = tokens.map_or(0, |k| k.probe_flops(l, g.head_dim, heads));
-            layer_flops(&shape, seq, seq, heads, channels.unwrap_or(g.mlp))
+            layer_flops(&shape, seq, keys, heads, channels.unwrap_or(g.mlp))
                 + 2 * (seq * g.width) as u64
                 + probe
         })
@@ -1004,7 +1088,8 @@ impl Pi05Expert {
                 key_valid: key_valid[l].as_deref(),
                 prefix_kv: Some(&prefix_kv[l]),
                 scale: None,
-                received_from: None,
+                received_from: &[],
+                whole_sequence: None,
             };
             let [scale, shift, gate] = modulation(input_norm)?;
             ops::ada_rms_norm(dev, hs.view(), scale, shift, RMS_EPS, normed.view_mut())

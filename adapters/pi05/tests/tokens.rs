@@ -153,3 +153,38 @@ fn both_layouts_keep_the_same_tokens_of_the_present_cameras() {
     }
     assert_eq!(kept[0], kept[1]);
 }
+
+const VLA_CACHE: &str = "[tokens]\nmethod = \"vla-cache\"\n[tokens.vla-cache]\nlocations = [1]\nattention_layer = 1\nsimilarity = 0.99\nrelevant_top_k = 20";
+
+#[test]
+fn vla_cache_reuses_static_image_tokens_and_the_expert_reads_the_whole_prefix() {
+    let dense = run("");
+    let cached = run(VLA_CACHE);
+    for (t, (c, d)) in cached.iter().zip(&dense).enumerate() {
+        let k = c
+            .report
+            .tokens
+            .as_ref()
+            .expect("every step reports its tokens");
+        assert_eq!(k.layer, 1);
+        if t == 0 {
+            // No frame before: every token is computed, the dense model's actions.
+            assert_eq!(k.kept, k.visual);
+            assert_eq!(c.actions, d.actions);
+        } else {
+            assert!(
+                k.kept < k.visual && k.kept >= 20,
+                "step {t}: {} of {}",
+                k.kept,
+                k.visual
+            );
+            assert!(
+                c.report.flops_detail.llm < d.report.flops_detail.llm,
+                "step {t}"
+            );
+            // The expert attends the whole prefix: its FLOPs are the dense model's.
+            assert_eq!(c.report.flops_detail.expert, d.report.flops_detail.expert);
+        }
+        assert!(c.actions.actions.iter().all(|v| v.is_finite()));
+    }
+}

@@ -87,6 +87,21 @@ pub fn fastv_layer<'de, D: Deserializer<'de>>(de: D) -> Result<usize, D::Error> 
     check_min_usize(de, "tokens.fastv.layer", 1)
 }
 
+/// `tokens.vla-cache.similarity` (τ) ∈ [0, 1].
+pub fn vla_cache_similarity<'de, D: Deserializer<'de>>(de: D) -> Result<f64, D::Error> {
+    check_f64(de, "tokens.vla-cache.similarity", 0.0, Upper::Closed(1.0))
+}
+
+/// `tokens.vla-cache.growth` (γ) ∈ [0, 1].
+pub fn vla_cache_growth<'de, D: Deserializer<'de>>(de: D) -> Result<f64, D::Error> {
+    check_f64(de, "tokens.vla-cache.growth", 0.0, Upper::Closed(1.0))
+}
+
+/// `tokens.vla-cache.static_top_k` ≥ 1.
+pub fn vla_cache_static_top_k<'de, D: Deserializer<'de>>(de: D) -> Result<usize, D::Error> {
+    check_min_usize(de, "tokens.vla-cache.static_top_k", 1)
+}
+
 /// `pruning.channel_multiple` ≥ 1.
 pub fn channel_multiple<'de, D: Deserializer<'de>>(de: D) -> Result<usize, D::Error> {
     check_min_usize(de, "pruning.channel_multiple", 1)

@@ -362,13 +362,15 @@ pub struct WandaConfig {
 
 /// `[tokens]`: visual-token reduction (`docs/pruning.md#visual-token-reduction-tokens`), which
 /// composes with any `[pruning]` method.
-#[derive(Debug, Clone, Copy, PartialEq, Default, Deserialize, Serialize)]
+#[derive(Debug, Clone, PartialEq, Default, Deserialize, Serialize)]
 #[serde(deny_unknown_fields)]
 pub struct TokensConfig {
     #[serde(default)]
     pub method: TokenMethodName,
     #[serde(default)]
     pub fastv: FastVConfig,
+    #[serde(default, rename = "vla-cache")]
+    pub vla_cache: VlaCacheConfig,
 }
 
 impl TokensConfig {
@@ -386,6 +388,57 @@ pub enum TokenMethodName {
     None,
     /// FastV: drop the least-attended visual tokens after layer K.
     Fastv,
+    /// VLA-Cache: reuse last step's keys and values of static, task-irrelevant tokens.
+    #[serde(rename = "vla-cache")]
+    VlaCache,
+}
+
+/// `[tokens.vla-cache]`: VLA-Cache's thresholds and layers (the original's defaults are for
+/// a 32-layer Llama-2; locations and the attention layer are checked against the LLM when
+/// the model is loaded).
+#[derive(Debug, Clone, PartialEq, Deserialize, Serialize)]
+#[serde(deny_unknown_fields)]
+pub struct VlaCacheConfig {
+    /// τ ∈ [0, 1]: a patch is static when its pixels' cosine similarity to the last frame is ≥ τ.
+    #[serde(
+        default = "defaults::vla_cache_similarity",
+        deserialize_with = "bounded::vla_cache_similarity"
+    )]
+    pub similarity: f64,
+    /// Static patches kept per camera (≥ 1).
+    #[serde(
+        default = "defaults::vla_cache_static_top_k",
+        deserialize_with = "bounded::vla_cache_static_top_k"
+    )]
+    pub static_top_k: usize,
+    /// Most-attended visual tokens per camera that are never reused.
+    #[serde(default = "defaults::vla_cache_relevant_top_k")]
+    pub relevant_top_k: usize,
+    /// The layer whose text→vision attention ranks relevance.
+    #[serde(default = "defaults::vla_cache_attention_layer")]
+    pub attention_layer: usize,
+    /// Layers at which reusable tokens leave the residual stream, ascending.
+    #[serde(default = "defaults::vla_cache_locations")]
+    pub locations: Vec<usize>,
+    /// γ ∈ [0, 1]: the share of a rise in the reuse proportion between layers that is kept.
+    #[serde(
+        default = "defaults::vla_cache_growth",
+        deserialize_with = "bounded::vla_cache_growth"
+    )]
+    pub growth: f64,
+}
+
+impl Default for VlaCacheConfig {
+    fn default() -> Self {
+        Self {
+            similarity: defaults::vla_cache_similarity(),
+            static_top_k: defaults::vla_cache_static_top_k(),
+            relevant_top_k: defaults::vla_cache_relevant_top_k(),
+            attention_layer: defaults::vla_cache_attention_layer(),
+            locations: defaults::vla_cache_locations(),
+            growth: defaults::vla_cache_growth(),
+        }
+    }
 }
 
 /// `[tokens.fastv]`: FastV's K and R (the original's `fast_v_agg_layer` and the pruned
@@ -619,6 +672,26 @@ mod defaults {
     /// FastV's R as the EcoVLA paper combines it ("FastV with a 50% pruning ratio").
     pub fn fastv_ratio() -> f64 {
         0.5
+    }
+    /// VLA-Cache's OpenVLA-OFT settings (`find_static_patches`, `task_relevant_selection`,
+    /// `get_layer_mask_schedule` and the fork's `pruning_loc`).
+    pub fn vla_cache_similarity() -> f64 {
+        0.996
+    }
+    pub fn vla_cache_static_top_k() -> usize {
+        150
+    }
+    pub fn vla_cache_relevant_top_k() -> usize {
+        100
+    }
+    pub fn vla_cache_attention_layer() -> usize {
+        15
+    }
+    pub fn vla_cache_locations() -> Vec<usize> {
+        vec![2, 6, 9, 11]
+    }
+    pub fn vla_cache_growth() -> f64 {
+        0.55
     }
     /// `adaptive_ensemble_alpha` of CogACT's SIMPLER policy.
     pub fn ensemble_alpha() -> f64 {

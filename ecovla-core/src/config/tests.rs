@@ -315,6 +315,46 @@ fn tokens_take_fastv_with_its_defaults_and_name_bad_values() {
 }
 
 #[test]
+fn tokens_take_vla_cache_with_its_defaults_and_name_bad_values() {
+    let c = parse("[model]\nadapter = \"x\"\n[tokens]\nmethod = \"vla-cache\"\n").unwrap();
+    assert_eq!(c.tokens.method, TokenMethodName::VlaCache);
+    let v = &c.tokens.vla_cache;
+    assert_eq!(
+        (v.similarity, v.static_top_k, v.relevant_top_k),
+        (0.996, 150, 100)
+    );
+    assert_eq!(
+        (v.attention_layer, v.locations.clone(), v.growth),
+        (15, vec![2, 6, 9, 11], 0.55)
+    );
+    let c = parse(
+        "[model]\nadapter = \"x\"\n[tokens.vla-cache]\nlocations = [1, 3]\nattention_layer = 4\n",
+    )
+    .unwrap();
+    assert_eq!(
+        (
+            c.tokens.vla_cache.locations.clone(),
+            c.tokens.vla_cache.attention_layer
+        ),
+        (vec![1, 3], 4)
+    );
+
+    let (line, msg) = invalid("[model]\nadapter = \"x\"\n[tokens.vla-cache]\nsimilarity = 1.5\n");
+    assert_eq!(line, 4);
+    assert!(
+        msg.contains("tokens.vla-cache.similarity") && msg.contains("[0, 1]"),
+        "{msg}"
+    );
+    let (_, msg) = invalid("[model]\nadapter = \"x\"\n[tokens.vla-cache]\nstatic_top_k = 0\n");
+    assert!(msg.contains("tokens.vla-cache.static_top_k"), "{msg}");
+    let (_, msg) = invalid("[model]\nadapter = \"x\"\n[tokens.vla-cache]\ngrowth = -1.0\n");
+    assert!(msg.contains("tokens.vla-cache.growth"), "{msg}");
+    let (line, msg) = invalid("[model]\nadapter = \"x\"\n[tokens.vla-cache]\ntop_k = 3\n");
+    assert_eq!(line, 4);
+    assert!(msg.contains("top_k"), "{msg}");
+}
+
+#[test]
 fn model_wgpu_picks_the_adapter_and_power_and_rejects_unknown_keys() {
     let c = parse(
         "[model]\nadapter = \"openvla-oft\"\ndevice = \"wgpu\"\n[model.wgpu]\nadapter = \"RTX\"\npower = \"low\"\n",

@@ -36,7 +36,7 @@ use crate::model::{ActionExpert, Backbone, LlmPass, ModelSummary, Policy, StepOu
 use crate::observation::Observation;
 use crate::orchestration::{Orchestrator, PruningJob, UpdateRecord};
 use crate::report::{PassMode, StepFlops, StepLatency, StepReport, TokenReport};
-use crate::tokens::{TokenMethod, TokenReduction};
+use crate::tokens::{PassKind, TokenMethod, TokenReduction, VlaCacheHistory};
 
 /// How patterns are produced. One per policy, built at construction and on reset, so the
 /// size of the `Eap` variant (its spare job's buffers inline) costs nothing per step.
@@ -78,6 +78,10 @@ pub struct EcoPolicy<B: Backbone, E: ActionExpert<Input = B::Output>> {
     records: Vec<(u64, UpdateRecord)>,
     /// The kept visual positions of every step, when recording with a token reduction.
     token_records: Vec<(u64, Vec<usize>)>,
+    /// VLA-Cache: what the last step leaves for this one, and the last pass's stamp.
+    reuse_history: Option<VlaCacheHistory>,
+    reuse_stamp: u64,
+    llm_layers: usize,
 }
 
 impl<B: Backbone, E: ActionExpert<Input = B::Output>> EcoPolicy<B, E> {
@@ -87,6 +91,17 @@ impl<B: Backbone, E: ActionExpert<Input = B::Output>> EcoPolicy<B, E> {
         device: Device,
         settings: EngineSettings,
     ) -> Result<Self, EngineError> {
+        let reuse = matches!(settings.tokens, TokenMethod::VlaCache(_));
+        if reuse && !backbone.reuses_tokens() {
+            return Err(ModelError::Unsupported {
+                what: "[tokens] method = \"vla-cache\"".into(),
+                detail: format!(
+                    "the {} backbone cannot reuse keys and values of its visual tokens",
+                    backbone.summary().adapter
+                ),
+            }
+            .into());
+        }
         if settings.tokens != TokenMethod::None && !backbone.reduces_tokens() {
             return Err(ModelError::Unsupported {
                 what: format!("[tokens] method = \"{}\"", settings.tokens.name()),
@@ -98,9 +113,12 @@ impl<B: Backbone, E: ActionExpert<Input = B::Output>> EcoPolicy<B, E> {
             .into());
         }
         let blocks = backbone.prunable_blocks().to_vec();
-        if let TokenMethod::FastV(f) = settings.tokens {
-            // The LLM's layers are the prunable blocks' layers.
-            f.check_layer(blocks.iter().map(|b| b.layer + 1).max().unwrap_or(0))?;
+        // The LLM's layers are the prunable blocks' layers.
+        let llm_layers = blocks.iter().map(|b| b.layer + 1).max().unwrap_or(0);
+        match &settings.tokens {
+            TokenMethod::FastV(f) => f.check_layer(llm_layers)?,
+            TokenMethod::VlaCache(v) => v.check_layers(llm_layers)?,
+            TokenMethod::None => {}
         }
         let structures: Vec<GroupStructure> = blocks.iter().map(|b| b.structure).collect();
         expert.reset(settings.seed);
@@ -121,6 +139,9 @@ impl<B: Backbone, E: ActionExpert<Input = B::Output>> EcoPolicy<B, E> {
             step: 0,
             records: Vec::new(),
             token_records: Vec::new(),
+            reuse_history: None,
+            reuse_stamp: 0,
+            llm_layers,
         };
         policy.strategy = policy.fresh_strategy()?;
         policy.current_device.update(&policy.current);
@@ -177,9 +198,9 @@ impl<B: Backbone, E: ActionExpert<Input = B::Output>> EcoPolicy<B, E> {
 
     /// This step's token reduction: the configured method over the backbone's visual tokens.
     fn token_reduction(&self, prepared: &B::Prepared) -> Result<TokenReduction, EngineError> {
-        Ok(match self.settings.tokens {
+        Ok(match &self.settings.tokens {
             TokenMethod::None => TokenReduction::none(),
-            method => TokenReduction::new(method, self.backbone.visual_tokens(prepared)?),
+            method => TokenReduction::new(method.clone(), self.backbone.visual_tokens(prepared)?),
         })
     }
 
@@ -253,6 +274,22 @@ impl<B: Backbone, E: ActionExpert<Input = B::Output>> Policy for EcoPolicy<B, E>
 
         // LLM pass.
         let mut tokens = self.token_reduction(&prepared)?;
+        let kind = match dense {
+            true => PassKind::Dense,
+            false => PassKind::Sparse {
+                generation: self.current.generation(),
+            },
+        };
+        if let TokenMethod::VlaCache(v) = &self.settings.tokens {
+            self.reuse_stamp += 1;
+            let plan = v.plan(
+                self.reuse_history.as_ref(),
+                tokens.visual(),
+                kind,
+                self.reuse_stamp,
+            )?;
+            tokens = tokens.with_plan(plan);
+        }
         let mut job = None;
         let (backbone, prepared_ref) = (&mut self.backbone, &prepared);
         let mut forward =
@@ -281,6 +318,9 @@ impl<B: Backbone, E: ActionExpert<Input = B::Output>> Policy for EcoPolicy<B, E>
             }
             Strategy::Eap { .. } => forward(LlmPass::Sparse(&self.current_device))?,
         };
+        if let TokenMethod::VlaCache(v) = &self.settings.tokens {
+            self.reuse_history = VlaCacheHistory::after(v, &tokens, self.llm_layers, kind)?;
+        }
         let sparse_pattern = (!dense).then_some(&self.current);
         let kept = tokens.kept();
         let backbone_flops = self.backbone.flops_tokens(&prepared, sparse_pattern, kept);
@@ -395,6 +435,7 @@ impl<B: Backbone, E: ActionExpert<Input = B::Output>> Policy for EcoPolicy<B, E>
 
     fn reset(&mut self) {
         self.trigger = SimilarityTrigger::new(self.settings.sensitivity, self.settings.window);
+        self.reuse_history = None;
         self.prev_shape = None;
         self.step = 0;
         self.records.clear();

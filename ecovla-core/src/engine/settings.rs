@@ -4,7 +4,7 @@ use std::path::{Path, PathBuf};
 
 use crate::config::{Config, OrchestrationMode, PruningMethod, TokenMethodName};
 use crate::eap::{BlockDescriptor, EnergySet, GroupStructure, PruningAmount, TemporalParams};
-use crate::tokens::{FastV, TokenMethod};
+use crate::tokens::{FastV, TokenMethod, VlaCache};
 use ecovla_checkpoint::Checkpoint;
 
 use super::EngineError;
@@ -74,6 +74,17 @@ impl EngineSettings {
                     layer: config.tokens.fastv.layer,
                     ratio: config.tokens.fastv.ratio,
                 }),
+                TokenMethodName::VlaCache => {
+                    let c = &config.tokens.vla_cache;
+                    TokenMethod::VlaCache(VlaCache {
+                        similarity: c.similarity,
+                        static_top_k: c.static_top_k,
+                        relevant_top_k: c.relevant_top_k,
+                        attention_layer: c.attention_layer,
+                        locations: c.locations.clone(),
+                        growth: c.growth,
+                    })
+                }
             },
         })
     }

@@ -126,6 +126,13 @@ pub trait Backbone: Send {
         false
     }
 
+    /// Whether the LLM pass can also reuse last step's keys and values of visual tokens
+    /// (VLA-Cache, [`crate::tokens::ReusePlan`]): its [`Backbone::visual_tokens`] then
+    /// names the task instruction's positions and each camera's model-input frame.
+    fn reuses_tokens(&self) -> bool {
+        false
+    }
+
     /// The LLM input positions of this step's visual tokens, per camera.
     fn visual_tokens(&self, prepared: &Self::Prepared) -> Result<VisualTokens, ModelError> {
         let _ = prepared;

@@ -2,7 +2,7 @@
 
 use crate::error::ModelError;
 
-use super::{KeptTokens, VisualTokens};
+use super::{KeptTokens, KeyRows, Probe, VisualTokens};
 
 /// `[tokens.fastv]`: drop the fraction `ratio` (R) of the visual tokens after layer `layer`
 /// (K), ranked by the attention the last position gives them at layer K − 1.
@@ -69,6 +69,9 @@ impl FastV {
             positions,
             visual: ranked,
             cameras: visual.cameras().to_vec(),
+            earlier: Vec::new(),
+            keys: KeyRows::Kept,
+            probe: Probe::BeforeCut,
         })
     }
 }

@@ -18,10 +18,17 @@
 //!
 //! The ranking is over all cameras' visual tokens together (the original has one image);
 //! ties go to the earlier position.
+//!
+//! VLA-Cache ([`VlaCache`], its rules in [`vla_cache`]) does not drop tokens: the static,
+//! task-irrelevant ones leave the residual stream at a few layers and their keys and values
+//! from then on are the previous step's. The LLM keeps every layer's keys and values of the
+//! whole sequence for that, so its attention keys stay the whole sequence.
 
 mod fastv;
+pub mod vla_cache;
 
 pub use fastv::FastV;
+pub use vla_cache::{PassKind, PatchFrame, VlaCache, VlaCacheHistory};
 
 use std::ops::Range;
 
@@ -35,6 +42,10 @@ use crate::error::ModelError;
 pub struct VisualTokens {
     cameras: Vec<Range<usize>>,
     query: Option<usize>,
+    /// The task instruction's positions (VLA-Cache reads their attention).
+    text: Option<Range<usize>>,
+    /// Each camera's model-input frame and patch size (VLA-Cache compares them).
+    frames: Vec<PatchFrame>,
 }
 
 impl VisualTokens {
@@ -52,7 +63,39 @@ impl VisualTokens {
         Ok(Self {
             cameras,
             query: None,
+            text: None,
+            frames: Vec::new(),
         })
+    }
+
+    /// Names the task instruction's positions (the rows whose attention VLA-Cache reads).
+    pub fn with_text(mut self, text: Range<usize>) -> Self {
+        self.text = Some(text);
+        self
+    }
+
+    /// Attaches each camera's model-input frame; refused unless one per camera, each with
+    /// as many patches as the camera has visual tokens.
+    pub fn with_frames(mut self, frames: Vec<PatchFrame>) -> Result<Self, ModelError> {
+        let patches: Vec<usize> = frames.iter().map(PatchFrame::patches).collect();
+        let tokens: Vec<usize> = self.cameras.iter().map(ExactSizeIterator::len).collect();
+        if patches != tokens {
+            return Err(ModelError::Input {
+                what: "camera frames of the visual tokens".into(),
+                expected: format!("one frame per camera with {tokens:?} patches"),
+                found: format!("{patches:?}"),
+            });
+        }
+        self.frames = frames;
+        Ok(self)
+    }
+
+    pub fn text(&self) -> Option<&Range<usize>> {
+        self.text.as_ref()
+    }
+
+    pub fn frames(&self) -> &[PatchFrame] {
+        &self.frames
     }
 
     /// The tokens of a single camera.
@@ -103,11 +146,12 @@ impl VisualTokens {
 }
 
 /// Which token reduction a step runs (`[tokens] method`).
-#[derive(Debug, Clone, Copy, PartialEq, Default)]
+#[derive(Debug, Clone, PartialEq, Default)]
 pub enum TokenMethod {
     #[default]
     None,
     FastV(FastV),
+    VlaCache(VlaCache),
 }
 
 impl TokenMethod {
@@ -115,8 +159,18 @@ impl TokenMethod {
         match self {
             TokenMethod::None => "none",
             TokenMethod::FastV(_) => "fastv",
+            TokenMethod::VlaCache(_) => "vla-cache",
         }
     }
+}
+
+/// Which keys the shortened layers attend.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum KeyRows {
+    /// The rows they run on (FastV: the dropped tokens are gone).
+    Kept,
+    /// Every position of the sequence (VLA-Cache: the reused tokens' keys are cached).
+    Whole,
 }
 
 /// What a reduced pass kept: from layer [`KeptTokens::layer`] on, the LLM ran on
@@ -133,6 +187,22 @@ pub struct KeptTokens {
     pub visual: Vec<usize>,
     /// Each camera's visual positions.
     pub cameras: Vec<Range<usize>>,
+    /// Before [`KeptTokens::layer`], further cuts `(first layer, rows)` ascending, where
+    /// a reduction shortens the stream in stages (VLA-Cache); empty for one cut.
+    pub earlier: Vec<(usize, usize)>,
+    pub keys: KeyRows,
+    /// Attention rows the reduction reads besides the layers' own work: FastV one row at
+    /// layer K − 1, VLA-Cache the text rows at every layer.
+    pub probe: Probe,
+}
+
+/// The attention rows a reduction computes as its statistic.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Probe {
+    /// One row at the layer before [`KeptTokens::layer`].
+    BeforeCut,
+    /// `rows` rows at every layer.
+    EveryLayer { rows: usize },
 }
 
 impl KeptTokens {
@@ -149,13 +219,22 @@ impl KeptTokens {
             .collect()
     }
 
-    /// The extra FLOPs of layer `l`: the probe layer's received-attention row over the
-    /// `seq` keys, `2 · seq · head_dim` per present head.
+    /// The extra FLOPs of layer `l`: the probe rows' attention over the layer's keys,
+    /// `2 · keys · head_dim` per row and present head.
     pub fn probe_flops(&self, l: usize, head_dim: usize, heads: usize) -> u64 {
-        if l + 1 == self.layer {
-            2 * (self.seq * head_dim * heads) as u64
-        } else {
-            0
+        let rows = match self.probe {
+            Probe::BeforeCut if l + 1 == self.layer => 1,
+            Probe::BeforeCut => 0,
+            Probe::EveryLayer { rows } => rows,
+        };
+        2 * (rows * self.keys_at(l) * head_dim * heads) as u64
+    }
+
+    /// Keys that layer `l` attends.
+    pub fn keys_at(&self, l: usize) -> usize {
+        match self.keys {
+            KeyRows::Kept => self.seq_at(l),
+            KeyRows::Whole => self.seq,
         }
     }
 
@@ -166,21 +245,64 @@ impl KeptTokens {
 
     /// Tokens that layer `l` runs on.
     pub fn seq_at(&self, l: usize) -> usize {
-        if l < self.layer {
-            self.seq
-        } else {
-            self.positions.len()
+        if l >= self.layer {
+            return self.positions.len();
         }
+        self.earlier
+            .iter()
+            .rev()
+            .find(|(first, _)| *first <= l)
+            .map_or(self.seq, |&(_, rows)| rows)
     }
 }
 
-/// One step's token reduction, handed to the LLM pass: what to compute (the probe) and,
-/// after the pass, what was kept.
+/// One step's token reduction, handed to the LLM pass: what to compute (the probe, the
+/// reuse plan) and, after the pass, what was kept (and VLA-Cache's attention maps).
 #[derive(Debug, Clone, Default)]
 pub struct TokenReduction {
     method: TokenMethod,
     visual: VisualTokens,
+    plan: Option<ReusePlan>,
     kept: Option<KeptTokens>,
+    maps: Vec<f32>,
+}
+
+/// A VLA-Cache pass: from each cut's layer on, the cut's positions are not recomputed (the
+/// sets grow); the text rows' attention is recorded at every layer; the LLM's cached keys
+/// and values are read only if the pass `reuse_from` wrote them, and `stamp` names this one.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct ReusePlan {
+    /// `(layer, reused positions ascending)` per location, the layers ascending.
+    pub cuts: Vec<(usize, Vec<usize>)>,
+    /// Positions whose attention rows are recorded (the task instruction).
+    pub stat_rows: Vec<usize>,
+    pub stamp: u64,
+    pub reuse_from: Option<u64>,
+}
+
+impl ReusePlan {
+    /// The first layer whose keys and values the LLM keeps for the whole sequence.
+    pub fn first_layer(&self) -> usize {
+        self.cuts.first().map_or(0, |c| c.0)
+    }
+
+    /// The positions each layer from cut `i` on runs on (`seq` positions minus the cut's).
+    pub fn rows_after(&self, i: usize, seq: usize) -> Vec<usize> {
+        let reused = &self.cuts[i].1;
+        (0..seq)
+            .filter(|p| reused.binary_search(p).is_err())
+            .collect()
+    }
+
+    /// The same plan reusing nothing (the cache cannot serve it).
+    pub fn without_reuse(&self) -> Self {
+        Self {
+            cuts: self.cuts.iter().map(|(l, _)| (*l, Vec::new())).collect(),
+            stat_rows: self.stat_rows.clone(),
+            stamp: self.stamp,
+            reuse_from: None,
+        }
+    }
 }
 
 impl TokenReduction {
@@ -189,16 +311,38 @@ impl TokenReduction {
         Self::default()
     }
 
+    /// `method` over `visual`; VLA-Cache starts with a plan that reuses nothing (stamp 0,
+    /// which no engine step uses), until [`TokenReduction::with_plan`].
     pub fn new(method: TokenMethod, visual: VisualTokens) -> Self {
+        let plan = match &method {
+            TokenMethod::VlaCache(v) => Some(ReusePlan {
+                cuts: v.locations.iter().map(|&l| (l, Vec::new())).collect(),
+                stat_rows: visual
+                    .text()
+                    .cloned()
+                    .map_or_else(Vec::new, Iterator::collect),
+                stamp: 0,
+                reuse_from: None,
+            }),
+            _ => None,
+        };
         Self {
             method,
             visual,
+            plan,
             kept: None,
+            maps: Vec::new(),
         }
     }
 
-    pub fn method(&self) -> TokenMethod {
-        self.method
+    /// Replaces the reuse plan (VLA-Cache).
+    pub fn with_plan(mut self, plan: ReusePlan) -> Self {
+        self.plan = Some(plan);
+        self
+    }
+
+    pub fn method(&self) -> &TokenMethod {
+        &self.method
     }
 
     pub fn is_active(&self) -> bool {
@@ -213,8 +357,8 @@ impl TokenReduction {
     /// LLM of `layers` layers over `seq` tokens: FastV `(K − 1, the query position)`. Refuses a layer
     /// outside the model, and visual positions outside the sequence.
     pub fn probe(&self, layers: usize, seq: usize) -> Result<Option<(usize, usize)>, ModelError> {
-        match self.method {
-            TokenMethod::None => Ok(None),
+        match &self.method {
+            TokenMethod::None | TokenMethod::VlaCache(_) => Ok(None),
             TokenMethod::FastV(f) => {
                 f.check_layer(layers)?;
                 self.visual.check_sequence(seq)?;
@@ -223,24 +367,87 @@ impl TokenReduction {
         }
     }
 
+    /// VLA-Cache's plan for an LLM of `layers` layers over `seq` tokens; refuses locations
+    /// outside the model, positions outside the sequence, and a pass without text rows.
+    pub fn reuse_plan(&self, layers: usize, seq: usize) -> Result<Option<&ReusePlan>, ModelError> {
+        let (TokenMethod::VlaCache(v), Some(plan)) = (&self.method, &self.plan) else {
+            return Ok(None);
+        };
+        v.check_layers(layers)?;
+        self.visual.check_sequence(seq)?;
+        let outside = plan.stat_rows.iter().any(|&p| p >= seq)
+            || plan
+                .cuts
+                .iter()
+                .flat_map(|c| &c.1)
+                .any(|&p| !self.visual.contains(p));
+        if plan.stat_rows.is_empty() || outside {
+            return Err(ModelError::Input {
+                what: "VLA-Cache plan".into(),
+                expected: format!(
+                    "text rows inside the {seq}-token sequence, reused positions among the visual tokens"
+                ),
+                found: format!("text rows {:?}", self.visual.text()),
+            });
+        }
+        Ok(Some(plan))
+    }
+
     /// Decides the kept tokens from the probe layer's received attention (`seq` values, one
     /// per key), records them and returns them; the LLM runs layers `K…` on them.
     pub fn select(&mut self, received: &[f32]) -> Result<&KeptTokens, ModelError> {
-        let kept = match self.method {
-            TokenMethod::None => {
+        let kept = match &self.method {
+            TokenMethod::FastV(f) => f.select(&self.visual, received)?,
+            TokenMethod::None | TokenMethod::VlaCache(_) => {
                 return Err(ModelError::Unsupported {
                     what: "token selection".into(),
-                    detail: "the step runs no token reduction".into(),
+                    detail: format!("the step runs {} (no ranking probe)", self.method.name()),
                 })
             }
-            TokenMethod::FastV(f) => f.select(&self.visual, received)?,
         };
         Ok(self.kept.insert(kept))
+    }
+
+    /// Records what a VLA-Cache pass ran (`plan`, the one it could serve) and the text
+    /// rows' head-averaged attention of every layer (`layers × rows × seq`).
+    pub fn record_reuse(&mut self, plan: &ReusePlan, seq: usize, maps: Vec<f32>) {
+        let last = plan.cuts.len() - 1;
+        let rows: Vec<usize> = plan.rows_after(last, seq);
+        let visual = rows
+            .iter()
+            .copied()
+            .filter(|&p| self.visual.contains(p))
+            .collect();
+        let earlier = (0..last)
+            .map(|i| (plan.cuts[i].0, seq - plan.cuts[i].1.len()))
+            .collect();
+        self.kept = Some(KeptTokens {
+            seq,
+            layer: plan.cuts[last].0,
+            positions: rows,
+            visual,
+            cameras: self.visual.cameras().to_vec(),
+            earlier,
+            keys: KeyRows::Whole,
+            probe: Probe::EveryLayer {
+                rows: plan.stat_rows.len(),
+            },
+        });
+        self.plan = Some(plan.clone());
+        self.maps = maps;
     }
 
     /// What the pass kept (`None`: no reduction ran).
     pub fn kept(&self) -> Option<&KeptTokens> {
         self.kept.as_ref()
+    }
+
+    /// After a VLA-Cache pass: the plan it ran and its attention maps (`layers × rows × seq`).
+    pub fn reuse_record(&self) -> Option<(&ReusePlan, &[f32])> {
+        match (&self.method, &self.plan, &self.kept) {
+            (TokenMethod::VlaCache(_), Some(p), Some(_)) => Some((p, &self.maps)),
+            _ => None,
+        }
     }
 }
 

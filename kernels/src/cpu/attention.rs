@@ -171,12 +171,13 @@ impl<'a> AttentionParams<'a> {
     }
 }
 
-/// FastV's statistic of one call: `out[j] = (1/H) Σ_p softmax_j(scale · q[i,p] · k[j,p] + mask)`
-/// over the present heads `p`, for every key `j` of the call (prefix keys first), for query
-/// row `query`. A fully masked row gives zeros.
+/// The head-averaged attention of some query rows (FastV's statistic, VLA-Cache's maps):
+/// `out[r·Sk + j] = (1/H) Σ_p softmax_j(scale · q[i,p] · k[j,p] + mask)` with `i = queries[r]`,
+/// over the present heads `p`, for every key `j` of the call (prefix keys first). A fully
+/// masked row gives zeros.
 #[derive(Debug)]
 pub struct ReceivedAttention<'a> {
-    pub query: usize,
+    pub queries: &'a [usize],
     pub out: &'a mut [f32],
 }
 
@@ -395,11 +396,11 @@ fn attend(
         check_len(op, "energy", q_stride, e.len())?;
     }
     if let Some(r) = &received {
-        check_len(op, "received", sk, r.out.len())?;
-        if r.query >= sq {
+        check_len(op, "received", r.queries.len() * sk, r.out.len())?;
+        if let Some(&i) = r.queries.iter().find(|&&i| i >= sq) {
             return Err(KernelError::Shape {
                 op,
-                detail: format!("received attention of query {} of {sq}", r.query),
+                detail: format!("received attention of query {i} of {sq}"),
             });
         }
     }
@@ -480,9 +481,48 @@ fn attend(
         channel_energy(cpu, out, e)?;
     }
     if let Some(r) = received {
-        plan.received(layout, r.query, r.out);
+        let rows = r.out.chunks_exact_mut(sk.max(1));
+        if cpu.threads() > 1 && r.queries.len() > 1 {
+            cpu.pool().install(|| {
+                r.queries
+                    .par_iter()
+                    .zip(rows.collect::<Vec<_>>())
+                    .for_each(|(&i, row)| plan.received(layout, i, row))
+            });
+        } else {
+            for (&i, row) in r.queries.iter().zip(rows) {
+                plan.received(layout, i, row);
+            }
+        }
     }
     Ok(())
+}
+
+/// `dst[j] = q · k_j` for the `dst.len()` keys of one packed segment (tiles of `bk` keys,
+/// each `MR`-key group a `d × MR` block, key-minor): `MR` dot products at once.
+fn key_dots<const MR: usize>(q: &[f32], kp: &[f32], bk: usize, dst: &mut [f32]) {
+    let d = q.len();
+    for (g, out) in dst.chunks_mut(MR).enumerate() {
+        let (t, gg) = (g * MR / bk, (g * MR % bk) / MR);
+        let blk = &kp[t * bk * d + gg * d * MR..][..d * MR];
+        let mut acc = [0.0f32; MR];
+        for (&x, b) in q.iter().zip(blk.chunks_exact(MR)) {
+            for (a, &k) in acc.iter_mut().zip(b) {
+                *a += x * k;
+            }
+        }
+        out.copy_from_slice(&acc[..out.len()]);
+    }
+}
+
+/// [`key_dots`] for a group width without a specialisation.
+fn key_dots_any(mr: usize, q: &[f32], kp: &[f32], bk: usize, dst: &mut [f32]) {
+    let d = q.len();
+    for (jj, out) in dst.iter_mut().enumerate() {
+        let (t, kk) = (jj / bk, jj % bk);
+        let panel = &kp[t * bk * d + (kk / mr) * d * mr + kk % mr..];
+        *out = q.iter().enumerate().map(|(c, &x)| x * panel[c * mr]).sum();
+    }
 }
 
 /// Below this many multiply-adds (both products) a call runs on the calling thread: waking
@@ -537,35 +577,35 @@ struct Plan<'a> {
 
 impl Plan<'_> {
     /// [`ReceivedAttention`] of query row `i` into `out` (`sk` entries): one query row, so
-    /// a scalar pass over the packed keys (`Sk · d` per head) beside the tiled product.
+    /// a pass over the packed keys (`Sk · d` per head) beside the tiled product, `mr` keys
+    /// at a time as the panels hold them.
     fn received(&self, layout: &HeadLayout<'_>, i: usize, out: &mut [f32]) {
-        let (d, mr) = (self.d, self.ker.mr);
+        let d = self.d;
         out.fill(0.0);
         let n_heads = layout.n_q_present();
         let mut scores = vec![f32::NEG_INFINITY; self.sk];
         for p in 0..n_heads {
             let slot = layout.kv_slot(p);
             let qrow = &self.q[i * self.q_stride + p * d..][..d];
-            let mut max = f32::NEG_INFINITY;
             for &(seg, first) in &self.segments {
                 let kp = &seg.kp[slot * seg.n_tiles * seg.bk * d..];
-                for jj in 0..seg.sk {
-                    let j = first + jj;
-                    scores[j] = if self.allowed(i, j) {
-                        let (t, kk) = (jj / seg.bk, jj % seg.bk);
-                        let panel = &kp[t * seg.bk * d + (kk / mr) * d * mr + kk % mr..];
-                        let dot: f32 = qrow
-                            .iter()
-                            .enumerate()
-                            .map(|(c, &x)| x * panel[c * mr])
-                            .sum();
-                        let s = dot * self.scale;
-                        max = max.max(s);
-                        s
-                    } else {
-                        f32::NEG_INFINITY
-                    };
+                let dst = &mut scores[first..first + seg.sk];
+                match self.ker.mr {
+                    4 => key_dots::<4>(qrow, kp, seg.bk, dst),
+                    6 => key_dots::<6>(qrow, kp, seg.bk, dst),
+                    12 => key_dots::<12>(qrow, kp, seg.bk, dst),
+                    mr => key_dots_any(mr, qrow, kp, seg.bk, dst),
                 }
+            }
+            let mut max = f32::NEG_INFINITY;
+            for (j, s) in scores.iter_mut().enumerate() {
+                *s = if self.allowed(i, j) {
+                    let v = *s * self.scale;
+                    max = max.max(v);
+                    v
+                } else {
+                    f32::NEG_INFINITY
+                };
             }
             if max == f32::NEG_INFINITY {
                 continue;
@@ -1139,7 +1179,7 @@ mod tests {
                 let mut again = vec![f32::NAN; case.sq * qs];
                 let mut received = vec![f32::NAN; case.sk];
                 let probe = ReceivedAttention {
-                    query: i,
+                    queries: &[i],
                     out: &mut received,
                 };
                 call(&mut again, None, Some(probe)).unwrap();
@@ -1153,6 +1193,24 @@ mod tests {
                     assert!(
                         (g as f64 - w).abs() <= TOL,
                         "{} {cpu:?}: received[{j}] of query {i} = {g}, want {w}",
+                        case.name
+                    );
+                }
+            }
+            // All probe rows in one call: row r of the output is query probe_rows[r].
+            let mut rows = vec![f32::NAN; probe_rows.len() * case.sk];
+            let mut again = vec![f32::NAN; case.sq * qs];
+            let probe = ReceivedAttention {
+                queries: &probe_rows,
+                out: &mut rows,
+            };
+            call(&mut again, None, Some(probe)).unwrap();
+            for (r, want_r) in want_received.iter().enumerate() {
+                for (j, &w) in want_r.iter().enumerate() {
+                    let g = rows[r * case.sk + j];
+                    assert!(
+                        (g as f64 - w).abs() <= TOL,
+                        "{} {cpu:?}: rows[{r}][{j}] = {g}, want {w}",
                         case.name
                     );
                 }
@@ -1394,7 +1452,7 @@ mod tests {
                         let mut out = vec![f32::NAN; sq * qs];
                         let mut received = vec![f32::NAN; sk];
                         let probe = ReceivedAttention {
-                            query: sq - 1,
+                            queries: &[sq - 1],
                             out: &mut received,
                         };
                         attention_with_prefix(
@@ -1675,9 +1733,12 @@ mod tests {
         assert!(run(ok, &q, &k[1..], &mut out, None).is_err());
         assert!(run(ok, &q, &k, &mut out[1..], None).is_err());
         assert!(run(ok, &q, &k, &mut out, Some(&mut [0.0; 3])).is_err());
-        for (query, len) in [(0, sk - 1), (sq, sk)] {
+        for (queries, len) in [(&[0][..], sk - 1), (&[sq][..], sk), (&[0, 1][..], sk)] {
             let mut r = vec![0.0; len];
-            let probe = ReceivedAttention { query, out: &mut r };
+            let probe = ReceivedAttention {
+                queries,
+                out: &mut r,
+            };
             let e = attention(&cpu, &ok, &q, &k, &k, sq, sk, &mut out, None, Some(probe));
             assert!(e.unwrap_err().to_string().contains("received"));
         }

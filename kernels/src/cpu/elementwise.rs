@@ -76,6 +76,30 @@ pub fn select_rows(
     Ok(())
 }
 
+/// Row `rows[i]` of `out` becomes row `i` of `src` (both `cols` wide); the other rows of
+/// `out` keep their values: recomputed tokens written into a sequence's K/V. A row outside
+/// `out` is an error naming it.
+pub fn scatter_rows(
+    src: &[f32],
+    cols: usize,
+    rows: &[usize],
+    out: &mut [f32],
+) -> Result<(), KernelError> {
+    const OP: &str = "scatter_rows";
+    check_len(OP, "src", rows.len() * cols, src.len())?;
+    let n = out.len().checked_div(cols).unwrap_or(0);
+    if let Some(&r) = rows.iter().find(|&&r| r >= n) {
+        return Err(KernelError::Shape {
+            op: OP,
+            detail: format!("row {r} of a {n}-row output"),
+        });
+    }
+    for (row, &r) in src.chunks_exact(cols.max(1)).zip(rows) {
+        out[r * cols..(r + 1) * cols].copy_from_slice(row);
+    }
+    Ok(())
+}
+
 /// Row `r` of `out` is row `r` of every part, side by side (`torch.cat(parts, dim=-1)`).
 pub fn concat_cols(parts: &[(&[f32], usize)], out: &mut [f32]) -> Result<(), KernelError> {
     const OP: &str = "concat_cols";
@@ -147,6 +171,19 @@ mod tests {
         assert_eq!(out, [9.0, 10.0, 11.0, 0.0, 1.0, 2.0]);
         assert!(select_rows(&src, 3, &[4, 0], &mut out).is_err());
         assert!(select_rows(&src, 3, &[1], &mut out).is_err());
+    }
+
+    #[test]
+    fn scatter_rows_writes_the_rows_given_and_keeps_the_others() {
+        let src: Vec<f32> = (0..6).map(|x| x as f32).collect();
+        let mut out = vec![-1.0; 12];
+        scatter_rows(&src, 3, &[3, 1], &mut out).unwrap();
+        assert_eq!(
+            out,
+            [-1.0, -1.0, -1.0, 3.0, 4.0, 5.0, -1.0, -1.0, -1.0, 0.0, 1.0, 2.0]
+        );
+        assert!(scatter_rows(&src, 3, &[4, 0], &mut out).is_err());
+        assert!(scatter_rows(&src, 3, &[1], &mut out).is_err());
     }
 
     #[test]

@@ -74,11 +74,12 @@ impl<'a> AttentionParams<'a> {
     }
 }
 
-/// The attention query row `query` gives each key, averaged over the present heads:
-/// `out[j] = (1/H) Σ_p P_p[query, j]` over all `Sk` keys of the call (prefix keys first);
-/// zeros for a fully masked row. FastV ranks visual tokens by it.
+/// The attention some query rows give each key, averaged over the present heads:
+/// `out[r·Sk + j] = (1/H) Σ_p P_p[queries[r], j]` over all `Sk` keys of the call (prefix
+/// keys first), one row of `out` per query; zeros for a fully masked row. FastV ranks
+/// visual tokens by one such row, VLA-Cache reads the text rows' maps.
 pub struct ReceivedAttention<'a> {
-    pub query: usize,
+    pub queries: &'a [usize],
     pub out: ViewMut<'a>,
 }
 
@@ -259,7 +260,7 @@ impl<'a> HostOperands<'a> {
                 .map(|r| {
                     let out = r.out.host_f32(op, "received")?;
                     Ok::<_, KernelError>(CpuReceived {
-                        query: r.query,
+                        queries: r.queries,
                         out,
                     })
                 })
@@ -290,7 +291,7 @@ fn gpu_operands<'a>(
         out: out.gpu_f32(g, op, "out")?,
         energy: energy.map(|e| e.gpu_f32(g, op, "energy")).transpose()?,
         received: received
-            .map(|r| Ok::<_, KernelError>((r.query, r.out.gpu_f32(g, op, "received")?)))
+            .map(|r| Ok::<_, KernelError>((r.queries, r.out.gpu_f32(g, op, "received")?)))
             .transpose()?,
     })
 }

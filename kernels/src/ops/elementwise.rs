@@ -164,6 +164,40 @@ pub fn select_rows(
     }
 }
 
+/// Row `rows[i]` of `out` becomes row `i` of `src` (the same width); the other rows keep
+/// their values: the recomputed tokens' keys and values written into a whole sequence's.
+pub fn scatter_rows(
+    device: &Device,
+    src: View<'_>,
+    rows: &[usize],
+    out: ViewMut<'_>,
+) -> Result<(), KernelError> {
+    const OP: &str = "scatter_rows";
+    if src.cols() != out.cols() {
+        return Err(KernelError::Shape {
+            op: OP,
+            detail: format!(
+                "{} source columns, {} output columns",
+                src.cols(),
+                out.cols()
+            ),
+        });
+    }
+    let cols = src.cols();
+    match device.backend() {
+        Backend::Wgpu(g) => {
+            let s = src.gpu_f32(g, OP, "src")?;
+            gpu::scatter_rows(g, &s, cols, rows, out.gpu_f32(g, OP, "out")?)
+        }
+        Backend::Cpu(_) => cpu::scatter_rows(
+            src.host_f32(OP, "src")?,
+            cols,
+            rows,
+            out.host_f32(OP, "out")?,
+        ),
+    }
+}
+
 /// Every element of `x` set to `value`.
 pub fn fill(device: &Device, x: ViewMut<'_>, value: f32) -> Result<(), KernelError> {
     match device.backend() {

@@ -35,7 +35,7 @@ pub use attention::{
 };
 pub use elementwise::{
     activate, add, add_scaled, add_values, axpy, concat_cols, copy, copy_values, embedding, fill,
-    scale, select_rows,
+    scale, scatter_rows, select_rows,
 };
 pub use linear::{gated_mlp, linear};
 pub use norm::{ada_rms_norm, gated_residual_add, layer_norm, modulate, rms_norm, Gain};

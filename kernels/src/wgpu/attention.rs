@@ -149,8 +149,8 @@ pub(crate) struct Operands<'a> {
     pub(crate) v: GpuIn,
     pub(crate) out: GpuOut<'a>,
     pub(crate) energy: Option<GpuOut<'a>>,
-    /// The query row and the output of the received attention.
-    pub(crate) received: Option<(usize, GpuOut<'a>)>,
+    /// The query rows and the output of the received attention (one row of keys each).
+    pub(crate) received: Option<(&'a [usize], GpuOut<'a>)>,
     pub(crate) sq: usize,
     pub(crate) sk: usize,
 }
@@ -274,9 +274,9 @@ pub(crate) fn attention(
     if let Some(e) = &o.energy {
         check_len(op, "energy", q_stride, e.len)?;
     }
-    if let Some((query, r)) = &o.received {
-        check_len(op, "received", sk, r.len)?;
-        if *query >= sq {
+    if let Some((queries, r)) = &o.received {
+        check_len(op, "received", queries.len() * sk, r.len)?;
+        if let Some(&query) = queries.iter().find(|&&i| i >= sq) {
             return Err(KernelError::Shape {
                 op,
                 detail: format!("received attention of query {query} of {sq}"),
@@ -404,11 +404,11 @@ pub(crate) fn attention(
         channel_energy(gpu, &o.out.as_input(), sq, &e)?;
         e.finish(gpu)?;
     }
-    if let Some((query, r)) = o.received {
+    if let Some((queries, r)) = o.received {
         let stats = gpu.storage_buffer("ecovla attention stats", 8 * n_q as u64)?;
         let base =
             |phase: u32| gpu.kernel(&RECEIVED, &format!("{flags}const PHASE: u32 = {phase}u;\n"));
-        let run = |kernel: &Kernel, first: usize, groups: u32| {
+        let run = |kernel: &Kernel, query: usize, out_off: usize, first: usize, groups: u32| {
             let params = Params::new()
                 .u(sk)?
                 .u(sp)?
@@ -416,7 +416,7 @@ pub(crate) fn attention(
                 .u(kv_stride)?
                 .u(o.q.offset)?
                 .u(o.k.offset)?
-                .u(r.offset)?
+                .u(out_off)?
                 .u(query)?
                 .u(causal)?
                 .u(valid_off)?
@@ -440,12 +440,16 @@ pub(crate) fn attention(
                 [groups, 1, 1],
             )
         };
-        run(&*base(0)?, 0, heads)?;
-        let probs = base(1)?;
+        let (stats_kernel, probs) = (base(0)?, base(1)?);
         let key_groups = sk.div_ceil(RECEIVED_WG);
-        for first in (0..key_groups).step_by(per_dispatch) {
-            let n = (key_groups - first).min(per_dispatch);
-            run(&probs, first, n as u32)?;
+        // One query row after the other: each reuses `stats`, in recording order.
+        for (row, &query) in queries.iter().enumerate() {
+            let out_off = r.offset + row * sk;
+            run(&stats_kernel, query, out_off, 0, heads)?;
+            for first in (0..key_groups).step_by(per_dispatch) {
+                let n = (key_groups - first).min(per_dispatch);
+                run(&probs, query, out_off, first, n as u32)?;
+            }
         }
         r.finish(gpu)?;
     }

@@ -221,7 +221,8 @@ pub(crate) fn copy(gpu: &Gpu, src: &GpuIn, dst: GpuOut<'_>) -> Result<(), Kernel
 }
 
 /// Records the gather of `ids.len()` rows of `cols` from `src` (`src_dtype`, from element
-/// `src_off`) into `out`, times `scale` when given. The ids are in range.
+/// `src_off`) into `out`, times `scale` when given; with `scatter` the reverse, row `i` of
+/// `src` into row `ids[i]` of `out`. The ids are in range.
 #[allow(clippy::too_many_arguments)]
 fn gather(
     gpu: &Gpu,
@@ -231,6 +232,7 @@ fn gather(
     cols: usize,
     ids: &[u32],
     scale: Option<f32>,
+    scatter: bool,
     out: &GpuOut<'_>,
 ) -> Result<(), KernelError> {
     let total = ids.len() * cols;
@@ -241,7 +243,7 @@ fn gather(
     let ids_buf = gpu.checked_pooled_buffer("ecovla row ids", 4 * ids.len() as u64)?;
     gpu.upload(&ids_buf, 0, bytemuck::cast_slice(ids))?;
     let variant = format!(
-        "const SRC_DTYPE: u32 = {src_dtype}u;\nconst HAS_SCALE: bool = {};\n",
+        "const SRC_DTYPE: u32 = {src_dtype}u;\nconst HAS_SCALE: bool = {};\nconst SCATTER: bool = {scatter};\n",
         scale.is_some()
     );
     let kernel = gpu.kernel(&GATHER_ROWS, &variant)?;
@@ -284,7 +286,51 @@ pub(crate) fn select_rows(
     // Every row is below n, which counts elements of a buffer: it fits 32 bits whenever
     // the buffer's element offsets do (Params checks those).
     let ids: Vec<u32> = rows.iter().map(|&r| r as u32).collect();
-    gather(gpu, &src.buffer, src.offset, 0, cols, &ids, None, &out)?;
+    gather(
+        gpu,
+        &src.buffer,
+        src.offset,
+        0,
+        cols,
+        &ids,
+        None,
+        false,
+        &out,
+    )?;
+    out.finish(gpu)
+}
+
+/// Row `rows[i]` of `out` becomes row `i` of `src` (both `cols` wide); other rows keep
+/// their values.
+pub(crate) fn scatter_rows(
+    gpu: &Gpu,
+    src: &GpuIn,
+    cols: usize,
+    rows: &[usize],
+    out: GpuOut<'_>,
+) -> Result<(), KernelError> {
+    const OP: &str = "scatter_rows";
+    check_len(OP, "src", rows.len() * cols, src.len)?;
+    let n = out.len.checked_div(cols).unwrap_or(0);
+    if let Some(&r) = rows.iter().find(|&&r| r >= n) {
+        return Err(KernelError::Shape {
+            op: OP,
+            detail: format!("row {r} of a {n}-row output"),
+        });
+    }
+    // As in select_rows: every row is below n, which counts elements of a buffer.
+    let ids: Vec<u32> = rows.iter().map(|&r| r as u32).collect();
+    gather(
+        gpu,
+        &src.buffer,
+        src.offset,
+        0,
+        cols,
+        &ids,
+        None,
+        true,
+        &out,
+    )?;
     out.finish(gpu)
 }
 
@@ -368,6 +414,7 @@ pub(crate) fn embedding(
         cols,
         &rows32,
         scale,
+        false,
         &out,
     )?;
     out.finish(gpu)

@@ -22,6 +22,7 @@ use crate::attention::AttentionContext;
 use crate::decoder::{keep_tokens, DecoderLayer, DecoderLayerConfig, LayerWorkspace};
 use crate::files::LoadError;
 use crate::param;
+use crate::reuse::{ReuseSequence, ReuseState};
 
 /// transformers' `LlamaConfig` as a checkpoint's `config.json` stores it, with the
 /// **transformers 4.40.1** defaults for absent keys (what OpenVLA's `text_config` relies on:
@@ -208,6 +209,9 @@ pub struct Llama {
     rope: Option<(usize, Rope)>,
     /// The residual stream of a token-reduced pass's shortened layers.
     kept_x: Tensor,
+    /// VLA-Cache: every layer's keys and values of the whole sequence, as the last reusing
+    /// pass left them.
+    reuse: ReuseState,
 }
 
 impl Llama {
@@ -270,6 +274,7 @@ impl Llama {
             ws: LayerWorkspace::default(),
             rope: None,
             kept_x: Tensor::default(),
+            reuse: ReuseState::default(),
         })
     }
 
@@ -311,7 +316,25 @@ impl Llama {
         tokens: &mut TokenReduction,
         last: &mut Tensor,
     ) -> Result<(), ModelError> {
-        let (s, d) = x.view().shape();
+        let s = x.view().row_count();
+        if let Some(plan) = tokens.reuse_plan(self.layers.len(), s)? {
+            let plan = plan.clone();
+            let positions: Vec<i64> = (0..s as i64).collect();
+            let seq = ReuseSequence {
+                positions: &positions,
+                head_dim: self.shape.head_dim,
+                rope_theta: self.shape.rope_theta,
+                causal: self.attention == Attention::Causal,
+                key_valid: None,
+            };
+            let (layers, ws) = (&self.layers, &mut self.ws);
+            let stream =
+                self.reuse
+                    .run(device, layers, ws, x, seq, pass, tokens, plan, |_, _, _| {
+                        Ok(())
+                    })?;
+            return final_norm(device, &self.norm, self.shape.rms_eps, stream, last);
+        }
         let probe = tokens.probe(self.layers.len(), s)?;
         if self.rope.as_ref().is_none_or(|(n, _)| *n != s) {
             let positions: Vec<i64> = (0..s as i64).collect();
@@ -325,9 +348,12 @@ impl Llama {
             Attention::Causal => Mask::Causal { offset: 0 },
         };
         let split = probe.map_or(self.layers.len(), |(l, _)| l + 1);
+        let probe_row = probe.map(|(_, q)| [q]);
         for (l, layer) in self.layers[..split].iter().enumerate() {
             let mut ctx = AttentionContext::new(Some(rope), mask);
-            ctx.received_from = probe.filter(|&(pl, _)| pl == l).map(|(_, q)| q);
+            if l + 1 == split {
+                ctx.received_from = probe_row.as_ref().map_or(&[], |r| &r[..]);
+            }
             layer.forward(device, x, &ctx, &mut pass, &mut self.ws)?;
         }
         let mut stream = &mut *x;
@@ -341,16 +367,7 @@ impl Llama {
             }
             stream = &mut self.kept_x;
         }
-        let rows = stream.view().row_count();
-        last.resize(device, &[rows, d])?;
-        ops::rms_norm(
-            device,
-            stream.view(),
-            Gain::Mul(&self.norm),
-            self.shape.rms_eps,
-            last.view_mut(),
-        )
-        .map_err(ModelError::kernel("llm.norm"))
+        final_norm(device, &self.norm, self.shape.rms_eps, stream, last)
     }
 
     fn rope_table(&self, device: &Device, positions: &[i64]) -> Result<Rope, ModelError> {
@@ -390,11 +407,12 @@ impl Llama {
             .enumerate()
             .map(|(l, layer)| {
                 let (s, heads) = (seq_at(l), kept_groups(&layer.attn, self.shape.heads));
+                let keys = kept.map_or(s, |k| k.keys_at(l));
                 let probe = kept.map_or(0, |k| k.probe_flops(l, self.shape.head_dim, heads));
                 layer_flops(
                     &shape,
                     s,
-                    s,
+                    keys,
                     heads,
                     kept_groups(&layer.mlp, self.shape.intermediate),
                 ) + probe
@@ -411,6 +429,20 @@ impl Module for Llama {
         self.layers.visit(v)?;
         self.norm.visit(v)
     }
+}
+
+/// The final RMSNorm (`norm`) of the stream's rows into `last`.
+fn final_norm(
+    device: &Device,
+    norm: &Weight,
+    eps: f32,
+    stream: &Tensor,
+    last: &mut Tensor,
+) -> Result<(), ModelError> {
+    let (rows, d) = stream.view().shape();
+    last.resize(device, &[rows, d])?;
+    ops::rms_norm(device, stream.view(), Gain::Mul(norm), eps, last.view_mut())
+        .map_err(ModelError::kernel("llm.norm"))
 }
 
 #[cfg(test)]

@@ -7,7 +7,7 @@ use std::collections::HashMap;
 
 use ecovla_core::eap::{DevicePattern, GroupStructure, PruningPattern};
 use ecovla_core::model::{enumerate_blocks, prepare};
-use ecovla_core::tokens::{FastV, TokenMethod, VisualTokens};
+use ecovla_core::tokens::{FastV, ReusePlan, TokenMethod, VisualTokens, VlaCache};
 use ecovla_kernels::Packing;
 
 use super::*;
@@ -365,4 +365,153 @@ fn a_fastv_layer_outside_the_model_is_an_error_naming_the_key() {
         )
         .unwrap_err();
     assert!(e.to_string().contains("tokens.fastv.layer"), "{e}");
+}
+
+// VLA-Cache: the reusing pass against dense passes.
+
+/// `[BOS, camera 0: 1..6, camera 1: 6..11, text 11..13, last 13]`, text rows 11..14.
+fn vla_cache(plan: ReusePlan) -> TokenReduction {
+    let method = TokenMethod::VlaCache(VlaCache {
+        locations: plan.cuts.iter().map(|c| c.0).collect(),
+        attention_layer: 1,
+        ..VlaCache::default()
+    });
+    TokenReduction::new(method, visual().with_text(11..SEQ)).with_plan(plan)
+}
+
+fn plan(cuts: &[(usize, &[usize])], stamp: u64, reuse_from: Option<u64>) -> ReusePlan {
+    ReusePlan {
+        cuts: cuts.iter().map(|(l, r)| (*l, r.to_vec())).collect(),
+        stat_rows: (11..SEQ).collect(),
+        stamp,
+        reuse_from,
+    }
+}
+
+fn dense_output(f: &mut Fixture, x0: &Tensor) -> Vec<f32> {
+    let dev = f.device.clone();
+    let (mut x, mut last) = (x0.clone(), Tensor::default());
+    f.llm
+        .forward(
+            &dev,
+            &mut x,
+            LlmPass::Dense,
+            &mut TokenReduction::none(),
+            &mut last,
+        )
+        .unwrap();
+    last.to_f32_vec().unwrap()
+}
+
+fn reuse_pass(f: &mut Fixture, x0: &Tensor, tokens: &mut TokenReduction) -> Vec<f32> {
+    let dev = f.device.clone();
+    let (mut x, mut last) = (x0.clone(), Tensor::default());
+    f.llm
+        .forward(&dev, &mut x, LlmPass::Dense, tokens, &mut last)
+        .unwrap();
+    last.to_f32_vec().unwrap()
+}
+
+fn rows_of(v: &[f32], rows: &[usize]) -> Vec<f32> {
+    rows.iter()
+        .flat_map(|&r| v[r * HIDDEN..(r + 1) * HIDDEN].iter().copied())
+        .collect()
+}
+
+/// On an unchanged input the cached keys and values are exactly what a dense pass computes,
+/// so the recomputed rows equal the dense pass's, bit for bit: a mistake in the position
+/// ids, the mask over the whole sequence, the rows the keys are written to, or the layer
+/// a cached key comes from would show.
+fn check_unchanged_input_reuse(attention: Attention) {
+    let mut f = fixture(attention);
+    let x0 = input(&f.device);
+    let dense = dense_output(&mut f, &x0);
+
+    // The first pass reuses nothing and equals the dense pass.
+    let mut first = vla_cache(plan(&[(1, &[]), (2, &[])], 7, None));
+    let got = reuse_pass(&mut f, &x0, &mut first);
+    assert_eq!(
+        bits(&got),
+        bits(&dense),
+        "{attention:?}: the pass that fills the cache"
+    );
+
+    // Then 3 tokens leave at layer 1 and 6 (the 3 again) at layer 2.
+    let cuts: [(usize, &[usize]); 2] = [(1, &[2, 7, 9]), (2, &[1, 2, 5, 7, 9, 10])];
+    let mut second = vla_cache(plan(&cuts, 8, Some(7)));
+    let got = reuse_pass(&mut f, &x0, &mut second);
+    let kept = second.kept().unwrap().clone();
+    let want_rows: Vec<usize> = (0..SEQ).filter(|p| !cuts[1].1.contains(p)).collect();
+    assert_eq!(kept.positions, want_rows);
+    assert_eq!(kept.visual, [3, 4, 6, 8]);
+    assert_eq!((kept.layer, kept.earlier.clone()), (2, vec![(1, SEQ - 3)]));
+    assert_eq!(
+        bits(&got),
+        bits(&rows_of(&dense, &want_rows)),
+        "{attention:?}: the recomputed rows"
+    );
+
+    // The maps: 4 layers × 3 text rows × 14 keys, each row a distribution.
+    let (_, maps) = second.reuse_record().unwrap();
+    assert_eq!(maps.len(), LAYERS * 3 * SEQ);
+    for row in maps.chunks_exact(SEQ) {
+        assert!((row.iter().sum::<f32>() - 1.0).abs() < 1e-5);
+    }
+    // Layer 0's text rows against the reference in f64 (the last row sees every key).
+    let last_row = &maps[2 * SEQ..3 * SEQ];
+    let want = reference_row(&f, &x0.to_f32_vec().unwrap(), 0);
+    for (g, w) in last_row.iter().zip(&want) {
+        assert!((f64::from(*g) - w).abs() < 1e-5, "{g} vs {w}");
+    }
+
+    // FLOPs: queries over the rows each layer runs on, keys over the whole sequence, and
+    // the 3 text rows' maps at every layer.
+    let shape = f.llm.shape.layer_shape();
+    let hd = HIDDEN / HEADS;
+    let want_flops: u64 = (0..LAYERS)
+        .map(|l| {
+            let s = [SEQ, SEQ - 3, SEQ - 6, SEQ - 6][l];
+            layer_flops(&shape, s, SEQ, HEADS, INTERMEDIATE) + (2 * 3 * SEQ * hd * HEADS) as u64
+        })
+        .sum::<u64>()
+        + 4 * ((SEQ - 6) * HIDDEN) as u64;
+    assert_eq!(f.llm.flops_tokens(SEQ, None, Some(&kept)), want_flops);
+}
+
+#[test]
+fn vla_cache_on_an_unchanged_bidirectional_input_recomputes_the_dense_rows_exactly() {
+    check_unchanged_input_reuse(Attention::Bidirectional);
+}
+
+#[test]
+fn vla_cache_on_an_unchanged_causal_input_recomputes_the_dense_rows_exactly() {
+    check_unchanged_input_reuse(Attention::Causal);
+}
+
+#[test]
+fn vla_cache_reads_the_cache_only_for_the_pass_that_wrote_it() {
+    let mut f = fixture(Attention::Causal);
+    let x_a = input(&f.device);
+    let mut x_b = x_a.clone();
+    ops::scale(&f.device, x_b.rows_mut(1..11).unwrap(), 0.5).unwrap();
+    let dense_b = dense_output(&mut f, &x_b);
+    reuse_pass(&mut f, &x_a, &mut vla_cache(plan(&[(2, &[])], 1, None)));
+    let cuts: [(usize, &[usize]); 1] = [(2, &[3, 4, 8])];
+    let rows: Vec<usize> = (0..SEQ).filter(|p| !cuts[0].1.contains(p)).collect();
+
+    // A plan naming another pass recomputes everything: the dense result.
+    let mut stale = vla_cache(plan(&cuts, 2, Some(99)));
+    assert_eq!(bits(&reuse_pass(&mut f, &x_b, &mut stale)), bits(&dense_b));
+    assert_eq!(stale.kept().unwrap().visual.len(), 10);
+
+    // The cache now holds pass 2 (x_b's keys): reusing them on x_b is exact again ...
+    let mut served = vla_cache(plan(&cuts, 3, Some(2)));
+    let got = reuse_pass(&mut f, &x_b, &mut served);
+    assert_eq!(bits(&got), bits(&rows_of(&dense_b, &rows)));
+
+    // ... while x_a's keys, reused on x_b, change the recomputed rows.
+    reuse_pass(&mut f, &x_a, &mut vla_cache(plan(&[(2, &[])], 4, None)));
+    let mut across = vla_cache(plan(&cuts, 5, Some(4)));
+    let got = reuse_pass(&mut f, &x_b, &mut across);
+    assert_ne!(bits(&got), bits(&rows_of(&dense_b, &rows)));
 }

@@ -176,6 +176,11 @@ impl PrismaticImageTransform {
     /// Writes one image's `[dino (3), siglip (3)] × size × size` into `out`
     /// (`values_per_image()` values; panics otherwise).
     pub fn apply(&self, img: &RgbImage, out: &mut [f32]) {
+        self.apply_resized(img, out);
+    }
+
+    /// [`PrismaticImageTransform::apply`], returning the resized image.
+    fn apply_resized(&self, img: &RgbImage, out: &mut [f32]) -> RgbImage {
         assert_eq!(
             out.len(),
             self.values_per_image(),
@@ -185,14 +190,27 @@ impl PrismaticImageTransform {
         let (dino, siglip) = out.split_at_mut(out.len() / 2);
         to_tensor_normalized(&resized, self.dino_mean, self.dino_std, dino);
         to_tensor_normalized(&resized, self.siglip_mean, self.siglip_std, siglip);
+        resized
     }
 
     /// Channel-stacks several images (`[n·6 × size × size]`, image order kept) into `out`.
     pub fn apply_all(&self, images: &[RgbImage], out: &mut Vec<f32>) {
+        self.apply_all_keeping_frames(images, out);
+    }
+
+    /// [`PrismaticImageTransform::apply_all`], returning each image resized (before
+    /// normalisation: the frames VLA-Cache compares).
+    pub fn apply_all_keeping_frames(
+        &self,
+        images: &[RgbImage],
+        out: &mut Vec<f32>,
+    ) -> Vec<RgbImage> {
         let per = self.values_per_image();
         out.resize(images.len() * per, 0.0);
-        for (img, dst) in images.iter().zip(out.chunks_exact_mut(per)) {
-            self.apply(img, dst);
-        }
+        images
+            .iter()
+            .zip(out.chunks_exact_mut(per))
+            .map(|(img, dst)| self.apply_resized(img, dst))
+            .collect()
     }
 }

@@ -116,9 +116,11 @@ fn run(dev: &Device, c: &Case<'_>) -> Result<Outputs, KernelError> {
         .unwrap()
         .to_device(dev)
         .unwrap();
-    let mut received = Tensor::zeros(dev, &[c.sp + c.sk]).unwrap();
-    let probe = c.received.map(|query| ReceivedAttention {
-        query,
+    let rows = c.received.map_or(0, |_| 2);
+    let mut received = Tensor::zeros(dev, &[rows, c.sp + c.sk]).unwrap();
+    let queries = c.received.map(|query| [query, c.sq - 1]);
+    let probe = queries.as_ref().map(|queries| ReceivedAttention {
+        queries,
         out: received.view_mut(),
     });
     if c.sp == 0 {
@@ -376,8 +378,9 @@ fn rows_with_no_admissible_key_are_zero() {
                 "row {r}"
             );
         }
+        // The first received row is the case's query; the second the last query.
         if c.received.is_some_and(|q| dead.contains(&q)) {
-            assert!(got.received.iter().all(|&x| x == 0.0));
+            assert!(got.received[..c.sp + c.sk].iter().all(|&x| x == 0.0));
         }
     }
     // No keys at all: zeros, from a row of NaNs.
@@ -437,7 +440,7 @@ fn host_operands_and_row_offsets_match_the_cpu() {
             out.rows_mut(2..sq + 2).unwrap(),
             Some(crate::ViewMut::host(&mut energy, qs).unwrap()),
             Some(ReceivedAttention {
-                query: 4,
+                queries: &[4],
                 out: crate::ViewMut::host(&mut received, sk).unwrap(),
             }),
         )
@@ -538,7 +541,7 @@ fn bad_operands_give_the_cpu_errors() {
             crate::ViewMut::host(&mut out, 1).unwrap(),
             Some(crate::ViewMut::host(&mut e, 1).unwrap()),
             Some(ReceivedAttention {
-                query: 1,
+                queries: &[1],
                 out: crate::ViewMut::host(&mut r, 1).unwrap(),
             }),
         )

@@ -214,6 +214,24 @@ fn row_moves_match_the_cpu() {
         };
         assert_eq!(g, c, "select_rows {rows}x{cols}");
 
+        // Scatter into a taller destination at rows spread over it, reversed.
+        let targets: Vec<usize> = (0..rows).rev().map(|i| i * 2 + 1).collect();
+        let Some((g, c)) = both(|d| {
+            let src = tensor(d, rows + 1, cols, 24, 1.0);
+            let mut out = tensor(d, 2 * rows + 2, cols, 25, 1.0);
+            ops::scatter_rows(
+                d,
+                src.rows(1..rows + 1).unwrap(),
+                &targets,
+                out.rows_mut(1..2 * rows + 2).unwrap(),
+            )
+            .unwrap();
+            out.to_f32_vec().unwrap()
+        }) else {
+            return;
+        };
+        assert_eq!(g, c, "scatter_rows {rows}x{cols}");
+
         // Three parts of 1, `cols` and 2 columns, one of them host memory.
         let host_part = values(rows * 2, 22);
         let Some((g, c)) = both(|d| {
@@ -460,6 +478,12 @@ fn bad_operands_give_the_cpu_errors() {
     });
     same_error("select_rows out length", |d| {
         ops::select_rows(d, t(d, 4, 3).view(), &[1], t(d, 2, 3).view_mut())
+    });
+    same_error("scatter_rows row outside", |d| {
+        ops::scatter_rows(d, t(d, 2, 3).view(), &[1, 4], t(d, 4, 3).view_mut())
+    });
+    same_error("scatter_rows src length", |d| {
+        ops::scatter_rows(d, t(d, 2, 3).view(), &[1], t(d, 4, 3).view_mut())
     });
     same_error("select_rows widths", |d| {
         ops::select_rows(d, t(d, 4, 3).view(), &[1], t(d, 1, 2).view_mut())

@@ -1,9 +1,11 @@
 // out[out_off + i·cols + c] = src[src_off + ids[i]·cols + c] (× scale with HAS_SCALE), for
 // i < rows: a sequence shortened to its kept tokens, or token embeddings looked up in a
-// table. The ids were checked against the source's row count on the host.
+// table. With SCATTER the reverse, out[out_off + ids[i]·cols + c] = src[src_off + i·cols + c]:
+// recomputed tokens written into a whole sequence. The ids were checked against the row
+// count on the host.
 //
 // Prepended constants (the variant): SRC_DTYPE (0 f32, 1 bf16, 2 f16: the source is read
-// as stored, two 16-bit elements per u32 word), HAS_SCALE.
+// as stored, two 16-bit elements per u32 word), HAS_SCALE, SCATTER.
 // 2-D grid over the rows · cols outputs, as in elementwise.wgsl.
 
 struct Params {
@@ -38,6 +40,10 @@ fn main(
     }
     let r = e / p.cols;
     let c = e % p.cols;
+    if (SCATTER) {
+        out[p.out_off + ids[r] * p.cols + c] = load(p.src_off + e);
+        return;
+    }
     var v = load(p.src_off + ids[r] * p.cols + c);
     if (HAS_SCALE) {
         v = v * p.scale;
