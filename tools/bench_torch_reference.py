@@ -28,7 +28,9 @@ What is taken from where:
   preprocessing, vision towers, projector (and OFT's proprio token); `backbone`: the LLM /
   prefix pass; `expert`: the action head / flow-matching expert and un-normalization;
   `total`: the step), medians over the measured steps of a round (the first `--warmup`
-  steps of each round are dropped), then the median over rounds.
+  steps of each round are dropped), then the median over rounds. The ratio column is the
+  median over rounds of each round's ecovla / torch (a round measures the two back to back,
+  so a machine's drift over the run cancels better than in the ratio of the medians).
 
 The stages and the upstream code each one mirrors:
 
@@ -771,6 +773,7 @@ def Pi05Expert(nn, cfg, d, GemmaMLP):
     import torch.nn.functional as F
 
     w, h, hkv, hd = d["expert_width"], d["heads"], d["kv_heads"], d["head_dim"]
+    GQA_IN_SDPA = "enable_gqa" in (F.scaled_dot_product_attention.__doc__ or "")
     eps = 1e-6
 
     class AdaRms(nn.Module):
@@ -833,10 +836,13 @@ def Pi05Expert(nn, cfg, d, GemmaMLP):
                 q, k = apply_rope(q, k, cos, sin)
                 keys = torch.cat([pk, k], dim=2)
                 values = torch.cat([pv, v], dim=2)
-                if hkv != h:  # GQA: transformers' repeat_kv
+                # GQA as transformers' sdpa_attention_forward runs it without a mask:
+                # `enable_gqa` (torch ≥ 2.5), else `repeat_kv`.
+                if hkv != h and not GQA_IN_SDPA:
                     keys = keys.repeat_interleave(h // hkv, dim=1)
                     values = values.repeat_interleave(h // hkv, dim=1)
-                att = F.scaled_dot_product_attention(q, keys, values, is_causal=False)
+                extra = {"enable_gqa": True} if hkv != h and GQA_IN_SDPA else {}
+                att = F.scaled_dot_product_attention(q, keys, values, is_causal=False, **extra)
                 att = layer.o_proj(att.transpose(1, 2).reshape(b, s, h * hd))
                 x = x + att * gate
                 y, gate = layer.post_attention_layernorm(x, m_post)
@@ -895,11 +901,16 @@ def torch_round(torch, model, steps: int, warmup: int, seed: int) -> dict:
 def fmt_table(name: str, res: dict) -> str:
     lines = [
         f"{name} ({res['config']}): {res['rounds']} rounds × {res['steps']} steps, medians",
-        f"{'stage':<8} {'ecovla ms':>10} {'torch ms':>10} {'ecovla/torch':>13}",
+        f"{'stage':<8} {'ecovla ms':>10} {'torch ms':>10} {'ecovla/torch':>13} "
+        f"{'rounds min–max':>15}",
     ]
     for st in STAGES:
         e, t = res["ecovla_ms"][st], res["torch_ms"][st]
-        lines.append(f"{st:<8} {e:>10.1f} {t:>10.1f} {e / t:>13.3f}")
+        rr = res["ratio_rounds"][st]
+        lines.append(
+            f"{st:<8} {e:>10.1f} {t:>10.1f} {res['ratio'][st]:>13.3f} "
+            f"{min(rr):>7.3f}–{max(rr):.3f}"
+        )
     return "\n".join(lines)
 
 
@@ -1019,8 +1030,12 @@ def main(argv=None) -> int:
                     },
                     "per_round": rounds,
                 }
-                res["ratio"] = {st: res["ecovla_ms"][st] / res["torch_ms"][st] for st in STAGES}
-                res["ratio_rounds"] = [x["ecovla"]["total"] / x["torch"]["total"] for x in rounds]
+                # Each round's ratio compares the two measured minutes apart, not tens of
+                # minutes: on a drifting shared machine its median is the steadier figure.
+                res["ratio_rounds"] = {
+                    st: [x["ecovla"][st] / x["torch"][st] for x in rounds] for st in STAGES
+                }
+                res["ratio"] = {st: statistics.median(res["ratio_rounds"][st]) for st in STAGES}
                 results[name] = res
     except EcovlaError as e:
         print(f"error: {e}", file=sys.stderr)
@@ -1032,7 +1047,8 @@ def main(argv=None) -> int:
     for name, res in results.items():
         print()
         print(fmt_table(name, res))
-        print("  total ratio per round: " + ", ".join(f"{x:.3f}" for x in res["ratio_rounds"]))
+        print("  total ratio per round: "
+              + ", ".join(f"{x:.3f}" for x in res["ratio_rounds"]["total"]))
     if args.json:
         Path(args.json).write_text(json.dumps({**head, "results": results}, indent=2) + "\n")
         print(f"\nwrote {args.json}")
