@@ -11,7 +11,7 @@ table per config — stage, ecovla ms, torch ms, ecovla / torch — with the thr
 `lscpu`'s model line, and with `--json PATH` writes the same as JSON.
 
     /work/torch-venv/bin/python tools/bench_torch_reference.py \\
-        --ecovla target/release/ecovla --threads 2 --rounds 5 --steps 5 --json torch-ref.json
+        --ecovla target/release/ecovla --threads 2 --rounds 15 --steps 3 --json torch-ref.json
 
 What is taken from where:
 
@@ -928,8 +928,8 @@ def main(argv=None) -> int:
         help="the ecovla binary (default: $ECOVLA_BIN, else target/release/ecovla)",
     )
     ap.add_argument("--threads", type=int, default=2, help="threads for both (default 2)")
-    ap.add_argument("--rounds", type=int, default=5, help="rounds per config (default 5)")
-    ap.add_argument("--steps", type=int, default=5, help="measured steps per round (default 5)")
+    ap.add_argument("--rounds", type=int, default=15, help="rounds per config (default 15)")
+    ap.add_argument("--steps", type=int, default=3, help="measured steps per round (default 3)")
     ap.add_argument("--warmup", type=int, default=1,
                     help="steps dropped at the start of each round (default 1)")
     ap.add_argument("--json", metavar="PATH", help="also write the results as JSON")
