@@ -261,9 +261,10 @@ pub(crate) fn pack_all(
 ) -> (Vec<f32>, usize) {
     let cpp = if gated { ker.nr / 2 } else { ker.nr };
     let panels = ncols.div_ceil(cpp);
+    let kc = ker.blocking().kc;
     let mut data = vec![0.0f32; k * panels * ker.nr];
-    for pc in (0..k).step_by(ker.kc) {
-        let kcb = ker.kc.min(k - pc);
+    for pc in (0..k).step_by(kc) {
+        let kcb = kc.min(k - pc);
         let dst = &mut data[pc * panels * ker.nr..][..kcb * panels * ker.nr];
         pack_b_block(ker, b, ncols, dst, 0, panels, pc, kcb);
     }
@@ -282,7 +283,8 @@ fn run_part(
     let (mr, nr) = (ker.mr, ker.nr);
     let cpp = prob.cols_per_panel(nr);
     let ldo = prob.ncols;
-    let nc_panels = (ker.nc / nr).max(1);
+    let blk = ker.blocking();
+    let nc_panels = blk.nc / nr;
     let gated = match prob.epi {
         Epilogue::Gated { act } => Some(act),
         Epilogue::Store { .. } => None,
@@ -301,13 +303,13 @@ fn run_part(
         }
     }
 
-    let kc_max = ker.kc.min(prob.k);
+    let kc_max = blk.kc.min(prob.k);
     let jn_max = nc_panels.min(pans.len());
     let packed = matches!(prob.b, BSource::Packed { .. });
     let bbuf = bufs.b.get(if packed { 0 } else { kc_max * nr * jn_max });
     let abuf = bufs
         .a
-        .get(kc_max * ker.mc.min(rows.len().next_multiple_of(mr)));
+        .get(kc_max * blk.mc.min(rows.len().next_multiple_of(mr)));
     // Gated: partial sums of this part's current B block, `rows_pad × lds`, full tiles only.
     let lds = jn_max * nr;
     let scratch = if gated.is_some() {
@@ -319,8 +321,8 @@ fn run_part(
 
     for jc in pans.clone().step_by(nc_panels) {
         let jn = nc_panels.min(pans.end - jc);
-        for pc in (0..prob.k).step_by(ker.kc) {
-            let kcb = ker.kc.min(prob.k - pc);
+        for pc in (0..prob.k).step_by(blk.kc) {
+            let kcb = blk.kc.min(prob.k - pc);
             let last_k = pc + kcb == prob.k;
             let bblock: &[f32] = match prob.b {
                 BSource::Packed { data, panels, .. } => {
@@ -331,8 +333,8 @@ fn run_part(
                     bbuf
                 }
             };
-            for ic in rows.clone().step_by(ker.mc) {
-                let mcb = ker.mc.min(rows.end - ic);
+            for ic in rows.clone().step_by(blk.mc) {
+                let mcb = blk.mc.min(rows.end - ic);
                 let apanels = mcb.div_ceil(mr);
                 let abuf = &mut abuf[..apanels * mr * kcb];
                 ker.pack_a(abuf, prob.x, prob.k, ic..ic + mcb, pc..pc + kcb);

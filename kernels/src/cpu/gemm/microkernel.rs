@@ -3,22 +3,22 @@
 //! is the one place an ISA picks its kernel, its tile shape and its packers.
 
 use std::ops::Range;
+use std::sync::OnceLock;
 
+use super::blocking::Blocking;
 use super::pack::{self, Lane};
 use super::tile::KernelFn;
 use super::{avx2, avx512, portable};
 use crate::{Isa, WeightView};
 
-/// A microkernel and the cache blocking it is tuned with.
+/// A microkernel and the cache blocking it runs with.
 pub(crate) struct MicroKernel {
     pub mr: usize,
     pub nr: usize,
-    /// Rows of an A block (multiple of `mr`): `mc · kc` floats sit in L2.
-    pub mc: usize,
-    /// Depth of a block: one `kc × nr` B micro-panel plus an A micro-panel sit in L1.
-    pub kc: usize,
-    /// Columns of a B block (multiple of `nr`): `kc · nc` floats per thread sit in L3.
-    pub nc: usize,
+    /// The blocking where cache detection gives nothing (see [`blocking`](super::blocking)).
+    pub fallback: Blocking,
+    /// The blocking on this machine, chosen the first time it is asked for.
+    pub blocking: OnceLock<Blocking>,
     pub run: KernelFn,
     /// Kernels of the first `r` rows of a panel, by `r − 1` (for the `m mod mr` edge);
     /// `None`: the edge runs a full tile into a scratch tile.
@@ -31,23 +31,30 @@ pub(crate) struct MicroKernel {
 static PORTABLE: MicroKernel = MicroKernel {
     mr: portable::MR,
     nr: portable::NR,
-    mc: 64,
-    kc: 256,
-    nc: 1024,
+    fallback: Blocking {
+        mc: 64,
+        kc: 256,
+        nc: 1024,
+    },
+    blocking: OnceLock::new(),
     run: portable::kernel::<{ portable::MR }, { portable::NR }>,
     edge: None,
     simd_pack: false,
 };
 
-// Zen1: L1d 32 KiB, L2 512 KiB per core, L3 8 MiB shared. kc·nr·4 = 16 KiB of B plus
-// kc·mr·4 = 6 KiB of A in L1; mc·kc·4 = 144 KiB of A in L2; kc·nc·4 = 2 MiB of B per thread.
+// Fallback tuned on Zen1: L1d 32 KiB, L2 512 KiB per core, L3 8 MiB shared. kc·nr·4 =
+// 16 KiB of B plus kc·mr·4 = 6 KiB of A in L1; mc·kc·4 = 144 KiB of A in L2; kc·nc·4 = 2 MiB
+// of B per thread.
 #[cfg(target_arch = "x86_64")]
 static AVX2: MicroKernel = MicroKernel {
     mr: avx2::MR,
     nr: avx2::NR,
-    mc: 144,
-    kc: 256,
-    nc: 2048,
+    fallback: Blocking {
+        mc: 144,
+        kc: 256,
+        nc: 2048,
+    },
+    blocking: OnceLock::new(),
     run: avx2::kernel::<{ avx2::MR }>,
     edge: Some(&avx2::EDGE),
     simd_pack: true,
@@ -57,15 +64,25 @@ static AVX2: MicroKernel = MicroKernel {
 static AVX512: MicroKernel = MicroKernel {
     mr: avx512::MR,
     nr: avx512::NR,
-    mc: 144,
-    kc: 384,
-    nc: 3072,
+    fallback: Blocking {
+        mc: 144,
+        kc: 384,
+        nc: 3072,
+    },
+    blocking: OnceLock::new(),
     run: avx512::kernel::<{ avx512::MR }>,
     edge: Some(&avx512::EDGE),
     simd_pack: true,
 };
 
 impl MicroKernel {
+    /// The cache blocking on this machine (see [`blocking`](super::blocking)).
+    pub(crate) fn blocking(&self) -> Blocking {
+        *self
+            .blocking
+            .get_or_init(|| Blocking::detect(self.mr, self.nr, self.fallback))
+    }
+
     /// Whether the AVX2/F16C packers and the AVX2+FMA epilogue may run.
     pub(crate) fn use_simd_pack(&self) -> bool {
         #[cfg(target_arch = "x86_64")]

@@ -14,6 +14,7 @@
 
 mod avx2;
 mod avx512;
+mod blocking;
 pub(crate) mod driver;
 mod epilogue;
 mod gated;

@@ -661,8 +661,8 @@ fn mlp_block_is_gated_then_down_on_the_kept_channels() {
 }
 
 /// The AVX-512 kernel cannot run on the development machine, so its tile geometry and
-/// blocking (12 × 32, kc 384, the AVX2 packers with nr = 32) are exercised through the
-/// driver with the generic portable kernel in its place.
+/// blocking (12 × 32, its blocking on this machine, the AVX2 packers with nr = 32) are
+/// exercised through the driver with the generic portable kernel in its place.
 #[test]
 fn avx512_geometry_through_the_driver() {
     use super::driver::{execute_with, BSource, Epilogue, Problem};
@@ -672,9 +672,8 @@ fn avx512_geometry_through_the_driver() {
     let emu: &'static MicroKernel = Box::leak(Box::new(MicroKernel {
         mr: real.mr,
         nr: real.nr,
-        mc: real.mc,
-        kc: real.kc,
-        nc: real.nc,
+        fallback: real.fallback,
+        blocking: real.blocking().into(),
         run: super::portable::kernel::<12, 32>,
         edge: None,
         simd_pack: real.simd_pack,
@@ -942,6 +941,117 @@ fn avx2_krows_packer_equals_the_portable_packer() {
                             .all(|(a, b)| a.to_bits() == b.to_bits()),
                         "{dtype} nr {nr} col0 {col0} jn {jn} cols {cols} kc {kc}"
                     );
+                }
+            }
+        }
+    }
+}
+
+/// The driver is correct for any blocking [`Blocking::normalized`] can give: the smallest
+/// (one tile, depth 1), blockings that do not divide the shapes, this machine's, and the
+/// largest, on every available kernel, both storage forms and the gated form.
+///
+/// [`Blocking::normalized`]: super::blocking::Blocking::normalized
+#[test]
+fn every_blocking_gives_the_product() {
+    use super::blocking::Blocking;
+    use super::driver::{execute_with, BSource, Epilogue, Problem};
+    use super::microkernel::MicroKernel;
+    let shapes = [(13, 385, 70), (50, 97, 129), (7, 1, 33), (61, 300, 5)];
+    for isa in Isa::available() {
+        let real = MicroKernel::for_isa(isa);
+        let (mr, nr) = (real.mr, real.nr);
+        let blockings = [
+            Blocking {
+                mc: 1,
+                kc: 1,
+                nc: 1,
+            },
+            Blocking {
+                mc: 2 * mr + 1,
+                kc: 37,
+                nc: 3 * nr + 5,
+            },
+            real.fallback,
+            real.blocking(),
+            Blocking {
+                mc: usize::MAX,
+                kc: usize::MAX,
+                nc: usize::MAX,
+            },
+        ];
+        for blk in blockings {
+            let blk = blk.normalized(mr, nr);
+            let ker: &'static MicroKernel = Box::leak(Box::new(MicroKernel {
+                mr,
+                nr,
+                fallback: real.fallback,
+                blocking: blk.into(),
+                run: real.run,
+                edge: real.edge,
+                simd_pack: real.simd_pack,
+            }));
+            for (si, &(m, k, n)) in shapes.iter().enumerate() {
+                let x = rand_vec(m * k, 80 + si as u64);
+                let wv = rand_vec(n * k, 800 + si as u64);
+                let uv = rand_vec(n * k, 8000 + si as u64);
+                let bias = rand_vec(n, 88 + si as u64);
+                let w = Stored::new(&wv, n, k, FloatDType::BF16);
+                let up = Stored::new(&uv, n, k, FloatDType::BF16);
+                let wt = transpose(w.mat()).unwrap();
+                let (want, scale) = reference(&x, m, k, &w.values(), n, Some(&bias));
+                let (u_ref, u_sc) = reference(&x, m, k, &up.values(), n, None);
+                let (g_ref, g_sc) = reference(&x, m, k, &w.values(), n, None);
+                for threads in [1, 2] {
+                    let cpu = Cpu::with_isa(isa, Some(threads)).unwrap();
+                    let what = format!("{isa:?} {blk:?} {m}x{k}x{n} threads={threads}");
+                    let epi = Epilogue::Store {
+                        bias: Some(&bias),
+                        bias_kept: None,
+                    };
+                    for b in [
+                        BSource::Rows {
+                            w: w.mat(),
+                            kept: None,
+                        },
+                        BSource::KRows {
+                            wt: wt.as_mat(),
+                            kept: None,
+                        },
+                    ] {
+                        let prob = Problem {
+                            x: &x,
+                            m,
+                            k,
+                            b,
+                            ncols: n,
+                            epi,
+                        };
+                        let mut y = vec![f32::NAN; m * n];
+                        execute_with(ker, &cpu, &prob, &mut y);
+                        assert_close(&what, &y, &want, &scale);
+                    }
+                    let act = GateActivation::Silu;
+                    let prob = Problem {
+                        x: &x,
+                        m,
+                        k,
+                        b: BSource::Gated {
+                            gate: w.mat(),
+                            up: up.mat(),
+                            kept: None,
+                        },
+                        ncols: n,
+                        epi: Epilogue::Gated { act },
+                    };
+                    let mut h = vec![f32::NAN; m * n];
+                    execute_with(ker, &cpu, &prob, &mut h);
+                    for i in 0..m * n {
+                        let want = act_f64(act, g_ref[i]) * u_ref[i];
+                        let err = (h[i] as f64 - want).abs();
+                        let tol = gated_tol(g_ref[i], g_sc[i], u_ref[i], u_sc[i], want);
+                        assert!(err <= tol, "{what} gated {i}: {err:e} > {tol:e}");
+                    }
                 }
             }
         }
