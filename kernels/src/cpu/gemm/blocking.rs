@@ -2,9 +2,10 @@
 //! chosen once per microkernel from the caches [`CpuInfo::detect`] finds.
 //!
 //! The rule, for a kernel of `mr × nr` tiles and f32 panels:
-//! - `kc`: one `kc × nr` B micro-panel plus one `kc × mr` A micro-panel fill about half of
-//!   L1d (the other half holds the C tile and the next panels streaming in); a multiple
-//!   of 8, in `[KC_MIN, KC_MAX]`.
+//! - `kc`: one `kc × nr` B micro-panel fills half of L1d; the other half holds the
+//!   `kc × mr` A micro-panels streaming through it and the C tile. A multiple of 8, in
+//!   `[KC_MIN, KC_MAX]`. (Fitting B and A micro-panels together into half of L1d, kc 184
+//!   instead of 256 on Zen 2's 32 KiB, ran 5–15 % slower at M = 300 and 605.)
 //! - `mc`: an `mc × kc` A block fills about half of one core's L2; a multiple of `mr`.
 //! - `nc`: a `kc × nc` B block fills about half of the L3 share of one logical CPU
 //!   (the L3 over the CPUs that share it); a multiple of `nr`.
@@ -63,7 +64,7 @@ impl Blocking {
         let l2 = data(2).map(|c| c.size_bytes).max();
         let l3_share = data(3).map(|c| c.size_bytes / c.shared_by.max(1)).max();
         let kc = l1.map_or(fallback.kc, |l1| {
-            (l1 / 2 / ((mr + nr) * F32) / 8 * 8).clamp(KC_MIN, KC_MAX)
+            (l1 / 2 / (nr * F32) / 8 * 8).clamp(KC_MIN, KC_MAX)
         });
         let mc = l2.map_or(fallback.mc, |l2| l2 / 2 / (kc * F32));
         let nc = l3_share.map_or(fallback.nc, |l3| l3 / 2 / (kc * F32));
@@ -139,18 +140,18 @@ mod tests {
             level(3, "unified", 16 << 20, 2),
         ];
         let b = Blocking::from_caches(&caches, 6, 16, FALLBACK);
-        // 16 KiB / ((6 + 16) · 4 B) = 186 → 184; 256 KiB / (184 · 4 B) = 356 → 354;
-        // 4 MiB / (184 · 4 B) = 5698 → 5696.
+        // 16 KiB / (16 · 4 B) = 256; 256 KiB / (256 · 4 B) = 256 → 252; 4 MiB / (256 · 4 B)
+        // = 4096.
         assert_eq!(
             b,
             Blocking {
-                mc: 354,
-                kc: 184,
-                nc: 5696
+                mc: 252,
+                kc: 256,
+                nc: 4096
             }
         );
-        // kc·(mr + nr) floats in half of L1d, mc·kc in half of L2, kc·nc in half the L3 share.
-        assert!(b.kc * (6 + 16) * 4 <= 16 << 10);
+        // kc·nr floats in half of L1d, mc·kc in half of L2, kc·nc in half the L3 share.
+        assert!(b.kc * 16 * 4 <= 16 << 10);
         assert!(b.mc * b.kc * 4 <= 256 << 10);
         assert!(b.kc * b.nc * 4 <= 4 << 20);
     }
@@ -182,7 +183,7 @@ mod tests {
             (
                 "no L2",
                 vec![
-                    level(1, "data", 32 << 10, 1),
+                    level(1, "data", 48 << 10, 1),
                     level(3, "unified", 32 << 20, 16),
                 ],
             ),
