@@ -12,9 +12,10 @@
 //!         for ir in micro-panels of A      // A micro-panel streams from L2
 //!           microkernel (mr × nr tile)
 //! ```
-//! Threads split the B panels (each thread packs only its own columns of B; A is small
-//! next to B at the shapes we care about) or, when there are too few panels, the rows.
-//! Pack buffers are thread-local and reused across calls.
+//! Threads split the B panels or the rows, whichever leaves the busiest thread the least
+//! work (see [`split_panels`]): M = 50 (π0.5's expert) and M = 300 or 605 with N ≥ 1024
+//! split the panels, so each thread packs only its own columns of B. Pack buffers are
+//! thread-local and reused across calls.
 
 use std::cell::RefCell;
 use std::ops::Range;
@@ -169,7 +170,7 @@ pub(crate) fn execute_with(
         with_bufs(|b| run_part(ker, prob, ptr, 0..prob.m, 0..panels, b));
         return;
     }
-    let split_panels = panels >= 2 * threads || prob.m <= ker.mr * threads;
+    let split_panels = split_panels(prob.m.div_ceil(ker.mr), panels, threads);
     cpu.pool().scope(|s| {
         for t in 0..threads {
             let (rows, pans) = if split_panels {
@@ -189,6 +190,18 @@ pub(crate) fn execute_with(
             s.spawn(move |_| with_bufs(|b| run_part(ker, prob, ptr, rows, pans, b)));
         }
     });
+}
+
+/// Whether `threads` threads split a product of `row_tiles` rows of `mr`-row tiles and
+/// `panels` B panels by panels (else by rows): the split whose busiest thread has the
+/// least work, counted in tiles, with packing one B panel counted as one tile. Split by
+/// panels, a thread computes and packs `⌈panels/threads⌉` panels; split by rows, it
+/// computes `⌈row_tiles/threads⌉` tile rows of every panel and packs all of B. Ties go to
+/// the panels.
+pub(crate) fn split_panels(row_tiles: usize, panels: usize, threads: usize) -> bool {
+    let by_panels = panels.div_ceil(threads) * (row_tiles + 1);
+    let by_rows = row_tiles.div_ceil(threads) * panels + panels;
+    by_panels <= by_rows
 }
 
 /// Packs panels `[p0, p0 + jn)` of B for depths `[k0, k0 + kc)` into `dst` (panel stride

@@ -1057,3 +1057,26 @@ fn every_blocking_gives_the_product() {
         }
     }
 }
+
+/// The threads split the B panels at the shapes of π0.5's expert and of FastV-shortened
+/// layers (so both cores are busy at M = 50), and the rows where there are too few panels
+/// to go round evenly.
+#[test]
+fn threads_split_what_balances_their_work() {
+    use super::driver::split_panels;
+    let (mr, nr) = (6, 16);
+    for m in [50usize, 300, 605] {
+        for n in [1024, 2816, 4096, 11008] {
+            assert!(split_panels(m.div_ceil(mr), n / nr, 2), "{m}×{n}");
+            assert!(
+                split_panels(m.div_ceil(mr), n / nr, 16),
+                "{m}×{n} 16 threads"
+            );
+        }
+    }
+    // 5 panels over 2 threads is 3 against 2; 605 rows split 51 against 50 tiles.
+    assert!(!split_panels(605usize.div_ceil(mr), 5, 2));
+    // One panel: the rows; fewer row tiles than threads: the panels.
+    assert!(!split_panels(43, 1, 2));
+    assert!(split_panels(1, 8, 2));
+}
