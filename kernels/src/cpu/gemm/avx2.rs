@@ -173,6 +173,13 @@ pub(crate) unsafe fn pack_b_lanes(dst: &mut [f32], kc: usize, lanes: &[Option<La
     }
 }
 
+/// Depths ahead whose stored-row runs [`pack_b_krows`] prefetches: each depth of a block is
+/// another stored row (its own page for a 1024-wide f32 Wᵀ), and kept input channels make
+/// the rows irregular, so the hardware prefetchers do not run ahead. On Zen 2 at 2 threads
+/// it sped the dense and the r = 0.4 kept-channel transposed GEMM alike, 5–20 % at M = 50
+/// and 0–7 % at M = 605.
+const PREFETCH_DEPTHS: usize = 6;
+
 /// [`pack::pack_b_krows`] with 8-wide loads and conversions.
 ///
 /// # Safety
@@ -196,7 +203,17 @@ pub(crate) unsafe fn pack_b_krows(
     let full = (cols / nr).min(jn);
     for g0 in (0..full).step_by(pack::KROWS_GROUP) {
         let g1 = (g0 + pack::KROWS_GROUP).min(full);
+        let run_bytes = (g1 - g0) * nr * sz;
         for kk in 0..kc {
+            if kk + PREFETCH_DEPTHS < kc {
+                let ahead = (row_start(kk + PREFETCH_DEPTHS) + g0 * nr) * sz;
+                for line in (0..run_bytes).step_by(64) {
+                    // A hint, which never faults: the run this pass reads PREFETCH_DEPTHS
+                    // depths later.
+                    let p = bytes.as_ptr().wrapping_add(ahead + line);
+                    _mm_prefetch::<_MM_HINT_T0>(p as *const i8);
+                }
+            }
             let s = row_start(kk);
             // The pass's run of this stored row, checked once.
             let run = &bytes[(s + g0 * nr) * sz..(s + g1 * nr) * sz];
