@@ -12,9 +12,10 @@
 //!         for ir in micro-panels of A      // A micro-panel streams from L2
 //!           microkernel (mr × nr tile)
 //! ```
-//! Threads split the B panels (each thread packs only its own columns of B; A is small
-//! next to B at the shapes we care about) or, when there are too few panels, the rows.
-//! Pack buffers are thread-local and reused across calls.
+//! Threads split the B panels or the rows, whichever leaves the busiest thread the least
+//! work (see [`split_panels`]): M = 50 (π0.5's expert) and M = 300 or 605 with N ≥ 1024
+//! split the panels, so each thread packs only its own columns of B. Pack buffers are
+//! thread-local and reused across calls.
 
 use std::cell::RefCell;
 use std::ops::Range;
@@ -169,7 +170,7 @@ pub(crate) fn execute_with(
         with_bufs(|b| run_part(ker, prob, ptr, 0..prob.m, 0..panels, b));
         return;
     }
-    let split_panels = panels >= 2 * threads || prob.m <= ker.mr * threads;
+    let split_panels = split_panels(prob.m.div_ceil(ker.mr), panels, threads);
     cpu.pool().scope(|s| {
         for t in 0..threads {
             let (rows, pans) = if split_panels {
@@ -189,6 +190,18 @@ pub(crate) fn execute_with(
             s.spawn(move |_| with_bufs(|b| run_part(ker, prob, ptr, rows, pans, b)));
         }
     });
+}
+
+/// Whether `threads` threads split a product of `row_tiles` rows of `mr`-row tiles and
+/// `panels` B panels by panels (else by rows): the split whose busiest thread has the
+/// least work, counted in tiles, with packing one B panel counted as one tile. Split by
+/// panels, a thread computes and packs `⌈panels/threads⌉` panels; split by rows, it
+/// computes `⌈row_tiles/threads⌉` tile rows of every panel and packs all of B. Ties go to
+/// the panels.
+pub(crate) fn split_panels(row_tiles: usize, panels: usize, threads: usize) -> bool {
+    let by_panels = panels.div_ceil(threads) * (row_tiles + 1);
+    let by_rows = row_tiles.div_ceil(threads) * panels + panels;
+    by_panels <= by_rows
 }
 
 /// Packs panels `[p0, p0 + jn)` of B for depths `[k0, k0 + kc)` into `dst` (panel stride
@@ -261,9 +274,10 @@ pub(crate) fn pack_all(
 ) -> (Vec<f32>, usize) {
     let cpp = if gated { ker.nr / 2 } else { ker.nr };
     let panels = ncols.div_ceil(cpp);
+    let kc = ker.blocking().kc;
     let mut data = vec![0.0f32; k * panels * ker.nr];
-    for pc in (0..k).step_by(ker.kc) {
-        let kcb = ker.kc.min(k - pc);
+    for pc in (0..k).step_by(kc) {
+        let kcb = kc.min(k - pc);
         let dst = &mut data[pc * panels * ker.nr..][..kcb * panels * ker.nr];
         pack_b_block(ker, b, ncols, dst, 0, panels, pc, kcb);
     }
@@ -282,7 +296,8 @@ fn run_part(
     let (mr, nr) = (ker.mr, ker.nr);
     let cpp = prob.cols_per_panel(nr);
     let ldo = prob.ncols;
-    let nc_panels = (ker.nc / nr).max(1);
+    let blk = ker.blocking();
+    let nc_panels = blk.nc / nr;
     let gated = match prob.epi {
         Epilogue::Gated { act } => Some(act),
         Epilogue::Store { .. } => None,
@@ -301,13 +316,13 @@ fn run_part(
         }
     }
 
-    let kc_max = ker.kc.min(prob.k);
+    let kc_max = blk.kc.min(prob.k);
     let jn_max = nc_panels.min(pans.len());
     let packed = matches!(prob.b, BSource::Packed { .. });
     let bbuf = bufs.b.get(if packed { 0 } else { kc_max * nr * jn_max });
     let abuf = bufs
         .a
-        .get(kc_max * ker.mc.min(rows.len().next_multiple_of(mr)));
+        .get(kc_max * blk.mc.min(rows.len().next_multiple_of(mr)));
     // Gated: partial sums of this part's current B block, `rows_pad × lds`, full tiles only.
     let lds = jn_max * nr;
     let scratch = if gated.is_some() {
@@ -319,8 +334,8 @@ fn run_part(
 
     for jc in pans.clone().step_by(nc_panels) {
         let jn = nc_panels.min(pans.end - jc);
-        for pc in (0..prob.k).step_by(ker.kc) {
-            let kcb = ker.kc.min(prob.k - pc);
+        for pc in (0..prob.k).step_by(blk.kc) {
+            let kcb = blk.kc.min(prob.k - pc);
             let last_k = pc + kcb == prob.k;
             let bblock: &[f32] = match prob.b {
                 BSource::Packed { data, panels, .. } => {
@@ -331,8 +346,8 @@ fn run_part(
                     bbuf
                 }
             };
-            for ic in rows.clone().step_by(ker.mc) {
-                let mcb = ker.mc.min(rows.end - ic);
+            for ic in rows.clone().step_by(blk.mc) {
+                let mcb = blk.mc.min(rows.end - ic);
                 let apanels = mcb.div_ceil(mr);
                 let abuf = &mut abuf[..apanels * mr * kcb];
                 ker.pack_a(abuf, prob.x, prob.k, ic..ic + mcb, pc..pc + kcb);
