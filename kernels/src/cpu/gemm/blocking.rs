@@ -1,5 +1,6 @@
 //! The cache blocking (`mc`, `kc`, `nc`) of the GEMM loop nest (see [`super::driver`]),
-//! chosen once per microkernel from the caches [`CpuInfo::detect`] finds.
+//! chosen once per microkernel from the caches [`CpuInfo::detect`] finds (the AVX2 and
+//! portable kernels; the AVX-512 kernel keeps its measured constants, see `microkernel.rs`).
 //!
 //! The rule, for a kernel of `mr × nr` tiles and f32 panels:
 //! - `kc`: one `kc × nr` B micro-panel fills half of L1d; the other half holds the
@@ -93,13 +94,16 @@ impl Blocking {
     }
 
     /// The blocking of an `mr × nr` kernel on this machine: the override, else the rule on
-    /// the detected caches.
-    pub(crate) fn detect(mr: usize, nr: usize, fallback: Blocking) -> Blocking {
+    /// the detected caches (`from_caches`) or `fallback`.
+    pub(crate) fn detect(mr: usize, nr: usize, fallback: Blocking, from_caches: bool) -> Blocking {
         if let Some(b) = std::env::var(OVERRIDE_VAR)
             .ok()
             .and_then(|s| Blocking::parse(&s, mr, nr))
         {
             return b;
+        }
+        if !from_caches {
+            return fallback.normalized(mr, nr);
         }
         Blocking::from_caches(&crate::cpu::CpuInfo::detect().caches, mr, nr, fallback)
     }

@@ -17,6 +17,9 @@ pub(crate) struct MicroKernel {
     pub nr: usize,
     /// The blocking where cache detection gives nothing (see [`blocking`](super::blocking)).
     pub fallback: Blocking,
+    /// Whether the detected caches choose the blocking; `false`: `fallback` always (short
+    /// of the override), for a kernel whose constants were measured and the rule's are not.
+    pub from_caches: bool,
     /// The blocking on this machine, chosen the first time it is asked for.
     pub blocking: OnceLock<Blocking>,
     pub run: KernelFn,
@@ -36,6 +39,7 @@ static PORTABLE: MicroKernel = MicroKernel {
         kc: 256,
         nc: 1024,
     },
+    from_caches: true,
     blocking: OnceLock::new(),
     run: portable::kernel::<{ portable::MR }, { portable::NR }>,
     edge: None,
@@ -54,12 +58,17 @@ static AVX2: MicroKernel = MicroKernel {
         kc: 256,
         nc: 2048,
     },
+    from_caches: true,
     blocking: OnceLock::new(),
     run: avx2::kernel::<{ avx2::MR }>,
     edge: Some(&avx2::EDGE),
     simd_pack: true,
 };
 
+// Measured on an AVX-512 Xeon (docs/performance.md), where these constants met the kernel
+// targets. The cache rule would give kc 128–192 there (a 32-wide B micro-panel in half of
+// a 32–48 KiB L1d), which no session has timed on such a CPU: until one does, the measured
+// blocking stays (ECOVLA_GEMM_BLOCKING overrides it for that comparison).
 #[cfg(target_arch = "x86_64")]
 static AVX512: MicroKernel = MicroKernel {
     mr: avx512::MR,
@@ -69,6 +78,7 @@ static AVX512: MicroKernel = MicroKernel {
         kc: 384,
         nc: 3072,
     },
+    from_caches: false,
     blocking: OnceLock::new(),
     run: avx512::kernel::<{ avx512::MR }>,
     edge: Some(&avx512::EDGE),
@@ -80,7 +90,7 @@ impl MicroKernel {
     pub(crate) fn blocking(&self) -> Blocking {
         *self
             .blocking
-            .get_or_init(|| Blocking::detect(self.mr, self.nr, self.fallback))
+            .get_or_init(|| Blocking::detect(self.mr, self.nr, self.fallback, self.from_caches))
     }
 
     /// Whether the AVX2/F16C packers and the AVX2+FMA epilogue may run.
