@@ -438,6 +438,13 @@ fn attend(
         dpad: d.next_multiple_of(ker.mr),
         q_stride,
         mask: params.mask,
+        monotone_blocks: match params.mask {
+            Mask::Block { q_groups, k_groups } => {
+                let ascending = |g: &[u32]| g.windows(2).all(|w| w[0] <= w[1]);
+                ascending(q_groups) && ascending(k_groups)
+            }
+            _ => false,
+        },
         key_valid: params.key_valid,
         scale,
         lanes: SoftmaxLanes::for_isa(cpu.isa()),
@@ -570,6 +577,10 @@ struct Plan<'a> {
     dpad: usize,
     q_stride: usize,
     mask: Mask<'a>,
+    /// A block mask whose query and key groups both never decrease (π0.5's prefix-LM rule,
+    /// a causal mask over kept positions): tiles past a panel's last admissible key are
+    /// skipped, and tiles wholly admissible skip the per-element mask, as under `Causal`.
+    monotone_blocks: bool,
     key_valid: Option<&'a [bool]>,
     scale: f32,
     lanes: SoftmaxLanes,
@@ -641,6 +652,12 @@ impl Plan<'_> {
     fn key_end(&self, i1: usize) -> usize {
         match self.mask {
             Mask::Causal { offset } => (offset + i1).min(self.sk),
+            // Query i1 − 1 has the largest group; keys past its last admissible one are
+            // masked for every query before it.
+            Mask::Block { q_groups, k_groups } if self.monotone_blocks && i1 > 0 => {
+                let g = q_groups[i1 - 1];
+                k_groups.partition_point(|&k| k <= g).min(self.sk)
+            }
             _ => self.sk,
         }
     }
@@ -652,7 +669,10 @@ impl Plan<'_> {
             && match self.mask {
                 Mask::Full => true,
                 Mask::Causal { offset } => j0 + nk <= offset + i + 1,
-                Mask::Block { .. } => false,
+                // Query i has the smallest group, key j0 + nk − 1 the largest.
+                Mask::Block { q_groups, k_groups } => {
+                    self.monotone_blocks && nk > 0 && k_groups[j0 + nk - 1] <= q_groups[i]
+                }
             }
     }
 
@@ -1270,6 +1290,12 @@ mod tests {
             let q_groups: Vec<u32> = (0..sq).map(|i| ((i + offset) / 5).min(3) as u32).collect();
             let k_groups: Vec<u32> = (0..sk).map(|j| (j / 5).min(3) as u32).collect();
             let valid: Vec<bool> = (0..sk).map(|j| j % 7 != 3).collect();
+            // Causal over some positions of a whole sequence (VLA-Cache): query i sits at
+            // position ⌊i·sk/sq⌋ and attends keys j ≤ it — ascending groups, whose tiles
+            // past the panel's last position are skipped; and the same groups out of order.
+            let at: Vec<u32> = (0..sq).map(|i| (i * sk / sq) as u32).collect();
+            let keys: Vec<u32> = (0..sk as u32).collect();
+            let shuffled: Vec<u32> = at.iter().rev().copied().collect();
             let masks = [
                 ("full", Mask::Full),
                 ("causal", Mask::Causal { offset }),
@@ -1279,6 +1305,20 @@ mod tests {
                     Mask::Block {
                         q_groups: &q_groups,
                         k_groups: &k_groups,
+                    },
+                ),
+                (
+                    "positions",
+                    Mask::Block {
+                        q_groups: &at,
+                        k_groups: &keys,
+                    },
+                ),
+                (
+                    "unordered",
+                    Mask::Block {
+                        q_groups: &shuffled,
+                        k_groups: &keys,
                     },
                 ),
             ];
