@@ -1,6 +1,7 @@
 //! The cache blocking (`mc`, `kc`, `nc`) of the GEMM loop nest (see [`super::driver`]),
-//! chosen once per microkernel from the caches [`CpuInfo::detect`] finds (the AVX2 and
-//! portable kernels; the AVX-512 kernel keeps its measured constants, see `microkernel.rs`).
+//! chosen once per microkernel from the caches [`CpuInfo::detect`] finds (the AVX2 kernel;
+//! the AVX-512 kernel keeps its measured constants, and the portable kernel fixed ones so
+//! its results do not depend on the machine, see `microkernel.rs`).
 //!
 //! The rule, for a kernel of `mr × nr` tiles and f32 panels:
 //! - `kc`: one `kc × nr` B micro-panel fills half of L1d; the other half holds the

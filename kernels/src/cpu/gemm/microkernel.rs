@@ -31,6 +31,8 @@ pub(crate) struct MicroKernel {
     pub simd_pack: bool,
 }
 
+// The portable kernel is the reference path whose results the snapshot tests pin: its
+// blocking (and so its summation order) must not depend on the machine's caches.
 static PORTABLE: MicroKernel = MicroKernel {
     mr: portable::MR,
     nr: portable::NR,
@@ -39,7 +41,7 @@ static PORTABLE: MicroKernel = MicroKernel {
         kc: 256,
         nc: 1024,
     },
-    from_caches: true,
+    from_caches: false,
     blocking: OnceLock::new(),
     run: portable::kernel::<{ portable::MR }, { portable::NR }>,
     edge: None,
