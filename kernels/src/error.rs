@@ -110,6 +110,25 @@ pub(crate) fn check_len(
     }
 }
 
+/// Checks that every row of a row move lies inside the `total`-element, `cols`-wide
+/// operand it indexes (`what`: `source` or `output`), naming the first that does not.
+pub(crate) fn check_rows(
+    op: &'static str,
+    rows: &[usize],
+    total: usize,
+    cols: usize,
+    what: &str,
+) -> Result<(), KernelError> {
+    let n = total.checked_div(cols).unwrap_or(0);
+    match rows.iter().find(|&&r| r >= n) {
+        Some(&r) => Err(KernelError::Shape {
+            op,
+            detail: format!("row {r} of a {n}-row {what}"),
+        }),
+        None => Ok(()),
+    }
+}
+
 /// Checks that every kept index is `< dim`.
 pub(crate) fn check_indices(op: &'static str, kept: &[u32], dim: usize) -> Result<(), KernelError> {
     match kept.iter().find(|&&i| i as usize >= dim) {

@@ -3,7 +3,7 @@
 //! feature sets, and the gather of embedding rows. They are memory-bound and run on the
 //! calling thread; each states its formula once, since models depend on its exact rounding.
 
-use crate::error::{check_len, KernelError};
+use crate::error::{check_len, check_rows, KernelError};
 use crate::WeightView;
 
 /// `x[i] += y[i]`.
@@ -63,13 +63,7 @@ pub fn select_rows(
 ) -> Result<(), KernelError> {
     const OP: &str = "select_rows";
     check_len(OP, "out", rows.len() * cols, out.len())?;
-    let n = src.len().checked_div(cols).unwrap_or(0);
-    if let Some(&r) = rows.iter().find(|&&r| r >= n) {
-        return Err(KernelError::Shape {
-            op: OP,
-            detail: format!("row {r} of a {n}-row source"),
-        });
-    }
+    check_rows(OP, rows, src.len(), cols, "source")?;
     for (dst, &r) in out.chunks_exact_mut(cols.max(1)).zip(rows) {
         dst.copy_from_slice(&src[r * cols..(r + 1) * cols]);
     }
@@ -87,13 +81,7 @@ pub fn scatter_rows(
 ) -> Result<(), KernelError> {
     const OP: &str = "scatter_rows";
     check_len(OP, "src", rows.len() * cols, src.len())?;
-    let n = out.len().checked_div(cols).unwrap_or(0);
-    if let Some(&r) = rows.iter().find(|&&r| r >= n) {
-        return Err(KernelError::Shape {
-            op: OP,
-            detail: format!("row {r} of a {n}-row output"),
-        });
-    }
+    check_rows(OP, rows, out.len(), cols, "output")?;
     for (row, &r) in src.chunks_exact(cols.max(1)).zip(rows) {
         out[r * cols..(r + 1) * cols].copy_from_slice(row);
     }

@@ -139,17 +139,7 @@ pub fn select_rows(
     out: ViewMut<'_>,
 ) -> Result<(), KernelError> {
     const OP: &str = "select_rows";
-    if src.cols() != out.cols() {
-        return Err(KernelError::Shape {
-            op: OP,
-            detail: format!(
-                "{} source columns, {} output columns",
-                src.cols(),
-                out.cols()
-            ),
-        });
-    }
-    let cols = src.cols();
+    let cols = same_width(OP, &src, &out)?;
     match device.backend() {
         Backend::Wgpu(g) => {
             let s = src.gpu_f32(g, OP, "src")?;
@@ -173,17 +163,7 @@ pub fn scatter_rows(
     out: ViewMut<'_>,
 ) -> Result<(), KernelError> {
     const OP: &str = "scatter_rows";
-    if src.cols() != out.cols() {
-        return Err(KernelError::Shape {
-            op: OP,
-            detail: format!(
-                "{} source columns, {} output columns",
-                src.cols(),
-                out.cols()
-            ),
-        });
-    }
-    let cols = src.cols();
+    let cols = same_width(OP, &src, &out)?;
     match device.backend() {
         Backend::Wgpu(g) => {
             let s = src.gpu_f32(g, OP, "src")?;
@@ -196,6 +176,21 @@ pub fn scatter_rows(
             out.host_f32(OP, "out")?,
         ),
     }
+}
+
+/// The common width of a row move's source and output.
+fn same_width(op: &'static str, src: &View<'_>, out: &ViewMut<'_>) -> Result<usize, KernelError> {
+    if src.cols() != out.cols() {
+        return Err(KernelError::Shape {
+            op,
+            detail: format!(
+                "{} source columns, {} output columns",
+                src.cols(),
+                out.cols()
+            ),
+        });
+    }
+    Ok(src.cols())
 }
 
 /// Every element of `x` set to `value`.

@@ -10,7 +10,7 @@
 use super::kernel::{groups_for, Access, KernelSpec, Params};
 use super::{Gpu, GpuIn, GpuOut, GpuWeight};
 use crate::cpu::activation::Activation;
-use crate::error::check_len;
+use crate::error::{check_len, check_rows};
 use crate::KernelError;
 
 static ELEMENTWISE: KernelSpec = KernelSpec {
@@ -276,13 +276,7 @@ pub(crate) fn select_rows(
 ) -> Result<(), KernelError> {
     const OP: &str = "select_rows";
     check_len(OP, "out", rows.len() * cols, out.len)?;
-    let n = src.len.checked_div(cols).unwrap_or(0);
-    if let Some(&r) = rows.iter().find(|&&r| r >= n) {
-        return Err(KernelError::Shape {
-            op: OP,
-            detail: format!("row {r} of a {n}-row source"),
-        });
-    }
+    check_rows(OP, rows, src.len, cols, "source")?;
     // Every row is below n, which counts elements of a buffer: it fits 32 bits whenever
     // the buffer's element offsets do (Params checks those).
     let ids: Vec<u32> = rows.iter().map(|&r| r as u32).collect();
@@ -311,13 +305,7 @@ pub(crate) fn scatter_rows(
 ) -> Result<(), KernelError> {
     const OP: &str = "scatter_rows";
     check_len(OP, "src", rows.len() * cols, src.len)?;
-    let n = out.len.checked_div(cols).unwrap_or(0);
-    if let Some(&r) = rows.iter().find(|&&r| r >= n) {
-        return Err(KernelError::Shape {
-            op: OP,
-            detail: format!("row {r} of a {n}-row output"),
-        });
-    }
+    check_rows(OP, rows, out.len, cols, "output")?;
     // As in select_rows: every row is below n, which counts elements of a buffer.
     let ids: Vec<u32> = rows.iter().map(|&r| r as u32).collect();
     gather(
