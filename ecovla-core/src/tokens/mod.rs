@@ -281,6 +281,15 @@ pub struct ReusePlan {
 }
 
 impl ReusePlan {
+    /// Cuts at `locations` that reuse nothing (the pass refreshes the cache).
+    pub fn reusing_nothing(locations: &[usize], stat_rows: Vec<usize>, stamp: u64) -> Self {
+        Self {
+            cuts: locations.iter().map(|&l| (l, Vec::new())).collect(),
+            stat_rows,
+            stamp,
+            reuse_from: None,
+        }
+    }
     /// The first layer whose keys and values the LLM keeps for the whole sequence.
     pub fn first_layer(&self) -> usize {
         self.cuts.first().map_or(0, |c| c.0)
@@ -315,15 +324,14 @@ impl TokenReduction {
     /// which no engine step uses), until [`TokenReduction::with_plan`].
     pub fn new(method: TokenMethod, visual: VisualTokens) -> Self {
         let plan = match &method {
-            TokenMethod::VlaCache(v) => Some(ReusePlan {
-                cuts: v.locations.iter().map(|&l| (l, Vec::new())).collect(),
-                stat_rows: visual
+            TokenMethod::VlaCache(v) => Some(ReusePlan::reusing_nothing(
+                &v.locations,
+                visual
                     .text()
                     .cloned()
                     .map_or_else(Vec::new, Iterator::collect),
-                stamp: 0,
-                reuse_from: None,
-            }),
+                0,
+            )),
             _ => None,
         };
         Self {

@@ -102,12 +102,7 @@ impl VlaCache {
                 detail: "the backbone names no task-instruction positions".into(),
             });
         };
-        let mut plan = ReusePlan {
-            cuts: self.locations.iter().map(|&l| (l, Vec::new())).collect(),
-            stat_rows: text.clone().collect(),
-            stamp,
-            reuse_from: None,
-        };
+        let mut plan = ReusePlan::reusing_nothing(&self.locations, text.clone().collect(), stamp);
         let usable = history.filter(|h| {
             h.pattern == kind
                 && !visual.frames().is_empty()
