@@ -14,7 +14,7 @@ use ecovla_core::ModelError;
 use ecovla_kernels::ops::{
     self, AttentionParams, Heads, KvCache, KvHeads, Mask, ReceivedAttention, Rope,
 };
-use ecovla_kernels::{Device, Tensor, View, ViewMut};
+use ecovla_kernels::{Device, KernelError, Tensor, TensorError, View, ViewMut};
 
 use crate::linear::{Linear, TransposedLinear};
 
@@ -66,7 +66,9 @@ pub struct WholeSequence<'a> {
     /// The position of each of the block's rows, ascending.
     pub rows: &'a [usize],
     /// The whole sequence's length. When `rows` covers it all, the cached keys and values
-    /// are (re)shaped for this call; otherwise they must already have its shape.
+    /// are (re)shaped for this call; otherwise they must already have its shape, or hold
+    /// every head (a dense pass wrote them) when this call's MHA heads are pruned: then the
+    /// kept heads' columns are taken from them.
     pub len: usize,
 }
 
@@ -99,6 +101,8 @@ pub struct AttentionWorkspace {
     /// Keys and values of a whole sequence ([`AttentionContext::whole_sequence`]).
     pub whole_k: Tensor,
     pub whole_v: Tensor,
+    /// The kept heads' columns of a cache that holds every head, before they replace it.
+    kept_heads: Tensor,
 }
 
 /// q/k/v → attention → o over checkpoint weights.
@@ -233,6 +237,14 @@ impl AttentionBlock {
             if rows.len() == len {
                 ws.whole_k.resize(device, &shape)?;
                 ws.whole_v.resize(device, &shape)?;
+            } else if let Some(kept) = kept.filter(|_| kv_pruned && n_kv < cfg.kv_heads) {
+                if ws.whole_k.view().shape() == (len, cfg.kv_heads * hd) {
+                    let heads = kept.groups().to_vec();
+                    for cache in [&mut ws.whole_k, &mut ws.whole_v] {
+                        keep_heads(device, cache, &mut ws.kept_heads, &heads, hd)
+                            .map_err(err("cache(heads)"))?;
+                    }
+                }
             }
             let cached = ws.whole_k.view().shape();
             if cached != (len, n_kv * hd) || rows.len() != s {
@@ -275,6 +287,38 @@ impl AttentionBlock {
             .forward(device, ws.out.view(), rows, y)
             .map_err(err("o_proj"))
     }
+}
+
+/// `cache` (`len × heads·d`, head `h` in columns `h·d … h·d+d−1`) becomes its `heads`'
+/// columns, in that order: viewed as `len·heads × d`, row `r·heads + h` is row `r`'s head
+/// `h`, so one row gather does it on any device.
+fn keep_heads(
+    device: &Device,
+    cache: &mut Tensor,
+    spare: &mut Tensor,
+    heads: &[u32],
+    head_dim: usize,
+) -> Result<(), KernelError> {
+    let shape = |e: TensorError| KernelError::Shape {
+        op: "keep_heads",
+        detail: e.to_string(),
+    };
+    let (len, width) = cache.view().shape();
+    let all = width / head_dim;
+    let picks: Vec<usize> = (0..len)
+        .flat_map(|r| heads.iter().map(move |&h| r * all + h as usize))
+        .collect();
+    spare
+        .resize(device, &[len, heads.len() * head_dim])
+        .map_err(shape)?;
+    let src = cache.view().reshape(len * all, head_dim).map_err(shape)?;
+    let out = spare
+        .view_mut()
+        .reshape(len * heads.len(), head_dim)
+        .map_err(shape)?;
+    ops::select_rows(device, src, &picks, out)?;
+    std::mem::swap(cache, spare);
+    Ok(())
 }
 
 impl PrunableBlock for AttentionBlock {

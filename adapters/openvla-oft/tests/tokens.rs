@@ -5,6 +5,7 @@
 
 mod common;
 
+use ecovla_core::report::PassMode;
 use ecovla_episode::{SyntheticConfig, SyntheticEpisode};
 
 use common::*;
@@ -162,19 +163,33 @@ fn vla_cache_reuses_static_patches_after_the_first_step_and_costs_fewer_flops() 
 }
 
 #[test]
-fn vla_cache_with_eap_reuses_only_after_a_step_with_the_same_heads() {
+fn vla_cache_with_eap_reuses_only_a_cache_that_holds_the_steps_heads() {
     let both = run(&format!("{EAP}\n{VLA_CACHE}"));
-    let mut changes = 0;
+    let (mut from_dense, mut lacking) = (0, 0);
     for (t, w) in both.windows(2).enumerate() {
         let (before, after) = (&w[0].report, &w[1].report);
         let kept = after.tokens.as_ref().unwrap().kept;
-        if before.mode != after.mode || before.pattern_generation != after.pattern_generation {
-            assert_eq!(kept, 512, "step {}: the cache holds other heads", t + 1);
-            changes += 1;
+        let same =
+            before.mode == after.mode && before.pattern_generation == after.pattern_generation;
+        if before.mode == PassMode::Dense && after.mode == PassMode::Sparse {
+            // The dense pass's keys hold every head: the sparse step takes its heads'.
+            assert!(
+                kept < 512,
+                "step {}: a dense cache serves a sparse step",
+                t + 1
+            );
+            from_dense += 1;
+        } else if !same {
+            assert_eq!(kept, 512, "step {}: the cache lacks pruned heads", t + 1);
+            lacking += 1;
         }
     }
-    // The first step is dense (the trigger fires), the next sparse: at least that change.
-    assert!(changes >= 1);
+    // The first step is dense (the trigger fires), the next sparse; a later trigger's dense
+    // step follows sparse ones.
+    assert!(
+        from_dense >= 1 && lacking >= 1,
+        "{from_dense} and {lacking}"
+    );
 }
 
 #[test]

@@ -186,10 +186,21 @@ fn reusable_tokens_are_static_minus_relevant_most_similar_first() {
         (plan.stat_rows.clone(), plan.stamp, plan.reuse_from),
         (vec![9, 10], 4, Some(3))
     );
-    // After a pass of another kind, nothing is reused.
+    // A dense pass's cache holds every head: a sparse pass reads it too ...
     let sparse = PassKind::Sparse { generation: 1 };
-    let fresh = v.plan(Some(&history), &visual, sparse, 5).unwrap();
-    assert!(fresh.cuts.iter().all(|c| c.1.is_empty()) && fresh.reuse_from.is_none());
+    let served = v.plan(Some(&history), &visual, sparse, 5).unwrap();
+    assert_eq!((served.cuts, served.reuse_from), (plan.cuts, Some(3)));
+    // ... but after a sparse pass, neither a dense pass nor another pattern's reuses.
+    let after_sparse = VlaCacheHistory {
+        pattern: sparse,
+        ..history
+    };
+    for kind in [PassKind::Dense, PassKind::Sparse { generation: 2 }] {
+        let fresh = v.plan(Some(&after_sparse), &visual, kind, 6).unwrap();
+        assert!(fresh.cuts.iter().all(|c| c.1.is_empty()) && fresh.reuse_from.is_none());
+    }
+    let same = v.plan(Some(&after_sparse), &visual, sparse, 7).unwrap();
+    assert_eq!(same.reuse_from, Some(3));
 }
 
 #[test]

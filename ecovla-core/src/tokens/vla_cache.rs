@@ -88,7 +88,8 @@ impl VlaCache {
     }
 
     /// This step's plan, from the last step's `history` (none at an episode's first step,
-    /// or after a pass of another kind: then nothing is reused). `stamp` names this pass.
+    /// or after a pass whose keys lack some of this pass's heads, [`PassKind::reads_cache_of`]:
+    /// then nothing is reused). `stamp` names this pass.
     pub fn plan(
         &self,
         history: Option<&VlaCacheHistory>,
@@ -104,7 +105,7 @@ impl VlaCache {
         };
         let mut plan = ReusePlan::reusing_nothing(&self.locations, text.clone().collect(), stamp);
         let usable = history.filter(|h| {
-            h.pattern == kind
+            kind.reads_cache_of(h.pattern)
                 && !visual.frames().is_empty()
                 && h.frames.len() == visual.frames().len()
         });
@@ -292,7 +293,7 @@ pub struct VlaCacheHistory {
     pub relevance: Vec<f32>,
     pub entropies: Vec<f64>,
     /// The pass that wrote the LLM's keys/values, and what it ran (its channel pattern):
-    /// a step reuses them only after a pass of the same kind.
+    /// a step reuses them only if it [reads a cache of that kind](PassKind::reads_cache_of).
     pub stamp: u64,
     pub pattern: PassKind,
 }
@@ -339,9 +340,19 @@ impl VlaCacheHistory {
 }
 
 /// Which channel pattern a pass ran: the keys/values of pruned heads do not exist, so a
-/// cache is only read by a pass with the same heads.
+/// cache is only read by a pass whose heads it holds ([`PassKind::reads_cache_of`]).
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub enum PassKind {
     Dense,
     Sparse { generation: u64 },
+}
+
+impl PassKind {
+    /// Whether a pass of this kind may read the keys/values a pass of kind `writer` left:
+    /// one with the same pattern, or a dense pass's, which hold every head (a sparse pass
+    /// keeps its heads' columns of them; with GQA/MQA no k/v head is ever pruned). A dense
+    /// pass after a sparse one lacks the pruned heads' keys, as does another pattern.
+    pub fn reads_cache_of(self, writer: PassKind) -> bool {
+        self == writer || writer == PassKind::Dense
+    }
 }

@@ -5,7 +5,7 @@
 
 use std::collections::HashMap;
 
-use ecovla_core::eap::{DevicePattern, GroupStructure, PruningPattern};
+use ecovla_core::eap::{BlockKind, DevicePattern, GroupStructure, PruningPattern};
 use ecovla_core::model::{enumerate_blocks, prepare};
 use ecovla_core::tokens::{FastV, ReusePlan, TokenMethod, VisualTokens, VlaCache};
 use ecovla_kernels::Packing;
@@ -388,28 +388,27 @@ fn plan(cuts: &[(usize, &[usize])], stamp: u64, reuse_from: Option<u64>) -> Reus
     }
 }
 
-fn dense_output(f: &mut Fixture, x0: &Tensor) -> Vec<f32> {
+/// The final-norm rows of a pass over `x0`.
+fn output(
+    f: &mut Fixture,
+    x0: &Tensor,
+    pass: LlmPass<'_>,
+    tokens: &mut TokenReduction,
+) -> Vec<f32> {
     let dev = f.device.clone();
     let (mut x, mut last) = (x0.clone(), Tensor::default());
     f.llm
-        .forward(
-            &dev,
-            &mut x,
-            LlmPass::Dense,
-            &mut TokenReduction::none(),
-            &mut last,
-        )
+        .forward(&dev, &mut x, pass, tokens, &mut last)
         .unwrap();
     last.to_f32_vec().unwrap()
 }
 
+fn dense_output(f: &mut Fixture, x0: &Tensor) -> Vec<f32> {
+    output(f, x0, LlmPass::Dense, &mut TokenReduction::none())
+}
+
 fn reuse_pass(f: &mut Fixture, x0: &Tensor, tokens: &mut TokenReduction) -> Vec<f32> {
-    let dev = f.device.clone();
-    let (mut x, mut last) = (x0.clone(), Tensor::default());
-    f.llm
-        .forward(&dev, &mut x, LlmPass::Dense, tokens, &mut last)
-        .unwrap();
-    last.to_f32_vec().unwrap()
+    output(f, x0, LlmPass::Dense, tokens)
 }
 
 fn rows_of(v: &[f32], rows: &[usize]) -> Vec<f32> {
@@ -514,4 +513,60 @@ fn vla_cache_reads_the_cache_only_for_the_pass_that_wrote_it() {
     let mut across = vla_cache(plan(&cuts, 5, Some(4)));
     let got = reuse_pass(&mut f, &x_b, &mut across);
     assert_ne!(bits(&got), bits(&rows_of(&dense_b, &rows)));
+}
+
+/// A dense pass's cache serves a sparse pass, which takes its kept heads' columns (MHA).
+/// With only the last layer's heads pruned every earlier layer's hidden states are the
+/// dense ones, so the dense pass's keys and values at the last layer are exactly what the
+/// sparse pass computes for the reused rows: the recomputed rows equal the sparse pass's
+/// without reuse, bit for bit. Taking the first heads, or the kept ones in another order,
+/// would show.
+#[test]
+fn vla_cache_from_a_dense_pass_serves_a_pass_with_pruned_heads() {
+    for attention in [Attention::Bidirectional, Attention::Causal] {
+        let mut f = fixture(attention);
+        let dev = f.device.clone();
+        let blocks = enumerate_blocks(&mut f.llm).unwrap();
+        let structures: Vec<GroupStructure> = blocks.iter().map(|b| b.structure).collect();
+        let last_attention = blocks
+            .iter()
+            .position(|b| b.layer == LAYERS - 1 && b.kind == BlockKind::Attention)
+            .unwrap();
+        let mut pattern = PruningPattern::dense(&structures);
+        pattern.set_kept(last_attention, &[1, 3]);
+        let mut sparse = DevicePattern::dense(&dev, &structures);
+        sparse.update(&pattern);
+        let x0 = input(&dev);
+        let want = output(
+            &mut f,
+            &x0,
+            LlmPass::Sparse(&sparse),
+            &mut TokenReduction::none(),
+        );
+
+        reuse_pass(
+            &mut f,
+            &x0,
+            &mut vla_cache(plan(&[(1, &[]), (2, &[])], 7, None)),
+        );
+        let cuts: [(usize, &[usize]); 2] = [(1, &[2, 7, 9]), (2, &[1, 2, 5, 7, 9, 10])];
+        let rows: Vec<usize> = (0..SEQ).filter(|p| !cuts[1].1.contains(p)).collect();
+        let mut from_dense = vla_cache(plan(&cuts, 8, Some(7)));
+        let got = output(&mut f, &x0, LlmPass::Sparse(&sparse), &mut from_dense);
+        assert_eq!(from_dense.kept().unwrap().positions, rows);
+        assert_eq!(
+            bits(&got),
+            bits(&rows_of(&want, &rows)),
+            "{attention:?}: reusing a dense pass's keys"
+        );
+
+        // The cache now holds the sparse pass's heads: the next sparse pass reads it as is.
+        let mut again = vla_cache(plan(&cuts, 9, Some(8)));
+        let got = output(&mut f, &x0, LlmPass::Sparse(&sparse), &mut again);
+        assert_eq!(
+            bits(&got),
+            bits(&rows_of(&want, &rows)),
+            "{attention:?}: reusing the sparse pass's keys"
+        );
+    }
 }
