@@ -21,10 +21,10 @@
 //! Optional energy output: `energy[c] += Σ_i out[i, c]²` over all query rows, for every output
 //! channel `c` (present heads × d), the EAP statistic of the o_proj input.
 //!
-//! Optional received-attention output ([`ReceivedAttention`]): for one query row `i`, the
+//! Optional received-attention output ([`ReceivedAttention`]): for some query rows `i`, the
 //! softmax probabilities `P[i, j]` of every key, averaged over the present heads — FastV's
-//! token score, computed from the same scaled scores, masks and packed keys, so the layer
-//! that needs it stays on this kernel.
+//! token score, VLA-Cache's text-row maps — computed from the same scaled scores, masks and
+//! packed keys on the same microkernel, so the layer that needs it stays on this kernel.
 
 use std::ops::Range;
 
@@ -488,48 +488,9 @@ fn attend(
         channel_energy(cpu, out, e)?;
     }
     if let Some(r) = received {
-        let rows = r.out.chunks_exact_mut(sk.max(1));
-        if cpu.threads() > 1 && r.queries.len() > 1 {
-            cpu.pool().install(|| {
-                r.queries
-                    .par_iter()
-                    .zip(rows.collect::<Vec<_>>())
-                    .for_each(|(&i, row)| plan.received(layout, i, row))
-            });
-        } else {
-            for (&i, row) in r.queries.iter().zip(rows) {
-                plan.received(layout, i, row);
-            }
-        }
+        plan.received(cpu, layout, &slot_heads, r.queries, r.out);
     }
     Ok(())
-}
-
-/// `dst[j] = q · k_j` for the `dst.len()` keys of one packed segment (tiles of `bk` keys,
-/// each `MR`-key group a `d × MR` block, key-minor): `MR` dot products at once.
-fn key_dots<const MR: usize>(q: &[f32], kp: &[f32], bk: usize, dst: &mut [f32]) {
-    let d = q.len();
-    for (g, out) in dst.chunks_mut(MR).enumerate() {
-        let (t, gg) = (g * MR / bk, (g * MR % bk) / MR);
-        let blk = &kp[t * bk * d + gg * d * MR..][..d * MR];
-        let mut acc = [0.0f32; MR];
-        for (&x, b) in q.iter().zip(blk.chunks_exact(MR)) {
-            for (a, &k) in acc.iter_mut().zip(b) {
-                *a += x * k;
-            }
-        }
-        out.copy_from_slice(&acc[..out.len()]);
-    }
-}
-
-/// [`key_dots`] for a group width without a specialisation.
-fn key_dots_any(mr: usize, q: &[f32], kp: &[f32], bk: usize, dst: &mut [f32]) {
-    let d = q.len();
-    for (jj, out) in dst.iter_mut().enumerate() {
-        let (t, kk) = (jj / bk, jj % bk);
-        let panel = &kp[t * bk * d + (kk / mr) * d * mr + kk % mr..];
-        *out = q.iter().enumerate().map(|(c, &x)| x * panel[c * mr]).sum();
-    }
 }
 
 /// Below this many multiply-adds (both products) a call runs on the calling thread: waking
@@ -587,53 +548,119 @@ struct Plan<'a> {
 }
 
 impl Plan<'_> {
-    /// [`ReceivedAttention`] of query row `i` into `out` (`sk` entries): one query row, so
-    /// a pass over the packed keys (`Sk · d` per head) beside the tiled product, `mr` keys
-    /// at a time as the panels hold them.
-    fn received(&self, layout: &HeadLayout<'_>, i: usize, out: &mut [f32]) {
-        let d = self.d;
-        out.fill(0.0);
-        let n_heads = layout.n_q_present();
-        let mut scores = vec![f32::NEG_INFINITY; self.sk];
-        for p in 0..n_heads {
-            let slot = layout.kv_slot(p);
-            let qrow = &self.q[i * self.q_stride + p * d..][..d];
-            for &(seg, first) in &self.segments {
-                let kp = &seg.kp[slot * seg.n_tiles * seg.bk * d..];
-                let dst = &mut scores[first..first + seg.sk];
-                match self.ker.mr {
-                    4 => key_dots::<4>(qrow, kp, seg.bk, dst),
-                    6 => key_dots::<6>(qrow, kp, seg.bk, dst),
-                    12 => key_dots::<12>(qrow, kp, seg.bk, dst),
-                    mr => key_dots_any(mr, qrow, kp, seg.bk, dst),
+    /// [`ReceivedAttention`] of `queries` into `out` (`queries.len() × sk`). The probe rows'
+    /// (query, present head) pairs of each kv slot are the columns of B panels, as in
+    /// [`Plan::panel`]: `Sᵀ = K · (scale·Q)ᵀ` over every key on the microkernel, one softmax
+    /// per column over the whole of `Sᵀ`, and each column's probabilities, divided by the
+    /// present heads, go to its pair's row of a scratch; each query's rows are then summed
+    /// over its heads in head order.
+    fn received(
+        &self,
+        cpu: &Cpu,
+        layout: &HeadLayout<'_>,
+        slot_heads: &[Vec<usize>],
+        queries: &[usize],
+        out: &mut [f32],
+    ) {
+        let (d, sk, mr, nr) = (self.d, self.sk, self.ker.mr, self.ker.nr);
+        // Pair `g` of a slot is query `queries[g / heads]` of head `heads[g % heads]`.
+        let panels: Vec<RowPanel<'_>> = slot_heads
+            .iter()
+            .enumerate()
+            .flat_map(|(slot, heads)| {
+                let pairs = queries.len() * heads.len();
+                (0..pairs).step_by(nr).map(move |r0| RowPanel {
+                    slot,
+                    heads,
+                    rows: r0..(r0 + nr).min(pairs),
+                })
+            })
+            .collect();
+        // `probs[panel][n]`: the probabilities of the panel's column `n`, `sk` each.
+        let mut probs = vec![0.0f32; panels.len() * nr * sk];
+        let weight = 1.0 / layout.n_q_present() as f32;
+        let masked = self.key_valid.is_some() || !matches!(self.mask, Mask::Full);
+        let run = |st: &mut ReceivedState, (b, dst): (&RowPanel<'_>, &mut [f32])| {
+            st.qb.fill(0.0);
+            for n in 0..b.rows.len() {
+                let (r, p) = b.row(b.rows.start + n);
+                let src = &self.q[queries[r] * self.q_stride + p * d..][..d];
+                for (c, &x) in src.iter().enumerate() {
+                    st.qb[c * nr + n] = x * self.scale;
                 }
             }
-            let mut max = f32::NEG_INFINITY;
-            for (j, s) in scores.iter_mut().enumerate() {
-                *s = if self.allowed(i, j) {
-                    let v = *s * self.scale;
-                    max = max.max(v);
-                    v
-                } else {
-                    f32::NEG_INFINITY
-                };
+            // Key panel `g` of a segment is keys `g·mr ..` at `g·mr·d` of its slot's keys;
+            // a last panel's zero keys past the segment land in the next segment's rows
+            // (written after) or in the padding rows past `sk`.
+            for &(seg, first) in &self.segments {
+                let kp = &seg.kp[b.slot * seg.n_tiles * seg.bk * d..];
+                for g in 0..seg.sk.div_ceil(mr) {
+                    // SAFETY: key panel g holds d × mr floats inside the slot's tiles; `qb`
+                    // is a full B panel of depth d; rows first + g·mr .. + mr of `s`
+                    // ((sk + mr) × nr) lie inside it.
+                    unsafe {
+                        (self.ker.run)(
+                            d,
+                            kp[g * mr * d..].as_ptr(),
+                            st.qb.as_ptr(),
+                            st.s.as_mut_ptr().add((first + g * mr) * nr),
+                            nr,
+                            false,
+                        )
+                    };
+                }
             }
-            if max == f32::NEG_INFINITY {
-                continue;
+            let s = &mut st.s[..sk * nr];
+            if masked {
+                for (j, srow) in s.chunks_exact_mut(nr).enumerate() {
+                    for (n, sv) in srow.iter_mut().enumerate().take(b.rows.len()) {
+                        let (r, _) = b.row(b.rows.start + n);
+                        if !self.allowed(queries[r], j) {
+                            *sv = f32::NEG_INFINITY;
+                        }
+                    }
+                }
             }
-            let mut sum = 0.0f64;
-            for s in scores.iter_mut() {
-                *s = if *s == f32::NEG_INFINITY {
-                    0.0
-                } else {
-                    (*s - max).exp()
-                };
-                sum += f64::from(*s);
+            st.softmax.reset();
+            st.softmax.update(self.lanes, s, &mut []);
+            for (n, col) in dst.chunks_exact_mut(sk).enumerate().take(b.rows.len()) {
+                let l = st.softmax.l[n];
+                if l > 0.0 {
+                    let w = weight / l;
+                    for (o, e) in col.iter_mut().zip(s[n..].iter().step_by(nr)) {
+                        *o = e * w;
+                    }
+                } // Otherwise no admissible key: the column stays zero.
             }
-            let w = (1.0 / (sum * n_heads as f64)) as f32;
-            for (o, &e) in out.iter_mut().zip(&scores) {
-                *o += e * w;
+        };
+        let new_state = || ReceivedState {
+            qb: vec![0.0; d * nr],
+            s: vec![0.0; (sk + mr) * nr],
+            softmax: ColumnSoftmax::new(nr),
+        };
+        let work: Vec<_> = panels.iter().zip(probs.chunks_exact_mut(nr * sk)).collect();
+        if cpu.threads() > 1 && work.len() > 1 {
+            cpu.pool()
+                .install(|| work.into_par_iter().for_each_init(new_state, run));
+        } else {
+            let mut st = new_state();
+            work.into_iter().for_each(|w| run(&mut st, w));
+        }
+        // Each query's heads, slot by slot: pair (r, h) of a slot is its pair r·heads + h,
+        // and a slot's pairs start at a whole panel.
+        out.fill(0.0);
+        let mut base = 0;
+        for heads in slot_heads {
+            for r in 0..queries.len() {
+                let row = &mut out[r * sk..][..sk];
+                for h in 0..heads.len() {
+                    let col = &probs[(base + r * heads.len() + h) * sk..][..sk];
+                    for (o, &pv) in row.iter_mut().zip(col) {
+                        *o += pv;
+                    }
+                }
             }
+            base += (queries.len() * heads.len()).next_multiple_of(nr);
         }
     }
 
@@ -774,6 +801,14 @@ impl Plan<'_> {
             };
         }
     }
+}
+
+/// One worker's scratch for [`Plan::received`]: the B panel, `Sᵀ` over every key (and
+/// `mr` padding rows), the softmax of its columns.
+struct ReceivedState {
+    qb: Vec<f32>,
+    s: Vec<f32>,
+    softmax: ColumnSoftmax,
 }
 
 /// What one row panel carries across key tiles; allocated once per worker and reset per
@@ -1178,8 +1213,13 @@ mod tests {
             .collect();
         let mut worst = 0.0f64;
         // FastV's row: the last query (the one FastV reads), and the first (under a causal
-        // mask it sees one key only, or none with an offset-free padding mask).
-        let probe_rows = [case.sq - 1, 0];
+        // mask it sees one key only, or none with an offset-free padding mask); then up to 7
+        // more (VLA-Cache's text rows), so that a kv slot's (query, head) pairs fill more
+        // than one B panel with several heads per slot.
+        let mut probe_rows = vec![case.sq - 1, 0];
+        let more = (1..case.sq.saturating_sub(1)).step_by((case.sq / 7).max(1));
+        probe_rows.extend(more.take(7));
+        probe_rows.dedup();
         let want_received: Vec<Vec<f64>> = probe_rows
             .iter()
             .map(|&i| reference_received(&p, &q, &k, case.sk, i))
@@ -1195,7 +1235,7 @@ mod tests {
             let mut out = vec![f32::NAN; case.sq * qs];
             let mut energy = vec![0.5f32; qs];
             call(&mut out, Some(&mut energy), None).unwrap();
-            for (&i, want_r) in probe_rows.iter().zip(&want_received) {
+            for (&i, want_r) in probe_rows.iter().zip(&want_received).take(2) {
                 let mut again = vec![f32::NAN; case.sq * qs];
                 let mut received = vec![f32::NAN; case.sk];
                 let probe = ReceivedAttention {
