@@ -582,12 +582,11 @@ impl Plan<'_> {
         let masked = self.key_valid.is_some() || !matches!(self.mask, Mask::Full);
         let run = |st: &mut ReceivedState, (b, dst): (&RowPanel<'_>, &mut [f32])| {
             st.qb.fill(0.0);
+            st.queries.clear();
             for n in 0..b.rows.len() {
                 let (r, p) = b.row(b.rows.start + n);
-                let src = &self.q[queries[r] * self.q_stride + p * d..][..d];
-                for (c, &x) in src.iter().enumerate() {
-                    st.qb[c * nr + n] = x * self.scale;
-                }
+                st.queries.push(queries[r]);
+                self.put_query(&mut st.qb, n, queries[r], p);
             }
             // Key panel `g` of a segment is keys `g·mr ..` at `g·mr·d` of its slot's keys;
             // a last panel's zero keys past the segment land in the next segment's rows
@@ -612,14 +611,7 @@ impl Plan<'_> {
             }
             let s = &mut st.s[..sk * nr];
             if masked {
-                for (j, srow) in s.chunks_exact_mut(nr).enumerate() {
-                    for (n, sv) in srow.iter_mut().enumerate().take(b.rows.len()) {
-                        let (r, _) = b.row(b.rows.start + n);
-                        if !self.allowed(queries[r], j) {
-                            *sv = f32::NEG_INFINITY;
-                        }
-                    }
-                }
+                self.mask_scores(s, 0, &st.queries);
             }
             st.softmax.reset();
             st.softmax.update(self.lanes, s, &mut []);
@@ -634,6 +626,7 @@ impl Plan<'_> {
             }
         };
         let new_state = || ReceivedState {
+            queries: Vec::with_capacity(nr),
             qb: vec![0.0; d * nr],
             s: vec![0.0; (sk + mr) * nr],
             softmax: ColumnSoftmax::new(nr),
@@ -661,6 +654,28 @@ impl Plan<'_> {
                 }
             }
             base += (queries.len() * heads.len()).next_multiple_of(nr);
+        }
+    }
+
+    /// Column `n` of a B panel of queries (`qb`: depth d, `nr` wide) becomes query `i`'s
+    /// present head `p`, times the scale.
+    fn put_query(&self, qb: &mut [f32], n: usize, i: usize, p: usize) {
+        let nr = self.ker.nr;
+        let src = &self.q[i * self.q_stride + p * self.d..][..self.d];
+        for (c, &x) in src.iter().enumerate() {
+            qb[c * nr + n] = x * self.scale;
+        }
+    }
+
+    /// Scores `s` (row `jj` is key `j0 + jj`, column `n` query `queries[n]`, `nr` wide)
+    /// become `−inf` where the query may not attend the key.
+    fn mask_scores(&self, s: &mut [f32], j0: usize, queries: &[usize]) {
+        for (jj, srow) in s.chunks_exact_mut(self.ker.nr).enumerate() {
+            for (sv, &i) in srow.iter_mut().zip(queries) {
+                if !self.allowed(i, j0 + jj) {
+                    *sv = f32::NEG_INFINITY;
+                }
+            }
         }
     }
 
@@ -716,10 +731,7 @@ impl Plan<'_> {
         for n in 0..rows {
             let (i, p) = b.row(b.rows.start + n);
             ps.queries.push(i);
-            let src = &self.q[i * self.q_stride + p * d..][..d];
-            for (c, &x) in src.iter().enumerate() {
-                ps.qb[c * nr + n] = x * self.scale;
-            }
+            self.put_query(&mut ps.qb, n, i, p);
         }
         let kend = self.key_end(ps.queries[rows - 1] + 1);
         for &(seg, first) in &self.segments {
@@ -776,13 +788,7 @@ impl Plan<'_> {
         }
         let s = &mut ps.s[..nk * nr];
         if !self.tile_unmasked(ps.queries[0], j0, nk) {
-            for (jj, srow) in s.chunks_exact_mut(nr).enumerate() {
-                for (sv, &i) in srow.iter_mut().zip(&ps.queries) {
-                    if !self.allowed(i, j0 + jj) {
-                        *sv = f32::NEG_INFINITY;
-                    }
-                }
-            }
+            self.mask_scores(s, j0, &ps.queries);
         }
         ps.st.update(self.lanes, s, &mut ps.acc);
         for cr in 0..dpad / mr {
@@ -806,6 +812,8 @@ impl Plan<'_> {
 /// One worker's scratch for [`Plan::received`]: the B panel, `Sᵀ` over every key (and
 /// `mr` padding rows), the softmax of its columns.
 struct ReceivedState {
+    /// The query index of each of the panel's columns.
+    queries: Vec<usize>,
     qb: Vec<f32>,
     s: Vec<f32>,
     softmax: ColumnSoftmax,
