@@ -14,7 +14,7 @@ use ecovla_core::ModelError;
 use ecovla_kernels::ops::{
     self, AttentionParams, Heads, KvCache, KvHeads, Mask, ReceivedAttention, Rope,
 };
-use ecovla_kernels::{Device, KernelError, Tensor, TensorError, View, ViewMut};
+use ecovla_kernels::{Device, KernelError, Tensor, View, ViewMut};
 
 use crate::linear::{Linear, TransposedLinear};
 
@@ -299,23 +299,14 @@ fn keep_heads(
     heads: &[u32],
     head_dim: usize,
 ) -> Result<(), KernelError> {
-    let shape = |e: TensorError| KernelError::Shape {
-        op: "keep_heads",
-        detail: e.to_string(),
-    };
     let (len, width) = cache.view().shape();
     let all = width / head_dim;
     let picks: Vec<usize> = (0..len)
         .flat_map(|r| heads.iter().map(move |&h| r * all + h as usize))
         .collect();
-    spare
-        .resize(device, &[len, heads.len() * head_dim])
-        .map_err(shape)?;
-    let src = cache.view().reshape(len * all, head_dim).map_err(shape)?;
-    let out = spare
-        .view_mut()
-        .reshape(len * heads.len(), head_dim)
-        .map_err(shape)?;
+    spare.resize(device, &[len, heads.len() * head_dim])?;
+    let src = cache.view().reshape(len * all, head_dim)?;
+    let out = spare.view_mut().reshape(len * heads.len(), head_dim)?;
     ops::select_rows(device, src, &picks, out)?;
     std::mem::swap(cache, spare);
     Ok(())
