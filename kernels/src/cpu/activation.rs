@@ -146,6 +146,20 @@ const EXP_C: [f32; 6] = [
     1.0 / 6.0,
     0.5,
 ];
+// The softmax's e^x for x ≤ 0 (`avx2::exp8_nonpositive`): below this, e^x < 2^−126.
+const EXP_NONPOS_LO: f32 = -87.33;
+// e^r ≈ 1 + r·(1 + r·(c2 + r·(c3 + r·(c4 + r·c5)))) on |r| ≤ ln2/2, minimax in relative
+// error (fitted by iteratively reweighted least squares on 4001 Chebyshev nodes; the
+// fit's maximum relative error 1.05e-7), Horner order from c5 down, then the two 1s.
+#[cfg(target_arch = "x86_64")]
+const EXP_NONPOS_C: [f32; 6] = [
+    0.008_312_524,
+    0.041_890_115,
+    0.166_671_14,
+    0.499_992_3,
+    1.0,
+    1.0,
+];
 const SQRT_2_OVER_PI: f32 = 0.797_884_6;
 const GELU_TANH_C: f32 = 0.044_715;
 const FRAC_1_SQRT_2: f32 = std::f32::consts::FRAC_1_SQRT_2;
@@ -270,6 +284,36 @@ pub(crate) mod avx2 {
         _mm256_mul_ps(_mm256_mul_ps(p, s1), s2)
     }
 
+    /// `e^x` lane-wise for `x ≤ 0` — a score minus its running maximum, the softmax's only
+    /// argument — cheaper than [`exp8`]: one exponent scaling instead of two, and a degree-5
+    /// minimax polynomial (relative error ≤ 1.1e-7 on the reduced range, about 2 ulp after
+    /// f32 rounding) instead of degree 7. Results below 2^−126 (`x < −87.33`, and `−inf`:
+    /// a masked score) are exactly 0; NaN propagates. `x > 0` is outside the contract.
+    #[inline]
+    #[target_feature(enable = "avx2,fma")]
+    pub(crate) unsafe fn exp8_nonpositive(x: __m256) -> __m256 {
+        let lo = _mm256_set1_ps(EXP_NONPOS_LO);
+        // True for x ≥ lo and for NaN (unordered), so NaN is not masked to 0.
+        let keep = _mm256_cmp_ps::<_CMP_NLT_UQ>(x, lo);
+        let x = _mm256_max_ps(lo, x); // NaN stays NaN (the second operand)
+                                      // t = x·log2e + 1.5·2²³: its low mantissa bits hold n = round(x·log2e) ∈ [−126, 0].
+        let magic = _mm256_set1_ps(ROUND_MAGIC);
+        let t = _mm256_fmadd_ps(x, _mm256_set1_ps(LOG2E), magic);
+        let n = _mm256_sub_ps(t, magic);
+        let r = _mm256_fnmadd_ps(n, _mm256_set1_ps(LN2_HI), x);
+        let r = _mm256_fnmadd_ps(n, _mm256_set1_ps(LN2_LO), r);
+        let mut p = _mm256_set1_ps(EXP_NONPOS_C[0]);
+        for &c in &EXP_NONPOS_C[1..] {
+            p = _mm256_fmadd_ps(p, r, _mm256_set1_ps(c));
+        }
+        // 2^n: (bits(t) + 127) << 23 keeps only n + 127 ∈ [1, 127] in the exponent field.
+        let scale = _mm256_castsi256_ps(_mm256_slli_epi32::<23>(_mm256_add_epi32(
+            _mm256_castps_si256(t),
+            _mm256_set1_epi32(127),
+        )));
+        _mm256_and_ps(_mm256_mul_ps(p, scale), keep)
+    }
+
     #[inline]
     #[target_feature(enable = "avx2,fma")]
     unsafe fn relu8(x: __m256) -> __m256 {
@@ -350,6 +394,13 @@ pub(crate) mod avx2 {
     #[target_feature(enable = "avx2,fma")]
     pub(crate) unsafe fn exp_inplace(x: &mut [f32]) {
         map_lanes!(x, exp8)
+    }
+
+    /// `x[i] = e^{x[i]}` in place with [`exp8_nonpositive`]. Caller guarantees AVX2 and FMA.
+    #[cfg(test)]
+    #[target_feature(enable = "avx2,fma")]
+    pub(crate) unsafe fn exp_nonpositive_inplace(x: &mut [f32]) {
+        map_lanes!(x, exp8_nonpositive)
     }
 }
 
@@ -624,5 +675,46 @@ pub(crate) mod tests {
             exp_slice(Simd::for_isa(isa), &mut nan);
             assert!(nan.iter().all(|v| v.is_nan()), "{isa}");
         }
+    }
+
+    #[cfg(target_arch = "x86_64")]
+    #[test]
+    fn softmax_exp_matches_f64_on_nonpositive_arguments() {
+        if Simd::for_isa(Isa::Avx2Fma) != Simd::Avx2 {
+            eprintln!("skipped: this CPU has no AVX2+FMA for the softmax exp");
+            return;
+        }
+        // Dense over [−90, 0] (every reduced argument, both ends of the flush), the
+        // reduction's ±ln2/2 boundaries at several n, and the special values.
+        let ln2 = std::f32::consts::LN_2;
+        let xs: Vec<f32> = (0..90_001)
+            .map(|i| -(i as f32) * 0.001)
+            .chain((1..126).flat_map(|n| {
+                let b = -(n as f32 + 0.5) * ln2;
+                [
+                    b,
+                    f32::from_bits(b.to_bits() + 1),
+                    f32::from_bits(b.to_bits() - 1),
+                ]
+            }))
+            .chain([0.0, -0.0, -1e-30, -87.3, -87.34, -87.5, -103.0, -1e30])
+            .chain([f32::NEG_INFINITY])
+            .collect();
+        let mut y = xs.clone();
+        // SAFETY: AVX2 and FMA were detected above.
+        unsafe { avx2::exp_nonpositive_inplace(&mut y) };
+        for (&x, &v) in xs.iter().zip(&y) {
+            if x < EXP_NONPOS_LO {
+                assert_eq!(v.to_bits(), 0, "x={x}: {v} must flush to +0");
+            } else {
+                // Measured ≤ 1.8e-7 (the fit's 1.05e-7 plus the f32 roundings).
+                let r = (x as f64).exp();
+                assert!((v as f64 - r).abs() <= 2e-7 * r, "x={x}: {v} vs {r}");
+            }
+        }
+        let mut nan = [f32::NAN; 8];
+        // SAFETY: as above.
+        unsafe { avx2::exp_nonpositive_inplace(&mut nan) };
+        assert!(nan.iter().all(|v| v.is_nan()));
     }
 }

@@ -26,6 +26,9 @@
 //! token score, VLA-Cache's text-row maps — computed from the same scaled scores, masks and
 //! packed keys on the same microkernel, so the layer that needs it stays on this kernel.
 
+#[cfg(target_arch = "x86_64")]
+mod avx2;
+
 use std::ops::Range;
 
 use rayon::prelude::*;
@@ -261,6 +264,32 @@ fn tile_keys(sk: usize, mr: usize) -> usize {
     BK.min(sk.next_multiple_of(mr)).max(mr)
 }
 
+/// `dst[cr·stride + cc] = src[cr·mr + cc]`: one token row cut into panels of `mr`
+/// channels that lie `stride` floats apart (the last may be shorter). The microkernels'
+/// `mr` get a copy of constant length, which compiles to a few moves instead of a call.
+fn scatter_panels(dst: &mut [f32], stride: usize, mr: usize, src: &[f32]) {
+    fn fixed<const MR: usize>(dst: &mut [f32], stride: usize, src: &[f32]) {
+        let mut chunks = src.chunks_exact(MR);
+        for (cr, c) in (&mut chunks).enumerate() {
+            dst[cr * stride..][..MR].copy_from_slice(c);
+        }
+        let rest = chunks.remainder();
+        if !rest.is_empty() {
+            dst[src.len() / MR * stride..][..rest.len()].copy_from_slice(rest);
+        }
+    }
+    match mr {
+        4 => fixed::<4>(dst, stride, src),
+        6 => fixed::<6>(dst, stride, src),
+        12 => fixed::<12>(dst, stride, src),
+        _ => {
+            for (cr, c) in src.chunks(mr).enumerate() {
+                dst[cr * stride..][..c.len()].copy_from_slice(c);
+            }
+        }
+    }
+}
+
 impl PackedKv {
     /// Packs `sk` keys and values (`[sk × (n_kv_heads · head_dim)]` each, token-major) for
     /// `cpu`'s ISA.
@@ -302,19 +331,36 @@ impl PackedKv {
         let n_tiles = sk.div_ceil(bk);
         let mut kp = vec![0.0f32; n_kv * n_tiles * bk * d];
         let mut vp = vec![0.0f32; n_kv * n_tiles * bk * dpad];
+        let simd = SoftmaxLanes::for_isa(cpu.isa()).avx2_moves() && mr == 6;
         // One key tile of one slot: its K panels and its V panels.
         let pack = |(idx, (kdst, vdst)): (usize, (&mut [f32], &mut [f32]))| {
             let (slot, j0) = (idx / n_tiles, (idx % n_tiles) * bk);
-            for jj in 0..(sk - j0).min(bk) {
-                let at = (j0 + jj) * kv_stride + slot * d;
-                let kpanel = &mut kdst[(jj / mr) * d * mr + jj % mr..];
-                for (c, &x) in k[at..at + d].iter().enumerate() {
-                    kpanel[c * mr] = x;
+            let keys = (sk - j0).min(bk);
+            let at = |jj: usize| (j0 + jj) * kv_stride + slot * d;
+            if simd {
+                #[cfg(target_arch = "x86_64")]
+                for kr in 0..keys.div_ceil(mr) {
+                    let n = (keys - kr * mr).min(mr);
+                    let rows = &k[at(kr * mr)..at(kr * mr + n - 1) + d];
+                    // SAFETY: AVX2 (`avx2_moves`); key j of the panel is `d` floats at
+                    // `j·kv_stride` inside `rows`; the panel's `d × 6` floats lie in `kdst`.
+                    unsafe {
+                        avx2::pack_key_panel6(&mut kdst[kr * d * mr..], n, d, |j| {
+                            rows[j * kv_stride..][..d].as_ptr()
+                        })
+                    };
                 }
-                let (src, dst) = (&v[at..at + d], &mut vdst[jj * mr..]);
-                for (cr, vals) in src.chunks(mr).enumerate() {
-                    dst[cr * bk * mr..][..vals.len()].copy_from_slice(vals);
+            } else {
+                for jj in 0..keys {
+                    let kpanel = &mut kdst[(jj / mr) * d * mr + jj % mr..];
+                    for (c, &x) in k[at(jj)..at(jj) + d].iter().enumerate() {
+                        kpanel[c * mr] = x;
+                    }
                 }
+            }
+            for jj in 0..keys {
+                let src = &v[at(jj)..at(jj) + d];
+                scatter_panels(&mut vdst[jj * mr..], bk * mr, mr, src);
             }
         };
         let kchunks = kp.chunks_mut(bk * d);
@@ -582,12 +628,14 @@ impl Plan<'_> {
         let masked = self.key_valid.is_some() || !matches!(self.mask, Mask::Full);
         let run = |st: &mut ReceivedState, (b, dst): (&RowPanel<'_>, &mut [f32])| {
             st.qb.fill(0.0);
+            st.pairs.clear();
+            st.pairs.extend(b.rows.clone().map(|n| {
+                let (r, p) = b.row(n);
+                (queries[r], p)
+            }));
             st.queries.clear();
-            for n in 0..b.rows.len() {
-                let (r, p) = b.row(b.rows.start + n);
-                st.queries.push(queries[r]);
-                self.put_query(&mut st.qb, n, queries[r], p);
-            }
+            st.queries.extend(st.pairs.iter().map(|&(i, _)| i));
+            self.put_queries(&mut st.qb, &st.pairs);
             // Key panel `g` of a segment is keys `g·mr ..` at `g·mr·d` of its slot's keys;
             // a last panel's zero keys past the segment land in the next segment's rows
             // (written after) or in the padding rows past `sk`.
@@ -626,6 +674,7 @@ impl Plan<'_> {
             }
         };
         let new_state = || ReceivedState {
+            pairs: Vec::with_capacity(nr),
             queries: Vec::with_capacity(nr),
             qb: vec![0.0; d * nr],
             s: vec![0.0; (sk + mr) * nr],
@@ -657,13 +706,25 @@ impl Plan<'_> {
         }
     }
 
-    /// Column `n` of a B panel of queries (`qb`: depth d, `nr` wide) becomes query `i`'s
-    /// present head `p`, times the scale.
-    fn put_query(&self, qb: &mut [f32], n: usize, i: usize, p: usize) {
-        let nr = self.ker.nr;
-        let src = &self.q[i * self.q_stride + p * self.d..][..self.d];
-        for (c, &x) in src.iter().enumerate() {
-            qb[c * nr + n] = x * self.scale;
+    /// Column `n` of a B panel of queries (`qb`: depth d, `nr` wide) becomes query
+    /// `pairs[n].0`'s present head `pairs[n].1`, times the scale (`pairs.len() ≤ nr`).
+    fn put_queries(&self, qb: &mut [f32], pairs: &[(usize, usize)]) {
+        let (d, nr) = (self.d, self.ker.nr);
+        let row = |&(i, p): &(usize, usize)| &self.q[i * self.q_stride + p * d..][..d];
+        if self.lanes.avx2_moves() {
+            #[cfg(target_arch = "x86_64")]
+            {
+                let src = |n: usize| row(&pairs[n]).as_ptr();
+                // SAFETY: AVX2 (`avx2_moves`), `nr` = 16; each row holds `d` floats, and
+                // `qb` a depth-d panel of `nr` columns.
+                unsafe { avx2::put_columns(qb, nr, pairs.len(), d, self.scale, src) };
+                return;
+            }
+        }
+        for (n, pair) in pairs.iter().enumerate() {
+            for (c, &x) in row(pair).iter().enumerate() {
+                qb[c * nr + n] = x * self.scale;
+            }
         }
     }
 
@@ -728,11 +789,9 @@ impl Plan<'_> {
         let rows = b.rows.len();
         ps.reset();
         // (scale·Q)ᵀ as a B micro-panel of depth d (columns past the panel's rows are zero).
-        for n in 0..rows {
-            let (i, p) = b.row(b.rows.start + n);
-            ps.queries.push(i);
-            self.put_query(&mut ps.qb, n, i, p);
-        }
+        ps.pairs.extend(b.rows.clone().map(|r| b.row(r)));
+        ps.queries.extend(ps.pairs.iter().map(|&(i, _)| i));
+        self.put_queries(&mut ps.qb, &ps.pairs);
         let kend = self.key_end(ps.queries[rows - 1] + 1);
         for &(seg, first) in &self.segments {
             let bk = seg.bk;
@@ -746,20 +805,36 @@ impl Plan<'_> {
                 self.tile(ps, first + t0, nk, kt, vt);
             }
         }
-        for n in 0..rows {
-            let (i, p) = b.row(b.rows.start + n);
-            // SAFETY: row (i, p) lies inside `out` and belongs to this panel only
-            // (caller contract).
-            let o =
-                unsafe { std::slice::from_raw_parts_mut(out.0.add(i * self.q_stride + p * d), d) };
-            let l = ps.st.l[n];
-            if l > 0.0 {
-                let inv = 1.0 / l;
+        // Row (i, p) of `out`, which belongs to this panel only (caller contract).
+        let dst = |n: usize| {
+            let (i, p) = ps.pairs[n];
+            // SAFETY: row (i, p) lies inside `out` (caller contract).
+            unsafe { out.0.add(i * self.q_stride + p * d) }
+        };
+        for (inv, &l) in ps.inv.iter_mut().zip(&ps.st.l) {
+            *inv = if l > 0.0 { 1.0 / l } else { 0.0 };
+        }
+        if self.lanes.avx2_moves() {
+            #[cfg(target_arch = "x86_64")]
+            // SAFETY: AVX2 (`avx2_moves`), `nr` = 16; `acc` is `dpad × nr`, and each row
+            // `dst(n)` holds `d` floats of this panel's own.
+            unsafe {
+                avx2::take_columns(&ps.acc, nr, rows, d, &ps.inv, dst)
+            };
+        } else {
+            for n in 0..rows {
+                // SAFETY: as above.
+                let o = unsafe { std::slice::from_raw_parts_mut(dst(n), d) };
                 for (c, o) in o.iter_mut().enumerate() {
-                    *o = ps.acc[c * nr + n] * inv;
+                    *o = ps.acc[c * nr + n] * ps.inv[n];
                 }
-            } else {
-                o.fill(0.0); // no admissible key
+            }
+        }
+        for n in 0..rows {
+            if ps.st.l[n] == 0.0 {
+                // No admissible key: zeros, whatever `acc` holds.
+                // SAFETY: as above.
+                unsafe { std::slice::from_raw_parts_mut(dst(n), d) }.fill(0.0);
             }
         }
     }
@@ -776,7 +851,7 @@ impl Plan<'_> {
             // panel of depth d; the mr × nr tile at row kr·mr of `s` (BK × nr, BK a
             // multiple of mr) lies inside it.
             unsafe {
-                (ker.run)(
+                (ker.rows_kernel(nk - kr * mr))(
                     d,
                     kt[kr * d * mr..].as_ptr(),
                     ps.qb.as_ptr(),
@@ -796,7 +871,7 @@ impl Plan<'_> {
             // is a full B panel of depth nk; the mr × nr tile at row cr·mr of `acc`
             // (dpad × nr) lies inside it.
             unsafe {
-                (ker.run)(
+                (ker.rows_kernel(d - cr * mr))(
                     nk,
                     vt[cr * bk * mr..].as_ptr(),
                     s.as_ptr(),
@@ -812,6 +887,8 @@ impl Plan<'_> {
 /// One worker's scratch for [`Plan::received`]: the B panel, `Sᵀ` over every key (and
 /// `mr` padding rows), the softmax of its columns.
 struct ReceivedState {
+    /// The (query, present head) of each of the panel's columns.
+    pairs: Vec<(usize, usize)>,
     /// The query index of each of the panel's columns.
     queries: Vec<usize>,
     qb: Vec<f32>,
@@ -822,8 +899,12 @@ struct ReceivedState {
 /// What one row panel carries across key tiles; allocated once per worker and reset per
 /// panel.
 struct PanelState {
+    /// The (query, present head) of each of the panel's rows.
+    pairs: Vec<(usize, usize)>,
     /// The query index of each of the panel's rows.
     queries: Vec<usize>,
+    /// `1 / l` of each column (0 where no key was admissible).
+    inv: Vec<f32>,
     /// `(scale·Q)ᵀ`: a B micro-panel of depth d (`dpad × nr` allocated).
     qb: Vec<f32>,
     st: ColumnSoftmax,
@@ -836,7 +917,9 @@ struct PanelState {
 impl PanelState {
     fn new(nr: usize, dpad: usize) -> Self {
         Self {
+            pairs: Vec::with_capacity(nr),
             queries: Vec::with_capacity(nr),
+            inv: vec![0.0; nr],
             qb: vec![0.0; dpad * nr],
             st: ColumnSoftmax::new(nr),
             acc: vec![0.0; dpad * nr],
@@ -847,6 +930,7 @@ impl PanelState {
     /// The state before a panel's first key tile (`s` needs no reset: each tile writes
     /// the rows it reads).
     fn reset(&mut self) {
+        self.pairs.clear();
         self.queries.clear();
         self.qb.fill(0.0);
         self.acc.fill(0.0);
@@ -863,6 +947,12 @@ enum SoftmaxLanes {
 }
 
 impl SoftmaxLanes {
+    /// Whether the panels are filled and emptied by the AVX2 transposes (`avx2.rs`): on the
+    /// AVX2 context (`mr` 6, `nr` 16). The AVX-512 context keeps the scalar moves.
+    fn avx2_moves(self) -> bool {
+        matches!(self, Self::Avx2)
+    }
+
     fn for_isa(isa: Isa) -> Self {
         if isa == Isa::Avx512F {
             return Self::Avx512;
@@ -948,8 +1038,8 @@ impl ColumnSoftmax {
         }
     }
 
-    /// [`Self::update_scalar`] 16 columns at a time (AVX-512's `nr` = 32), lane for lane the
-    /// arithmetic of [`Self::update_avx2`].
+    /// [`Self::update_scalar`] 16 columns at a time (AVX-512's `nr` = 32): the steps of
+    /// [`Self::update_avx2`], with the general `exp16` (equal lane for lane to `exp8`).
     ///
     /// # Safety
     /// AVX-512F is available.
@@ -1005,13 +1095,16 @@ impl ColumnSoftmax {
     }
 
     /// [`Self::update_scalar`] 8 columns at a time (`nr` is a multiple of 8 on this path).
+    /// Every exponent's argument is a score minus its column's new maximum (or `−inf`), so
+    /// it takes the softmax exp `exp8_nonpositive`: about 2 ulp, where `exp8` is about 1.
+    /// On Zen 2 that made the attention call 5–9 % faster.
     ///
     /// # Safety
     /// AVX2 and FMA are available.
     #[cfg(target_arch = "x86_64")]
     #[target_feature(enable = "avx2,fma")]
     unsafe fn update_avx2(&mut self, s: &mut [f32], acc: &mut [f32]) {
-        use crate::cpu::activation::avx2::exp8;
+        use crate::cpu::activation::avx2::exp8_nonpositive;
         use std::arch::x86_64::*;
         let nr = self.m.len();
         debug_assert!(nr.is_multiple_of(8));
@@ -1030,11 +1123,11 @@ impl ColumnSoftmax {
                 let m_new = _mm256_max_ps(m_old, tmax);
                 let none = _mm256_cmp_ps::<_CMP_EQ_OQ>(m_new, neg_inf);
                 let shift = _mm256_blendv_ps(m_new, _mm256_setzero_ps(), none);
-                let corr = exp8(_mm256_sub_ps(m_old, shift));
+                let corr = exp8_nonpositive(_mm256_sub_ps(m_old, shift));
                 let mut sum = _mm256_setzero_ps();
                 for jj in 0..nk {
                     let p = s.as_mut_ptr().add(jj * nr + g);
-                    let e = exp8(_mm256_sub_ps(_mm256_loadu_ps(p), shift));
+                    let e = exp8_nonpositive(_mm256_sub_ps(_mm256_loadu_ps(p), shift));
                     _mm256_storeu_ps(p, e);
                     sum = _mm256_add_ps(sum, e);
                 }
@@ -1331,6 +1424,9 @@ mod tests {
             ("mha", HeadLayout::dense(3, 3, 24)),
             ("gqa", HeadLayout::dense(4, 2, 8)),
             ("mqa", HeadLayout::dense(4, 1, 64)),
+            // Head dims off the 8-wide transposes: a tail after one block, and no block.
+            ("mha-d13", HeadLayout::dense(2, 2, 13)),
+            ("gqa-d5", HeadLayout::dense(4, 2, 5)),
         ];
         for &(sq, sk) in &shapes {
             // A KV cache: queries are the last sq positions when sq ≤ sk.

@@ -363,10 +363,7 @@ fn run_part(
                             let srow = row0 - rows.start;
                             let st = &mut scratch[srow * lds + jr * nr..];
                             // Only the panel's mrv rows are computed (and read below).
-                            let run = match ker.edge {
-                                Some(edge) if mrv < mr => edge[mrv - 1],
-                                _ => ker.run,
-                            };
+                            let run = ker.rows_kernel(mrv);
                             // SAFETY: `ap`/`bp` are full packed panels of depth `kcb`; the
                             // scratch has `rows_pad` rows of `lds ≥ (jr+1)·nr` floats, so the
                             // full tile at (srow, jr·nr) is inside it.
@@ -415,7 +412,7 @@ fn run_part(
                                 )
                             };
                         } else {
-                            let run = ker.edge.map_or(ker.run, |e| e[mrv - 1]);
+                            let run = ker.rows_kernel(mrv);
                             // SAFETY: full panels; `tile` holds mr × nr ≤ 32 × 32 floats, and
                             // the kernel writes at most mr rows of it.
                             unsafe { run(kcb, ap, bp, tile.as_mut_ptr(), nr, false) };

@@ -96,6 +96,17 @@ impl MicroKernel {
     }
 
     /// Whether the AVX2/F16C packers and the AVX2+FMA epilogue may run.
+    /// The kernel that computes the first `rows` rows of a panel (`rows ≥ mr`: the full
+    /// one): an edge kernel where the ISA has them, else the full kernel, whose extra rows
+    /// the caller leaves unread.
+    #[inline]
+    pub(crate) fn rows_kernel(&self, rows: usize) -> KernelFn {
+        match self.edge {
+            Some(edge) if rows < self.mr => edge[rows - 1],
+            _ => self.run,
+        }
+    }
+
     pub(crate) fn use_simd_pack(&self) -> bool {
         #[cfg(target_arch = "x86_64")]
         {

@@ -12,7 +12,7 @@
 //!
 //! The instruction set is the one of the [`Cpu`] context: AVX-512F, AVX2+FMA or portable.
 
-mod avx2;
+pub(crate) mod avx2;
 mod avx512;
 mod blocking;
 pub(crate) mod driver;
