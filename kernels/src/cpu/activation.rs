@@ -147,6 +147,7 @@ const EXP_C: [f32; 6] = [
     0.5,
 ];
 // The softmax's e^x for x ≤ 0 (`avx2::exp8_nonpositive`): below this, e^x < 2^−126.
+#[cfg(target_arch = "x86_64")]
 const EXP_NONPOS_LO: f32 = -87.33;
 // e^r ≈ 1 + r·(1 + r·(c2 + r·(c3 + r·(c4 + r·c5)))) on |r| ≤ ln2/2, minimax in relative
 // error (fitted by iteratively reweighted least squares on 4001 Chebyshev nodes; the

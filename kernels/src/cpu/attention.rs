@@ -350,6 +350,8 @@ impl PackedKv {
                         })
                     };
                 }
+                #[cfg(not(target_arch = "x86_64"))]
+                unreachable!("the AVX2 moves are never chosen off x86-64");
             } else {
                 for jj in 0..keys {
                     let kpanel = &mut kdst[(jj / mr) * d * mr + jj % mr..];
@@ -718,8 +720,10 @@ impl Plan<'_> {
                 // SAFETY: AVX2 (`avx2_moves`), `nr` = 16; each row holds `d` floats, and
                 // `qb` a depth-d panel of `nr` columns.
                 unsafe { avx2::put_columns(qb, nr, pairs.len(), d, self.scale, src) };
-                return;
             }
+            #[cfg(not(target_arch = "x86_64"))]
+            unreachable!("the AVX2 moves are never chosen off x86-64");
+            return;
         }
         for (n, pair) in pairs.iter().enumerate() {
             for (c, &x) in row(pair).iter().enumerate() {
@@ -821,6 +825,8 @@ impl Plan<'_> {
             unsafe {
                 avx2::take_columns(&ps.acc, nr, rows, d, &ps.inv, dst)
             };
+            #[cfg(not(target_arch = "x86_64"))]
+            unreachable!("the AVX2 moves are never chosen off x86-64");
         } else {
             for n in 0..rows {
                 // SAFETY: as above.
