@@ -296,8 +296,9 @@ pub(crate) mod avx2 {
         let lo = _mm256_set1_ps(EXP_NONPOS_LO);
         // True for x ≥ lo and for NaN (unordered), so NaN is not masked to 0.
         let keep = _mm256_cmp_ps::<_CMP_NLT_UQ>(x, lo);
-        let x = _mm256_max_ps(lo, x); // NaN stays NaN (the second operand)
-                                      // t = x·log2e + 1.5·2²³: its low mantissa bits hold n = round(x·log2e) ∈ [−126, 0].
+        // NaN stays NaN (max returns its second operand).
+        let x = _mm256_max_ps(lo, x);
+        // t = x·log2e + 1.5·2²³: its low mantissa bits hold n = round(x·log2e) ∈ [−126, 0].
         let magic = _mm256_set1_ps(ROUND_MAGIC);
         let t = _mm256_fmadd_ps(x, _mm256_set1_ps(LOG2E), magic);
         let n = _mm256_sub_ps(t, magic);
