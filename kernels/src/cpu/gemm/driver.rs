@@ -385,24 +385,13 @@ fn run_part(
                             continue;
                         }
                         let accumulate = pc > 0 || has_bias;
-                        if mrv == mr && ncv == nr {
-                            // SAFETY: full panels as above; the mr × nr tile at (row0, col0)
-                            // lies inside `out` and inside this part's region.
+                        if ncv == nr && (mrv == mr || ker.edge.is_some()) {
+                            // Straight into `out`: the full kernel, or an edge kernel that
+                            // writes only the panel's mrv rows.
+                            // SAFETY: full packed panels as above; rows 0..mrv of the tile at
+                            // (row0, col0) lie inside `out` and inside this part's region.
                             unsafe {
-                                (ker.run)(
-                                    kcb,
-                                    ap,
-                                    bp,
-                                    out.0.add(row0 * ldo + col0),
-                                    ldo,
-                                    accumulate,
-                                )
-                            };
-                        } else if let (Some(edge), true) = (ker.edge, ncv == nr) {
-                            // SAFETY: full panels; the edge kernel writes rows 0..mrv of the
-                            // tile at (row0, col0), inside `out` and this part's region.
-                            unsafe {
-                                (edge[mrv - 1])(
+                                (ker.rows_kernel(mrv))(
                                     kcb,
                                     ap,
                                     bp,

@@ -95,7 +95,6 @@ impl MicroKernel {
             .get_or_init(|| Blocking::detect(self.mr, self.nr, self.fallback, self.from_caches))
     }
 
-    /// Whether the AVX2/F16C packers and the AVX2+FMA epilogue may run.
     /// The kernel that computes the first `rows` rows of a panel (`rows ≥ mr`: the full
     /// one): an edge kernel where the ISA has them, else the full kernel, whose extra rows
     /// the caller leaves unread.
@@ -107,6 +106,7 @@ impl MicroKernel {
         }
     }
 
+    /// Whether the AVX2/F16C packers and the AVX2+FMA epilogue may run.
     pub(crate) fn use_simd_pack(&self) -> bool {
         #[cfg(target_arch = "x86_64")]
         {
