@@ -635,8 +635,6 @@ impl Plan<'_> {
                 let (r, p) = b.row(n);
                 (queries[r], p)
             }));
-            st.queries.clear();
-            st.queries.extend(st.pairs.iter().map(|&(i, _)| i));
             self.put_queries(&mut st.qb, &st.pairs);
             // Key panel `g` of a segment is keys `g·mr ..` at `g·mr·d` of its slot's keys;
             // a last panel's zero keys past the segment land in the next segment's rows
@@ -661,7 +659,7 @@ impl Plan<'_> {
             }
             let s = &mut st.s[..sk * nr];
             if masked {
-                self.mask_scores(s, 0, &st.queries);
+                self.mask_scores(s, 0, &st.pairs);
             }
             st.softmax.reset();
             st.softmax.update(self.lanes, s, &mut []);
@@ -677,7 +675,6 @@ impl Plan<'_> {
         };
         let new_state = || ReceivedState {
             pairs: Vec::with_capacity(nr),
-            queries: Vec::with_capacity(nr),
             qb: vec![0.0; d * nr],
             s: vec![0.0; (sk + mr) * nr],
             softmax: ColumnSoftmax::new(nr),
@@ -732,11 +729,11 @@ impl Plan<'_> {
         }
     }
 
-    /// Scores `s` (row `jj` is key `j0 + jj`, column `n` query `queries[n]`, `nr` wide)
+    /// Scores `s` (row `jj` is key `j0 + jj`, column `n` query `pairs[n].0`, `nr` wide)
     /// become `−inf` where the query may not attend the key.
-    fn mask_scores(&self, s: &mut [f32], j0: usize, queries: &[usize]) {
+    fn mask_scores(&self, s: &mut [f32], j0: usize, pairs: &[(usize, usize)]) {
         for (jj, srow) in s.chunks_exact_mut(self.ker.nr).enumerate() {
-            for (sv, &i) in srow.iter_mut().zip(queries) {
+            for (sv, &(i, _)) in srow.iter_mut().zip(pairs) {
                 if !self.allowed(i, j0 + jj) {
                     *sv = f32::NEG_INFINITY;
                 }
@@ -794,9 +791,8 @@ impl Plan<'_> {
         ps.reset();
         // (scale·Q)ᵀ as a B micro-panel of depth d (columns past the panel's rows are zero).
         ps.pairs.extend(b.rows.clone().map(|r| b.row(r)));
-        ps.queries.extend(ps.pairs.iter().map(|&(i, _)| i));
         self.put_queries(&mut ps.qb, &ps.pairs);
-        let kend = self.key_end(ps.queries[rows - 1] + 1);
+        let kend = self.key_end(ps.pairs[rows - 1].0 + 1);
         for &(seg, first) in &self.segments {
             let bk = seg.bk;
             let kp = &seg.kp[b.slot * seg.n_tiles * bk * d..];
@@ -868,8 +864,8 @@ impl Plan<'_> {
             };
         }
         let s = &mut ps.s[..nk * nr];
-        if !self.tile_unmasked(ps.queries[0], j0, nk) {
-            self.mask_scores(s, j0, &ps.queries);
+        if !self.tile_unmasked(ps.pairs[0].0, j0, nk) {
+            self.mask_scores(s, j0, &ps.pairs);
         }
         ps.st.update(self.lanes, s, &mut ps.acc);
         for cr in 0..dpad / mr {
@@ -895,8 +891,6 @@ impl Plan<'_> {
 struct ReceivedState {
     /// The (query, present head) of each of the panel's columns.
     pairs: Vec<(usize, usize)>,
-    /// The query index of each of the panel's columns.
-    queries: Vec<usize>,
     qb: Vec<f32>,
     s: Vec<f32>,
     softmax: ColumnSoftmax,
@@ -907,8 +901,6 @@ struct ReceivedState {
 struct PanelState {
     /// The (query, present head) of each of the panel's rows.
     pairs: Vec<(usize, usize)>,
-    /// The query index of each of the panel's rows.
-    queries: Vec<usize>,
     /// `1 / l` of each column (0 where no key was admissible).
     inv: Vec<f32>,
     /// `(scale·Q)ᵀ`: a B micro-panel of depth d (`dpad × nr` allocated).
@@ -924,7 +916,6 @@ impl PanelState {
     fn new(nr: usize, dpad: usize) -> Self {
         Self {
             pairs: Vec::with_capacity(nr),
-            queries: Vec::with_capacity(nr),
             inv: vec![0.0; nr],
             qb: vec![0.0; dpad * nr],
             st: ColumnSoftmax::new(nr),
@@ -937,7 +928,6 @@ impl PanelState {
     /// the rows it reads).
     fn reset(&mut self) {
         self.pairs.clear();
-        self.queries.clear();
         self.qb.fill(0.0);
         self.acc.fill(0.0);
         self.st.reset();

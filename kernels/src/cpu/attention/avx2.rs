@@ -8,6 +8,23 @@ use std::arch::x86_64::*;
 
 use crate::cpu::gemm::avx2::transpose8;
 
+/// Channels `c0 .. c0 + 8` of up to 8 token rows (row `j` at `rows[j]`), transposed:
+/// lane `j` of output `c` is row `j`'s channel `c0 + c`; lanes past `rows.len()` are 0.
+///
+/// # Safety
+/// AVX2 is available, `rows.len() ≤ 8`, and each row is valid for reads at `c0 .. c0 + 8`.
+#[target_feature(enable = "avx2")]
+#[inline]
+unsafe fn rows_transposed(rows: &[*const f32], c0: usize) -> [__m256; 8] {
+    debug_assert!(rows.len() <= 8);
+    // SAFETY: each present row holds `c0 + 8` floats (caller contract).
+    let r = std::array::from_fn(|j| match rows.get(j) {
+        Some(p) => unsafe { _mm256_loadu_ps(p.add(c0)) },
+        None => _mm256_setzero_ps(),
+    });
+    transpose8(r)
+}
+
 /// `qb[c·nr + g + j] = src(g + j)[c] · scale` for the panel's `rows` columns and `c < d`:
 /// token rows written as the columns of a B panel. Columns from `rows` up to the next
 /// multiple of 8 are written 0.
@@ -35,14 +52,7 @@ pub(super) unsafe fn put_columns(
             // SAFETY: `c0 + 8 ≤ d` floats of each present row (caller contract); the 8
             // stores of 8 floats at `(c0 + c)·nr + g`, `g + 8 ≤ nr`, stay below `d·nr`.
             unsafe {
-                let r: [__m256; 8] = std::array::from_fn(|j| {
-                    if j < n {
-                        _mm256_loadu_ps(at[j].add(c0))
-                    } else {
-                        _mm256_setzero_ps()
-                    }
-                });
-                for (c, v) in transpose8(r).into_iter().enumerate() {
+                for (c, v) in rows_transposed(&at[..n], c0).into_iter().enumerate() {
                     let o = qb.as_mut_ptr().add((c0 + c) * nr + g);
                     _mm256_storeu_ps(o, _mm256_mul_ps(v, sc));
                 }
@@ -125,14 +135,7 @@ pub(super) unsafe fn pack_key_panel6(
         // SAFETY: `c0 + 8 ≤ d` floats of each present key; each channel's 6 floats at
         // `(c0 + c)·6` lie below `6·d`.
         unsafe {
-            let r: [__m256; 8] = std::array::from_fn(|j| {
-                if j < keys {
-                    _mm256_loadu_ps(at[j].add(c0))
-                } else {
-                    _mm256_setzero_ps()
-                }
-            });
-            for (c, v) in transpose8(r).into_iter().enumerate() {
+            for (c, v) in rows_transposed(&at[..keys], c0).into_iter().enumerate() {
                 let o = dst.as_mut_ptr().add((c0 + c) * 6);
                 _mm_storeu_ps(o, _mm256_castps256_ps128(v));
                 let hi = _mm_castps_si128(_mm256_extractf128_ps::<1>(v));
