@@ -258,31 +258,57 @@ pub(crate) mod avx2 {
 
     use super::*;
 
+    /// `[f(v[0]), …, f(v[N−1])]`, each step of `f` issued for all `N` independent vectors
+    /// before the next: the lane-group form of the functions below. An activation's
+    /// dependency chain (GELU-erf: a division, nine dependent FMAs, then the exponential)
+    /// is longer than the out-of-order window covers, so one vector at a time waits on its
+    /// own latencies; `N` chains side by side fill the FMA pipes. Lane for lane the
+    /// arithmetic does not depend on `N`.
+    macro_rules! each {
+        ($n:expr, |$i:ident| $e:expr) => {{
+            let mut out = [_mm256_setzero_ps(); $n];
+            for $i in 0..$n {
+                out[$i] = $e;
+            }
+            out
+        }};
+    }
+
     /// `e^x` lane-wise; see the module docs for accuracy.
     #[inline]
     #[target_feature(enable = "avx2,fma")]
     pub(crate) unsafe fn exp8(x: __m256) -> __m256 {
+        exp8x([x])[0]
+    }
+
+    /// [`exp8`] on `N` vectors side by side.
+    #[inline]
+    #[target_feature(enable = "avx2,fma")]
+    unsafe fn exp8x<const N: usize>(x: [__m256; N]) -> [__m256; N] {
         // min/max return their second operand when either is NaN: NaN propagates.
-        let x = _mm256_min_ps(_mm256_set1_ps(EXP_HI), x);
-        let x = _mm256_max_ps(_mm256_set1_ps(EXP_LO), x);
-        let n = _mm256_round_ps::<{ _MM_FROUND_TO_NEAREST_INT | _MM_FROUND_NO_EXC }>(
-            _mm256_mul_ps(x, _mm256_set1_ps(LOG2E)),
-        );
-        let r = _mm256_fnmadd_ps(n, _mm256_set1_ps(LN2_HI), x);
-        let r = _mm256_fnmadd_ps(n, _mm256_set1_ps(LN2_LO), r);
-        let mut p = _mm256_set1_ps(EXP_C[0]);
+        let x = each!(N, |i| _mm256_min_ps(_mm256_set1_ps(EXP_HI), x[i]));
+        let x = each!(N, |i| _mm256_max_ps(_mm256_set1_ps(EXP_LO), x[i]));
+        let n = each!(N, |i| _mm256_round_ps::<
+            { _MM_FROUND_TO_NEAREST_INT | _MM_FROUND_NO_EXC },
+        >(_mm256_mul_ps(x[i], _mm256_set1_ps(LOG2E))));
+        let r = each!(N, |i| _mm256_fnmadd_ps(n[i], _mm256_set1_ps(LN2_HI), x[i]));
+        let r = each!(N, |i| _mm256_fnmadd_ps(n[i], _mm256_set1_ps(LN2_LO), r[i]));
+        let mut p = [_mm256_set1_ps(EXP_C[0]); N];
         for &c in &EXP_C[1..] {
-            p = _mm256_fmadd_ps(p, r, _mm256_set1_ps(c));
+            p = each!(N, |i| _mm256_fmadd_ps(p[i], r[i], _mm256_set1_ps(c)));
         }
         let one = _mm256_set1_ps(1.0);
-        let p = _mm256_fmadd_ps(_mm256_fmadd_ps(p, r, one), r, one);
-        let ni = _mm256_cvtps_epi32(n);
-        let n1 = _mm256_srai_epi32::<1>(ni);
-        let n2 = _mm256_sub_epi32(ni, n1);
+        let p = each!(N, |i| _mm256_fmadd_ps(p[i], r[i], one));
+        let p = each!(N, |i| _mm256_fmadd_ps(p[i], r[i], one));
         let bias = _mm256_set1_epi32(127);
-        let s1 = _mm256_castsi256_ps(_mm256_slli_epi32::<23>(_mm256_add_epi32(n1, bias)));
-        let s2 = _mm256_castsi256_ps(_mm256_slli_epi32::<23>(_mm256_add_epi32(n2, bias)));
-        _mm256_mul_ps(_mm256_mul_ps(p, s1), s2)
+        each!(N, |i| {
+            let ni = _mm256_cvtps_epi32(n[i]);
+            let n1 = _mm256_srai_epi32::<1>(ni);
+            let n2 = _mm256_sub_epi32(ni, n1);
+            let s1 = _mm256_castsi256_ps(_mm256_slli_epi32::<23>(_mm256_add_epi32(n1, bias)));
+            let s2 = _mm256_castsi256_ps(_mm256_slli_epi32::<23>(_mm256_add_epi32(n2, bias)));
+            _mm256_mul_ps(_mm256_mul_ps(p[i], s1), s2)
+        })
     }
 
     /// `e^x` lane-wise for `x ≤ 0` — a score minus its running maximum, the softmax's only
@@ -318,62 +344,97 @@ pub(crate) mod avx2 {
 
     #[inline]
     #[target_feature(enable = "avx2,fma")]
-    unsafe fn relu8(x: __m256) -> __m256 {
+    unsafe fn relu8x<const N: usize>(x: [__m256; N]) -> [__m256; N] {
         // max(x, 0) with 0 second: NaN maps to 0, like the scalar `x > 0 ? x : 0`.
-        _mm256_max_ps(x, _mm256_setzero_ps())
+        each!(N, |i| _mm256_max_ps(x[i], _mm256_setzero_ps()))
     }
 
     #[inline]
     #[target_feature(enable = "avx2,fma")]
-    unsafe fn silu8(x: __m256) -> __m256 {
-        let e = exp8(_mm256_sub_ps(_mm256_setzero_ps(), x));
-        _mm256_div_ps(x, _mm256_add_ps(_mm256_set1_ps(1.0), e))
+    unsafe fn silu8x<const N: usize>(x: [__m256; N]) -> [__m256; N] {
+        let e = exp8x(each!(N, |i| _mm256_sub_ps(_mm256_setzero_ps(), x[i])));
+        each!(N, |i| _mm256_div_ps(
+            x[i],
+            _mm256_add_ps(_mm256_set1_ps(1.0), e[i])
+        ))
     }
 
     #[inline]
     #[target_feature(enable = "avx2,fma")]
-    unsafe fn gelu_tanh8(x: __m256) -> __m256 {
-        let x3 = _mm256_mul_ps(_mm256_mul_ps(x, x), x);
-        let inner = _mm256_fmadd_ps(_mm256_set1_ps(GELU_TANH_C), x3, x);
-        let m2u = _mm256_mul_ps(_mm256_set1_ps(-2.0 * SQRT_2_OVER_PI), inner);
-        _mm256_div_ps(x, _mm256_add_ps(_mm256_set1_ps(1.0), exp8(m2u)))
+    unsafe fn gelu_tanh8x<const N: usize>(x: [__m256; N]) -> [__m256; N] {
+        let x3 = each!(N, |i| _mm256_mul_ps(_mm256_mul_ps(x[i], x[i]), x[i]));
+        let inner = each!(N, |i| _mm256_fmadd_ps(
+            _mm256_set1_ps(GELU_TANH_C),
+            x3[i],
+            x[i]
+        ));
+        let e = exp8x(each!(N, |i| _mm256_mul_ps(
+            _mm256_set1_ps(-2.0 * SQRT_2_OVER_PI),
+            inner[i]
+        )));
+        each!(N, |i| _mm256_div_ps(
+            x[i],
+            _mm256_add_ps(_mm256_set1_ps(1.0), e[i])
+        ))
     }
 
     #[inline]
     #[target_feature(enable = "avx2,fma")]
-    unsafe fn gelu_erf8(x: __m256) -> __m256 {
+    unsafe fn gelu_erf8x<const N: usize>(x: [__m256; N]) -> [__m256; N] {
         let abs_mask = _mm256_castsi256_ps(_mm256_set1_epi32(0x7fff_ffff));
-        let z = _mm256_mul_ps(_mm256_and_ps(x, abs_mask), _mm256_set1_ps(FRAC_1_SQRT_2));
         let one = _mm256_set1_ps(1.0);
         let half = _mm256_set1_ps(0.5);
-        let t = _mm256_div_ps(one, _mm256_fmadd_ps(half, z, one));
-        let mut p = _mm256_set1_ps(ERFC_P[0]);
+        let z = each!(N, |i| _mm256_mul_ps(
+            _mm256_and_ps(x[i], abs_mask),
+            _mm256_set1_ps(FRAC_1_SQRT_2)
+        ));
+        let t = each!(N, |i| _mm256_div_ps(one, _mm256_fmadd_ps(half, z[i], one)));
+        let mut p = [_mm256_set1_ps(ERFC_P[0]); N];
         for &c in &ERFC_P[1..] {
-            p = _mm256_fmadd_ps(p, t, _mm256_set1_ps(c));
+            p = each!(N, |i| _mm256_fmadd_ps(p[i], t[i], _mm256_set1_ps(c)));
         }
         // −x²/2 + P(t) with a single rounding.
-        let arg = _mm256_fmadd_ps(_mm256_mul_ps(_mm256_set1_ps(-0.5), x), x, p);
-        let e = _mm256_mul_ps(t, exp8(arg));
-        let pos = _mm256_mul_ps(x, _mm256_fnmadd_ps(half, e, one));
-        let neg = _mm256_mul_ps(_mm256_mul_ps(half, x), e);
-        let is_pos = _mm256_cmp_ps::<_CMP_GE_OQ>(x, _mm256_setzero_ps());
-        _mm256_blendv_ps(neg, pos, is_pos)
+        let arg = each!(N, |i| _mm256_fmadd_ps(
+            _mm256_mul_ps(_mm256_set1_ps(-0.5), x[i]),
+            x[i],
+            p[i]
+        ));
+        let e = exp8x(arg);
+        each!(N, |i| {
+            let e = _mm256_mul_ps(t[i], e[i]);
+            let pos = _mm256_mul_ps(x[i], _mm256_fnmadd_ps(half, e, one));
+            let neg = _mm256_mul_ps(_mm256_mul_ps(half, x[i]), e);
+            let is_pos = _mm256_cmp_ps::<_CMP_GE_OQ>(x[i], _mm256_setzero_ps());
+            _mm256_blendv_ps(neg, pos, is_pos)
+        })
     }
 
+    /// Applies a lane-group function to a slice in place: eight vectors at a time (the best
+    /// of 2, 4 and 8 for GELU-erf on Zen 2: 2.8 → 1.3 ns per value), then
+    /// single vectors, then the tail through a zero-padded 8-lane buffer.
     macro_rules! map_lanes {
         ($x:expr, $f:ident) => {{
+            const GROUP: usize = 8;
             let x: &mut [f32] = $x;
-            let mut chunks = x.chunks_exact_mut(8);
+            let mut groups = x.chunks_exact_mut(8 * GROUP);
+            for g in &mut groups {
+                let v: [__m256; GROUP] = each!(GROUP, |i| _mm256_loadu_ps(g.as_ptr().add(8 * i)));
+                let y = $f(v);
+                for (i, yi) in y.iter().enumerate() {
+                    _mm256_storeu_ps(g.as_mut_ptr().add(8 * i), *yi);
+                }
+            }
+            let mut chunks = groups.into_remainder().chunks_exact_mut(8);
             for c in &mut chunks {
-                let v = _mm256_loadu_ps(c.as_ptr());
-                _mm256_storeu_ps(c.as_mut_ptr(), $f(v));
+                let [y] = $f([_mm256_loadu_ps(c.as_ptr())]);
+                _mm256_storeu_ps(c.as_mut_ptr(), y);
             }
             let rem = chunks.into_remainder();
             if !rem.is_empty() {
                 let mut buf = [0.0f32; 8];
                 buf[..rem.len()].copy_from_slice(rem);
-                let v = _mm256_loadu_ps(buf.as_ptr());
-                _mm256_storeu_ps(buf.as_mut_ptr(), $f(v));
+                let [y] = $f([_mm256_loadu_ps(buf.as_ptr())]);
+                _mm256_storeu_ps(buf.as_mut_ptr(), y);
                 rem.copy_from_slice(&buf[..rem.len()]);
             }
         }};
@@ -384,10 +445,10 @@ pub(crate) mod avx2 {
     pub(crate) unsafe fn activate(act: Activation, x: &mut [f32]) {
         // Loads and stores stay inside `chunks_exact_mut` chunks or the local buffer.
         match act {
-            Activation::Relu => map_lanes!(x, relu8),
-            Activation::Silu => map_lanes!(x, silu8),
-            Activation::GeluErf => map_lanes!(x, gelu_erf8),
-            Activation::GeluTanh => map_lanes!(x, gelu_tanh8),
+            Activation::Relu => map_lanes!(x, relu8x),
+            Activation::Silu => map_lanes!(x, silu8x),
+            Activation::GeluErf => map_lanes!(x, gelu_erf8x),
+            Activation::GeluTanh => map_lanes!(x, gelu_tanh8x),
         }
     }
 
@@ -395,14 +456,19 @@ pub(crate) mod avx2 {
     #[cfg(test)]
     #[target_feature(enable = "avx2,fma")]
     pub(crate) unsafe fn exp_inplace(x: &mut [f32]) {
-        map_lanes!(x, exp8)
+        map_lanes!(x, exp8x)
     }
 
     /// `x[i] = e^{x[i]}` in place with [`exp8_nonpositive`]. Caller guarantees AVX2 and FMA.
     #[cfg(test)]
     #[target_feature(enable = "avx2,fma")]
     pub(crate) unsafe fn exp_nonpositive_inplace(x: &mut [f32]) {
-        map_lanes!(x, exp8_nonpositive)
+        #[inline]
+        #[target_feature(enable = "avx2,fma")]
+        unsafe fn exp8_nonpositive_x<const N: usize>(x: [__m256; N]) -> [__m256; N] {
+            each!(N, |i| exp8_nonpositive(x[i]))
+        }
+        map_lanes!(x, exp8_nonpositive_x)
     }
 }
 
@@ -619,6 +685,37 @@ pub(crate) mod tests {
                     }
                 }
                 eprintln!("{isa} {act:?}: worst relative error {worst:.2e} at x = {at}");
+            }
+        }
+    }
+
+    #[test]
+    fn lane_groups_compute_what_single_vectors_do() {
+        // The vector paths take eight vectors at a time, then single vectors, then a padded
+        // tail; a one-value slice goes through the tail alone. Every value must come out
+        // bit for bit as it does alone, wherever it sits in the slice (3 groups, 5 single
+        // vectors, a 3-value tail).
+        let xs: Vec<f32> = (0..3 * 64 + 5 * 8 + 3)
+            .map(|i| ((i * 7919) % 997) as f32 * 0.013 - 6.5)
+            .collect();
+        for isa in Isa::available() {
+            for act in [
+                Activation::Relu,
+                Activation::Silu,
+                Activation::GeluErf,
+                Activation::GeluTanh,
+            ] {
+                let mut y = xs.clone();
+                activate_with_isa(isa, act, &mut y);
+                for (i, (&x, &v)) in xs.iter().zip(&y).enumerate() {
+                    let mut alone = [x];
+                    activate_with_isa(isa, act, &mut alone);
+                    assert_eq!(
+                        v.to_bits(),
+                        alone[0].to_bits(),
+                        "{isa} {act:?} at {i}, x={x}"
+                    );
+                }
             }
         }
     }
