@@ -11,6 +11,8 @@
 //! Like PyTorch's strided conv, `gh = H / p` and `gw = W / p` (integer division): trailing
 //! rows/columns that do not fill a patch are ignored.
 
+use std::cell::RefCell;
+
 use rayon::prelude::*;
 
 use crate::cpu::gemm::{gemm, WeightOperand};
@@ -77,8 +79,22 @@ pub fn im2col_patches(
         g.num_patches() * g.patch_len(),
         patches.len(),
     )?;
-    let (_, gw) = g.grid();
-    let (p, h, w, pl) = (g.patch, g.height, g.width, g.patch_len());
+    match g.patch {
+        14 => fill_patches::<14>(cpu, image, g, patches),
+        16 => fill_patches::<16>(cpu, image, g, patches),
+        _ => fill_patches::<0>(cpu, image, g, patches),
+    }
+    Ok(())
+}
+
+/// [`im2col_patches`] once the lengths are checked. `P` is the patch size where it is one of
+/// the common ViT patches (14, 16), so that each pixel row is a copy of constant length
+/// rather than a `memmove` call of 14 floats; `P = 0` reads it from `g`.
+fn fill_patches<const P: usize>(cpu: &Cpu, image: &[f32], g: &PatchGrid, patches: &mut [f32]) {
+    let p = if P == 0 { g.patch } else { P };
+    debug_assert_eq!(p, g.patch);
+    let (h, w, pl) = (g.height, g.width, g.patch_len());
+    let gw = g.grid().1;
     // One task per row of patches: it owns `gw` consecutive patch rows of the output.
     let row_of_patches = |(gy, out): (usize, &mut [f32])| {
         for (gx, dst) in out.chunks_exact_mut(pl).enumerate() {
@@ -104,7 +120,13 @@ pub fn im2col_patches(
             .enumerate()
             .for_each(row_of_patches);
     }
-    Ok(())
+}
+
+thread_local! {
+    /// The im2col matrix of [`patch_embed`]'s last call on this thread, kept for the next:
+    /// a ViT tower embeds one image per call, every step. It grows and is never zeroed,
+    /// since [`im2col_patches`] writes every value it holds.
+    static PATCHES: RefCell<Vec<f32>> = const { RefCell::new(Vec::new()) };
 }
 
 /// The patch-embedding convolution: `out[n, d] = Σ_{c,ky,kx} W[d,c,ky,kx] · patch_n + b[d]`.
@@ -142,16 +164,26 @@ pub fn patch_embed(
         }
         None => None,
     };
-    let mut patches = vec![0.0f32; g.num_patches() * g.patch_len()];
-    im2col_patches(cpu, image, g, &mut patches)?;
-    gemm(
-        cpu,
-        &patches,
-        g.num_patches(),
-        WeightOperand::row_major(weight),
-        bias.as_deref(),
-        out,
-    )
+    let n = g.num_patches() * g.patch_len();
+    let mut embed = |patches: &mut Vec<f32>| {
+        if patches.len() < n {
+            patches.resize(n, 0.0);
+        }
+        let patches = &mut patches[..n];
+        im2col_patches(cpu, image, g, patches)?;
+        gemm(
+            cpu,
+            patches,
+            g.num_patches(),
+            WeightOperand::row_major(weight),
+            bias.as_deref(),
+            out,
+        )
+    };
+    PATCHES.with(|cell| match cell.try_borrow_mut() {
+        Ok(mut patches) => embed(&mut patches),
+        Err(_) => embed(&mut Vec::new()),
+    })
 }
 
 #[cfg(test)]
@@ -179,7 +211,7 @@ mod tests {
             .collect()
     }
 
-    const GRIDS: [PatchGrid; 4] = [
+    const GRIDS: [PatchGrid; 5] = [
         PatchGrid {
             channels: 3,
             height: 28,
@@ -198,6 +230,13 @@ mod tests {
             height: 5,
             width: 3,
             patch: 1,
+        },
+        // Patch 16 (its own constant-length copy), trailing rows.
+        PatchGrid {
+            channels: 3,
+            height: 35,
+            width: 48,
+            patch: 16,
         },
         // A full SigLIP/DINOv2 image: 16 × 16 = 256 patches of 3·14·14 = 588.
         PatchGrid {
