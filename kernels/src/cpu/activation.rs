@@ -258,8 +258,8 @@ pub(crate) mod avx2 {
 
     use super::*;
 
-    /// `[f(v[0]), …, f(v[N−1])]`, each step of `f` issued for all `N` independent vectors
-    /// before the next: the lane-group form of the functions below. An activation's
+    /// `each!(N, |i| e)` is `[e(0), …, e(N−1)]`: one step of a lane-group function, issued
+    /// for all `N` independent vectors before the next step (the `…8x` functions below). An activation's
     /// dependency chain (GELU-erf: a division, nine dependent FMAs, then the exponential)
     /// is longer than the out-of-order window covers, so one vector at a time waits on its
     /// own latencies; `N` chains side by side fill the FMA pipes. Lane for lane the
@@ -645,6 +645,13 @@ pub(crate) mod tests {
         v
     }
 
+    const ALL: [Activation; 4] = [
+        Activation::Relu,
+        Activation::Silu,
+        Activation::GeluErf,
+        Activation::GeluTanh,
+    ];
+
     #[test]
     fn erf_reference_is_sane() {
         // Values of erf/erfc to 16 digits (from CPython's math.erf / math.erfc).
@@ -662,12 +669,7 @@ pub(crate) mod tests {
     fn activations_match_f64_reference_on_every_isa() {
         let xs = inputs();
         for isa in Isa::available() {
-            for act in [
-                Activation::Relu,
-                Activation::Silu,
-                Activation::GeluErf,
-                Activation::GeluTanh,
-            ] {
+            for act in ALL {
                 let mut y = xs.clone();
                 activate_with_isa(isa, act, &mut y);
                 let (mut worst, mut at) = (0.0f64, 0.0f32);
@@ -699,12 +701,7 @@ pub(crate) mod tests {
             .map(|i| ((i * 7919) % 997) as f32 * 0.013 - 6.5)
             .collect();
         for isa in Isa::available() {
-            for act in [
-                Activation::Relu,
-                Activation::Silu,
-                Activation::GeluErf,
-                Activation::GeluTanh,
-            ] {
+            for act in ALL {
                 let mut y = xs.clone();
                 activate_with_isa(isa, act, &mut y);
                 for (i, (&x, &v)) in xs.iter().zip(&y).enumerate() {
