@@ -258,12 +258,12 @@ pub(crate) mod avx2 {
 
     use super::*;
 
-    /// `each!(N, |i| e)` is `[e(0), …, e(N−1)]`: one step of a lane-group function, issued
-    /// for all `N` independent vectors before the next step (the `…8x` functions below). An activation's
-    /// dependency chain (GELU-erf: a division, nine dependent FMAs, then the exponential)
-    /// is longer than the out-of-order window covers, so one vector at a time waits on its
-    /// own latencies; `N` chains side by side fill the FMA pipes. Lane for lane the
-    /// arithmetic does not depend on `N`.
+    /// `each!(N, |i| e)` is `[e(0), …, e(N−1)]`: one step of a lane-group function (the
+    /// `…8x` functions below), issued for all `N` independent vectors before the next step.
+    /// An activation's dependency chain (GELU-erf: a division, nine dependent FMAs, then
+    /// the exponential) is longer than the out-of-order window covers, so one vector at a
+    /// time waits on its own latencies; `N` chains side by side fill the FMA pipes. Lane
+    /// for lane the arithmetic does not depend on `N`.
     macro_rules! each {
         ($n:expr, |$i:ident| $e:expr) => {{
             let mut out = [_mm256_setzero_ps(); $n];
