@@ -151,6 +151,24 @@ pub enum Mask<'a> {
     },
 }
 
+impl<'a> Mask<'a> {
+    /// The mask of queries `rows` alone, against the same keys: what rows `rows` of a call
+    /// with `self` attend, as a call with only those query rows. `None` when `rows` reach
+    /// past a block mask's query groups.
+    pub fn for_queries(self, rows: std::ops::Range<usize>) -> Option<Mask<'a>> {
+        Some(match self {
+            Mask::Full => Mask::Full,
+            Mask::Causal { offset } => Mask::Causal {
+                offset: offset + rows.start,
+            },
+            Mask::Block { q_groups, k_groups } => Mask::Block {
+                q_groups: q_groups.get(rows)?,
+                k_groups,
+            },
+        })
+    }
+}
+
 /// Everything but the tensors.
 #[derive(Clone, Copy, Debug)]
 pub struct AttentionParams<'a> {
@@ -1870,6 +1888,53 @@ mod tests {
                 }
             }
         }
+    }
+
+    /// A call with only some query rows (and [`Mask::for_queries`]) gives exactly those rows
+    /// of the call with all of them: what a layer relies on when it computes only the rows
+    /// anything reads.
+    #[test]
+    fn query_rows_alone_equal_those_rows_of_the_whole_call() {
+        let (sq, sk, nq, nkv, d) = (70, 70, 4, 2, 24);
+        let q = data(sq * nq * d, 20, 2.0);
+        let k = data(sk * nkv * d, 21, 1.0);
+        let v = data(sk * nkv * d, 22, 1.0);
+        let valid: Vec<bool> = (0..sk).map(|j| j % 7 != 3).collect();
+        let groups: Vec<u32> = (0..sq as u32).map(|i| i / 9).collect();
+        for cpu in cpus() {
+            for mask in [
+                Mask::Full,
+                Mask::Causal { offset: 0 },
+                Mask::Block {
+                    q_groups: &groups,
+                    k_groups: &groups,
+                },
+            ] {
+                let all = AttentionParams {
+                    key_valid: Some(&valid),
+                    ..AttentionParams::new(HeadLayout::dense(nq, nkv, d), mask)
+                };
+                let mut full = vec![0.0; sq * nq * d];
+                attention(&cpu, &all, &q, &k, &v, sq, sk, &mut full, None, None).unwrap();
+                for rows in [0..70, 14..70, 69..70, 3..9, 0..1] {
+                    let n = rows.len();
+                    let p = AttentionParams {
+                        mask: mask.for_queries(rows.clone()).unwrap(),
+                        ..all
+                    };
+                    let qr = &q[rows.start * nq * d..rows.end * nq * d];
+                    let mut out = vec![0.0; n * nq * d];
+                    attention(&cpu, &p, qr, &k, &v, n, sk, &mut out, None, None).unwrap();
+                    let want = &full[rows.start * nq * d..rows.end * nq * d];
+                    assert_eq!(out, want, "{cpu:?} {mask:?} rows {rows:?}");
+                }
+            }
+        }
+        let block = Mask::Block {
+            q_groups: &groups[..3],
+            k_groups: &groups,
+        };
+        assert!(block.for_queries(2..4).is_none(), "past the query groups");
     }
 
     #[test]
