@@ -390,8 +390,9 @@ def oft_dims(cfg: dict, rep: dict[str, int], shapes: dict[str, list[int]]) -> di
         raise EcovlaError("OFT's Llama needs head_dim · heads = hidden")
     if shapes["head.input"] != [d["chunk"], d["action_dim"] * d["hidden"]]:
         raise EcovlaError(f"head input {shapes['head.input']} is not (K, A·D)")
-    if shapes["llm.hidden_last"][0] != d["seq"]:
-        raise EcovlaError(f"sequence: ecovla {shapes['llm.hidden_last'][0]}, here {d['seq']}")
+    # ecovla's last layer computes only the A·K rows the head reads.
+    if shapes["llm.hidden_last"] != [d["chunk"] * d["action_dim"], d["hidden"]]:
+        raise EcovlaError(f"last hidden rows {shapes['llm.hidden_last']} are not the A·K slice")
     return d
 
 

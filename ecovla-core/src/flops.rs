@@ -17,6 +17,11 @@
 //! ```
 //! Norms and elementwise terms are small but counted, so dense and sparse totals are exact
 //! for the formula, not for a particular kernel.
+//!
+//! A layer of which only `R ≤ S` rows are read (the last layer, when the expert reads a few
+//! positions' hidden states, or none of them but the K/V cache) computes k, v, RoPE on k and
+//! the input norm over all `S` tokens, and everything else over the `R` rows: `S` becomes
+//! `R` in the q, RoPE-on-q, scores, softmax, values, o, MLP and second-norm terms.
 
 /// How a layer's MLP is built.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -56,37 +61,80 @@ pub fn layer_flops(
     kept_heads: usize,
     kept_channels: usize,
 ) -> u64 {
-    attention_flops(shape, seq, keys, kept_heads)
-        + mlp_flops(shape, seq, kept_channels)
-        + norm_flops(shape, seq)
+    layer_flops_reading(shape, seq, seq, keys, kept_heads, kept_channels)
+}
+
+/// [`layer_flops`] of a layer over `seq` tokens of which only `rows` are read (see the
+/// module docs; `rows = seq`: the whole layer, `0`: its keys and values only).
+pub fn layer_flops_reading(
+    shape: &LayerShape,
+    seq: usize,
+    rows: usize,
+    keys: usize,
+    kept_heads: usize,
+    kept_channels: usize,
+) -> u64 {
+    let norms = norm_flops(shape, seq) / 2 + norm_flops(shape, rows) / 2;
+    let attention = match rows {
+        0 => key_value_flops(shape, seq, kept_heads),
+        _ => attention_flops_reading(shape, seq, rows, keys, kept_heads),
+    };
+    attention + mlp_flops(shape, rows, kept_channels) + norms
 }
 
 /// The attention half: projections, RoPE, scores, softmax, values.
 pub fn attention_flops(shape: &LayerShape, seq: usize, keys: usize, kept_heads: usize) -> u64 {
-    let (s, sk, d, dh) = (
-        seq as u64,
+    attention_flops_reading(shape, seq, seq, keys, kept_heads)
+}
+
+/// [`attention_flops`] with k and v over `seq` tokens and the rest over `rows` query rows.
+pub fn attention_flops_reading(
+    shape: &LayerShape,
+    seq: usize,
+    rows: usize,
+    keys: usize,
+    kept_heads: usize,
+) -> u64 {
+    let o = 2 * (rows * kept_heads * shape.head_dim * shape.hidden) as u64;
+    attention_maps_flops(shape, seq, rows, keys, kept_heads) + o
+}
+
+/// [`attention_flops_reading`] without `o`: the attention of `rows` query rows over `keys`
+/// keys, with k and v over `seq` tokens (a layer of which only the keys, values and some
+/// rows' attention maps are read).
+pub fn attention_maps_flops(
+    shape: &LayerShape,
+    seq: usize,
+    rows: usize,
+    keys: usize,
+    kept_heads: usize,
+) -> u64 {
+    let (r, sk, d, dh) = (
+        rows as u64,
         keys as u64,
         shape.hidden as u64,
         shape.head_dim as u64,
     );
     let h = kept_heads as u64;
+    let q = 2 * r * d * h * dh;
+    let rope_q = if shape.rope { 3 * r * h * dh } else { 0 };
+    let scores = 2 * r * sk * h * dh;
+    let softmax = 5 * r * sk * h;
+    let values = 2 * r * sk * h * dh;
+    key_value_flops(shape, seq, kept_heads) + q + rope_q + scores + softmax + values
+}
+
+/// The k and v projections of `seq` tokens and RoPE on k (MHA: `kept_heads` k/v heads).
+pub fn key_value_flops(shape: &LayerShape, seq: usize, kept_heads: usize) -> u64 {
+    let (s, d, dh) = (seq as u64, shape.hidden as u64, shape.head_dim as u64);
     let h_kv = if shape.is_mha() {
-        h
+        kept_heads as u64
     } else {
         shape.kv_heads as u64
     };
-    let q = 2 * s * d * h * dh;
     let kv = 2 * 2 * s * d * h_kv * dh;
-    let rope = if shape.rope {
-        3 * s * (h + h_kv) * dh
-    } else {
-        0
-    };
-    let scores = 2 * s * sk * h * dh;
-    let softmax = 5 * s * sk * h;
-    let values = 2 * s * sk * h * dh;
-    let o = 2 * s * h * dh * d;
-    q + kv + rope + scores + softmax + values + o
+    let rope = if shape.rope { 3 * s * h_kv * dh } else { 0 };
+    kv + rope
 }
 
 /// The MLP half.
@@ -156,6 +204,23 @@ mod tests {
         let f4 = attention_flops(&gemma, 5, 5, 4);
         // The single KV head's projections and RoPE do not shrink.
         assert_eq!(f8 - kv - rope_kv, 2 * (f4 - kv - rope_kv));
+    }
+
+    #[test]
+    fn a_layer_read_at_some_rows_counts_them_and_the_keys_of_all() {
+        let (s, r, d, c, hd, h) = (10u64, 3u64, 4096u64, 11008u64, 128u64, 32u64);
+        let want = 2 * 2 * s * d * d + 3 * s * h * hd // k, v and RoPE on k: every token
+            + 2 * 2 * r * d * d + 3 * r * h * hd // q, o and RoPE on q: the read rows
+            + 2 * 2 * r * s * h * hd + 5 * r * s * h // scores, values, softmax
+            + 3 * 2 * r * d * c + 2 * r * c // mlp
+            + 4 * s * d + 4 * r * d; // the input norm over all, the second over the rows
+        assert_eq!(layer_flops_reading(&LLAMA7B, 10, 3, 10, 32, 11008), want);
+        assert_eq!(
+            layer_flops_reading(&LLAMA7B, 10, 10, 10, 32, 11008),
+            layer_flops(&LLAMA7B, 10, 10, 32, 11008)
+        );
+        let kv_only = 2 * 2 * s * d * d + 3 * s * h * hd + 4 * s * d;
+        assert_eq!(layer_flops_reading(&LLAMA7B, 10, 0, 10, 32, 11008), kv_only);
     }
 
     #[test]

@@ -8,13 +8,15 @@
 //! the same kernel call.
 
 use ecovla_checkpoint::Checkpoint;
-use ecovla_core::eap::{BlockDescriptor, BlockId, BlockKind, FinalWeightStats, GroupStructure};
+use ecovla_core::eap::{
+    BlockDescriptor, BlockId, BlockKind, FinalWeightStats, GroupStructure, KeptGroups,
+};
 use ecovla_core::model::{BlockPass, Module, ModuleVisitor, PrunableBlock};
 use ecovla_core::ModelError;
 use ecovla_kernels::ops::{
     self, AttentionParams, Heads, KvCache, KvHeads, Mask, ReceivedAttention, Rope,
 };
-use ecovla_kernels::{Device, KernelError, Tensor, View, ViewMut};
+use ecovla_kernels::{Device, Indices, KernelError, Tensor, View, ViewMut};
 
 use crate::linear::{Linear, TransposedLinear};
 
@@ -37,7 +39,7 @@ impl AttentionConfig {
 }
 
 /// What an attention call needs besides its own weights.
-#[derive(Clone, Copy)]
+#[derive(Clone)]
 pub struct AttentionContext<'a> {
     /// RoPE for the block's own tokens (applied to q and k); `None`: no rotary embedding.
     pub rope: Option<&'a Rope>,
@@ -51,13 +53,26 @@ pub struct AttentionContext<'a> {
     pub scale: Option<f32>,
     /// Query rows whose attention to every key, averaged over the present heads, the call
     /// also writes into [`AttentionWorkspace::received`] (one row of keys each; FastV's
-    /// last position, VLA-Cache's text rows); empty: none.
+    /// last position, VLA-Cache's text rows); empty: none. Indices count from the first of
+    /// [`AttentionContext::queries`] when it names some.
     pub received_from: &'a [usize],
     /// The block's own tokens are some positions of a longer sequence whose keys and values
     /// are [`AttentionWorkspace::whole_k`] / `whole_v` (VLA-Cache: the other rows are last
     /// step's): the call writes its tokens' keys and values there and attends them all.
     /// The mask indexes that whole sequence.
     pub whole_sequence: Option<WholeSequence<'a>>,
+    /// Only these rows of the block's tokens produce output; keys and values still come
+    /// from every row. `None`: every row.
+    pub queries: Option<QueryRows<'a>>,
+}
+
+/// The rows of a block's tokens that produce output ([`AttentionContext::queries`]): the
+/// rows anything downstream reads, e.g. the action slots of the last layer.
+#[derive(Clone)]
+pub struct QueryRows<'a> {
+    pub rows: std::ops::Range<usize>,
+    /// RoPE for those rows' positions (applied to q); `None`: no rotary embedding.
+    pub rope: Option<&'a Rope>,
 }
 
 /// Where a block's tokens sit in a whole sequence ([`AttentionContext::whole_sequence`]).
@@ -83,6 +98,7 @@ impl<'a> AttentionContext<'a> {
             scale: None,
             received_from: &[],
             whole_sequence: None,
+            queries: None,
         }
     }
 }
@@ -165,8 +181,9 @@ impl AttentionBlock {
         &self.cfg
     }
 
-    /// `y[s × hidden] = o(attention(q(h), k(h), v(h)))` for the block's own `s` tokens `h`
-    /// (already normalized; `s` = rows of `h`).
+    /// `y = o(attention(q(h), k(h), v(h)))` for the block's own `s` tokens `h` (already
+    /// normalized; `s` = rows of `h`): `y` has a row per token, or per row of
+    /// [`AttentionContext::queries`] when it names some.
     pub fn forward(
         &self,
         device: &Device,
@@ -176,38 +193,75 @@ impl AttentionBlock {
         ws: &mut AttentionWorkspace,
         y: ViewMut<'_>,
     ) -> Result<(), ModelError> {
+        let channels = self.attend(device, h, ctx, pass, ws)?;
+        self.o
+            .forward(device, ws.out.view(), channels, y)
+            .map_err(ModelError::kernel(format!(
+                "layer{}.attn.o_proj",
+                self.descriptor.layer
+            )))
+    }
+
+    /// [`AttentionBlock::forward`] up to the attention: the keys and values of every token,
+    /// the attention output of the query rows (left in the workspace, not projected) and the
+    /// maps [`AttentionContext::received_from`] asks for — all a pass needs from a layer
+    /// whose output nothing reads but whose maps and cache something does (π0.5's last
+    /// prefix layer under VLA-Cache).
+    pub fn attention_only(
+        &self,
+        device: &Device,
+        h: View<'_>,
+        ctx: &AttentionContext<'_>,
+        pass: BlockPass<'_>,
+        ws: &mut AttentionWorkspace,
+    ) -> Result<(), ModelError> {
+        self.attend(device, h, ctx, pass, ws).map(|_| ())
+    }
+
+    /// Everything of [`AttentionBlock::forward`] but `o_proj`; returns the kept heads'
+    /// channels, the rows of `o_proj`'s input.
+    fn attend<'p>(
+        &self,
+        device: &Device,
+        h: View<'_>,
+        ctx: &AttentionContext<'_>,
+        pass: BlockPass<'p>,
+        ws: &mut AttentionWorkspace,
+    ) -> Result<Option<&'p Indices>, ModelError> {
         let cfg = &self.cfg;
-        let (hd, s) = (cfg.head_dim, h.row_count());
+        let hd = cfg.head_dim;
         let err =
             |what: &str| ModelError::kernel(format!("layer{}.attn.{what}", self.descriptor.layer));
         let (kept, energy) = pass.split();
-        // Channel rows of the kept heads (q rows, o columns; k/v rows too for MHA).
-        let rows = kept.map(|k| k.channels());
-        let n_q = kept.map_or(cfg.heads, |k| k.len());
-        let kv_pruned = cfg.is_mha() && kept.is_some();
-        let n_kv = if kv_pruned { n_q } else { cfg.kv_heads };
-        if kv_pruned && ctx.prefix_kv.is_some() {
-            return Err(ModelError::Unsupported {
-                what: "attention with a prefix K/V cache".into(),
-                detail: "pruning MHA heads would need the cache pruned the same way".into(),
-            });
-        }
+        let heads = self.call_heads(kept, ctx)?;
+        self.project_keys_values(device, h, ctx, &heads, ws)?;
+        let CallHeads {
+            channels,
+            n_q,
+            n_kv,
+            kv_pruned,
+        } = heads;
+        let (h_q, q_rope, mask) = match &ctx.queries {
+            None => (h, ctx.rope, ctx.mask),
+            Some(QueryRows { rows, rope }) => {
+                let mask = ctx
+                    .mask
+                    .for_queries(rows.clone())
+                    .ok_or_else(|| ModelError::Input {
+                        what: format!("layer{} query rows", self.descriptor.layer),
+                        expected: "rows inside the mask's query groups".into(),
+                        found: format!("{rows:?}"),
+                    })?;
+                (h.rows(rows.clone())?, *rope, mask)
+            }
+        };
+        let (tokens, s) = (h.row_count(), h_q.row_count());
         ws.q.resize(device, &[s, n_q * hd])?;
-        ws.k.resize(device, &[s, n_kv * hd])?;
-        ws.v.resize(device, &[s, n_kv * hd])?;
-        let kv_rows = if kv_pruned { rows } else { None };
         self.q
-            .forward(device, h, rows, ws.q.view_mut())
+            .forward(device, h_q, channels, ws.q.view_mut())
             .map_err(err("q_proj"))?;
-        self.k
-            .forward(device, h, kv_rows, ws.k.view_mut())
-            .map_err(err("k_proj"))?;
-        self.v
-            .forward(device, h, kv_rows, ws.v.view_mut())
-            .map_err(err("v_proj"))?;
-        if let Some(rope) = ctx.rope {
+        if let Some(rope) = q_rope {
             ops::apply_rope(device, ws.q.view_mut(), n_q, rope).map_err(err("rope(q)"))?;
-            ops::apply_rope(device, ws.k.view_mut(), n_kv, rope).map_err(err("rope(k)"))?;
         }
         let params = AttentionParams {
             heads: Heads {
@@ -221,7 +275,7 @@ impl AttentionBlock {
                     KvHeads::All
                 },
             },
-            mask: ctx.mask,
+            mask,
             key_valid: ctx.key_valid,
             scale: ctx.scale,
         };
@@ -247,10 +301,13 @@ impl AttentionBlock {
                 }
             }
             let cached = ws.whole_k.view().shape();
-            if cached != (len, n_kv * hd) || rows.len() != s {
+            if cached != (len, n_kv * hd) || rows.len() != tokens {
                 return Err(ModelError::Input {
                     what: format!("layer{} cached keys/values", self.descriptor.layer),
-                    expected: format!("{len} × {} (this pass's heads), {s} rows placed", n_kv * hd),
+                    expected: format!(
+                        "{len} × {} (this pass's heads), {tokens} rows placed",
+                        n_kv * hd
+                    ),
                     found: format!("{} × {}, {} rows", cached.0, cached.1, rows.len()),
                 });
             }
@@ -283,10 +340,82 @@ impl AttentionBlock {
             }
         }
         .map_err(err("attention"))?;
-        self.o
-            .forward(device, ws.out.view(), rows, y)
-            .map_err(err("o_proj"))
+        Ok(channels)
     }
+
+    /// Only the keys and values of the block's tokens `h` (post-RoPE keys), into
+    /// [`AttentionWorkspace::k`] / `v`: all a pass needs from a layer whose output nothing
+    /// reads but whose cache something does (π0.5's last prefix layer).
+    pub fn keys_values(
+        &self,
+        device: &Device,
+        h: View<'_>,
+        ctx: &AttentionContext<'_>,
+        pass: BlockPass<'_>,
+        ws: &mut AttentionWorkspace,
+    ) -> Result<(), ModelError> {
+        let heads = self.call_heads(pass.kept(), ctx)?;
+        self.project_keys_values(device, h, ctx, &heads, ws)
+    }
+
+    /// The heads a call with `kept` runs.
+    fn call_heads<'p>(
+        &self,
+        kept: Option<&'p KeptGroups>,
+        ctx: &AttentionContext<'_>,
+    ) -> Result<CallHeads<'p>, ModelError> {
+        let cfg = &self.cfg;
+        let n_q = kept.map_or(cfg.heads, |k| k.len());
+        let kv_pruned = cfg.is_mha() && kept.is_some();
+        if kv_pruned && ctx.prefix_kv.is_some() {
+            return Err(ModelError::Unsupported {
+                what: "attention with a prefix K/V cache".into(),
+                detail: "pruning MHA heads would need the cache pruned the same way".into(),
+            });
+        }
+        Ok(CallHeads {
+            channels: kept.map(|k| k.channels()),
+            n_q,
+            n_kv: if kv_pruned { n_q } else { cfg.kv_heads },
+            kv_pruned,
+        })
+    }
+
+    /// k and v of every token of `h` into `ws.k` / `ws.v`, RoPE applied to k.
+    fn project_keys_values(
+        &self,
+        device: &Device,
+        h: View<'_>,
+        ctx: &AttentionContext<'_>,
+        heads: &CallHeads<'_>,
+        ws: &mut AttentionWorkspace,
+    ) -> Result<(), ModelError> {
+        let err =
+            |what: &str| ModelError::kernel(format!("layer{}.attn.{what}", self.descriptor.layer));
+        let (s, width) = (h.row_count(), heads.n_kv * self.cfg.head_dim);
+        ws.k.resize(device, &[s, width])?;
+        ws.v.resize(device, &[s, width])?;
+        let kv_rows = heads.channels.filter(|_| heads.kv_pruned);
+        self.k
+            .forward(device, h, kv_rows, ws.k.view_mut())
+            .map_err(err("k_proj"))?;
+        self.v
+            .forward(device, h, kv_rows, ws.v.view_mut())
+            .map_err(err("v_proj"))?;
+        if let Some(rope) = ctx.rope {
+            ops::apply_rope(device, ws.k.view_mut(), heads.n_kv, rope).map_err(err("rope(k)"))?;
+        }
+        Ok(())
+    }
+}
+
+/// The heads of one call: the kept query heads' channel rows (q rows, o columns; k/v rows
+/// too when they are pruned with them, MHA), and how many query and k/v heads run.
+struct CallHeads<'p> {
+    channels: Option<&'p Indices>,
+    n_q: usize,
+    n_kv: usize,
+    kv_pruned: bool,
 }
 
 /// `cache` (`len × heads·d`, head `h` in columns `h·d … h·d+d−1`) becomes its `heads`'

@@ -12,10 +12,12 @@ use ecovla_checkpoint::Checkpoint;
 use ecovla_core::model::{LlmPass, Module, ModuleVisitor, PrunableBlock};
 use ecovla_core::tokens::{KeptTokens, TokenReduction};
 use ecovla_core::ModelError;
-use ecovla_kernels::ops::{self, Gain, GateActivation};
+use ecovla_kernels::ops::{self, Gain, GateActivation, Rope};
 use ecovla_kernels::{Device, Role, Tensor, Weight};
 
-use crate::attention::{AttentionBlock, AttentionConfig, AttentionContext, AttentionWorkspace};
+use crate::attention::{
+    AttentionBlock, AttentionConfig, AttentionContext, AttentionWorkspace, QueryRows,
+};
 use crate::mlp::GatedMlpBlock;
 use crate::param;
 
@@ -176,13 +178,26 @@ impl DecoderLayer {
         pass: &mut LlmPass<'_>,
         ws: &mut LayerWorkspace,
     ) -> Result<(), ModelError> {
+        self.forward_reading(device, x, ctx, pass, ws, LayerOutputs::All)
+    }
+
+    /// [`DecoderLayer::forward`] when only `outputs` of the layer are read: the rest is not
+    /// computed (see [`LayerOutputs`]), except in a pass that collects energies, which
+    /// computes every row so that they sum over every token.
+    pub fn forward_reading(
+        &self,
+        device: &Device,
+        x: &mut Tensor,
+        ctx: &AttentionContext<'_>,
+        pass: &mut LlmPass<'_>,
+        ws: &mut LayerWorkspace,
+        outputs: LayerOutputs<'_>,
+    ) -> Result<(), ModelError> {
         let (s, d) = x.view().shape();
         let layer = self.attn.descriptor().layer;
         let err = |what: &str| ModelError::kernel(format!("layer{layer}.{what}"));
-        ws.normed.resize(device, &[s, d])?;
-        ws.branch.resize(device, &[s, d])?;
-
         let eps = self.cfg.rms_eps;
+        ws.normed.resize(device, &[s, d])?;
         ops::rms_norm(
             device,
             x.view(),
@@ -191,19 +206,69 @@ impl DecoderLayer {
             ws.normed.view_mut(),
         )
         .map_err(err("input_layernorm"))?;
+
+        let outputs = if pass.collects() {
+            LayerOutputs::All
+        } else {
+            outputs
+        };
+        let (rows, ctx) = match outputs {
+            LayerOutputs::All => (0..s, ctx.clone()),
+            LayerOutputs::Rows { rows, rope } => {
+                let queries = Some(QueryRows {
+                    rows: rows.clone(),
+                    rope,
+                });
+                (
+                    rows,
+                    AttentionContext {
+                        queries,
+                        ..ctx.clone()
+                    },
+                )
+            }
+            LayerOutputs::KeysValues => {
+                let attn = pass.block(&self.attn);
+                return self.attn.keys_values(
+                    device,
+                    ws.normed.view(),
+                    ctx,
+                    attn,
+                    &mut ws.attention,
+                );
+            }
+            LayerOutputs::AttentionMaps { rows, rope } => {
+                let queries = Some(QueryRows { rows, rope });
+                let ctx = AttentionContext {
+                    queries,
+                    ..ctx.clone()
+                };
+                let attn = pass.block(&self.attn);
+                return self.attn.attention_only(
+                    device,
+                    ws.normed.view(),
+                    &ctx,
+                    attn,
+                    &mut ws.attention,
+                );
+            }
+        };
+        let n = rows.len();
+        ws.branch.resize(device, &[n, d])?;
         self.attn.forward(
             device,
             ws.normed.view(),
-            ctx,
+            &ctx,
             pass.block(&self.attn),
             &mut ws.attention,
             ws.branch.view_mut(),
         )?;
-        ops::add(device, x.view_mut(), ws.branch.view()).map_err(err("residual"))?;
+        ops::add(device, x.rows_mut(rows.clone())?, ws.branch.view()).map_err(err("residual"))?;
 
+        ws.normed.resize(device, &[n, d])?;
         ops::rms_norm(
             device,
-            x.view(),
+            x.rows(rows.clone())?,
             self.gain(&self.post_norm),
             eps,
             ws.normed.view_mut(),
@@ -216,9 +281,35 @@ impl DecoderLayer {
             &mut ws.mlp,
             ws.branch.view_mut(),
         )?;
-        ops::add(device, x.view_mut(), ws.branch.view()).map_err(err("residual"))?;
+        ops::add(device, x.rows_mut(rows)?, ws.branch.view()).map_err(err("residual"))?;
         Ok(())
     }
+}
+
+/// Which rows of a layer's output anything downstream reads (the last layer's: the rows an
+/// action expert takes its hidden states from, or none when it reads only the K/V cache).
+/// Rows are independent after attention — the projections, norms and MLP act row by row, and
+/// a query row's attention does not depend on the other query rows — so computing fewer
+/// rows gives the read rows exactly the values of the whole layer.
+#[derive(Clone)]
+pub enum LayerOutputs<'a> {
+    /// Every row.
+    All,
+    /// Rows `rows` of the stream: only they are updated (the other rows of `x` keep the
+    /// layer's input), their queries rotated with `rope` (their positions).
+    Rows {
+        rows: std::ops::Range<usize>,
+        rope: Option<&'a Rope>,
+    },
+    /// None: only the keys and values (left in the attention workspace); `x` is unchanged.
+    KeysValues,
+    /// None, but rows `rows` attend: the keys and values, and the attention maps
+    /// [`AttentionContext::received_from`] asks for (its indices counting from
+    /// `rows.start`); nothing after the attention runs, `x` is unchanged.
+    AttentionMaps {
+        rows: std::ops::Range<usize>,
+        rope: Option<&'a Rope>,
+    },
 }
 
 impl Module for DecoderLayer {

@@ -30,9 +30,11 @@ pub mod sampling;
 pub mod vision;
 
 pub use attention::{
-    AttentionBlock, AttentionConfig, AttentionContext, AttentionWorkspace, WholeSequence,
+    AttentionBlock, AttentionConfig, AttentionContext, AttentionWorkspace, QueryRows, WholeSequence,
 };
-pub use decoder::{keep_tokens, DecoderLayer, DecoderLayerConfig, LayerWorkspace, RmsGain};
+pub use decoder::{
+    keep_tokens, DecoderLayer, DecoderLayerConfig, LayerOutputs, LayerWorkspace, RmsGain,
+};
 pub use files::LoadError;
 pub use layer_norm::LayerNorm;
 pub use linear::{Linear, TransposedLinear};

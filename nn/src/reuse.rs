@@ -8,14 +8,16 @@
 //! The cache is only read when the plan names the pass that wrote it (its stamp) over a
 //! sequence of the same length; otherwise the pass recomputes every token and refreshes it.
 
+use std::ops::Range;
+
 use ecovla_core::model::LlmPass;
-use ecovla_core::tokens::{ReusePlan, TokenReduction};
+use ecovla_core::tokens::{KeptTokens, ReusePlan, TokenReduction};
 use ecovla_core::ModelError;
 use ecovla_kernels::ops::{self, Mask, Rope};
 use ecovla_kernels::{Device, Tensor};
 
 use crate::attention::{AttentionContext, WholeSequence};
-use crate::decoder::{DecoderLayer, LayerWorkspace};
+use crate::decoder::{DecoderLayer, LayerOutputs, LayerWorkspace};
 
 /// Every layer's whole-sequence keys and values after the last reusing pass, and the
 /// scratch of a pass.
@@ -49,7 +51,12 @@ impl ReuseState {
     /// Runs `layers` over `x` (`seq × hidden`, not changed) with `plan`, recording what ran
     /// and the attention maps in `tokens`; `each_layer(l, k, v)` sees every layer's keys
     /// and values of the whole sequence. Returns the stream after the last layer: the rows
-    /// of the last cut (row `i` is position `tokens.kept().positions[i]`).
+    /// of the last cut (row `i` is position `tokens.kept().positions[i]`). With `read`, the
+    /// last layer computed only the span over those positions (none: the caller reads only
+    /// the keys and values) and the text rows ([`KeptTokens::last_layer_span`]), except in
+    /// a pass collecting energies; without, every row.
+    ///
+    /// [`KeptTokens::last_layer_span`]: ecovla_core::tokens::KeptTokens::last_layer_span
     #[allow(clippy::too_many_arguments)]
     pub fn run<'s>(
         &'s mut self,
@@ -61,6 +68,7 @@ impl ReuseState {
         mut pass: LlmPass<'_>,
         tokens: &mut TokenReduction,
         plan: ReusePlan,
+        read: Option<Range<usize>>,
         mut each_layer: impl FnMut(usize, &Tensor, &Tensor) -> Result<(), ModelError>,
     ) -> Result<&'s Tensor, ModelError> {
         let (s, d) = x.view().shape();
@@ -118,11 +126,41 @@ impl ReuseState {
                 },
             };
             // The text rows are never reused: each is a row of the stream.
-            let stat: Vec<usize> = plan
+            let mut stat: Vec<usize> = plan
                 .stat_rows
                 .iter()
                 .map(|p| rows.binary_search(p).expect("text rows are never reused"))
                 .collect();
+            let last = read
+                .as_ref()
+                .filter(|_| l + 1 == layers.len() && !pass.collects())
+                .map(|read| last_layer_rows(&plan, read, &rows))
+                .transpose()?;
+            let last_rope = last
+                .as_ref()
+                .filter(|span| !span.is_empty())
+                .map(|span| rope_of(&rows[span.clone()]))
+                .transpose()?;
+            let outputs = match (&last, &last_rope) {
+                (Some(span), Some(rope)) => {
+                    // The text rows' indices count from the span's first row.
+                    stat.iter_mut().for_each(|r| *r -= span.start);
+                    let rows = span.clone();
+                    match read.as_ref().is_some_and(Range::is_empty) {
+                        // Nothing but the keys, values and the text rows' maps is read.
+                        true => LayerOutputs::AttentionMaps {
+                            rows,
+                            rope: Some(rope),
+                        },
+                        false => LayerOutputs::Rows {
+                            rows,
+                            rope: Some(rope),
+                        },
+                    }
+                }
+                (Some(_), None) => LayerOutputs::KeysValues,
+                (None, _) => LayerOutputs::All,
+            };
             let mut ctx = AttentionContext::new(Some(&rope), mask);
             ctx.key_valid = seq.key_valid;
             ctx.received_from = &stat;
@@ -135,7 +173,7 @@ impl ReuseState {
                 std::mem::swap(k, &mut ws.attention.whole_k);
                 std::mem::swap(v, &mut ws.attention.whole_v);
             }
-            let ran = layer.forward(device, &mut self.stream, &ctx, &mut pass, ws);
+            let ran = layer.forward_reading(device, &mut self.stream, &ctx, &mut pass, ws, outputs);
             if whole {
                 let (k, v) = &mut self.kv[l];
                 std::mem::swap(k, &mut ws.attention.whole_k);
@@ -155,5 +193,28 @@ impl ReuseState {
         let maps = self.maps.to_f32_vec()?;
         tokens.record_reuse(&plan, s, maps);
         Ok(&self.stream)
+    }
+}
+
+/// The stream rows the last layer computes: the span over the positions `read` and the plan's
+/// text rows, each of them a row of the stream (`rows`: the stream's positions); empty when
+/// it computes only keys and values.
+fn last_layer_rows(
+    plan: &ReusePlan,
+    read: &Range<usize>,
+    rows: &[usize],
+) -> Result<Range<usize>, ModelError> {
+    let span = KeptTokens::span_of(&plan.stat_rows, read);
+    if span.is_empty() {
+        return Ok(0..0);
+    }
+    let first = rows.binary_search(&span.start);
+    let last = rows.binary_search(&(span.end - 1));
+    match (first, last) {
+        (Ok(a), Ok(b)) if b + 1 - a == span.len() => Ok(a..b + 1),
+        _ => Err(ModelError::Unsupported {
+            what: "VLA-Cache".into(),
+            detail: format!("it reused some of the positions {span:?} the model reads"),
+        }),
     }
 }

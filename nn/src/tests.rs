@@ -259,6 +259,98 @@ fn run_layer(
     out.to_f32_vec().unwrap()
 }
 
+/// The layer's output rows, keys and values when only `read` is read (`None`: its keys and
+/// values only).
+fn run_layer_reading(
+    layer: &DecoderLayer,
+    dev: &Device,
+    x: &[f32],
+    s: usize,
+    pass: LlmPass<'_>,
+    read: Option<std::ops::Range<usize>>,
+) -> (Vec<f32>, Vec<f32>, Vec<f32>) {
+    let hd = layer.config().attention.head_dim;
+    let d = layer.config().attention.hidden;
+    let positions: Vec<i64> = (0..s as i64).collect();
+    let rope = Rope::new(dev, &positions, hd, 10000.0).unwrap();
+    let ctx = AttentionContext::new(Some(&rope), Mask::Full);
+    let mut out = Tensor::from_f32(vec![s, d], x).unwrap();
+    let mut ws = LayerWorkspace::default();
+    let mut pass = pass;
+    let read_rope = read
+        .as_ref()
+        .map(|r| Rope::new(dev, &positions[r.clone()], hd, 10000.0).unwrap());
+    let outputs = match &read {
+        Some(rows) => LayerOutputs::Rows {
+            rows: rows.clone(),
+            rope: read_rope.as_ref(),
+        },
+        None => LayerOutputs::KeysValues,
+    };
+    layer
+        .forward_reading(dev, &mut out, &ctx, &mut pass, &mut ws, outputs)
+        .unwrap();
+    let rows = read.unwrap_or(0..s);
+    (
+        out.rows(rows).unwrap().to_f32_vec().unwrap(),
+        ws.attention.k.to_f32_vec().unwrap(),
+        ws.attention.v.to_f32_vec().unwrap(),
+    )
+}
+
+/// A layer read at some rows gives exactly those rows of the whole layer, and the same keys
+/// and values; read at none, the keys and values alone, and `x` unchanged.
+fn check_reading(layer: &DecoderLayer, dev: &Device, x: &[f32], s: usize, pass: &LlmPass<'_>) {
+    let d = layer.config().attention.hidden;
+    let again = || match pass {
+        LlmPass::Sparse(p) => LlmPass::Sparse(p),
+        _ => LlmPass::Dense,
+    };
+    let (whole, k, v) = run_layer_reading(layer, dev, x, s, again(), Some(0..s));
+    assert_eq!(whole, run_layer(layer, dev, x, s, again()));
+    for rows in [1..s - 1, s - 1..s, 0..2] {
+        let (got, gk, gv) = run_layer_reading(layer, dev, x, s, again(), Some(rows.clone()));
+        assert_eq!(got, whole[rows.start * d..rows.end * d], "rows {rows:?}");
+        assert_eq!((&gk, &gv), (&k, &v), "keys and values, rows {rows:?}");
+    }
+    let (unchanged, gk, gv) = run_layer_reading(layer, dev, x, s, again(), None);
+    assert_eq!(unchanged, x, "keys and values only: x is not changed");
+    assert_eq!((&gk, &gv), (&k, &v), "keys and values only");
+
+    // The attention maps of rows 1 and 2, from the whole layer and from those rows alone.
+    let maps = |outputs: Option<std::ops::Range<usize>>| {
+        let hd = layer.config().attention.head_dim;
+        let positions: Vec<i64> = (0..s as i64).collect();
+        let rope = Rope::new(dev, &positions, hd, 10000.0).unwrap();
+        let rows_rope = Rope::new(dev, &positions[1..3], hd, 10000.0).unwrap();
+        let mut ctx = AttentionContext::new(Some(&rope), Mask::Full);
+        let received = [1, 2].map(|r| r - outputs.as_ref().map_or(0, |o| o.start));
+        ctx.received_from = &received;
+        let outputs = match outputs {
+            Some(rows) => LayerOutputs::AttentionMaps {
+                rows,
+                rope: Some(&rows_rope),
+            },
+            None => LayerOutputs::All,
+        };
+        let mut out = Tensor::from_f32(vec![s, d], x).unwrap();
+        let (mut ws, mut pass) = (LayerWorkspace::default(), again());
+        layer
+            .forward_reading(dev, &mut out, &ctx, &mut pass, &mut ws, outputs)
+            .unwrap();
+        let k = ws.attention.k.to_f32_vec().unwrap();
+        (
+            ws.attention.received.to_f32_vec().unwrap(),
+            k,
+            out.to_f32_vec().unwrap(),
+        )
+    };
+    let (want, want_k, _) = maps(None);
+    let (got, got_k, out) = maps(Some(1..3));
+    assert_eq!((got, got_k), (want, want_k), "attention maps of some rows");
+    assert_eq!(out, x, "attention maps only: x is not changed");
+}
+
 fn assert_close(got: &[f32], want: &[f64], tol: f64, what: &str) {
     assert_eq!(got.len(), want.len(), "{what}: length");
     let scale = want.iter().fold(1.0f64, |m, v| m.max(v.abs()));
@@ -317,6 +409,8 @@ fn check_family(cfg: DecoderLayerConfig, s: usize) {
     on_device.update(&pattern);
     let got_s = run_layer(&layer, &dev, &x, s, LlmPass::Sparse(&on_device));
     assert_close(&got_s, &want_s, TOL, "sparse");
+    check_reading(&layer, &dev, &x, s, &LlmPass::Dense);
+    check_reading(&layer, &dev, &x, s, &LlmPass::Sparse(&on_device));
 
     // Descriptors carry the structure and n_k of the final projections.
     let da = layer.attn.descriptor();

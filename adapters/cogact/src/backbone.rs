@@ -58,6 +58,11 @@ impl CogactPrepared {
     pub fn seq_len(&self) -> usize {
         self.ids.len() + self.projected.view().row_count()
     }
+
+    /// The cognition position (the last): the one row of the last layer the expert reads.
+    pub fn cognition(&self) -> std::ops::Range<usize> {
+        self.seq_len() - 1..self.seq_len()
+    }
 }
 
 /// Vision backbone + projector + causal Llama-2.
@@ -306,7 +311,9 @@ impl Backbone for CogactBackbone {
         let device = self.device.clone();
         let mut last = Tensor::default();
         let (llm, x) = (&mut self.llm, &mut self.x);
-        device.install(|| llm.forward(&device, x, pass, tokens, &mut last))?;
+        // The expert reads the cognition position alone.
+        let read = Some(p.cognition());
+        device.install(|| llm.forward(&device, x, pass, tokens, read, &mut last))?;
         Ok(CogactHidden { last })
     }
 
@@ -318,7 +325,18 @@ impl Backbone for CogactBackbone {
     ) -> BackboneFlops {
         BackboneFlops {
             vision: self.vision.flops(1),
-            llm: self.llm.flops_tokens(p.seq_len(), pattern, kept),
+            llm: self
+                .llm
+                .flops_tokens(p.seq_len(), pattern, kept, Some(p.cognition()), false),
+        }
+    }
+
+    fn flops_collecting(&self, p: &CogactPrepared, kept: Option<&KeptTokens>) -> BackboneFlops {
+        BackboneFlops {
+            vision: self.vision.flops(1),
+            llm: self
+                .llm
+                .flops_tokens(p.seq_len(), None, kept, Some(p.cognition()), true),
         }
     }
 
@@ -357,6 +375,12 @@ impl Backbone for CogactBackbone {
         v.push(("vision.features".into(), p.features.clone()));
         v.push(("projector.out".into(), p.projected.clone()));
         v.push(("llm.hidden_last".into(), out.last.clone()));
+        // The sequence positions `[first, end)` of its rows: the cognition position alone,
+        // the only row the last layer computes.
+        let c = p.cognition();
+        if let Ok(rows) = Tensor::from_i64(vec![2], &[c.start as i64, c.end as i64]) {
+            v.push(("llm.hidden_last.rows".into(), rows));
+        }
         v
     }
 }

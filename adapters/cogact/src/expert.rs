@@ -28,11 +28,11 @@ const NOISE_STREAM: u64 = 0xC06A_C7D1_7000_0001;
 /// The gripper dimension `predict_action` binarizes.
 pub const GRIPPER_DIM: usize = 6;
 
-/// What the LLM hands the expert: its last hidden state; the cognition feature is the last
-/// row.
+/// What the LLM hands the expert: its last hidden state at the cognition position.
 #[derive(Debug, Clone)]
 pub struct CogactHidden {
-    /// `hidden_states[-1]` (after the final norm), `seq × hidden`.
+    /// The last row of `hidden_states[-1]` (after the final norm), `1 × hidden`: the only
+    /// row the last layer computes.
     pub last: Tensor,
 }
 
@@ -40,7 +40,7 @@ impl CogactHidden {
     /// The cognition feature, `1 × hidden`: the last position (the `</s>` token).
     pub fn cognition(&self) -> Result<View<'_>, ModelError> {
         let s = self.last.view().row_count();
-        Ok(self.last.rows(s - 1..s)?)
+        Ok(self.last.rows(s.saturating_sub(1)..s)?)
     }
 }
 

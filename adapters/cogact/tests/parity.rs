@@ -90,14 +90,21 @@ fn every_intermediate_matches_on(device: Device) {
         ] {
             let w = want.get(name).unwrap_or_else(|e| panic!("{stem}: {e}"));
             let g = get(name);
+            let mut wv = f32s(w);
+            if name == "llm.hidden_last" {
+                // The port computes the last layer at the cognition position only.
+                let r = get("llm.hidden_last.rows").to_i64_vec().unwrap();
+                let cols = w.shape()[1];
+                wv = wv[r[0] as usize * cols..r[1] as usize * cols].to_vec();
+            }
             assert_eq!(
                 g.numel(),
-                w.numel(),
+                wv.len(),
                 "{stem}: `{name}` has {:?}, the reference {:?}",
                 g.shape(),
                 w.shape()
             );
-            let err = max_err(&f32s(g), &f32s(w));
+            let err = max_err(&f32s(g), &wv);
             eprintln!("{stem}: {name:<22} max |Δ| {err:.2e}");
             assert!(
                 err <= TOL,

@@ -246,6 +246,23 @@ pub fn build_model(
 }
 
 impl OftBackbone {
+    /// FLOPs of a step's vision and LLM pass (see [`OftLlm::flops`]).
+    fn pass_flops(
+        &self,
+        p: &OftPrepared,
+        pattern: Option<&PruningPattern>,
+        kept: Option<&KeptTokens>,
+        collecting: bool,
+    ) -> BackboneFlops {
+        let input = llm_input(p);
+        let (seq, read) = (input.seq_len(), input.read_positions());
+        let proprio = self.proprio.as_ref().map_or(0, |x| x.flops());
+        BackboneFlops {
+            vision: self.vision.flops(p.n_images),
+            llm: self.llm.flops(seq, pattern, kept, read, collecting) + proprio,
+        }
+    }
+
     pub fn facts(&self) -> &OftFacts {
         &self.facts
     }
@@ -380,12 +397,11 @@ impl Backbone for OftBackbone {
         pattern: Option<&PruningPattern>,
         kept: Option<&KeptTokens>,
     ) -> BackboneFlops {
-        let seq = llm_input(p).seq_len();
-        let proprio = self.proprio.as_ref().map_or(0, |x| x.flops());
-        BackboneFlops {
-            vision: self.vision.flops(p.n_images),
-            llm: self.llm.flops(seq, pattern, kept) + proprio,
-        }
+        self.pass_flops(p, pattern, kept, false)
+    }
+
+    fn flops_collecting(&self, p: &OftPrepared, kept: Option<&KeptTokens>) -> BackboneFlops {
+        self.pass_flops(p, None, kept, true)
     }
 
     fn summary(&self) -> ModelSummary {
@@ -448,6 +464,13 @@ impl Backbone for OftBackbone {
             push("proprio.token", token.reshape(vec![token.numel()]));
         }
         push("llm.hidden_last", Ok(out.last.clone()));
+        // The sequence positions `[first, end)` of its rows: the only ones the last layer
+        // computes.
+        let rows = &out.positions;
+        push(
+            "llm.hidden_last.rows",
+            Tensor::from_i64(vec![2], &[rows.start as i64, rows.end as i64]),
+        );
         v
     }
 }

@@ -146,7 +146,7 @@ impl L1Head {
             action_dim,
             ..
         } = self.shape;
-        let actions = input.actions()?;
+        let actions = input.actions();
         if actions.len() != k * input_dim {
             return Err(ModelError::Input {
                 what: "action head input".into(),
@@ -232,11 +232,7 @@ impl ActionExpert for L1Head {
 
     fn intermediates(&self, input: &OftHidden) -> Vec<(String, Tensor)> {
         let shape = vec![self.shape.chunk, self.shape.input_dim];
-        match input
-            .last
-            .narrow_rows(input.action_rows.clone())
-            .and_then(|t| t.into_shape(shape))
-        {
+        match input.last.clone().into_shape(shape) {
             Ok(t) => vec![("head.input".into(), t)],
             Err(_) => Vec::new(),
         }

@@ -27,19 +27,20 @@ use ecovla_nn::{Attention, Llama, LlamaConfig, LlamaShape};
 
 pub const LLM_PREFIX: &str = "language_model.model";
 
-/// What the action head reads: the last hidden state and where its action slice is.
+/// What the action head reads: the action slice of the last hidden state.
 #[derive(Debug, Clone)]
 pub struct OftHidden {
-    /// `hidden_states[-1]` (after the final norm), `seq × hidden`.
+    /// The rows of `hidden_states[-1]` (after the final norm) the head reads, `A·K ×
+    /// hidden`: the only rows the last layer computes.
     pub last: Tensor,
-    /// Rows of `last` the head reads (`A·K` of them).
-    pub action_rows: std::ops::Range<usize>,
+    /// The sequence positions of those rows.
+    pub positions: std::ops::Range<usize>,
 }
 
 impl OftHidden {
     /// The shifted action slice, `A·K × hidden`.
-    pub fn actions(&self) -> Result<View<'_>, ModelError> {
-        Ok(self.last.rows(self.action_rows.clone())?)
+    pub fn actions(&self) -> View<'_> {
+        self.last.view()
     }
 }
 
@@ -65,6 +66,13 @@ impl LlmInput<'_> {
 
     pub fn seq_len(&self) -> usize {
         self.ids.len() + self.num_patches()
+    }
+
+    /// The positions whose last hidden states the head reads: from the one before the first
+    /// action placeholder, `A·K` of them.
+    pub fn read_positions(&self) -> std::ops::Range<usize> {
+        let start = self.num_patches() + self.prompt_len;
+        start..start + self.action_range.len()
     }
 
     /// The task instruction's positions: the prompt after BOS, up to the first action slot.
@@ -134,7 +142,8 @@ impl OftLlm {
         Ok(())
     }
 
-    /// The whole LLM pass, with `tokens`' reduction.
+    /// The whole LLM pass, with `tokens`' reduction; the last layer computes only the
+    /// action slice the head reads (the rest of it is its keys and values).
     pub fn forward(
         &mut self,
         device: &Device,
@@ -144,32 +153,35 @@ impl OftLlm {
     ) -> Result<OftHidden, ModelError> {
         self.assemble(device, input)?;
         let mut last = Tensor::default();
-        self.llm
-            .forward(device, &mut self.x, pass, tokens, &mut last)?;
-        let start = input.num_patches() + input.prompt_len;
+        let read = input.read_positions();
         // Non-visual positions are never dropped: the slice stays contiguous.
-        let row = match tokens.kept() {
-            None => start,
-            Some(k) => k.row_of(start).ok_or_else(|| ModelError::Unsupported {
-                what: "token reduction".into(),
-                detail: format!("position {start} (the first action slot) was dropped"),
-            })?,
-        };
+        self.llm.forward(
+            device,
+            &mut self.x,
+            pass,
+            tokens,
+            Some(read.clone()),
+            &mut last,
+        )?;
         Ok(OftHidden {
             last,
-            action_rows: row..row + input.action_range.len(),
+            positions: read,
         })
     }
 
     /// FLOPs of the decoder layers and the final norm over `seq` tokens, the layers after a
-    /// token reduction over the kept ones.
+    /// token reduction over the kept ones, the last layer over the positions `read` the head
+    /// reads unless the pass is `collecting` energies ([`Llama::flops_tokens`]).
     pub fn flops(
         &self,
         seq: usize,
         pattern: Option<&PruningPattern>,
         kept: Option<&KeptTokens>,
+        read: std::ops::Range<usize>,
+        collecting: bool,
     ) -> u64 {
-        self.llm.flops_tokens(seq, pattern, kept)
+        self.llm
+            .flops_tokens(seq, pattern, kept, Some(read), collecting)
     }
 }
 

@@ -60,6 +60,12 @@ fn max_err(a: &[f32], b: &[f32]) -> f32 {
         .fold(0.0f32, |m, (x, y)| m.max((x - y).abs()))
 }
 
+/// Rows `[first, end)` (as `rows` holds them) of a row-major buffer of `cols` columns.
+fn rows_of(v: &[f32], cols: usize, rows: &Tensor) -> Vec<f32> {
+    let r = rows.to_i64_vec().unwrap();
+    v[r[0] as usize * cols..r[1] as usize * cols].to_vec()
+}
+
 /// Runs every observation of `fixture` on `device` and checks each tensor; returns the
 /// report lines.
 fn check_fixture(fixture: &str, tol: Tol, device: Device) -> Vec<String> {
@@ -103,7 +109,11 @@ fn check_fixture(fixture: &str, tol: Tol, device: Device) -> Vec<String> {
                 }
                 continue;
             }
-            let (w, h) = (want.to_f32_vec().unwrap(), have.to_f32_vec().unwrap());
+            let (mut w, h) = (want.to_f32_vec().unwrap(), have.to_f32_vec().unwrap());
+            if name == "llm.hidden_last" {
+                // The port computes the last layer at the rows the head reads only.
+                w = rows_of(&w, want.shape()[1], find("llm.hidden_last.rows"));
+            }
             assert_eq!(
                 w.len(),
                 h.len(),

@@ -29,14 +29,15 @@ use std::sync::Arc;
 use ecovla_checkpoint::{Checkpoint, CheckpointError};
 use ecovla_core::eap::{BlockDescriptor, PruningPattern};
 use ecovla_core::flops::{
-    attention_flops, layer_flops, linear_flops, mlp_flops, LayerShape, MlpKind,
+    attention_flops, attention_maps_flops, layer_flops, linear_flops, mlp_flops, LayerShape,
+    MlpKind,
 };
 use ecovla_core::model::{
     enumerate_blocks, prepare, ActionChunk, ActionExpert, Backbone, BackboneFlops, BlockPass,
     LlmPass, ModelError, ModelSummary, Module, ModuleVisitor, PrunableBlock,
 };
 use ecovla_core::observation::{Observation, RgbImage};
-use ecovla_core::tokens::{KeptTokens, PatchFrame, TokenReduction, VisualTokens};
+use ecovla_core::tokens::{KeptTokens, PatchFrame, Probe, TokenReduction, VisualTokens};
 use ecovla_kernels::ops::{self, Activation, GateActivation, KvCache, Mask, Rope};
 use ecovla_kernels::{Device, Packing, Role, Tensor, View, ViewMut, Weight};
 use ecovla_nn::preprocess::resize_with_pad_signed;
@@ -46,7 +47,8 @@ use ecovla_nn::sampling::{EulerSampler, NoiseSource};
 use ecovla_nn::vision::siglip::SiglipWorkspace;
 use ecovla_nn::{
     keep_tokens, param, AttentionBlock, AttentionConfig, AttentionContext, AttentionWorkspace,
-    DecoderLayer, DecoderLayerConfig, GatedMlpBlock, LayerWorkspace, Linear, SiglipVision,
+    DecoderLayer, DecoderLayerConfig, GatedMlpBlock, LayerOutputs, LayerWorkspace, Linear,
+    SiglipVision,
 };
 
 use crate::checkpoint::{Pi05Checkpoint, EXPERT, PALIGEMMA};
@@ -301,6 +303,44 @@ impl Pi05Backbone {
         self.description = d;
     }
 
+    /// FLOPs of a step's vision and prefix pass (see [`prefix_flops`]).
+    fn pass_flops(
+        &self,
+        p: &Pi05Prepared,
+        pattern: Option<&PruningPattern>,
+        kept: Option<&KeptTokens>,
+        collecting: bool,
+    ) -> BackboneFlops {
+        let text = match self.layout {
+            PrefixLayout::Compact => p.tokens.n_valid(),
+            PrefixLayout::Padded => p.tokens.ids.len(),
+        };
+        let kept_groups = |b: &dyn PrunableBlock| {
+            pattern
+                .zip(b.id())
+                .and_then(|(p, id)| p.kept(id.index()))
+                .map(<[u32]>::len)
+        };
+        let kept_per_layer: Vec<(Option<usize>, Option<usize>)> = self
+            .layers
+            .iter()
+            .map(|l| (kept_groups(&l.attn), kept_groups(&l.mlp)))
+            .collect();
+        let slots = p.computed_slots.len();
+        let image_tokens = slots * self.patches();
+        BackboneFlops {
+            vision: vision_flops(&self.cfg, slots),
+            llm: prefix_flops(
+                &self.cfg.prefix,
+                image_tokens,
+                text,
+                kept,
+                collecting,
+                |l| kept_per_layer[l],
+            ),
+        }
+    }
+
     fn patches(&self) -> usize {
         self.cfg.siglip().num_patches()
     }
@@ -492,6 +532,8 @@ impl Pi05Backbone {
                 pass,
                 tokens,
                 plan,
+                // The expert reads only the keys and values.
+                Some(0..0),
                 |_, k, v| {
                     layers.push((k.clone(), v.clone()));
                     Ok(())
@@ -513,14 +555,16 @@ impl Pi05Backbone {
         if padded {
             ctx.key_valid = Some(&valid);
         }
-        let split = probe.map_or(self.layers.len(), |(l, _)| l + 1);
+        let n_layers = self.layers.len();
+        let split = probe.map_or(n_layers, |(l, _)| l + 1);
         let probe_row = probe.map(|(_, q)| [q]);
-        let mut layers = Vec::with_capacity(self.layers.len());
+        let mut layers = Vec::with_capacity(n_layers);
         for (l, layer) in self.layers[..split].iter().enumerate() {
             if l + 1 == split {
                 ctx.received_from = probe_row.as_ref().map_or(&[], |r| &r[..]);
             }
-            layer.forward(dev, &mut x, &ctx, &mut pass, &mut self.ws)?;
+            let outputs = last_layer_outputs(l, n_layers, probe.is_some());
+            layer.forward_reading(dev, &mut x, &ctx, &mut pass, &mut self.ws, outputs)?;
             layers.push((self.ws.attention.k.clone(), self.ws.attention.v.clone()));
         }
         let mut reduced = None;
@@ -535,8 +579,9 @@ impl Pi05Backbone {
             if padded {
                 ctx.key_valid = Some(&kept_valid);
             }
-            for layer in &self.layers[split..] {
-                layer.forward(dev, &mut short, &ctx, &mut pass, &mut self.ws)?;
+            for (l, layer) in self.layers.iter().enumerate().skip(split) {
+                let outputs = last_layer_outputs(l, n_layers, false);
+                layer.forward_reading(dev, &mut short, &ctx, &mut pass, &mut self.ws, outputs)?;
                 layers.push((self.ws.attention.k.clone(), self.ws.attention.v.clone()));
             }
             reduced = Some((split, padded.then_some(kept_valid)));
@@ -548,6 +593,16 @@ impl Pi05Backbone {
             key_valid: padded.then_some(valid),
             reduced,
         })
+    }
+}
+
+/// What layer `l` of `n_layers` must yield: the expert reads only the prefix's keys and
+/// values, so the last layer computes nothing else — unless it is FastV's probe layer
+/// (`probes`), whose attention row picks the kept tokens.
+fn last_layer_outputs(l: usize, n_layers: usize, probes: bool) -> LayerOutputs<'static> {
+    match l + 1 == n_layers && !probes {
+        true => LayerOutputs::KeysValues,
+        false => LayerOutputs::All,
     }
 }
 
@@ -649,28 +704,11 @@ impl Backbone for Pi05Backbone {
         pattern: Option<&PruningPattern>,
         kept: Option<&KeptTokens>,
     ) -> BackboneFlops {
-        let text = match self.layout {
-            PrefixLayout::Compact => p.tokens.n_valid(),
-            PrefixLayout::Padded => p.tokens.ids.len(),
-        };
-        let kept_groups = |b: &dyn PrunableBlock| {
-            pattern
-                .zip(b.id())
-                .and_then(|(p, id)| p.kept(id.index()))
-                .map(<[u32]>::len)
-        };
-        let kept_per_layer: Vec<(Option<usize>, Option<usize>)> = self
-            .layers
-            .iter()
-            .map(|l| (kept_groups(&l.attn), kept_groups(&l.mlp)))
-            .collect();
-        let slots = p.computed_slots.len();
-        BackboneFlops {
-            vision: vision_flops(&self.cfg, slots),
-            llm: prefix_flops(&self.cfg.prefix, slots * self.patches(), text, kept, |l| {
-                kept_per_layer[l]
-            }),
-        }
+        self.pass_flops(p, pattern, kept, false)
+    }
+
+    fn flops_collecting(&self, p: &Pi05Prepared, kept: Option<&KeptTokens>) -> BackboneFlops {
+        self.pass_flops(p, None, kept, true)
     }
 
     fn summary(&self) -> ModelSummary {
@@ -741,16 +779,27 @@ pub fn vision_flops(cfg: &Pi05Config, slots: usize) -> u64 {
 
 /// The Gemma prefix over `image_tokens + text` tokens: the embedding scale, each layer
 /// `l` (its attention with `kept(l).0` query heads, its MLP with `kept(l).1` channels;
-/// `None`: all) and its two norms.
+/// `None`: all) and its two norms and residual adds — the last layer's keys and values only
+/// (the expert reads nothing else of it; a VLA-Cache pass also its text rows), except in a
+/// pass `collecting` energies and as FastV's probe layer (see `Pi05Backbone::prefix`).
 pub fn prefix_flops(
     g: &GemmaSize,
     image_tokens: usize,
     text: usize,
     tokens: Option<&KeptTokens>,
+    collecting: bool,
     kept: impl Fn(usize) -> (Option<usize>, Option<usize>),
 ) -> u64 {
     let shape = gemma_shape(g);
     let full = image_tokens + text;
+    // The rows whose attention the last layer computes besides its keys and values, when
+    // that is all it computes (see `prefix`).
+    let last_rows = match tokens {
+        _ if collecting => None,
+        None => Some(0),
+        Some(k) if k.probe == Probe::BeforeCut => (k.layer < g.depth).then_some(0),
+        Some(k) => Some(k.last_layer_span(&(0..0)).len()),
+    };
     (0..g.depth)
         .map(|l| {
             let (heads, channels) = kept(l);
@@ -758,6 +807,11 @@ pub fn prefix_flops(
             let seq = tokens.map_or(full, |k| k.seq_at(l));
             let keys = tokens.map_or(full, |k| k.keys_at(l));
             let probe = tokens.map_or(0, |k| k.probe_flops(l, g.head_dim, heads));
+            if let Some(rows) = last_rows.filter(|_| l + 1 == g.depth) {
+                // The input norm, k and v, and the maps' rows' attention.
+                let norm = 4 * (seq * g.width) as u64;
+                return norm + attention_maps_flops(&shape, seq, rows, keys, heads) + probe;
+            }
             layer_flops(&shape, seq, keys, heads, channels.unwrap_or(g.mlp))
                 + 2 * (seq * g.width) as u64
                 + probe
@@ -1090,6 +1144,7 @@ impl Pi05Expert {
                 scale: None,
                 received_from: &[],
                 whole_sequence: None,
+                queries: None,
             };
             let [scale, shift, gate] = modulation(input_norm)?;
             ops::ada_rms_norm(dev, hs.view(), scale, shift, RMS_EPS, normed.view_mut())

@@ -41,11 +41,15 @@ fn the_mini_bench_model_has_the_full_size_prefix_share() {
         head_dim: llm.head_dim(),
     };
     let text = (1..=200)
-        .find(|&t| prefix_flops(&mini_prefix, image_tokens, t, None, |_| (None, None)) == f.llm)
+        .find(|&t| {
+            prefix_flops(&mini_prefix, image_tokens, t, None, false, |_| (None, None)) == f.llm
+        })
         .expect("the prompt length is recoverable from the step's FLOPs");
     let (v, l, e) = (
         vision_flops(&full, 2),
-        prefix_flops(&full.prefix, image_tokens, text, None, |_| (None, None)),
+        prefix_flops(&full.prefix, image_tokens, text, None, false, |_| {
+            (None, None)
+        }),
         expert_flops(&full.expert, 50, |_| image_tokens + text, 32, 10),
     );
     let full_share = l as f64 / (v + l + e) as f64;

@@ -156,10 +156,16 @@ fn both_layouts_keep_the_same_tokens_of_the_present_cameras() {
 
 const VLA_CACHE: &str = "[tokens]\nmethod = \"vla-cache\"\n[tokens.vla-cache]\nlocations = [1]\nattention_layer = 1\nsimilarity = 0.99\nrelevant_top_k = 20";
 
+/// The demo's towers at four layers rather than two: the dense prefix computes only the keys
+/// and values of its last layer, while VLA-Cache also computes its text rows' attention
+/// there, so the reuse pays for its maps only with layers to spare after its cut (as in the
+/// real 18-layer prefix).
+const FOUR_LAYERS: &str = "[model.demo.llm]\nhidden = 64\nlayers = 4\nheads = 8\nkv_heads = 1\nhead_dim = 16\nintermediate = 128\n[model.demo.expert]\nhidden = 32\nlayers = 4\nheads = 8\nkv_heads = 1\nhead_dim = 16\nintermediate = 64";
+
 #[test]
 fn vla_cache_reuses_static_image_tokens_and_the_expert_reads_the_whole_prefix() {
-    let dense = run("");
-    let cached = run(VLA_CACHE);
+    let dense = run(FOUR_LAYERS);
+    let cached = run(&format!("{FOUR_LAYERS}\n{VLA_CACHE}"));
     for (t, (c, d)) in cached.iter().zip(&dense).enumerate() {
         let k = c
             .report
@@ -180,7 +186,9 @@ fn vla_cache_reuses_static_image_tokens_and_the_expert_reads_the_whole_prefix() 
             );
             assert!(
                 c.report.flops_detail.llm < d.report.flops_detail.llm,
-                "step {t}"
+                "step {t}: {} vs {}",
+                c.report.flops_detail.llm,
+                d.report.flops_detail.llm
             );
             // The expert attends the whole prefix: its FLOPs are the dense model's.
             assert_eq!(c.report.flops_detail.expert, d.report.flops_detail.expert);

@@ -323,8 +323,13 @@ impl<B: Backbone, E: ActionExpert<Input = B::Output>> Policy for EcoPolicy<B, E>
         }
         let sparse_pattern = (!dense).then_some(&self.current);
         let kept = tokens.kept();
-        let backbone_flops = self.backbone.flops_tokens(&prepared, sparse_pattern, kept);
-        let dense_backbone_flops = if dense && kept.is_none() {
+        // A dense pass of a pruning strategy collected energies over every row.
+        let collected = dense && !matches!(self.strategy, Strategy::Dense);
+        let backbone_flops = match collected {
+            true => self.backbone.flops_collecting(&prepared, kept),
+            false => self.backbone.flops_tokens(&prepared, sparse_pattern, kept),
+        };
+        let dense_backbone_flops = if dense && kept.is_none() && !collected {
             backbone_flops
         } else {
             self.backbone.flops(&prepared, None)

@@ -82,6 +82,14 @@ impl LlmPass<'_> {
     pub fn is_sparse(&self) -> bool {
         matches!(self, LlmPass::Sparse(p) if p.is_sparse())
     }
+
+    /// Whether this pass accumulates energies. Such a pass computes every row of every
+    /// layer, so that the energies sum over every token; the other passes may skip the
+    /// last layer's rows that nothing reads ([`Backbone::flops_collecting`] counts the
+    /// difference).
+    pub fn collects(&self) -> bool {
+        matches!(self, LlmPass::Collect(_))
+    }
 }
 
 /// Analytic FLOPs of a backbone step, split by stage.
@@ -165,6 +173,18 @@ pub trait Backbone: Send {
             "a reducing backbone implements flops_tokens"
         );
         self.flops(prepared, pattern)
+    }
+
+    /// Analytic FLOPs of an energy-collecting pass ([`LlmPass::collects`]: dense, every row
+    /// of every layer) over the tokens `kept` (`None`: all). A backbone whose other passes
+    /// skip rows that nothing reads counts them here; by default it is the dense
+    /// [`Backbone::flops_tokens`].
+    fn flops_collecting(
+        &self,
+        prepared: &Self::Prepared,
+        kept: Option<&KeptTokens>,
+    ) -> BackboneFlops {
+        self.flops_tokens(prepared, None, kept)
     }
 
     /// Static facts about the model.

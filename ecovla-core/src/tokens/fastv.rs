@@ -72,6 +72,7 @@ impl FastV {
             earlier: Vec::new(),
             keys: KeyRows::Kept,
             probe: Probe::BeforeCut,
+            stat_rows: Vec::new(),
         })
     }
 }

@@ -194,6 +194,9 @@ pub struct KeptTokens {
     /// Attention rows the reduction reads besides the layers' own work: FastV one row at
     /// layer K − 1, VLA-Cache the text rows at every layer.
     pub probe: Probe,
+    /// The positions of [`Probe::EveryLayer`]'s rows (VLA-Cache's text rows), ascending;
+    /// empty for FastV.
+    pub stat_rows: Vec<usize>,
 }
 
 /// The attention rows a reduction computes as its statistic.
@@ -217,6 +220,23 @@ impl KeptTokens {
             .iter()
             .map(|r| self.visual.iter().filter(|p| r.contains(p)).count())
             .collect()
+    }
+
+    /// The positions the last layer computes when its caller reads positions `read`
+    /// (possibly none): those and the rows whose attention the reduction records at every
+    /// layer, as the one span that covers them.
+    pub fn last_layer_span(&self, read: &Range<usize>) -> Range<usize> {
+        Self::span_of(&self.stat_rows, read)
+    }
+
+    /// The span over the positions `read` and `stat_rows` (ascending).
+    pub fn span_of(stat_rows: &[usize], read: &Range<usize>) -> Range<usize> {
+        let stat = stat_rows.first().zip(stat_rows.last());
+        match (stat, read.is_empty()) {
+            (None, _) => read.clone(),
+            (Some((&a, &b)), true) => a..b + 1,
+            (Some((&a, &b)), false) => a.min(read.start)..(b + 1).max(read.end),
+        }
     }
 
     /// The extra FLOPs of layer `l`: the probe rows' attention over the layer's keys,
@@ -440,6 +460,7 @@ impl TokenReduction {
             probe: Probe::EveryLayer {
                 rows: plan.stat_rows.len(),
             },
+            stat_rows: plan.stat_rows.clone(),
         });
         self.plan = Some(plan.clone());
         self.maps = maps;

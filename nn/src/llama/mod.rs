@@ -6,20 +6,21 @@
 //! dtype (bf16 in the real checkpoints) and only the rows of a step's tokens are
 //! converted.
 
+use std::ops::Range;
 use std::path::Path;
 
 use ecovla_checkpoint::{Checkpoint, CheckpointError};
 use ecovla_core::eap::PruningPattern;
-use ecovla_core::flops::{layer_flops, LayerShape, MlpKind};
+use ecovla_core::flops::{layer_flops_reading, LayerShape, MlpKind};
 use ecovla_core::model::{LlmPass, Module, ModuleVisitor, PrunableBlock};
-use ecovla_core::tokens::{KeptTokens, TokenReduction};
+use ecovla_core::tokens::{KeptTokens, Probe, TokenReduction};
 use ecovla_core::ModelError;
 use ecovla_kernels::ops::{self, Gain, Mask, Rope};
 use ecovla_kernels::{Device, Role, Tensor, ViewMut, Weight};
 use serde::Deserialize;
 
 use crate::attention::AttentionContext;
-use crate::decoder::{keep_tokens, DecoderLayer, DecoderLayerConfig, LayerWorkspace};
+use crate::decoder::{keep_tokens, DecoderLayer, DecoderLayerConfig, LayerOutputs, LayerWorkspace};
 use crate::files::LoadError;
 use crate::param;
 use crate::reuse::{ReuseSequence, ReuseState};
@@ -303,21 +304,35 @@ impl Llama {
     /// `0..seq`, the residual stream, changed in place), then the final norm into `last`
     /// (`hidden_states[-1]`); each prunable block runs as `pass` says for it.
     ///
+    /// `read` names the positions whose hidden states the caller reads (contiguous, never
+    /// dropped by a token reduction): `last` holds those rows, in order, and the last layer
+    /// computes only them (the rest of it is its keys and values; see [`LayerOutputs`]).
+    /// `None`: every row.
+    ///
     /// With a token reduction (FastV), layer K − 1 also yields the attention the last
     /// position gives every token, `tokens` picks the kept positions, and layers K… run on
-    /// those rows only, with their original RoPE positions; `last` then holds the kept
-    /// rows (row `i` is position `tokens.kept().positions[i]`), and `x` the input of
-    /// layer K.
+    /// those rows only, with their original RoPE positions; without `read`, `last` then
+    /// holds the kept rows (row `i` is position `tokens.kept().positions[i]`). `x` is the
+    /// input of layer K then, and otherwise of the last layer where it skipped rows.
     pub fn forward(
         &mut self,
         device: &Device,
         x: &mut Tensor,
         mut pass: LlmPass<'_>,
         tokens: &mut TokenReduction,
+        read: Option<Range<usize>>,
         last: &mut Tensor,
     ) -> Result<(), ModelError> {
         let s = x.view().row_count();
-        if let Some(plan) = tokens.reuse_plan(self.layers.len(), s)? {
+        let n_layers = self.layers.len();
+        if let Some(r) = read.as_ref().filter(|r| r.is_empty() || r.end > s) {
+            return Err(ModelError::Input {
+                what: "rows read from the LLM".into(),
+                expected: format!("a non-empty range of positions below {s}"),
+                found: format!("{r:?}"),
+            });
+        }
+        if let Some(plan) = tokens.reuse_plan(n_layers, s)? {
             let plan = plan.clone();
             let positions: Vec<i64> = (0..s as i64).collect();
             let seq = ReuseSequence {
@@ -328,14 +343,22 @@ impl Llama {
                 key_valid: None,
             };
             let (layers, ws) = (&self.layers, &mut self.ws);
-            let stream =
-                self.reuse
-                    .run(device, layers, ws, x, seq, pass, tokens, plan, |_, _, _| {
-                        Ok(())
-                    })?;
-            return final_norm(device, &self.norm, self.shape.rms_eps, stream, last);
+            let stream = self.reuse.run(
+                device,
+                layers,
+                ws,
+                x,
+                seq,
+                pass,
+                tokens,
+                plan,
+                read.clone(),
+                |_, _, _| Ok(()),
+            )?;
+            let rows = read_rows(read, tokens.kept())?;
+            return final_norm(device, &self.norm, self.shape.rms_eps, stream, rows, last);
         }
-        let probe = tokens.probe(self.layers.len(), s)?;
+        let probe = tokens.probe(n_layers, s)?;
         if self.rope.as_ref().is_none_or(|(n, _)| *n != s) {
             let positions: Vec<i64> = (0..s as i64).collect();
             let table = self.rope_table(device, &positions)?;
@@ -347,27 +370,47 @@ impl Llama {
             Attention::Bidirectional => Mask::Full,
             Attention::Causal => Mask::Causal { offset: 0 },
         };
-        let split = probe.map_or(self.layers.len(), |(l, _)| l + 1);
+        let split = probe.map_or(n_layers, |(l, _)| l + 1);
         let probe_row = probe.map(|(_, q)| [q]);
+        // The last layer computes only the read rows, unless it is FastV's probe layer.
+        let (head_dim, theta) = (self.shape.head_dim, self.shape.rope_theta);
+        let last_reads = |positions: &[i64], rows: Range<usize>| -> Result<_, ModelError> {
+            let rope = Rope::new(device, &positions[rows.clone()], head_dim, theta)
+                .map_err(ModelError::kernel("llm.rope"))?;
+            Ok((rows, rope))
+        };
+        let full: Vec<i64> = (0..s as i64).collect();
+        let unreduced_read = match (&read, probe) {
+            (Some(r), None) => Some(last_reads(&full, r.clone())?),
+            _ => None,
+        };
         for (l, layer) in self.layers[..split].iter().enumerate() {
             let mut ctx = AttentionContext::new(Some(rope), mask);
             if l + 1 == split {
                 ctx.received_from = probe_row.as_ref().map_or(&[], |r| &r[..]);
             }
-            layer.forward(device, x, &ctx, &mut pass, &mut self.ws)?;
+            let outputs = outputs_at(l, n_layers, &unreduced_read);
+            layer.forward_reading(device, x, &ctx, &mut pass, &mut self.ws, outputs)?;
         }
         let mut stream = &mut *x;
         if probe.is_some() {
             let kept = keep_tokens(device, tokens, &self.ws, x, &mut self.kept_x)?;
             let positions: Vec<i64> = kept.positions.iter().map(|&p| p as i64).collect();
             let kept_rope = self.rope_table(device, &positions)?;
+            let reduced_read = match read_rows(read.clone(), Some(kept))? {
+                Some(rows) if split < n_layers => Some(last_reads(&positions, rows)?),
+                _ => None,
+            };
             let ctx = AttentionContext::new(Some(&kept_rope), mask);
-            for layer in &self.layers[split..] {
-                layer.forward(device, &mut self.kept_x, &ctx, &mut pass, &mut self.ws)?;
+            for (l, layer) in self.layers.iter().enumerate().skip(split) {
+                let outputs = outputs_at(l, n_layers, &reduced_read);
+                let x = &mut self.kept_x;
+                layer.forward_reading(device, x, &ctx, &mut pass, &mut self.ws, outputs)?;
             }
             stream = &mut self.kept_x;
         }
-        final_norm(device, &self.norm, self.shape.rms_eps, stream, last)
+        let rows = read_rows(read, tokens.kept())?;
+        final_norm(device, &self.norm, self.shape.rms_eps, stream, rows, last)
     }
 
     fn rope_table(&self, device: &Device, positions: &[i64]) -> Result<Rope, ModelError> {
@@ -380,9 +423,17 @@ impl Llama {
         .map_err(ModelError::kernel("llm.rope"))
     }
 
-    /// FLOPs of the decoder layers and the final norm over `seq` tokens.
-    pub fn flops(&self, seq: usize, pattern: Option<&PruningPattern>) -> u64 {
-        self.flops_tokens(seq, pattern, None)
+    /// FLOPs of the decoder layers and the final norm over `seq` tokens, of a pass whose
+    /// caller reads positions `read` ([`Llama::forward`]; `None`: every row), `collecting`
+    /// energies or not ([`LlmPass::collects`]: then the last layer computes every row).
+    pub fn flops(
+        &self,
+        seq: usize,
+        pattern: Option<&PruningPattern>,
+        read: Option<Range<usize>>,
+        collecting: bool,
+    ) -> u64 {
+        self.flops_tokens(seq, pattern, None, read, collecting)
     }
 
     /// [`Llama::flops`] for a pass that ran layers `kept.layer…` on the kept tokens only
@@ -392,6 +443,8 @@ impl Llama {
         seq: usize,
         pattern: Option<&PruningPattern>,
         kept: Option<&KeptTokens>,
+        read: Option<Range<usize>>,
+        collecting: bool,
     ) -> u64 {
         let shape = self.shape.layer_shape();
         let kept_groups = |b: &dyn PrunableBlock, all: usize| {
@@ -400,7 +453,18 @@ impl Llama {
                 .and_then(|(p, id)| p.kept(id.index()))
                 .map_or(all, <[u32]>::len)
         };
+        let n_layers = self.layers.len();
         let seq_at = |l: usize| kept.map_or(seq, |k| k.seq_at(l));
+        // The last layer computes only the read rows (VLA-Cache: and its text rows), except
+        // as FastV's probe layer and in a pass collecting energies (see `forward`).
+        let last_rows = read
+            .as_ref()
+            .filter(|_| !collecting)
+            .and_then(|r| match kept {
+                None => Some(r.len()),
+                Some(k) if k.probe == Probe::BeforeCut => (k.layer < n_layers).then_some(r.len()),
+                Some(k) => Some(k.last_layer_span(r).len()),
+            });
         let layers: u64 = self
             .layers
             .iter()
@@ -409,16 +473,12 @@ impl Llama {
                 let (s, heads) = (seq_at(l), kept_groups(&layer.attn, self.shape.heads));
                 let keys = kept.map_or(s, |k| k.keys_at(l));
                 let probe = kept.map_or(0, |k| k.probe_flops(l, self.shape.head_dim, heads));
-                layer_flops(
-                    &shape,
-                    s,
-                    keys,
-                    heads,
-                    kept_groups(&layer.mlp, self.shape.intermediate),
-                ) + probe
+                let rows = last_rows.filter(|_| l + 1 == n_layers).unwrap_or(s);
+                let channels = kept_groups(&layer.mlp, self.shape.intermediate);
+                layer_flops_reading(&shape, s, rows, keys, heads, channels) + probe
             })
             .sum();
-        let out_rows = seq_at(self.layers.len());
+        let out_rows = read.map_or(seq_at(n_layers), |r| r.len());
         layers + 4 * (out_rows * self.shape.hidden) as u64
     }
 }
@@ -431,18 +491,60 @@ impl Module for Llama {
     }
 }
 
-/// The final RMSNorm (`norm`) of the stream's rows into `last`.
+/// The final RMSNorm (`norm`) of the stream's `rows` (`None`: all) into `last`.
 fn final_norm(
     device: &Device,
     norm: &Weight,
     eps: f32,
     stream: &Tensor,
+    rows: Option<Range<usize>>,
     last: &mut Tensor,
 ) -> Result<(), ModelError> {
-    let (rows, d) = stream.view().shape();
-    last.resize(device, &[rows, d])?;
-    ops::rms_norm(device, stream.view(), Gain::Mul(norm), eps, last.view_mut())
-        .map_err(ModelError::kernel("llm.norm"))
+    let (all, d) = stream.view().shape();
+    let rows = rows.unwrap_or(0..all);
+    last.resize(device, &[rows.len(), d])?;
+    ops::rms_norm(
+        device,
+        stream.rows(rows)?,
+        Gain::Mul(norm),
+        eps,
+        last.view_mut(),
+    )
+    .map_err(ModelError::kernel("llm.norm"))
+}
+
+/// What layer `l` of `n_layers` computes when the last one computes only `last_rows` (with
+/// the RoPE table of their positions).
+fn outputs_at(
+    l: usize,
+    n_layers: usize,
+    last_rows: &Option<(Range<usize>, Rope)>,
+) -> LayerOutputs<'_> {
+    match last_rows {
+        Some((rows, rope)) if l + 1 == n_layers => LayerOutputs::Rows {
+            rows: rows.clone(),
+            rope: Some(rope),
+        },
+        _ => LayerOutputs::All,
+    }
+}
+
+/// The stream rows of the read positions `read` after a reduction that kept `kept`.
+fn read_rows(
+    read: Option<Range<usize>>,
+    kept: Option<&KeptTokens>,
+) -> Result<Option<Range<usize>>, ModelError> {
+    let (Some(read), Some(kept)) = (read.clone(), kept) else {
+        return Ok(read);
+    };
+    let first = kept.row_of(read.start);
+    match first.zip(kept.row_of(read.end - 1)) {
+        Some((a, b)) if b - a + 1 == read.len() => Ok(Some(a..b + 1)),
+        _ => Err(ModelError::Unsupported {
+            what: "token reduction".into(),
+            detail: format!("it dropped some of the positions {read:?} the model reads"),
+        }),
+    }
 }
 
 #[cfg(test)]

@@ -5,7 +5,9 @@
 
 use std::collections::HashMap;
 
+use ecovla_core::eap::EnergySet;
 use ecovla_core::eap::{BlockKind, DevicePattern, GroupStructure, PruningPattern};
+use ecovla_core::flops::{layer_flops, layer_flops_reading};
 use ecovla_core::model::{enumerate_blocks, prepare};
 use ecovla_core::tokens::{FastV, ReusePlan, TokenMethod, VisualTokens, VlaCache};
 use ecovla_kernels::Packing;
@@ -196,7 +198,7 @@ fn check_fastv(attention: Attention, layer: usize, ratio: f64) {
     let mut tokens = fastv(layer, ratio);
     let mut last = Tensor::default();
     f.llm
-        .forward(&dev, &mut x, LlmPass::Dense, &mut tokens, &mut last)
+        .forward(&dev, &mut x, LlmPass::Dense, &mut tokens, None, &mut last)
         .unwrap();
     let kept = tokens.kept().unwrap().clone();
 
@@ -271,8 +273,14 @@ fn check_fastv(attention: Attention, layer: usize, ratio: f64) {
         .sum::<u64>()
         + 2 * (SEQ * HIDDEN) as u64
         + 4 * (n * HIDDEN) as u64;
-    assert_eq!(f.llm.flops_tokens(SEQ, None, Some(&kept)), want_flops);
-    assert!(f.llm.flops_tokens(SEQ, None, Some(&kept)) < f.llm.flops(SEQ, None));
+    assert_eq!(
+        f.llm.flops_tokens(SEQ, None, Some(&kept), None, false),
+        want_flops
+    );
+    assert!(
+        f.llm.flops_tokens(SEQ, None, Some(&kept), None, false)
+            < f.llm.flops(SEQ, None, None, false)
+    );
 }
 
 #[test]
@@ -313,6 +321,7 @@ fn fastv_composes_with_a_sparse_channel_pattern() {
             &mut x,
             LlmPass::Sparse(&device_pattern),
             &mut tokens,
+            None,
             &mut last,
         )
         .unwrap();
@@ -343,8 +352,9 @@ fn fastv_composes_with_a_sparse_channel_pattern() {
         bits(&final_norm(&f, &short))
     );
     assert!(
-        f.llm.flops_tokens(SEQ, Some(&pattern), Some(&kept))
-            < f.llm.flops_tokens(SEQ, None, Some(&kept))
+        f.llm
+            .flops_tokens(SEQ, Some(&pattern), Some(&kept), None, false)
+            < f.llm.flops_tokens(SEQ, None, Some(&kept), None, false)
     );
 }
 
@@ -361,6 +371,7 @@ fn a_fastv_layer_outside_the_model_is_an_error_naming_the_key() {
             &mut x,
             LlmPass::Dense,
             &mut fastv(LAYERS, 0.5),
+            None,
             &mut last,
         )
         .unwrap_err();
@@ -398,7 +409,7 @@ fn output(
     let dev = f.device.clone();
     let (mut x, mut last) = (x0.clone(), Tensor::default());
     f.llm
-        .forward(&dev, &mut x, pass, tokens, &mut last)
+        .forward(&dev, &mut x, pass, tokens, None, &mut last)
         .unwrap();
     last.to_f32_vec().unwrap()
 }
@@ -474,7 +485,10 @@ fn check_unchanged_input_reuse(attention: Attention) {
         })
         .sum::<u64>()
         + 4 * ((SEQ - 6) * HIDDEN) as u64;
-    assert_eq!(f.llm.flops_tokens(SEQ, None, Some(&kept)), want_flops);
+    assert_eq!(
+        f.llm.flops_tokens(SEQ, None, Some(&kept), None, false),
+        want_flops
+    );
 }
 
 #[test]
@@ -568,5 +582,201 @@ fn vla_cache_from_a_dense_pass_serves_a_pass_with_pruned_heads() {
             bits(&rows_of(&want, &rows)),
             "{attention:?}: reusing the sparse pass's keys"
         );
+    }
+}
+
+fn output_reading(
+    f: &mut Fixture,
+    x0: &Tensor,
+    pass: LlmPass<'_>,
+    tokens: &mut TokenReduction,
+    read: Range<usize>,
+) -> Vec<f32> {
+    let dev = f.device.clone();
+    let (mut x, mut last) = (x0.clone(), Tensor::default());
+    f.llm
+        .forward(&dev, &mut x, pass, tokens, Some(read.clone()), &mut last)
+        .unwrap();
+    assert_eq!(last.view().shape(), (read.len(), HIDDEN));
+    last.to_f32_vec().unwrap()
+}
+
+/// The last `n` rows of a row-major `? × HIDDEN` buffer.
+fn last_rows(v: &[f32], n: usize) -> &[f32] {
+    &v[v.len() - n * HIDDEN..]
+}
+
+/// Read rows: the last layer computes only them, and they come out exactly as those rows
+/// of the whole pass — dense, sparse, after FastV's cut — while a pass collecting energies
+/// computes every row, so its energies are those of the whole pass.
+#[test]
+fn reading_some_rows_gives_exactly_those_rows_of_the_whole_pass() {
+    for attention in [Attention::Bidirectional, Attention::Causal] {
+        let mut f = fixture(attention);
+        let dev = f.device.clone();
+        let x0 = input(&dev);
+        let blocks = enumerate_blocks(&mut f.llm).unwrap();
+        let structures: Vec<GroupStructure> = blocks.iter().map(|b| b.structure).collect();
+        let mut pattern = PruningPattern::dense(&structures);
+        for (b, s) in structures.iter().enumerate() {
+            let kept: Vec<u32> = (0..s.groups() as u32).filter(|g| g % 3 != 2).collect();
+            pattern.set_kept(b, &kept);
+        }
+        let mut sparse = DevicePattern::dense(&dev, &structures);
+        sparse.update(&pattern);
+        let none = || TokenReduction::none();
+
+        let whole = output(&mut f, &x0, LlmPass::Dense, &mut none());
+        let whole_sparse = output(&mut f, &x0, LlmPass::Sparse(&sparse), &mut none());
+        for read in [11..14, 13..14, 0..1, 4..9, 0..SEQ] {
+            let rows = &whole[read.start * HIDDEN..read.end * HIDDEN];
+            let got = output_reading(&mut f, &x0, LlmPass::Dense, &mut none(), read.clone());
+            assert_eq!(bits(&got), bits(rows), "{attention:?} dense {read:?}");
+            let rows = &whole_sparse[read.start * HIDDEN..read.end * HIDDEN];
+            let pass = LlmPass::Sparse(&sparse);
+            let got = output_reading(&mut f, &x0, pass, &mut none(), read.clone());
+            assert_eq!(bits(&got), bits(rows), "{attention:?} sparse {read:?}");
+        }
+
+        // After FastV's cut the read positions (never visual) are the kept rows' last.
+        for layer in [1, 2, 3] {
+            let whole = output(&mut f, &x0, LlmPass::Dense, &mut fastv(layer, 0.5));
+            for read in [11..14, 13..14] {
+                let got = output_reading(
+                    &mut f,
+                    &x0,
+                    LlmPass::Dense,
+                    &mut fastv(layer, 0.5),
+                    read.clone(),
+                );
+                let want = last_rows(&whole, read.len());
+                assert_eq!(
+                    bits(&got),
+                    bits(want),
+                    "{attention:?} FastV K={layer} {read:?}"
+                );
+            }
+        }
+        let (mut x, mut last) = (x0.clone(), Tensor::default());
+        let e = f
+            .llm
+            .forward(
+                &dev,
+                &mut x,
+                LlmPass::Dense,
+                &mut fastv(2, 0.5),
+                Some(3..12),
+                &mut last,
+            )
+            .unwrap_err();
+        assert!(e.to_string().contains("dropped"), "{e}");
+        let e = f
+            .llm
+            .forward(
+                &dev,
+                &mut x,
+                LlmPass::Dense,
+                &mut none(),
+                Some(12..SEQ + 1),
+                &mut last,
+            )
+            .unwrap_err();
+        assert!(e.to_string().contains("rows read from the LLM"), "{e}");
+
+        // Collecting: every row of the last layer, the same energies as without reading.
+        let mut all_rows = EnergySet::new(&structures);
+        output(&mut f, &x0, LlmPass::Collect(&mut all_rows), &mut none());
+        let mut reading = EnergySet::new(&structures);
+        let got = output_reading(
+            &mut f,
+            &x0,
+            LlmPass::Collect(&mut reading),
+            &mut none(),
+            13..14,
+        );
+        assert_eq!(
+            bits(&got),
+            bits(last_rows(&whole, 1)),
+            "{attention:?} collecting"
+        );
+        for b in 0..structures.len() {
+            assert_eq!(bits(reading.block(b)), bits(all_rows.block(b)), "block {b}");
+        }
+    }
+}
+
+/// The FLOPs of a pass that reads `r` rows: the last layer's k, v and input norm over every
+/// token, the rest of it over the `r` rows, the final norm over them; a collecting pass
+/// runs the whole last layer.
+#[test]
+fn a_pass_reading_some_rows_counts_its_last_layer_over_them() {
+    let f = fixture(Attention::Causal);
+    let shape = f.llm.shape.layer_shape();
+    let (read, r) = (11..14, 3);
+    let layers = |last: u64| {
+        (0..LAYERS - 1)
+            .map(|_| layer_flops(&shape, SEQ, SEQ, HEADS, INTERMEDIATE))
+            .sum::<u64>()
+            + last
+    };
+    let reading = layer_flops_reading(&shape, SEQ, r, SEQ, HEADS, INTERMEDIATE);
+    let whole = layer_flops(&shape, SEQ, SEQ, HEADS, INTERMEDIATE);
+    assert!(reading < whole);
+    let norm = |rows: usize| 4 * (rows * HIDDEN) as u64;
+    assert_eq!(
+        f.llm.flops(SEQ, None, Some(read.clone()), false),
+        layers(reading) + norm(r)
+    );
+    assert_eq!(
+        f.llm.flops(SEQ, None, Some(read), true),
+        layers(whole) + norm(r)
+    );
+    assert_eq!(
+        f.llm.flops(SEQ, None, None, false),
+        layers(whole) + norm(SEQ)
+    );
+}
+
+/// A VLA-Cache pass that reads some rows computes its last layer over them and the text rows
+/// (the span that covers both): the read rows and every layer's attention maps come out
+/// exactly as without reading, and the FLOPs count that span.
+#[test]
+fn vla_cache_reading_some_rows_keeps_its_rows_and_maps() {
+    for attention in [Attention::Bidirectional, Attention::Causal] {
+        let mut f = fixture(attention);
+        let dev = f.device.clone();
+        let x0 = input(&dev);
+        let cuts: [(usize, &[usize]); 1] = [(2, &[3, 4, 8])];
+        let mut runs = Vec::new();
+        for read in [None, Some(13..14)] {
+            reuse_pass(&mut f, &x0, &mut vla_cache(plan(&[(2, &[])], 1, None)));
+            let mut tokens = vla_cache(plan(&cuts, 2, Some(1)));
+            let (mut x, mut last) = (x0.clone(), Tensor::default());
+            f.llm
+                .forward(&dev, &mut x, LlmPass::Dense, &mut tokens, read, &mut last)
+                .unwrap();
+            let maps = tokens.reuse_record().unwrap().1.to_vec();
+            runs.push((
+                last.to_f32_vec().unwrap(),
+                maps,
+                tokens.kept().unwrap().clone(),
+            ));
+        }
+        let (whole, whole_maps, kept) = &runs[0];
+        let (got, maps, _) = &runs[1];
+        assert_eq!(bits(got), bits(last_rows(whole, 1)), "{attention:?}");
+        assert_eq!(bits(maps), bits(whole_maps), "{attention:?} maps");
+
+        // FLOPs: the last layer over the text rows 11..14, which cover the read row.
+        assert_eq!(kept.last_layer_span(&(13..14)), 11..14);
+        let reading = f
+            .llm
+            .flops_tokens(SEQ, None, Some(kept), Some(13..14), false);
+        let every = f.llm.flops_tokens(SEQ, None, Some(kept), None, false);
+        let shape = f.llm.shape.layer_shape();
+        let n = kept.positions.len();
+        let last = |rows| layer_flops_reading(&shape, n, rows, SEQ, HEADS, INTERMEDIATE);
+        let norm = |rows: usize| 4 * (rows * HIDDEN) as u64;
+        assert_eq!(every - reading, last(n) - last(3) + norm(n) - norm(1));
     }
 }
