@@ -63,7 +63,21 @@ fn forward_on_the_fixture_matches_the_pytorch_reference() {
         "actions.normalized",
         "actions",
     ] {
-        let (g, w) = (got.get(name).unwrap(), want.get(name).unwrap());
+        let (g, mut w) = (got.get(name).unwrap(), want.get(name).unwrap());
+        let picked;
+        if name == "llm.hidden_last" {
+            // ecovla computes the last layer only at the rows the head reads, and names them.
+            let rows = got
+                .get("llm.hidden_last.rows")
+                .unwrap()
+                .to_i64_vec()
+                .unwrap();
+            let cols = w.shape()[1];
+            let v = w.to_f32_vec().unwrap();
+            let v = &v[rows[0] as usize * cols..rows[1] as usize * cols];
+            picked = ecovla_kernels::Tensor::from_f32(vec![v.len() / cols, cols], v).unwrap();
+            w = &picked;
+        }
         assert_eq!(g.shape(), w.shape(), "{name}");
         let scale = w
             .to_f32_vec()
