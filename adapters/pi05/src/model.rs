@@ -563,7 +563,7 @@ impl Pi05Backbone {
             if l + 1 == split {
                 ctx.received_from = probe_row.as_ref().map_or(&[], |r| &r[..]);
             }
-            let outputs = last_layer_outputs(l, n_layers, probe.is_some());
+            let outputs = last_layer_outputs(l, n_layers);
             layer.forward_reading(dev, &mut x, &ctx, &mut pass, &mut self.ws, outputs)?;
             layers.push((self.ws.attention.k.clone(), self.ws.attention.v.clone()));
         }
@@ -580,7 +580,7 @@ impl Pi05Backbone {
                 ctx.key_valid = Some(&kept_valid);
             }
             for (l, layer) in self.layers.iter().enumerate().skip(split) {
-                let outputs = last_layer_outputs(l, n_layers, false);
+                let outputs = last_layer_outputs(l, n_layers);
                 layer.forward_reading(dev, &mut short, &ctx, &mut pass, &mut self.ws, outputs)?;
                 layers.push((self.ws.attention.k.clone(), self.ws.attention.v.clone()));
             }
@@ -597,10 +597,10 @@ impl Pi05Backbone {
 }
 
 /// What layer `l` of `n_layers` must yield: the expert reads only the prefix's keys and
-/// values, so the last layer computes nothing else — unless it is FastV's probe layer
-/// (`probes`), whose attention row picks the kept tokens.
-fn last_layer_outputs(l: usize, n_layers: usize, probes: bool) -> LayerOutputs<'static> {
-    match l + 1 == n_layers && !probes {
+/// values, so the last layer computes nothing else. (FastV's probe layer is never the last:
+/// a probe at the last layer is refused before the pass.)
+fn last_layer_outputs(l: usize, n_layers: usize) -> LayerOutputs<'static> {
+    match l + 1 == n_layers {
         true => LayerOutputs::KeysValues,
         false => LayerOutputs::All,
     }

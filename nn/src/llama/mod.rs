@@ -372,16 +372,18 @@ impl Llama {
         };
         let split = probe.map_or(n_layers, |(l, _)| l + 1);
         let probe_row = probe.map(|(_, q)| [q]);
-        // The last layer computes only the read rows, unless it is FastV's probe layer.
+        // The last layer computes only the read rows (at RoPE positions `positions`).
         let (head_dim, theta) = (self.shape.head_dim, self.shape.rope_theta);
         let last_reads = |positions: &[i64], rows: Range<usize>| -> Result<_, ModelError> {
-            let rope = Rope::new(device, &positions[rows.clone()], head_dim, theta)
+            let rope = Rope::new(device, positions, head_dim, theta)
                 .map_err(ModelError::kernel("llm.rope"))?;
             Ok((rows, rope))
         };
-        let full: Vec<i64> = (0..s as i64).collect();
         let unreduced_read = match (&read, probe) {
-            (Some(r), None) => Some(last_reads(&full, r.clone())?),
+            (Some(r), None) => {
+                let positions: Vec<i64> = (r.start as i64..r.end as i64).collect();
+                Some(last_reads(&positions, r.clone())?)
+            }
             _ => None,
         };
         for (l, layer) in self.layers[..split].iter().enumerate() {
@@ -398,7 +400,7 @@ impl Llama {
             let positions: Vec<i64> = kept.positions.iter().map(|&p| p as i64).collect();
             let kept_rope = self.rope_table(device, &positions)?;
             let reduced_read = match read_rows(read.clone(), Some(kept))? {
-                Some(rows) if split < n_layers => Some(last_reads(&positions, rows)?),
+                Some(rows) if split < n_layers => Some(last_reads(&positions[rows.clone()], rows)?),
                 _ => None,
             };
             let ctx = AttentionContext::new(Some(&kept_rope), mask);
