@@ -43,6 +43,18 @@ pub(crate) unsafe fn kernel<const R: usize>(
     accumulate: bool,
 ) {
     let mut acc = [[_mm512_setzero_ps(); 2]; R];
+    // The C tile's rows are fetched while the depth loop runs, as in the AVX2 kernel
+    // (`avx2.rs` says why; not yet measured on an AVX-512 machine). A row of 32 floats
+    // spans two or three lines.
+    for i in 0..R {
+        // SAFETY: a prefetch is a hint and never faults; the row is valid memory anyway.
+        unsafe {
+            let row = c.add(i * ldc) as *const i8;
+            _mm_prefetch::<_MM_HINT_T0>(row);
+            _mm_prefetch::<_MM_HINT_T0>(row.add(64));
+            _mm_prefetch::<_MM_HINT_T0>(row.add(NR * 4 - 1));
+        }
+    }
     let mut a = a;
     let mut b = b;
     for _ in 0..kc {
