@@ -273,6 +273,7 @@ pub(crate) mod avx2 {
             out
         }};
     }
+    pub(crate) use each;
 
     /// `e^x` lane-wise; see the module docs for accuracy.
     #[inline]

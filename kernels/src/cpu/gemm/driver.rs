@@ -20,7 +20,7 @@
 use std::cell::RefCell;
 use std::ops::Range;
 
-use super::epilogue::{gated_row, GateActivation};
+use super::epilogue::{gated_tile, GateActivation, MAX_TILE_ROWS};
 use super::microkernel::MicroKernel;
 use super::pack::Lane;
 use crate::cpu::disjoint::DisjointOut;
@@ -369,18 +369,18 @@ fn run_part(
                             // full tile at (srow, jr·nr) is inside it.
                             unsafe { run(kcb, ap, bp, st.as_mut_ptr(), lds, pc > 0) };
                             if last_k {
-                                for i in 0..mrv {
+                                let mut outs: [&mut [f32]; MAX_TILE_ROWS] = Default::default();
+                                for (i, o) in outs.iter_mut().enumerate().take(mrv) {
                                     // SAFETY: row row0+i < m, columns col0..col0+ncv < ncols:
                                     // inside this part's region, which no other part writes.
-                                    let o = unsafe {
+                                    *o = unsafe {
                                         std::slice::from_raw_parts_mut(
                                             out.0.add((row0 + i) * ldo + col0),
                                             ncv,
                                         )
                                     };
-                                    let s = &st[i * lds..i * lds + nr];
-                                    gated_row(act, s, cpp, o, simd_epilogue);
                                 }
+                                gated_tile(act, st, lds, cpp, &mut outs[..mrv], simd_epilogue);
                             }
                             continue;
                         }

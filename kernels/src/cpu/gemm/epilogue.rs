@@ -27,82 +27,150 @@ impl GateActivation {
     }
 }
 
-/// One row of a finished gated tile: `out[j] = act(s[j]) · s[h + j]` for `j < out.len()`,
-/// where `s` holds `h` gate lanes followed by `h` up lanes (the packed panel layout).
-pub(crate) fn gated_row(act: GateActivation, s: &[f32], h: usize, out: &mut [f32], simd: bool) {
+/// The most rows [`gated_tile`] takes (a microkernel's `mr`).
+pub(crate) const MAX_TILE_ROWS: usize = 16;
+
+/// The rows of a finished gated tile: `outs[i][j] = act(s_i[j]) · s_i[h + j]` for every
+/// row `i < outs.len() ≤ MAX_TILE_ROWS` and `j < outs[i].len() ≤ h`, where row
+/// `s_i = s[i·lds..]` holds `h` gate lanes followed by `h` up lanes (the packed panel layout). The rows of a tile are
+/// independent, so the SIMD path runs up to six of them side by side: one row's chain
+/// (an exponential, then a division) is longer than the out-of-order window covers, and
+/// a tile's 8-lane rows one at a time left the FMA pipes idle (4.4 % of a π0.5-mini step
+/// in this epilogue before). Lane for lane the arithmetic does not depend on the grouping.
+pub(crate) fn gated_tile(
+    act: GateActivation,
+    s: &[f32],
+    lds: usize,
+    h: usize,
+    outs: &mut [&mut [f32]],
+    simd: bool,
+) {
+    assert!(outs.len() <= MAX_TILE_ROWS && outs.iter().all(|o| o.len() <= h));
+    assert!(outs.is_empty() || s.len() >= (outs.len() - 1) * lds + 2 * h);
     #[cfg(target_arch = "x86_64")]
     if simd && h.is_multiple_of(8) {
-        // SAFETY: the caller passes `simd` only when AVX2 and FMA are available.
-        unsafe { gated_row_avx2(act, s, h, out) };
+        let mut rows = outs.chunks_mut(6);
+        for (g, group) in rows.by_ref().enumerate() {
+            let s = &s[g * 6 * lds..];
+            // SAFETY: the caller passes `simd` only when AVX2 and FMA are available; the
+            // asserts above keep every row's loads inside `s` and stores inside its `out`.
+            unsafe {
+                match group.len() {
+                    6 => gated_rows_avx2::<6>(act, s, lds, h, group),
+                    n => {
+                        for (i, out) in group.iter_mut().enumerate().take(n) {
+                            gated_rows_avx2::<1>(act, &s[i * lds..], lds, h, &mut [out])
+                        }
+                    }
+                }
+            }
+        }
         return;
     }
     let _ = simd;
-    for (j, o) in out.iter_mut().enumerate() {
-        *o = act.apply(s[j]) * s[h + j];
+    for (i, out) in outs.iter_mut().enumerate() {
+        let s = &s[i * lds..];
+        for (j, o) in out.iter_mut().enumerate() {
+            *o = act.apply(s[j]) * s[h + j];
+        }
     }
 }
 
-/// [`gated_row`] 8 lanes at a time. Both activations are `g·σ(t)`: SiLU with `t = g`,
-/// GELU-tanh with `t = 2·√(2/π)·(g + 0.044715·g³)` (since `½(1 + tanh z) = σ(2z)`).
+/// [`gated_tile`] on `R` rows, 8 lanes at a time, each step issued for all `R` rows. Both
+/// activations are `g·σ(t)`: SiLU with `t = g`, GELU-tanh with
+/// `t = 2·√(2/π)·(g + 0.044715·g³)` (since `½(1 + tanh z) = σ(2z)`).
 ///
 /// # Safety
-/// AVX2 and FMA are available; `h % 8 == 0`, `s.len() ≥ 2h`, `out.len() ≤ h`.
+/// AVX2 and FMA are available; `h % 8 == 0`; `outs.len() == R`, every `outs[i].len() ≤ h`
+/// and `s.len() ≥ (R − 1)·lds + 2h`.
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx2,fma")]
-unsafe fn gated_row_avx2(act: GateActivation, s: &[f32], h: usize, out: &mut [f32]) {
+unsafe fn gated_rows_avx2<const R: usize>(
+    act: GateActivation,
+    s: &[f32],
+    lds: usize,
+    h: usize,
+    outs: &mut [&mut [f32]],
+) {
+    use crate::cpu::activation::avx2::each;
     use std::arch::x86_64::*;
-    assert!(s.len() >= 2 * h && out.len() <= h);
-    for c0 in (0..out.len()).step_by(8) {
-        // SAFETY: `c0 + 8 ≤ h` and `h + c0 + 8 ≤ 2h ≤ s.len()`: both loads are in `s`.
+    let cols = outs.iter().map(|o| o.len()).max().unwrap_or(0);
+    for c0 in (0..cols).step_by(8) {
+        // SAFETY: `c0 + 8 ≤ h` and row `i` starts at `i·lds`, so both loads of every row
+        // lie in `s` (caller contract).
         let (g, u) = unsafe {
             (
-                _mm256_loadu_ps(s.as_ptr().add(c0)),
-                _mm256_loadu_ps(s.as_ptr().add(h + c0)),
+                each!(R, |i| _mm256_loadu_ps(s.as_ptr().add(i * lds + c0))),
+                each!(R, |i| _mm256_loadu_ps(s.as_ptr().add(i * lds + h + c0))),
             )
         };
         let t = match act {
             GateActivation::Silu => g,
             GateActivation::GeluTanh => {
-                let g3 = _mm256_mul_ps(_mm256_mul_ps(g, g), g);
-                let inner = _mm256_fmadd_ps(_mm256_set1_ps(0.044_715), g3, g);
-                _mm256_mul_ps(_mm256_set1_ps(2.0 * 0.797_884_6), inner)
+                let g3 = each!(R, |i| _mm256_mul_ps(_mm256_mul_ps(g[i], g[i]), g[i]));
+                let inner = each!(R, |i| _mm256_fmadd_ps(
+                    _mm256_set1_ps(0.044_715),
+                    g3[i],
+                    g[i]
+                ));
+                each!(R, |i| _mm256_mul_ps(
+                    _mm256_set1_ps(2.0 * 0.797_884_6),
+                    inner[i]
+                ))
             }
         };
+        let e = exp_avx2(each!(R, |i| _mm256_sub_ps(_mm256_setzero_ps(), t[i])));
         let one = _mm256_set1_ps(1.0);
-        let e = exp_avx2(_mm256_sub_ps(_mm256_setzero_ps(), t));
-        let v = _mm256_div_ps(_mm256_mul_ps(g, u), _mm256_add_ps(one, e));
-        let n = (out.len() - c0).min(8);
-        if n == 8 {
-            // SAFETY: `c0 + 8 ≤ out.len()`.
-            unsafe { _mm256_storeu_ps(out.as_mut_ptr().add(c0), v) };
-        } else {
-            let mut tmp = [0.0f32; 8];
-            // SAFETY: `tmp` holds 8 floats.
-            unsafe { _mm256_storeu_ps(tmp.as_mut_ptr(), v) };
-            out[c0..].copy_from_slice(&tmp[..n]);
+        let v = each!(R, |i| _mm256_div_ps(
+            _mm256_mul_ps(g[i], u[i]),
+            _mm256_add_ps(one, e[i])
+        ));
+        for (out, v) in outs.iter_mut().zip(v) {
+            let n = out.len().saturating_sub(c0).min(8);
+            if n == 8 {
+                // SAFETY: `c0 + 8 ≤ out.len()`.
+                unsafe { _mm256_storeu_ps(out.as_mut_ptr().add(c0), v) };
+            } else if n > 0 {
+                let mut tmp = [0.0f32; 8];
+                // SAFETY: `tmp` holds 8 floats.
+                unsafe { _mm256_storeu_ps(tmp.as_mut_ptr(), v) };
+                out[c0..].copy_from_slice(&tmp[..n]);
+            }
         }
     }
 }
 
-/// `eˣ` for 8 lanes (Cephes-style: `2ⁿ · p(r)` with `x = n·ln2 + r`, `|r| ≤ ln2/2`, a
-/// degree-6 polynomial; ≈ 2 ulp). Inputs are clamped to [−88, 89]: below, the result is
-/// e⁻⁸⁸ instead of a denormal; above, `2ⁿ` (n = 128) is +∞, as eˣ is in f32.
+/// `eˣ` for `N` vectors of 8 lanes, each step issued for all `N` (Cephes-style: `2ⁿ · p(r)`
+/// with `x = n·ln2 + r`, `|r| ≤ ln2/2`, a degree-6 polynomial; ≈ 2 ulp). Inputs are
+/// clamped to [−88, 89]: below, the result is e⁻⁸⁸ instead of a denormal; above, `2ⁿ`
+/// (n = 128) is +∞, as eˣ is in f32.
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx2,fma")]
-fn exp_avx2(x: std::arch::x86_64::__m256) -> std::arch::x86_64::__m256 {
+fn exp_avx2<const N: usize>(x: [std::arch::x86_64::__m256; N]) -> [std::arch::x86_64::__m256; N] {
+    use crate::cpu::activation::avx2::each;
     use std::arch::x86_64::*;
-    let x = _mm256_min_ps(
-        _mm256_max_ps(x, _mm256_set1_ps(-88.0)),
+    let x = each!(N, |i| _mm256_min_ps(
+        _mm256_max_ps(x[i], _mm256_set1_ps(-88.0)),
         _mm256_set1_ps(89.0),
-    );
-    let n = _mm256_round_ps::<{ _MM_FROUND_TO_NEAREST_INT | _MM_FROUND_NO_EXC }>(_mm256_mul_ps(
-        x,
-        _mm256_set1_ps(std::f32::consts::LOG2_E),
     ));
+    let n = each!(N, |i| _mm256_round_ps::<
+        { _MM_FROUND_TO_NEAREST_INT | _MM_FROUND_NO_EXC },
+    >(_mm256_mul_ps(
+        x[i],
+        _mm256_set1_ps(std::f32::consts::LOG2_E),
+    )));
     // ln2 = 0.693359375 − 2.12194440e-4, split so that n·ln2_hi is exact.
-    let r = _mm256_fnmadd_ps(n, _mm256_set1_ps(0.693_359_4), x);
-    let r = _mm256_fnmadd_ps(n, _mm256_set1_ps(-2.121_944_4e-4), r);
-    let mut p = _mm256_set1_ps(1.987_569_1e-4);
+    let r = each!(N, |i| _mm256_fnmadd_ps(
+        n[i],
+        _mm256_set1_ps(0.693_359_4),
+        x[i]
+    ));
+    let r = each!(N, |i| _mm256_fnmadd_ps(
+        n[i],
+        _mm256_set1_ps(-2.121_944_4e-4),
+        r[i]
+    ));
+    let mut p = [_mm256_set1_ps(1.987_569_1e-4); N];
     for c in [
         1.398_199_9e-3,
         8.333_452e-3,
@@ -110,13 +178,17 @@ fn exp_avx2(x: std::arch::x86_64::__m256) -> std::arch::x86_64::__m256 {
         0.166_666_65,
         0.5,
     ] {
-        p = _mm256_fmadd_ps(p, r, _mm256_set1_ps(c));
+        p = each!(N, |i| _mm256_fmadd_ps(p[i], r[i], _mm256_set1_ps(c)));
     }
-    let r2 = _mm256_mul_ps(r, r);
-    let p = _mm256_add_ps(_mm256_fmadd_ps(p, r2, r), _mm256_set1_ps(1.0));
-    let pow2n = _mm256_slli_epi32::<23>(_mm256_add_epi32(
-        _mm256_cvtps_epi32(n),
-        _mm256_set1_epi32(127),
-    ));
-    _mm256_mul_ps(p, _mm256_castsi256_ps(pow2n))
+    let p = each!(N, |i| {
+        let r2 = _mm256_mul_ps(r[i], r[i]);
+        _mm256_add_ps(_mm256_fmadd_ps(p[i], r2, r[i]), _mm256_set1_ps(1.0))
+    });
+    each!(N, |i| {
+        let pow2n = _mm256_slli_epi32::<23>(_mm256_add_epi32(
+            _mm256_cvtps_epi32(n[i]),
+            _mm256_set1_epi32(127),
+        ));
+        _mm256_mul_ps(p[i], _mm256_castsi256_ps(pow2n))
+    })
 }

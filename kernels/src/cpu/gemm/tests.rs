@@ -591,28 +591,53 @@ fn gated_mlp_matches_reference_dense_and_sparse() {
 
 #[test]
 fn gated_epilogue_handles_extreme_gates() {
-    use super::epilogue::gated_row;
+    use super::epilogue::gated_tile;
     let gates = [
         -1e20, -100.0, -87.5, -30.0, -5.0, -0.3, 0.0, 1e-3, 0.7, 5.0, 30.0, 89.0, 100.0, 1e20,
         -2.5, 2.5,
     ];
     let h = gates.len();
-    let mut s: Vec<f32> = gates.to_vec();
-    s.extend(gates.iter().map(|g| 1.5 - g.signum()));
+    // A tile of up to 13 rows, `lds` apart: row `i` holds the gates rotated by `i`, then
+    // its up lanes.
+    let lds = 2 * h + 5;
+    let tile_rows = 13;
+    let mut s = vec![f32::NAN; tile_rows * lds];
+    for i in 0..tile_rows {
+        for j in 0..h {
+            let g = gates[(i + j) % h];
+            s[i * lds + j] = g;
+            s[i * lds + h + j] = 1.5 - g.signum() + 0.25 * i as f32;
+        }
+    }
     for act in [GateActivation::Silu, GateActivation::GeluTanh] {
         for simd in [false, Isa::detect() >= Isa::Avx2Fma] {
             for cols in [h, 13, 3] {
-                let mut out = vec![f32::NAN; cols];
-                gated_row(act, &s, h, &mut out, simd);
-                for j in 0..cols {
-                    let want = act_f64(act, s[j] as f64) * s[h + j] as f64;
-                    let err = (out[j] as f64 - want).abs();
-                    assert!(
-                        err <= 2e-6 * want.abs() + 1e-30,
-                        "{act:?} simd={simd} g={}: got {}, want {want}",
-                        s[j],
-                        out[j]
-                    );
+                for rows in [1, 3, 6, 7, 13] {
+                    let mut outs = vec![vec![f32::NAN; cols]; rows];
+                    let mut refs: Vec<&mut [f32]> =
+                        outs.iter_mut().map(|o| o.as_mut_slice()).collect();
+                    gated_tile(act, &s, lds, h, &mut refs, simd);
+                    for (i, out) in outs.iter().enumerate() {
+                        let si = &s[i * lds..];
+                        // The same row alone: rows run side by side give the same bits.
+                        let mut alone = vec![f32::NAN; cols];
+                        gated_tile(act, si, lds, h, &mut [&mut alone[..]], simd);
+                        assert_eq!(
+                            out.iter().map(|v| v.to_bits()).collect::<Vec<_>>(),
+                            alone.iter().map(|v| v.to_bits()).collect::<Vec<_>>(),
+                            "{act:?} simd={simd} rows={rows} row {i}"
+                        );
+                        for j in 0..cols {
+                            let want = act_f64(act, si[j] as f64) * si[h + j] as f64;
+                            let err = (out[j] as f64 - want).abs();
+                            assert!(
+                                err <= 2e-6 * want.abs() + 1e-30,
+                                "{act:?} simd={simd} row {i} g={}: got {}, want {want}",
+                                si[j],
+                                out[j]
+                            );
+                        }
+                    }
                 }
             }
         }
