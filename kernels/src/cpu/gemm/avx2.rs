@@ -50,7 +50,8 @@ pub(crate) unsafe fn kernel<const R: usize>(
     // memory once the output outgrows L2) are fetched while the depth loop runs: loaded only
     // after it, they stalled the core at every tile. On Zen 2 at 2 threads this sped the
     // gated MLP 11–18 % (its partial-sum scratch is twice the output) and a 4096 × 4096
-    // GEMM 14 % at M = 605; outputs that stay in L2 did not move.
+    // GEMM 14 % at M = 605, timed in alternating processes; outputs that stay in L2 did not
+    // move (docs/performance.md, 2026-12-24 afternoon).
     for i in 0..R {
         // SAFETY: a prefetch is a hint and never faults; the row is valid memory anyway.
         unsafe {
