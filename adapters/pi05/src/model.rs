@@ -600,9 +600,10 @@ impl Pi05Backbone {
 /// values, so the last layer computes nothing else. (FastV's probe layer is never the last:
 /// a probe at the last layer is refused before the pass.)
 fn last_layer_outputs(l: usize, n_layers: usize) -> LayerOutputs<'static> {
-    match l + 1 == n_layers {
-        true => LayerOutputs::KeysValues,
-        false => LayerOutputs::All,
+    if l + 1 == n_layers {
+        LayerOutputs::KeysValues
+    } else {
+        LayerOutputs::All
     }
 }
 

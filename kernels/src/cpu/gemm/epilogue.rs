@@ -30,11 +30,15 @@ impl GateActivation {
 /// The most rows [`gated_tile`] takes (a microkernel's `mr`).
 pub(crate) const MAX_TILE_ROWS: usize = 16;
 
+/// Rows the SIMD epilogue runs side by side (an AVX2 tile's `mr`).
+#[cfg(target_arch = "x86_64")]
+const SIDE_BY_SIDE: usize = 6;
+
 /// The rows of a finished gated tile: `outs[i][j] = act(s_i[j]) · s_i[h + j]` for every
 /// row `i < outs.len() ≤ MAX_TILE_ROWS` and `j < outs[i].len() ≤ h`, where row
 /// `s_i = s[i·lds..]` holds `h` gate lanes followed by `h` up lanes (the packed panel
 /// layout). The rows of a tile are independent, so the SIMD path runs up to six of them
-/// side by side: one row's chain (an exponential, then a division) is longer than the
+/// side by side (`SIDE_BY_SIDE`): one row's chain (an exponential, then a division) is longer than the
 /// out-of-order window covers, and a tile's 8-lane rows one at a time left the FMA pipes
 /// idle (4.4 % of a π0.5-mini step sat in this epilogue). Lane for lane the arithmetic
 /// does not depend on the grouping.
@@ -50,13 +54,13 @@ pub(crate) fn gated_tile(
     assert!(outs.is_empty() || s.len() >= (outs.len() - 1) * lds + 2 * h);
     #[cfg(target_arch = "x86_64")]
     if simd && h.is_multiple_of(8) {
-        for (g, group) in outs.chunks_mut(6).enumerate() {
-            let s = &s[g * 6 * lds..];
+        for (g, group) in outs.chunks_mut(SIDE_BY_SIDE).enumerate() {
+            let s = &s[g * SIDE_BY_SIDE * lds..];
             // SAFETY: the caller passes `simd` only when AVX2 and FMA are available; the
             // asserts above keep every row's loads inside `s` and stores inside its `out`.
             unsafe {
                 match group.len() {
-                    6 => gated_rows_avx2::<6>(act, s, lds, h, group),
+                    SIDE_BY_SIDE => gated_rows_avx2::<SIDE_BY_SIDE>(act, s, lds, h, group),
                     _ => {
                         for (i, out) in group.iter_mut().enumerate() {
                             gated_rows_avx2::<1>(act, &s[i * lds..], lds, h, &mut [out])
