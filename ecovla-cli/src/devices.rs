@@ -6,6 +6,7 @@ use std::path::PathBuf;
 
 use ecovla_kernels::cpu::{Cpu, CpuInfo};
 use ecovla_kernels::wgpu::{adapters, AdapterEntry};
+use ecovla_kernels::Compute;
 use serde::Serialize;
 
 #[derive(clap::Args, Debug)]
@@ -19,14 +20,15 @@ pub struct DevicesArgs {
     pub json: Option<PathBuf>,
 }
 
-/// The CPU as the kernels see it: [`CpuInfo`], and the instruction set and worker threads
-/// the kernels run with.
+/// The CPU as the kernels see it: [`CpuInfo`], the instruction set and worker threads the
+/// kernels run with, and the `[model] compute` precisions this CPU can run.
 #[derive(Serialize, Debug, Clone)]
 pub struct CpuEntry {
     #[serde(flatten)]
     info: CpuInfo,
     isa: String,
     threads: usize,
+    compute: Vec<&'static str>,
 }
 
 impl CpuEntry {
@@ -35,6 +37,10 @@ impl CpuEntry {
             info: info.clone(),
             isa: cpu.isa().to_string(),
             threads: cpu.threads(),
+            compute: Compute::available()
+                .into_iter()
+                .map(Compute::name)
+                .collect(),
         }
     }
 }
@@ -54,6 +60,15 @@ pub fn run(args: &DevicesArgs) -> anyhow::Result<()> {
         "     kernels run {} on {} thread(s)",
         cpu.isa(),
         cpu.threads()
+    );
+    let missing = Compute::Bf16.missing_features();
+    println!(
+        "     [model] compute: f32{}",
+        if missing.is_empty() {
+            ", bf16 (AVX-512-BF16 vdpbf16ps)".to_string()
+        } else {
+            format!("; not bf16 (no {})", missing.join(", "))
+        }
     );
     let gpus = adapters();
     if gpus.is_empty() {
@@ -94,6 +109,25 @@ mod tests {
         assert_eq!(cpu["threads"], 2);
         assert_eq!(cpu["isa"], ecovla_kernels::Isa::detect().name());
         assert!(cpu["features"].is_array());
+        let compute: Vec<&str> = cpu["compute"]
+            .as_array()
+            .unwrap()
+            .iter()
+            .map(|c| c.as_str().unwrap())
+            .collect();
+        let bf16 = cpu["features"]
+            .as_array()
+            .unwrap()
+            .iter()
+            .any(|f| f == "avx512bf16");
+        assert_eq!(
+            compute,
+            if bf16 {
+                vec!["f32", "bf16"]
+            } else {
+                vec!["f32"]
+            }
+        );
         // Every adapter wgpu sees, each with the fields the kernels depend on.
         let gpus = v["gpus"].as_array().unwrap();
         assert_eq!(gpus.len(), adapters().len());

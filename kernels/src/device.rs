@@ -104,8 +104,12 @@ impl Device {
     pub fn describe(&self) -> String {
         match &self.backend {
             Backend::Cpu(c) => format!(
-                "cpu ({}, {} thread{})",
+                "cpu ({}{}, {} thread{})",
                 c.cpu.isa(),
+                match c.cpu.compute() {
+                    crate::Compute::F32 => "",
+                    crate::Compute::Bf16 => ", bf16 compute",
+                },
                 c.cpu.threads(),
                 if c.cpu.threads() == 1 { "" } else { "s" }
             ),
@@ -188,7 +192,8 @@ impl Device {
             Backend::Cpu(c) if parts.len() > 1 && c.cpu.threads() > 1 => {
                 let single = c.single.get_or_init(|| {
                     let cpu = Cpu::with_isa(c.cpu.isa(), Some(1))
-                        .expect("the ISA of a running context is supported");
+                        .and_then(|cpu| cpu.with_compute(c.cpu.compute()))
+                        .expect("the ISA and compute of a running context are supported");
                     Device::from_cpu(cpu)
                 });
                 use rayon::prelude::*;

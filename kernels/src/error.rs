@@ -61,6 +61,9 @@ pub enum KernelError {
     /// A forced instruction set is not available on this machine.
     #[error("instruction set {0} is not supported on this CPU")]
     UnsupportedIsa(Isa),
+    /// A compute precision this CPU or device cannot run (see [`Compute`]).
+    #[error("compute = \"{compute}\" {reason}; compute = \"f32\" runs everywhere")]
+    UnsupportedCompute { compute: Compute, reason: String },
     /// A view or tensor an op cannot use as that operand (not f32, read-only, elsewhere).
     #[error("{op}: operand `{operand}`: {detail}")]
     Operand {
@@ -89,7 +92,7 @@ pub enum KernelError {
     Tensor(#[from] TensorError),
 }
 
-use crate::Isa;
+use crate::{Compute, Isa};
 
 /// Checks that `found == expected` for the named operand.
 pub(crate) fn check_len(

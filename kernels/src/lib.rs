@@ -18,6 +18,7 @@
 //!
 //! Shape, dtype and device mismatches are returned as [`KernelError`], never a panic.
 
+mod compute;
 pub mod cpu;
 pub mod device;
 mod dtype;
@@ -30,6 +31,7 @@ pub mod tensor;
 mod weight;
 pub mod wgpu;
 
+pub use compute::Compute;
 pub use device::Device;
 pub use dtype::{DType, FloatDType};
 pub use error::{KernelError, TensorError};

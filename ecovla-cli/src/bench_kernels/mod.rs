@@ -131,8 +131,23 @@ pub enum BenchDevice {
 }
 
 /// What the cases run on: the CPU kernels directly, or the device ops of a GPU.
+/// The CPU contexts of a run, on one thread pool: f32 compute, and bf16 compute where the
+/// CPU has it.
+struct CpuContexts {
+    f32: Cpu,
+    bf16: Option<Cpu>,
+}
+
+impl CpuContexts {
+    fn new(threads: Option<usize>) -> Self {
+        let f32 = Cpu::new(threads);
+        let bf16 = f32.with_compute(ecovla_kernels::Compute::Bf16).ok();
+        Self { f32, bf16 }
+    }
+}
+
 enum Target<'a> {
-    Cpu(&'a Cpu),
+    Cpu(&'a CpuContexts),
     Gpu(ecovla_kernels::Device),
 }
 
@@ -152,6 +167,8 @@ struct Case {
     k: usize,
     n: usize,
     weight_dtype: &'static str,
+    /// The precision the kernel multiplies in: `f32`, or `bf16` (`[model] compute`).
+    compute: &'static str,
     sparsity: &'static str,
     ratio: f64,
     /// Size of the kept dimension (`n` for rows, `k` for cols).
@@ -168,19 +185,29 @@ struct Case {
 impl Case {
     /// A dense f32 GEMM in the nn.Linear layout: what numpy's `X @ W.T` computes.
     fn has_numpy_twin(&self) -> bool {
-        (self.op, self.layout, self.sparsity, self.weight_dtype)
-            == ("gemm", "row_major", "none", "f32")
+        (
+            self.op,
+            self.layout,
+            self.sparsity,
+            self.weight_dtype,
+            self.compute,
+        ) == ("gemm", "row_major", "none", "f32", "f32")
     }
 
     fn name(&self) -> String {
         format!(
-            "{} {} m{} k{} n{} {} {}{}",
+            "{} {} m{} k{} n{} {}{} {}{}",
             self.op,
             self.layout,
             self.m,
             self.k,
             self.n,
             self.weight_dtype,
+            if self.compute == "f32" {
+                ""
+            } else {
+                " bf16-compute"
+            },
             self.sparsity,
             if self.ratio > 0.0 {
                 format!(" r{}", self.ratio)
@@ -362,7 +389,9 @@ struct Plan {
     block: usize,
 }
 
-fn plan(args: &BenchKernelsArgs, sh: &Shapes) -> Vec<Plan> {
+/// The cases of a run; `bf16_compute`: also the bf16-weight GEMMs and gated MLPs
+/// multiplying in bf16 (where the CPU has AVX-512-BF16), beside their f32-compute twins.
+fn plan(args: &BenchKernelsArgs, sh: &Shapes, bf16_compute: bool) -> Vec<Plan> {
     let mut out = Vec::new();
     let mut push = |block: usize, case: Case| {
         if args
@@ -380,6 +409,7 @@ fn plan(args: &BenchKernelsArgs, sh: &Shapes) -> Vec<Plan> {
         k,
         n,
         weight_dtype: dtype_name(dtype),
+        compute: "f32",
         sparsity,
         ratio,
         kept,
@@ -404,6 +434,39 @@ fn plan(args: &BenchKernelsArgs, sh: &Shapes) -> Vec<Plan> {
                     push(bi, base("gemm", "transposed", k, n, dtype, "cols", r, kept));
                 }
             }
+            if bf16_compute {
+                let bf16 = |case: Case| Case {
+                    compute: "bf16",
+                    ..case
+                };
+                let dtype = DType::BF16;
+                push(
+                    bi,
+                    bf16(base("gemm", "row_major", k, n, dtype, "none", 0.0, n)),
+                );
+                for r in RATIOS {
+                    let kept = kept_indices(n, r, 0).len();
+                    push(
+                        bi,
+                        bf16(base("gemm", "row_major", k, n, dtype, "rows", r, kept)),
+                    );
+                }
+                push(
+                    bi,
+                    bf16(base("gemm", "packed", k, n, dtype, "none", 0.0, n)),
+                );
+                push(
+                    bi,
+                    bf16(base("gemm", "transposed", k, n, dtype, "none", 0.0, k)),
+                );
+                for r in RATIOS {
+                    let kept = kept_indices(k, r, 0).len();
+                    push(
+                        bi,
+                        bf16(base("gemm", "transposed", k, n, dtype, "cols", r, kept)),
+                    );
+                }
+            }
         }
         for dtype in DTYPES {
             push(
@@ -415,6 +478,21 @@ fn plan(args: &BenchKernelsArgs, sh: &Shapes) -> Vec<Plan> {
                 push(
                     bi,
                     base("gated_mlp", "row_major", h, i, dtype, "rows", r, kept),
+                );
+            }
+        }
+        if bf16_compute {
+            let bf16 = |case: Case| Case {
+                compute: "bf16",
+                ..case
+            };
+            let (op, dtype) = ("gated_mlp", DType::BF16);
+            push(bi, bf16(base(op, "row_major", h, i, dtype, "none", 0.0, i)));
+            for r in RATIOS {
+                let kept = kept_indices(i, r, 0).len();
+                push(
+                    bi,
+                    bf16(base(op, "row_major", h, i, dtype, "rows", r, kept)),
                 );
             }
         }
@@ -473,11 +551,18 @@ impl WeightCache {
 
 /// Builds the buffers of one case and returns a closure that runs it once.
 fn prepare<'a>(
-    cpu: &'a Cpu,
+    cpus: &'a CpuContexts,
     case: &Case,
     sh: &Shapes,
     cache: &mut WeightCache,
 ) -> Result<Runner<'a>> {
+    let cpu = match case.compute {
+        "bf16" => cpus
+            .bf16
+            .as_ref()
+            .context("a bf16-compute case on a CPU without AVX-512-BF16")?,
+        _ => &cpus.f32,
+    };
     let (m, k, n) = (case.m, case.k, case.n);
     let dtype = if case.weight_dtype == "bf16" {
         DType::BF16
@@ -578,7 +663,7 @@ fn run_group(target: &Target<'_>, cases: &mut [Case], sh: &Shapes, runs: usize) 
     let mut runners = Vec::with_capacity(cases.len());
     for c in cases.iter() {
         let r = match target {
-            Target::Cpu(cpu) => prepare(cpu, c, sh, &mut cache),
+            Target::Cpu(cpus) => prepare(cpus, c, sh, &mut cache),
             Target::Gpu(device) => gpu::prepare(device, c, sh),
         }
         .with_context(|| format!("case {}", c.name()))?;
@@ -602,7 +687,7 @@ fn run_group(target: &Target<'_>, cases: &mut [Case], sh: &Shapes, runs: usize) 
     // On a pool worker, as the engine runs its stages (`Device::install`): a kernel called
     // from outside the pool would also time handing its work over and waking up again.
     let mut times = match target {
-        Target::Cpu(cpu) => cpu.pool().install(time_all)?,
+        Target::Cpu(cpus) => cpus.f32.pool().install(time_all)?,
         Target::Gpu(_) => time_all()?,
     };
     for (case, t) in cases.iter_mut().zip(&mut times) {
@@ -632,7 +717,9 @@ fn run_group(target: &Target<'_>, cases: &mut [Case], sh: &Shapes, runs: usize) 
 /// the ratio of medians and, after `/`, of minima (the less load-sensitive estimate on a
 /// shared machine), next to the target.
 fn relative(c: &Case, done: &[Case]) -> String {
-    let same = |o: &&Case| o.op == c.op && o.layout == c.layout && o.k == c.k && o.n == c.n;
+    let same = |o: &&Case| {
+        o.op == c.op && o.layout == c.layout && o.k == c.k && o.n == c.n && o.compute == c.compute
+    };
     if let Some(np) = &c.numpy {
         return format!(
             "{:.3}× numpy ({:.1} GFLOPS, ≥1.000)",
@@ -647,26 +734,43 @@ fn relative(c: &Case, done: &[Case]) -> String {
                 && (o.k, o.n) == (c.k, c.n)
                 && o.sparsity == "none"
                 && o.weight_dtype == c.weight_dtype
+                && o.compute == c.compute
         });
-        (b, "per-call packing", 1.0)
+        (b, "per-call packing", Some(1.0))
     } else if c.sparsity != "none" {
         let b = done
             .iter()
             .filter(same)
             .find(|o| o.sparsity == "none" && o.weight_dtype == c.weight_dtype);
-        (b, "dense", 1.08 * (1.0 - c.ratio))
+        (b, "dense", Some(1.08 * (1.0 - c.ratio)))
+    } else if c.compute == "bf16" {
+        // Its twin multiplying in f32 on the same bf16 weights; no target is set (the
+        // instruction's own bound is 0.5: twice the multiply-adds of an f32 FMA).
+        let b = done.iter().find(|o| {
+            (
+                o.op,
+                o.layout,
+                o.k,
+                o.n,
+                o.sparsity,
+                o.weight_dtype,
+                o.compute,
+            ) == (c.op, c.layout, c.k, c.n, "none", c.weight_dtype, "f32")
+        });
+        (b, "f32 compute", None)
     } else if c.weight_dtype == "bf16" {
         let b = done
             .iter()
             .filter(same)
             .find(|o| o.sparsity == "none" && o.weight_dtype == "f32");
-        (b, "f32", 1.15)
+        (b, "f32", Some(1.15))
     } else {
-        (None, "", 0.0)
+        (None, "", None)
     };
+    let target = target.map_or(String::new(), |t: f64| format!(" (≤{t:.3})"));
     match base {
         Some(b) => format!(
-            "{:.3}/{:.3}× {what} (≤{target:.3})",
+            "{:.3}/{:.3}× {what}{target}",
             c.median_s / b.median_s,
             c.min_s / b.min_s
         ),
@@ -676,13 +780,14 @@ fn relative(c: &Case, done: &[Case]) -> String {
 
 fn row(c: &Case, rel: &str) -> String {
     format!(
-        "{:<9} {:<10} {:>4} {:>6} {:>6} {:<5} {:<5} {:>4} {:>10.2} {:>8.1}  {}",
+        "{:<9} {:<10} {:>4} {:>6} {:>6} {:<5} {:<4} {:<5} {:>4} {:>10.2} {:>8.1}  {}",
         c.op,
         c.layout,
         c.m,
         c.k,
         c.n,
         c.weight_dtype,
+        c.compute,
         c.sparsity,
         c.ratio,
         c.median_s * 1e3,
@@ -692,12 +797,14 @@ fn row(c: &Case, rel: &str) -> String {
 }
 
 pub fn run(args: &BenchKernelsArgs) -> Result<()> {
-    let cpu = Cpu::new(args.threads);
+    let cpus = CpuContexts::new(args.threads);
+    let cpu = &cpus.f32;
     let sh = shapes_for(args);
-    let mut plans = plan(args, &sh);
+    let bf16_compute = args.device == BenchDevice::Cpu && cpus.bf16.is_some();
+    let mut plans = plan(args, &sh, bf16_compute);
     let info = ecovla_kernels::cpu::CpuInfo::detect();
     let target = match args.device {
-        BenchDevice::Cpu => Target::Cpu(&cpu),
+        BenchDevice::Cpu => Target::Cpu(&cpus),
         BenchDevice::Wgpu => {
             let device = ecovla_kernels::Device::wgpu(&ecovla_kernels::wgpu::AdapterRequest {
                 name_contains: args.adapter.clone(),
@@ -722,8 +829,8 @@ pub fn run(args: &BenchKernelsArgs) -> Result<()> {
         info.summary()
     );
     let header = format!(
-        "{:<9} {:<10} {:>4} {:>6} {:>6} {:<5} {:<5} {:>4} {:>10} {:>8}  relative: median/min",
-        "op", "layout", "m", "k", "n", "dtype", "kept", "r", "median ms", "GFLOPS"
+        "{:<9} {:<10} {:>4} {:>6} {:>6} {:<5} {:<4} {:<5} {:>4} {:>10} {:>8}  relative: median/min",
+        "op", "layout", "m", "k", "n", "dtype", "mul", "kept", "r", "median ms", "GFLOPS"
     );
     let bar = std::io::stdout().is_terminal().then(|| {
         let pb = indicatif::ProgressBar::new(plans.len() as u64);
@@ -791,7 +898,7 @@ pub fn run(args: &BenchKernelsArgs) -> Result<()> {
         },
         threads: cpu.threads(),
         isa: cpu.isa().to_string(),
-        cpu: crate::devices::CpuEntry::new(&info, &cpu),
+        cpu: crate::devices::CpuEntry::new(&info, cpu),
         cases: done,
     };
     if let Some(path) = &args.json {
@@ -844,8 +951,16 @@ mod tests {
         assert_eq!(v["cpu"]["isa"], v["isa"]);
         let cases = v["cases"].as_array().unwrap();
         // 3 GEMM shapes × 2 dtypes × (3 dense + 4 sparse) + 2 dtypes × 3 gated cases
-        // + 2 attention shapes × 3 cases.
-        assert_eq!(cases.len(), 3 * 2 * 7 + 2 * 3 + 2 * 3);
+        // + 2 attention shapes × 3 cases; where the CPU computes in bf16, the bf16-weight
+        // GEMMs (7 per shape) and gated MLP (3) once more multiplying in bf16.
+        let bf16 = ecovla_kernels::Compute::Bf16.is_supported();
+        let twins = if bf16 { 3 * 7 + 3 } else { 0 };
+        assert_eq!(cases.len(), 3 * 2 * 7 + 2 * 3 + 2 * 3 + twins);
+        let bf16_compute = cases.iter().filter(|c| c["compute"] == "bf16").count();
+        assert_eq!(bf16_compute, twins);
+        assert!(cases
+            .iter()
+            .all(|c| c["compute"] == "f32" || c["weight_dtype"] == "bf16"));
         for c in cases {
             for key in ["m", "k", "n", "ratio", "median_s", "gflops", "runs"] {
                 assert!(c[key].is_number(), "{key} in {c}");
@@ -919,11 +1034,40 @@ mod tests {
             .all(|c| c["layout"] != "packed" && c["median_s"].as_f64().unwrap() > 0.0));
     }
 
+    /// Each bf16-compute case is compared with its f32-compute twin on the same bf16
+    /// weights, its sparse cases with its own dense case.
+    #[test]
+    fn bf16_compute_cases_compare_with_their_twins() {
+        let w = Wrap::parse_from(["x", "--quick"]);
+        let p = plan(&w.args, &shapes(true), true);
+        let timed = |c: &Case, s: f64| Case {
+            median_s: s,
+            min_s: s,
+            ..c.clone()
+        };
+        let done: Vec<Case> = p
+            .iter()
+            .map(|p| timed(&p.case, if p.case.compute == "bf16" { 1.0 } else { 2.0 }))
+            .collect();
+        let twins: Vec<&Case> = done.iter().filter(|c| c.compute == "bf16").collect();
+        assert_eq!(twins.len(), 3 * 7 + 3);
+        for c in twins {
+            let rel = relative(c, &done);
+            let want = match (c.layout, c.sparsity) {
+                ("packed", _) => "1.000/1.000× per-call packing (≤1.000)",
+                (_, "none") => "0.500/0.500× f32 compute",
+                _ => "1.000/1.000× dense",
+            };
+            assert!(rel.starts_with(want), "{}: {rel}", c.name());
+            assert!(c.name().contains("bf16-compute"), "{}", c.name());
+        }
+    }
+
     #[test]
     fn filter_selects_cases() {
         let w = Wrap::parse_from(["x", "--quick", "--filter", "gated_mlp"]);
         assert_eq!(w.args.m, None);
-        let p = plan(&w.args, &shapes(true));
+        let p = plan(&w.args, &shapes(true), false);
         assert_eq!(p.len(), 6);
         assert!(p.iter().all(|p| p.case.op == "gated_mlp"));
     }
@@ -969,7 +1113,7 @@ mod tests {
             "x", "--block", "24x40", "--block", "16×8", "--filter", "gemm",
         ]);
         assert_eq!(w.args.blocks, [(24, 40), (16, 8)]);
-        let mut kn: Vec<(usize, usize)> = plan(&w.args, &shapes_for(&w.args))
+        let mut kn: Vec<(usize, usize)> = plan(&w.args, &shapes_for(&w.args), false)
             .iter()
             .map(|p| (p.case.k, p.case.n))
             .collect();
@@ -1007,7 +1151,7 @@ mod tests {
             got,
             [("4:4x32", 257, 257, 4, 4, 32), ("8:1x16", 17, 40, 8, 1, 16)]
         );
-        let plans = plan(&w.args, &sh);
+        let plans = plan(&w.args, &sh, false);
         assert_eq!(plans.len(), 2 * 3, "dense and two head ratios per shape");
         assert!(plans
             .iter()

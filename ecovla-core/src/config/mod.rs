@@ -47,6 +47,11 @@ pub struct ModelConfig {
     pub unnorm_key: Option<String>,
     #[serde(default)]
     pub device: DeviceKind,
+    /// The precision the CPU's GEMMs and gated MLPs multiply in (attention, norms and
+    /// activations stay f32): `f32`, or `bf16` where the CPU has AVX-512-BF16 (an error
+    /// elsewhere, and with `device = "wgpu"`).
+    #[serde(default, skip_serializing_if = "ComputeKind::is_default")]
+    pub compute: ComputeKind,
     /// `[model.wgpu]`: which GPU `device = "wgpu"` opens (ignored on the CPU).
     #[serde(default, skip_serializing_if = "WgpuConfig::is_default")]
     pub wgpu: WgpuConfig,
@@ -202,6 +207,29 @@ pub enum DeviceKind {
     Wgpu,
 }
 
+/// `[model] compute`: see [`ecovla_kernels::Compute`].
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Deserialize, Serialize)]
+#[serde(rename_all = "lowercase")]
+pub enum ComputeKind {
+    #[default]
+    F32,
+    /// bf16 operands, f32 accumulation (`vdpbf16ps`).
+    Bf16,
+}
+
+impl ComputeKind {
+    fn is_default(&self) -> bool {
+        *self == ComputeKind::default()
+    }
+
+    pub fn kernels(self) -> ecovla_kernels::Compute {
+        match self {
+            ComputeKind::F32 => ecovla_kernels::Compute::F32,
+            ComputeKind::Bf16 => ecovla_kernels::Compute::Bf16,
+        }
+    }
+}
+
 /// `[model.wgpu]`: which adapter `device = "wgpu"` opens. (`[model] adapter` already names
 /// the model's architecture adapter, hence the table.)
 #[derive(Debug, Clone, PartialEq, Eq, Default, Deserialize, Serialize)]
@@ -233,13 +261,29 @@ pub enum GpuPower {
 }
 
 impl ModelConfig {
-    /// Opens the device `[model]` asks for: the CPU with `threads` workers, or the GPU
-    /// `[model.wgpu]` selects (an error that lists the adapters found when none matches).
+    /// Opens the device `[model]` asks for: the CPU with `threads` workers computing in
+    /// `compute`, or the GPU `[model.wgpu]` selects (an error that lists the adapters found
+    /// when none matches). A compute the device cannot run is an error naming what is
+    /// missing.
     pub fn open_device(&self) -> Result<ecovla_kernels::Device, ecovla_kernels::KernelError> {
+        use ecovla_kernels::KernelError;
+        let compute = self.compute.kernels();
         match self.device {
-            DeviceKind::Cpu => Ok(ecovla_kernels::Device::cpu(
-                (self.threads > 0).then_some(self.threads),
-            )),
+            DeviceKind::Cpu => {
+                let cpu = ecovla_kernels::cpu::Cpu::new((self.threads > 0).then_some(self.threads));
+                let cpu = match compute {
+                    ecovla_kernels::Compute::F32 => cpu,
+                    _ => cpu.with_compute(compute)?,
+                };
+                Ok(ecovla_kernels::Device::from_cpu(cpu))
+            }
+            DeviceKind::Wgpu if compute != ecovla_kernels::Compute::F32 => {
+                Err(KernelError::UnsupportedCompute {
+                    compute,
+                    reason: "is a CPU setting (AVX-512-BF16); the wgpu kernels multiply in f32"
+                        .into(),
+                })
+            }
             DeviceKind::Wgpu => {
                 use ecovla_kernels::wgpu::{AdapterRequest, PowerPreference};
                 ecovla_kernels::Device::wgpu(&AdapterRequest {

@@ -391,3 +391,33 @@ fn a_gpu_that_matches_nothing_is_an_error_that_lists_what_was_found() {
         "{msg}"
     );
 }
+
+#[test]
+fn model_compute_parses_and_opens_only_where_it_runs() {
+    let c = parse("[model]\nadapter = \"x\"\n").unwrap();
+    assert_eq!(c.model.compute, ComputeKind::F32);
+    assert!(!c.model.open_device().unwrap().describe().contains("bf16"));
+    let c = parse("[model]\nadapter = \"x\"\ncompute = \"bf16\"\nthreads = 1\n").unwrap();
+    assert_eq!(c.model.compute, ComputeKind::Bf16);
+    match c.model.open_device() {
+        Ok(device) => {
+            assert!(ecovla_kernels::Compute::Bf16.is_supported());
+            assert!(device.describe().contains("bf16 compute"), "{device:?}");
+        }
+        Err(e) => {
+            assert!(!ecovla_kernels::Compute::Bf16.is_supported());
+            let msg = e.to_string();
+            assert!(msg.contains("bf16") && msg.contains("avx512bf16"), "{msg}");
+        }
+    }
+    let c = parse("[model]\nadapter = \"x\"\ndevice = \"wgpu\"\ncompute = \"bf16\"\n").unwrap();
+    let msg = c.model.open_device().unwrap_err().to_string();
+    assert!(msg.contains("wgpu") && msg.contains("f32"), "{msg}");
+
+    let (line, msg) = invalid("[model]\nadapter = \"x\"\ncompute = \"fp8\"\n");
+    assert_eq!(line, 3);
+    assert!(
+        msg.contains("fp8") && msg.contains("f32") && msg.contains("bf16"),
+        "{msg}"
+    );
+}

@@ -1,16 +1,19 @@
-use crate::{Isa, KernelError};
+use crate::{Compute, Isa, KernelError};
 
-/// The execution context of the CPU kernels: which instruction set they use and the thread
-/// pool they run on. Cheap to share by reference; build one per runtime.
+/// The execution context of the CPU kernels: which instruction set they use, the precision
+/// the GEMMs multiply in, and the thread pool they run on. Cheap to share by reference;
+/// build one per runtime.
 pub struct Cpu {
     isa: Isa,
-    pool: rayon::ThreadPool,
+    compute: Compute,
+    pool: std::sync::Arc<rayon::ThreadPool>,
 }
 
 impl std::fmt::Debug for Cpu {
     fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
         f.debug_struct("Cpu")
             .field("isa", &self.isa)
+            .field("compute", &self.compute)
             .field("threads", &self.threads())
             .finish()
     }
@@ -37,11 +40,51 @@ impl Cpu {
             .thread_name(|i| format!("ecovla-kernel-{i}"))
             .build()
             .expect("building a rayon thread pool with a positive thread count");
-        Self { isa, pool }
+        Self {
+            isa,
+            compute: Compute::F32,
+            pool: std::sync::Arc::new(pool),
+        }
+    }
+
+    /// A context on the same thread pool with the GEMMs multiplying in `compute`: an error
+    /// naming what is missing when this CPU cannot run it, or when the context's instruction
+    /// set is not the one its kernel needs (bf16 runs on the AVX-512 context only).
+    pub fn with_compute(&self, compute: Compute) -> Result<Self, KernelError> {
+        let missing = compute.missing_features();
+        if !missing.is_empty() {
+            return Err(KernelError::UnsupportedCompute {
+                compute,
+                reason: format!(
+                    "needs the CPU features {}, which this CPU does not report",
+                    missing.join(" + ")
+                ),
+            });
+        }
+        if compute == Compute::Bf16 && self.isa != Isa::Avx512F {
+            return Err(KernelError::UnsupportedCompute {
+                compute,
+                reason: format!(
+                    "runs on the {} kernels, but this context is forced to {}",
+                    Isa::Avx512F,
+                    self.isa
+                ),
+            });
+        }
+        Ok(Self {
+            isa: self.isa,
+            compute,
+            pool: self.pool.clone(),
+        })
     }
 
     pub fn isa(&self) -> Isa {
         self.isa
+    }
+
+    /// The precision the GEMMs and fused gated MLPs multiply in.
+    pub fn compute(&self) -> Compute {
+        self.compute
     }
 
     pub fn threads(&self) -> usize {

@@ -43,18 +43,7 @@ pub(crate) unsafe fn kernel<const R: usize>(
     accumulate: bool,
 ) {
     let mut acc = [[_mm512_setzero_ps(); 2]; R];
-    // The C tile's rows are fetched while the depth loop runs, as in the AVX2 kernel
-    // (`avx2.rs` says why; not yet measured on an AVX-512 machine). A row of 32 floats
-    // spans two or three lines.
-    for i in 0..R {
-        // SAFETY: a prefetch is a hint and never faults; the row is valid memory anyway.
-        unsafe {
-            let row = c.add(i * ldc) as *const i8;
-            _mm_prefetch::<_MM_HINT_T0>(row);
-            _mm_prefetch::<_MM_HINT_T0>(row.add(64));
-            _mm_prefetch::<_MM_HINT_T0>(row.add(NR * 4 - 1));
-        }
-    }
+    prefetch_tile(c, ldc, R);
     let mut a = a;
     let mut b = b;
     for _ in 0..kc {
@@ -71,8 +60,36 @@ pub(crate) unsafe fn kernel<const R: usize>(
             b = b.add(NR);
         }
     }
+    // SAFETY: the caller's contract is store_tile's.
+    unsafe { store_tile(&acc, c, ldc, accumulate) };
+}
+
+/// Fetches the rows of an `rows × 32` C tile while the depth loop runs, as in the AVX2
+/// kernel (`avx2.rs` says why). A row of 32 floats spans two or three lines.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx512f")]
+#[inline]
+pub(crate) fn prefetch_tile(c: *const f32, ldc: usize, rows: usize) {
+    for i in 0..rows {
+        // A prefetch is a hint and never faults, whatever the address.
+        let row = c.wrapping_add(i * ldc) as *const i8;
+        _mm_prefetch::<_MM_HINT_T0>(row);
+        _mm_prefetch::<_MM_HINT_T0>(row.wrapping_add(64));
+        _mm_prefetch::<_MM_HINT_T0>(row.wrapping_add(NR * 4 - 1));
+    }
+}
+
+/// `C[i, 0..32] (+)= acc[i]` for the tile's `acc.len()` rows.
+///
+/// # Safety
+/// Row `i < acc.len()` of the tile at `c` (row stride `ldc`) is valid for 32 floats of
+/// reads and writes.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx512f")]
+#[inline]
+pub(crate) unsafe fn store_tile(acc: &[[__m512; 2]], c: *mut f32, ldc: usize, accumulate: bool) {
     for (i, acc_i) in acc.iter().enumerate() {
-        // SAFETY: row `i < R` of the tile is valid for 32 floats (caller contract).
+        // SAFETY: row `i` of the tile is valid for 32 floats (caller contract).
         unsafe {
             let crow = c.add(i * ldc);
             let (mut v0, mut v1) = (acc_i[0], acc_i[1]);

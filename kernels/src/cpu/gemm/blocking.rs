@@ -17,6 +17,9 @@
 //! `mc` being a multiple of `mr`, `nc` of `nr`, and all three being non-zero;
 //! [`Blocking::normalized`] makes sure of it, whatever the caches or the override say.
 //!
+//! For a kernel whose panels hold bf16 pairs (two depths per 32-bit word) the rule counts
+//! words where it says floats, and `kc` is twice the words it finds.
+//!
 //! `ECOVLA_GEMM_BLOCKING=mc,kc,nc` overrides the rule (for benchmarks); it is read once,
 //! the first time a kernel's blocking is asked for, normalized like the rule's output, and
 //! ignored unless it is three positive integers.
@@ -95,18 +98,38 @@ impl Blocking {
     }
 
     /// The blocking of an `mr × nr` kernel on this machine: the override, else the rule on
-    /// the detected caches (`from_caches`) or `fallback`.
-    pub(crate) fn detect(mr: usize, nr: usize, fallback: Blocking, from_caches: bool) -> Blocking {
+    /// the detected caches (`from_caches`) or `fallback`. `depths_per_word`: depths one
+    /// 32-bit panel element holds (1 for f32 panels, 2 for bf16 pairs); the rule sizes the
+    /// panels in those words, `kc` counts depths and is a multiple of it.
+    pub(crate) fn detect(
+        mr: usize,
+        nr: usize,
+        fallback: Blocking,
+        from_caches: bool,
+        depths_per_word: usize,
+    ) -> Blocking {
+        let whole_words = |b: Blocking| Blocking {
+            kc: b.kc.next_multiple_of(depths_per_word),
+            ..b
+        };
         if let Some(b) = std::env::var(OVERRIDE_VAR)
             .ok()
             .and_then(|s| Blocking::parse(&s, mr, nr))
         {
-            return b;
+            return whole_words(b);
         }
         if !from_caches {
-            return fallback.normalized(mr, nr);
+            return whole_words(fallback.normalized(mr, nr));
         }
-        Blocking::from_caches(&crate::cpu::CpuInfo::detect().caches, mr, nr, fallback)
+        let in_words = Blocking {
+            kc: (fallback.kc / depths_per_word).max(1),
+            ..fallback
+        };
+        let w = Blocking::from_caches(&crate::cpu::CpuInfo::detect().caches, mr, nr, in_words);
+        Blocking {
+            kc: w.kc * depths_per_word,
+            ..w
+        }
     }
 }
 

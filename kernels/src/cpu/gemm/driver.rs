@@ -48,8 +48,9 @@ pub(crate) enum BSource<'a> {
         kept: Option<&'a [u32]>,
     },
     /// Already packed for this microkernel (see [`pack_all`]): depth block `pc` (depths
-    /// `pc .. pc + kcb`) holds all `panels` micro-panels of `kcb × nr`, one after another, at
-    /// offset `pc · panels · nr`. `gated`: the panels interleave gate and up as above.
+    /// `pc .. pc + kcb`) holds all `panels` micro-panels of `words(kcb) × nr`, one after
+    /// another, at offset `words(pc) · panels · nr` (words: see [`MicroKernel::words`]).
+    /// `gated`: the panels interleave gate and up as above.
     Packed {
         data: &'a [f32],
         panels: usize,
@@ -140,7 +141,7 @@ const PARALLEL_MIN_MACS: usize = 1 << 18;
 
 /// Runs `prob`, writing `out` (`prob.m × prob.ncols`, row-major).
 pub(crate) fn execute(cpu: &Cpu, prob: &Problem<'_>, out: &mut [f32]) {
-    execute_with(MicroKernel::for_isa(cpu.isa()), cpu, prob, out);
+    execute_with(MicroKernel::for_cpu(cpu), cpu, prob, out);
 }
 
 /// [`execute`] with an explicit microkernel (tests run other tile geometries with it).
@@ -205,7 +206,7 @@ pub(crate) fn split_panels(row_tiles: usize, panels: usize, threads: usize) -> b
 }
 
 /// Packs panels `[p0, p0 + jn)` of B for depths `[k0, k0 + kc)` into `dst` (panel stride
-/// `kc · nr`).
+/// `words(kc) · nr`).
 #[allow(clippy::too_many_arguments)]
 fn pack_b_block(
     ker: &MicroKernel,
@@ -227,7 +228,11 @@ fn pack_b_block(
         return;
     }
     let mut lanes: [Option<Lane<'_>>; 32] = [None; 32];
-    for (jp, panel) in dst.chunks_exact_mut(kc * nr).take(jn).enumerate() {
+    for (jp, panel) in dst
+        .chunks_exact_mut(ker.words(kc) * nr)
+        .take(jn)
+        .enumerate()
+    {
         let p = p0 + jp;
         match b {
             BSource::Rows { w, kept } => {
@@ -275,10 +280,12 @@ pub(crate) fn pack_all(
     let cpp = if gated { ker.nr / 2 } else { ker.nr };
     let panels = ncols.div_ceil(cpp);
     let kc = ker.blocking().kc;
-    let mut data = vec![0.0f32; k * panels * ker.nr];
+    let words = |depths: usize| ker.words(depths) * panels * ker.nr;
+    let mut data = vec![0.0f32; words(k)];
     for pc in (0..k).step_by(kc) {
         let kcb = kc.min(k - pc);
-        let dst = &mut data[pc * panels * ker.nr..][..kcb * panels * ker.nr];
+        // `pc` is a multiple of kc, so of the depths a word holds.
+        let dst = &mut data[words(pc)..][..words(kcb)];
         pack_b_block(ker, b, ncols, dst, 0, panels, pc, kcb);
     }
     (data, panels)
@@ -316,13 +323,14 @@ fn run_part(
         }
     }
 
-    let kc_max = blk.kc.min(prob.k);
+    // Panel depths in words: `kw` of a block of `kcb` depths (the same for f32 panels).
+    let kw_max = ker.words(blk.kc.min(prob.k));
     let jn_max = nc_panels.min(pans.len());
     let packed = matches!(prob.b, BSource::Packed { .. });
-    let bbuf = bufs.b.get(if packed { 0 } else { kc_max * nr * jn_max });
+    let bbuf = bufs.b.get(if packed { 0 } else { kw_max * nr * jn_max });
     let abuf = bufs
         .a
-        .get(kc_max * blk.mc.min(rows.len().next_multiple_of(mr)));
+        .get(kw_max * blk.mc.min(rows.len().next_multiple_of(mr)));
     // Gated: partial sums of this part's current B block, `rows_pad × lds`, full tiles only.
     let lds = jn_max * nr;
     let scratch = if gated.is_some() {
@@ -336,10 +344,11 @@ fn run_part(
         let jn = nc_panels.min(pans.end - jc);
         for pc in (0..prob.k).step_by(blk.kc) {
             let kcb = blk.kc.min(prob.k - pc);
+            let kw = ker.words(kcb);
             let last_k = pc + kcb == prob.k;
             let bblock: &[f32] = match prob.b {
                 BSource::Packed { data, panels, .. } => {
-                    &data[pc * panels * nr + jc * kcb * nr..][..jn * kcb * nr]
+                    &data[ker.words(pc) * panels * nr + jc * kw * nr..][..jn * kw * nr]
                 }
                 b => {
                     pack_b_block(ker, b, prob.ncols, bbuf, jc, jn, pc, kcb);
@@ -349,14 +358,14 @@ fn run_part(
             for ic in rows.clone().step_by(blk.mc) {
                 let mcb = blk.mc.min(rows.end - ic);
                 let apanels = mcb.div_ceil(mr);
-                let abuf = &mut abuf[..apanels * mr * kcb];
+                let abuf = &mut abuf[..apanels * mr * kw];
                 ker.pack_a(abuf, prob.x, prob.k, ic..ic + mcb, pc..pc + kcb);
                 for jr in 0..jn {
-                    let bp = bblock[jr * kcb * nr..].as_ptr();
+                    let bp = bblock[jr * kw * nr..].as_ptr();
                     let col0 = (jc + jr) * cpp;
                     let ncv = cpp.min(ldo - col0);
                     for ir in 0..apanels {
-                        let ap = abuf[ir * mr * kcb..].as_ptr();
+                        let ap = abuf[ir * mr * kw..].as_ptr();
                         let row0 = ic + ir * mr;
                         let mrv = mr.min(rows.end - row0);
                         if let Some(act) = gated {
@@ -364,10 +373,10 @@ fn run_part(
                             let st = &mut scratch[srow * lds + jr * nr..];
                             // Only the panel's mrv rows are computed (and read below).
                             let run = ker.rows_kernel(mrv);
-                            // SAFETY: `ap`/`bp` are full packed panels of depth `kcb`; the
+                            // SAFETY: `ap`/`bp` are full packed panels `kw` words deep; the
                             // scratch has `rows_pad` rows of `lds ≥ (jr+1)·nr` floats, so the
                             // full tile at (srow, jr·nr) is inside it.
-                            unsafe { run(kcb, ap, bp, st.as_mut_ptr(), lds, pc > 0) };
+                            unsafe { run(kw, ap, bp, st.as_mut_ptr(), lds, pc > 0) };
                             if last_k {
                                 let mut outs: [&mut [f32]; MAX_TILE_ROWS] = Default::default();
                                 for (i, o) in outs.iter_mut().enumerate().take(mrv) {
@@ -392,7 +401,7 @@ fn run_part(
                             // (row0, col0) lie inside `out` and inside this part's region.
                             unsafe {
                                 (ker.rows_kernel(mrv))(
-                                    kcb,
+                                    kw,
                                     ap,
                                     bp,
                                     out.0.add(row0 * ldo + col0),
@@ -404,7 +413,7 @@ fn run_part(
                             let run = ker.rows_kernel(mrv);
                             // SAFETY: full panels; `tile` holds mr × nr ≤ 32 × 32 floats, and
                             // the kernel writes at most mr rows of it.
-                            unsafe { run(kcb, ap, bp, tile.as_mut_ptr(), nr, false) };
+                            unsafe { run(kw, ap, bp, tile.as_mut_ptr(), nr, false) };
                             for i in 0..mrv {
                                 for j in 0..ncv {
                                     // SAFETY: row0+i < m and col0+j < ncols, in this part.

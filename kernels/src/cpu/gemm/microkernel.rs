@@ -1,6 +1,8 @@
 //! The microkernel of each instruction set and the cache blocking it is tuned with: what
 //! the GEMM driver and the attention kernel run their tiles on. [`MicroKernel::for_isa`]
-//! is the one place an ISA picks its kernel, its tile shape and its packers.
+//! is the one place an ISA picks its kernel, its tile shape and its packers;
+//! [`MicroKernel::for_cpu`] the one place a context's compute precision picks the GEMMs'
+//! (attention always multiplies in f32).
 
 use std::ops::Range;
 use std::sync::OnceLock;
@@ -8,8 +10,18 @@ use std::sync::OnceLock;
 use super::blocking::Blocking;
 use super::pack::{self, Lane};
 use super::tile::KernelFn;
-use super::{avx2, avx512, portable};
-use crate::{Isa, WeightView};
+use super::{avx2, avx512, avx512_bf16, portable};
+use crate::cpu::Cpu;
+use crate::{Compute, Isa, WeightView};
+
+/// What one 32-bit element of a packed panel holds (the layouts are in [`pack`]).
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub(crate) enum PanelFormat {
+    /// One depth, in f32.
+    F32,
+    /// Two consecutive depths as bf16, the even one in the low half.
+    Bf16Pairs,
+}
 
 /// A microkernel and the cache blocking it runs with.
 pub(crate) struct MicroKernel {
@@ -29,6 +41,7 @@ pub(crate) struct MicroKernel {
     /// Pack B with the AVX2/F16C packers and run the AVX2 gated epilogue (when the CPU has
     /// AVX2, FMA and F16C).
     pub simd_pack: bool,
+    pub format: PanelFormat,
 }
 
 // The portable kernel is the reference path whose results the snapshot tests pin: its
@@ -46,6 +59,7 @@ static PORTABLE: MicroKernel = MicroKernel {
     run: portable::kernel::<{ portable::MR }, { portable::NR }>,
     edge: None,
     simd_pack: false,
+    format: PanelFormat::F32,
 };
 
 // Fallback tuned on Zen1: L1d 32 KiB, L2 512 KiB per core, L3 8 MiB shared. kc·nr·4 =
@@ -65,6 +79,7 @@ static AVX2: MicroKernel = MicroKernel {
     run: avx2::kernel::<{ avx2::MR }>,
     edge: Some(&avx2::EDGE),
     simd_pack: true,
+    format: PanelFormat::F32,
 };
 
 // Measured on an AVX-512 Xeon (docs/performance.md), where these constants met the kernel
@@ -85,14 +100,50 @@ static AVX512: MicroKernel = MicroKernel {
     run: avx512::kernel::<{ avx512::MR }>,
     edge: Some(&avx512::EDGE),
     simd_pack: true,
+    format: PanelFormat::F32,
+};
+
+// No measured constants yet: the cache rule, in pair words (on Zen 5's 48 KiB L1d, 1 MiB L2
+// and 32 MiB L3 over 2 CPUs: kc 384 depths, mc 672, nc 10912). Its packers and the gated
+// epilogue need AVX2 too, which every AVX-512 CPU has.
+#[cfg(target_arch = "x86_64")]
+static AVX512_BF16: MicroKernel = MicroKernel {
+    mr: avx512_bf16::MR,
+    nr: avx512_bf16::NR,
+    fallback: Blocking {
+        mc: 144,
+        kc: 768,
+        nc: 3072,
+    },
+    from_caches: true,
+    blocking: OnceLock::new(),
+    run: avx512_bf16::kernel::<{ avx512_bf16::MR }>,
+    edge: Some(&avx512_bf16::EDGE),
+    simd_pack: true,
+    format: PanelFormat::Bf16Pairs,
 };
 
 impl MicroKernel {
     /// The cache blocking on this machine (see [`blocking`](super::blocking)).
     pub(crate) fn blocking(&self) -> Blocking {
-        *self
-            .blocking
-            .get_or_init(|| Blocking::detect(self.mr, self.nr, self.fallback, self.from_caches))
+        *self.blocking.get_or_init(|| {
+            let per_word = self.depths_per_word();
+            Blocking::detect(self.mr, self.nr, self.fallback, self.from_caches, per_word)
+        })
+    }
+
+    /// Depths one panel word holds.
+    fn depths_per_word(&self) -> usize {
+        match self.format {
+            PanelFormat::F32 => 1,
+            PanelFormat::Bf16Pairs => 2,
+        }
+    }
+
+    /// Words deep a panel of `depths` depths is (its `kc` for the microkernel call).
+    #[inline]
+    pub(crate) fn words(&self, depths: usize) -> usize {
+        depths.div_ceil(self.depths_per_word())
     }
 
     /// The kernel that computes the first `rows` rows of a panel (`rows ≥ mr`: the full
@@ -123,6 +174,12 @@ impl MicroKernel {
 
     pub(crate) fn pack_lanes(&self, panel: &mut [f32], kc: usize, lanes: &[Option<Lane<'_>>]) {
         #[cfg(target_arch = "x86_64")]
+        if self.format == PanelFormat::Bf16Pairs {
+            // SAFETY: the bf16 kernel is chosen only where AVX-512-BF16 was detected.
+            unsafe { avx512_bf16::pack_b_lanes(panel, kc, lanes) };
+            return;
+        }
+        #[cfg(target_arch = "x86_64")]
         if self.use_simd_pack() {
             // SAFETY: AVX2 and F16C were detected; lane ranges are checked inside.
             unsafe { avx2::pack_b_lanes(panel, kc, lanes) };
@@ -140,6 +197,12 @@ impl MicroKernel {
         rows: Range<usize>,
         ks: Range<usize>,
     ) {
+        #[cfg(target_arch = "x86_64")]
+        if self.format == PanelFormat::Bf16Pairs {
+            // SAFETY: AVX-512-BF16 was detected; mr = 12.
+            unsafe { avx512_bf16::pack_a(dst, x, ldx, rows, ks, self.mr) };
+            return;
+        }
         #[cfg(target_arch = "x86_64")]
         if self.use_simd_pack() && self.mr.is_multiple_of(2) {
             // SAFETY: AVX2 was detected; the ranges are those the portable packer takes.
@@ -160,12 +223,30 @@ impl MicroKernel {
         cols: usize,
     ) {
         #[cfg(target_arch = "x86_64")]
+        if self.format == PanelFormat::Bf16Pairs {
+            // SAFETY: AVX-512-BF16 was detected; nr = 32.
+            unsafe { avx512_bf16::pack_b_krows(dst, self.nr, kc, jn, view, row_start, cols) };
+            return;
+        }
+        #[cfg(target_arch = "x86_64")]
         if self.use_simd_pack() && self.nr.is_multiple_of(8) {
             // SAFETY: AVX2 and F16C were detected; nr is a multiple of 8.
             unsafe { avx2::pack_b_krows(dst, self.nr, kc, jn, view, row_start, cols) };
             return;
         }
         pack::pack_b_krows(dst, self.nr, kc, jn, view, row_start, cols);
+    }
+
+    /// The kernel `cpu`'s GEMMs run: its ISA's, or the bf16 one when it computes in bf16
+    /// (which [`Cpu::with_compute`] allows only where the CPU has AVX-512-BF16).
+    pub(crate) fn for_cpu(cpu: &Cpu) -> &'static MicroKernel {
+        match cpu.compute() {
+            Compute::F32 => Self::for_isa(cpu.isa()),
+            #[cfg(target_arch = "x86_64")]
+            Compute::Bf16 => &AVX512_BF16,
+            #[cfg(not(target_arch = "x86_64"))]
+            Compute::Bf16 => unreachable!("bf16 compute is refused off x86-64"),
+        }
     }
 
     pub(crate) fn for_isa(isa: Isa) -> &'static MicroKernel {

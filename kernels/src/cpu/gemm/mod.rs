@@ -13,7 +13,8 @@
 //! The instruction set is the one of the [`Cpu`] context: AVX-512F, AVX2+FMA or portable.
 
 pub(crate) mod avx2;
-mod avx512;
+pub(crate) mod avx512;
+mod avx512_bf16;
 mod blocking;
 pub(crate) mod driver;
 mod epilogue;
@@ -24,6 +25,8 @@ pub(crate) mod packed;
 mod portable;
 #[cfg(test)]
 mod tests;
+#[cfg(test)]
+mod tests_bf16;
 mod tile;
 
 use crate::cpu::Cpu;

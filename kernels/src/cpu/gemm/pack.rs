@@ -7,6 +7,13 @@
 //! - B block: micro-panels of `nr` columns; panel `p` holds, for `k = 0..kc`, the `nr`
 //!   values `B[k0 + k, col0 + p·nr + j]` contiguously. Columns past the end are zero.
 //! - Buffers start 64-byte aligned (for speed only: microkernels use unaligned loads).
+//! - bf16-pair panels (the `vdpbf16ps` kernel, [`PanelFormat::Bf16Pairs`]): the same
+//!   layouts with one 32-bit word where an f32 panel has one depth; word `kp` holds depths
+//!   `2·kp` (low half) and `2·kp + 1` (high half) as bf16, rounded to nearest even, so a
+//!   panel of `kc` depths is `⌈kc/2⌉` words deep and an odd last depth pairs with zero.
+//!   The words live in the same `f32` buffers; only their bits are ever read.
+//!
+//! [`PanelFormat::Bf16Pairs`]: super::microkernel::PanelFormat::Bf16Pairs
 //!
 //! Weights are converted from their stored dtype here, and kept-index lists are applied
 //! here: the microkernels only ever see dense f32 panels.
@@ -167,6 +174,112 @@ pub(crate) fn pack_a(
                 for k in 0..kc {
                     panel[k * mr + i] = 0.0;
                 }
+            }
+        }
+    }
+}
+
+/// Element `i` of `view` as f32.
+#[inline]
+pub(crate) fn element(view: WeightView<'_>, i: usize) -> f32 {
+    let b = view.bytes();
+    match view.dtype() {
+        FloatDType::F32 => f32_at(b, i),
+        FloatDType::BF16 => bf16_to_f32(u16_at(b, i)),
+        FloatDType::F16 => half::f16::from_bits(u16_at(b, i)).to_f32(),
+    }
+}
+
+/// The panel word of the bf16 pair (`lo`, `hi`), each rounded to nearest even.
+#[inline]
+pub(crate) fn pair_word(lo: f32, hi: f32) -> f32 {
+    let bits = |v: f32| u32::from(half::bf16::from_f32(v).to_bits());
+    f32::from_bits(bits(lo) | bits(hi) << 16)
+}
+
+/// [`pack_lane`] for a bf16-pair panel: `dst[kp·nr + j]` for words `kp` in
+/// `kp_from..⌈kc/2⌉` from one lane (zeros for `None`).
+pub(crate) fn pack_lane_pairs(
+    dst: &mut [f32],
+    kc: usize,
+    nr: usize,
+    j: usize,
+    lane: Option<&Lane<'_>>,
+    kp_from: usize,
+) {
+    for kp in kp_from..kc.div_ceil(2) {
+        dst[kp * nr + j] = lane.map_or(0.0, |l| {
+            let (k0, k1) = (l.start + 2 * kp, l.start + 2 * kp + 1);
+            let hi = if 2 * kp + 1 < kc {
+                element(l.view, k1)
+            } else {
+                0.0
+            };
+            pair_word(element(l.view, k0), hi)
+        });
+    }
+}
+
+/// [`pack_b_krows`] into bf16-pair panels (panel stride `⌈kc/2⌉ · nr` words).
+pub(crate) fn pack_b_krows_pairs(
+    dst: &mut [f32],
+    nr: usize,
+    kc: usize,
+    jn: usize,
+    view: WeightView<'_>,
+    row_start: impl Fn(usize) -> usize,
+    cols: usize,
+) {
+    let kw = kc.div_ceil(2);
+    for kp in 0..kw {
+        let lo = row_start(2 * kp);
+        let hi = (2 * kp + 1 < kc).then(|| row_start(2 * kp + 1));
+        for p in 0..jn {
+            let row = &mut dst[(p * kw + kp) * nr..][..nr];
+            let valid = cols.saturating_sub(p * nr).min(nr);
+            for (j, w) in row.iter_mut().enumerate() {
+                *w = if j < valid {
+                    let c = p * nr + j;
+                    pair_word(
+                        element(view, lo + c),
+                        hi.map_or(0.0, |h| element(view, h + c)),
+                    )
+                } else {
+                    0.0
+                };
+            }
+        }
+    }
+}
+
+/// [`pack_a`] into bf16-pair panels: `⌈rows.len()/mr⌉` panels of `⌈ks.len()/2⌉ · mr`
+/// words; rows past the end of X are zero.
+pub(crate) fn pack_a_pairs(
+    dst: &mut [f32],
+    x: &[f32],
+    ldx: usize,
+    rows: Range<usize>,
+    ks: Range<usize>,
+    mr: usize,
+) {
+    let kc = ks.len();
+    let kw = kc.div_ceil(2);
+    for (p, panel) in dst.chunks_exact_mut(mr * kw).enumerate() {
+        for i in 0..mr {
+            let r = rows.start + p * mr + i;
+            for kp in 0..kw {
+                panel[kp * mr + i] = if r < rows.end {
+                    let at = |k: usize| {
+                        if k < kc {
+                            x[r * ldx + ks.start + k]
+                        } else {
+                            0.0
+                        }
+                    };
+                    pair_word(at(2 * kp), at(2 * kp + 1))
+                } else {
+                    0.0
+                };
             }
         }
     }

@@ -5,8 +5,9 @@
 //! of its weights. A layer that always runs dense (π0.5's action expert, 10 Euler steps ×
 //! its layers per action chunk at M = 50 rows) pays that packing on every call for few rows.
 //! A [`PackedWeight`] holds the panels of [`BSource::Packed`](super::driver::BSource) in
-//! f32 — for bf16/f16 checkpoints twice their stored size — for the microkernel of the
-//! context it was packed with, and refuses any other.
+//! f32 — for bf16/f16 checkpoints twice their stored size — or, for a context computing in
+//! bf16, in bf16 pairs (the stored size), for the microkernel of the context it was packed
+//! with, and refuses any other.
 
 use super::driver::{self, BSource, Epilogue, Problem};
 use super::epilogue::GateActivation;
@@ -14,12 +15,13 @@ use super::microkernel::MicroKernel;
 use super::{check_gated, checked_area, WeightOperand};
 use crate::cpu::Cpu;
 use crate::error::check_len;
-use crate::{Isa, KernelError, MatRef};
+use crate::{Compute, Isa, KernelError, MatRef};
 
 /// A dense or gated B operand packed for one ISA's microkernel.
 #[derive(Clone, Debug)]
 pub struct PackedWeight {
     isa: Isa,
+    compute: Compute,
     k: usize,
     n: usize,
     panels: usize,
@@ -33,7 +35,7 @@ impl PackedWeight {
         const OP: &str = "PackedWeight::pack";
         let b = w.source(OP)?;
         let (k, n) = w.dims();
-        Ok(Self::build(cpu.isa(), b, k, n, false))
+        Ok(Self::build(cpu, b, k, n, false))
     }
 
     /// Packs a gated MLP's `gate` and `up` (`C × K`, nn.Linear layout) for
@@ -48,7 +50,7 @@ impl PackedWeight {
         const OP: &str = "PackedWeight::pack_gated";
         let (k, c) = check_gated(OP, &[], 0, &gate, &up, kept)?;
         Ok(Self::build(
-            cpu.isa(),
+            cpu,
             BSource::Gated { gate, up, kept },
             k,
             c,
@@ -56,10 +58,11 @@ impl PackedWeight {
         ))
     }
 
-    fn build(isa: Isa, b: BSource<'_>, k: usize, n: usize, gated: bool) -> Self {
-        let (data, panels) = driver::pack_all(MicroKernel::for_isa(isa), b, k, n, gated);
+    fn build(cpu: &Cpu, b: BSource<'_>, k: usize, n: usize, gated: bool) -> Self {
+        let (data, panels) = driver::pack_all(MicroKernel::for_cpu(cpu), b, k, n, gated);
         Self {
-            isa,
+            isa: cpu.isa(),
+            compute: cpu.compute(),
             k,
             n,
             panels,
@@ -83,6 +86,11 @@ impl PackedWeight {
         self.isa
     }
 
+    /// The compute precision whose microkernel it is packed for.
+    pub fn compute(&self) -> Compute {
+        self.compute
+    }
+
     /// Bytes held.
     pub fn size_bytes(&self) -> usize {
         self.data.len() * std::mem::size_of::<f32>()
@@ -96,13 +104,15 @@ impl PackedWeight {
         cpu: &Cpu,
         gated: bool,
     ) -> Result<BSource<'_>, KernelError> {
-        if cpu.isa() != self.isa {
+        if (cpu.isa(), cpu.compute()) != (self.isa, self.compute) {
             return Err(KernelError::Shape {
                 op,
                 detail: format!(
-                    "weight packed for {}, but the context runs {}",
+                    "weight packed for {} with {} compute, but the context runs {} with {}",
                     self.isa.name(),
-                    cpu.isa().name()
+                    self.compute,
+                    cpu.isa().name(),
+                    cpu.compute()
                 ),
             });
         }

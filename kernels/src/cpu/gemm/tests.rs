@@ -13,7 +13,7 @@ use crate::Isa;
 const TOL: f64 = 1e-5;
 
 /// Deterministic pseudo-random values in [-1, 1).
-fn rand_vec(n: usize, seed: u64) -> Vec<f32> {
+pub(super) fn rand_vec(n: usize, seed: u64) -> Vec<f32> {
     let mut s = seed.wrapping_mul(0x9E37_79B9_7F4A_7C15).wrapping_add(1);
     (0..n)
         .map(|_| {
@@ -41,7 +41,7 @@ fn encode(v: &[f32], dtype: FloatDType) -> Vec<u8> {
 }
 
 /// A stored weight, kept at an odd byte offset so that reads are unaligned.
-struct Stored {
+pub(super) struct Stored {
     buf: Vec<u8>,
     dtype: FloatDType,
     rows: usize,
@@ -49,7 +49,7 @@ struct Stored {
 }
 
 impl Stored {
-    fn new(v: &[f32], rows: usize, cols: usize, dtype: FloatDType) -> Self {
+    pub(super) fn new(v: &[f32], rows: usize, cols: usize, dtype: FloatDType) -> Self {
         let mut buf = vec![0u8];
         buf.extend(encode(v, dtype));
         Self {
@@ -60,7 +60,7 @@ impl Stored {
         }
     }
 
-    fn mat(&self) -> MatRef<'_> {
+    pub(super) fn mat(&self) -> MatRef<'_> {
         MatRef::new(
             WeightView::new(&self.buf[1..], self.dtype).unwrap(),
             self.rows,
@@ -70,7 +70,7 @@ impl Stored {
     }
 
     /// The stored values, as f32.
-    fn values(&self) -> Vec<f32> {
+    pub(super) fn values(&self) -> Vec<f32> {
         self.mat().data.to_f32_vec()
     }
 }
@@ -86,7 +86,7 @@ fn cpus() -> Vec<Cpu> {
 }
 
 /// `x[m×k] · w[n×k]ᵀ + bias` in f64, with the scale `Σ|x||w| + |bias|` per element.
-fn reference(
+pub(super) fn reference(
     x: &[f32],
     m: usize,
     k: usize,
@@ -111,7 +111,7 @@ fn reference(
     (y, s)
 }
 
-fn assert_close(what: &str, got: &[f32], want: &[f64], scale: &[f64]) {
+pub(super) fn assert_close(what: &str, got: &[f32], want: &[f64], scale: &[f64]) {
     assert_eq!(got.len(), want.len(), "{what}: length");
     for (i, ((&g, &w), &s)) in got.iter().zip(want).zip(scale).enumerate() {
         let err = (g as f64 - w).abs();
@@ -140,7 +140,7 @@ const SHAPES: &[(usize, usize, usize)] = &[
     (5, 20, 2100),
 ];
 
-const DTYPES: [FloatDType; 3] = [FloatDType::F32, FloatDType::BF16, FloatDType::F16];
+pub(super) const DTYPES: [FloatDType; 3] = [FloatDType::F32, FloatDType::BF16, FloatDType::F16];
 
 #[test]
 fn dense_row_major_and_transposed_match_reference() {
@@ -218,7 +218,7 @@ fn edge_panels_of_every_row_count() {
 }
 
 /// A scattered sorted subset of `0..n` with about `frac · n` entries, plus its reverse.
-fn kept_lists(n: usize, frac: f64, seed: u64) -> [Vec<u32>; 2] {
+pub(super) fn kept_lists(n: usize, frac: f64, seed: u64) -> [Vec<u32>; 2] {
     let r = rand_vec(n, seed);
     let sorted: Vec<u32> = (0..n as u32)
         .filter(|&i| (r[i as usize] as f64 + 1.0) / 2.0 < frac)
@@ -231,7 +231,7 @@ fn kept_lists(n: usize, frac: f64, seed: u64) -> [Vec<u32>; 2] {
     [sorted, unsorted]
 }
 
-fn slice_rows(v: &[f32], cols: usize, kept: &[u32]) -> Vec<f32> {
+pub(super) fn slice_rows(v: &[f32], cols: usize, kept: &[u32]) -> Vec<f32> {
     kept.iter()
         .flat_map(|&r| {
             v[r as usize * cols..(r as usize + 1) * cols]
@@ -509,7 +509,7 @@ fn transpose_keeps_dtype_and_values() {
     }
 }
 
-fn act_f64(act: GateActivation, g: f64) -> f64 {
+pub(super) fn act_f64(act: GateActivation, g: f64) -> f64 {
     match act {
         GateActivation::Silu => g / (1.0 + (-g).exp()),
         GateActivation::GeluTanh => {
@@ -521,7 +521,7 @@ fn act_f64(act: GateActivation, g: f64) -> f64 {
 
 /// Tolerance of `act(g)·u` given the GEMM tolerance on `g` and `u` (scales `gs`, `us`):
 /// `|act'| ≤ 1.13` for both activations, plus 1e-6 relative for the f32 activation itself.
-fn gated_tol(g: f64, gs: f64, u: f64, us: f64, want: f64) -> f64 {
+pub(super) fn gated_tol(g: f64, gs: f64, u: f64, us: f64, want: f64) -> f64 {
     TOL * (1.13 * gs * (u.abs() + TOL * us) + (g.abs() + TOL * gs) * us) + 1e-6 * want.abs()
 }
 
@@ -703,6 +703,7 @@ fn avx512_geometry_through_the_driver() {
         run: super::portable::kernel::<12, 32>,
         edge: None,
         simd_pack: real.simd_pack,
+        format: real.format,
     }));
     let shapes = [
         (13, 385, 70),
@@ -1017,6 +1018,7 @@ fn every_blocking_gives_the_product() {
                 run: real.run,
                 edge: real.edge,
                 simd_pack: real.simd_pack,
+                format: real.format,
             }));
             for (si, &(m, k, n)) in shapes.iter().enumerate() {
                 let x = rand_vec(m * k, 80 + si as u64);
