@@ -13,6 +13,9 @@ use ecovla_kernels::{Device, Tensor};
 use common::*;
 
 const TOL: f32 = 1e-4;
+/// Measured: vision 7.5e-2, projector 3.5e-2, Llama's last layer 9.1e-2, the first DiT
+/// output 7.5e-2, after ten DDIM steps with guidance 2.2e-1, actions 6.3e-2.
+const BF16_COMPUTE_TOL: f32 = 0.5;
 
 fn f32s(t: &Tensor) -> Vec<f32> {
     t.to_f32_vec().unwrap()
@@ -40,7 +43,7 @@ fn noise(expected: &Checkpoint) -> Tensor {
 
 #[test]
 fn every_intermediate_matches_the_pytorch_reference() {
-    every_intermediate_matches_on(cpu());
+    every_intermediate_matches_on(cpu(), TOL);
 }
 
 /// The same release and limit on a GPU: the reference, not the CPU port, is the bar.
@@ -50,10 +53,23 @@ fn every_intermediate_on_wgpu_matches_the_pytorch_reference() {
     else {
         return;
     };
-    every_intermediate_matches_on(gpu);
+    every_intermediate_matches_on(gpu, TOL);
 }
 
-fn every_intermediate_matches_on(device: Device) {
+/// `[model] compute = "bf16"`: X rounded to bf16 at every GEMM (towers, projector, Llama,
+/// DiT); attention, norms and activations in f32. BF16_COMPUTE_TOL is about twice the
+/// largest difference measured on AVX-512-BF16 (Zen 5), which the ten guided DDIM steps
+/// amplify.
+#[test]
+fn bf16_compute_stays_near_the_pytorch_reference() {
+    let what = "the CogACT fixture with bf16 compute";
+    let Some(cpu) = ecovla_kernels::cpu::testing::bf16_compute_or_skip(what, 2) else {
+        return;
+    };
+    every_intermediate_matches_on(cpu, BF16_COMPUTE_TOL);
+}
+
+fn every_intermediate_matches_on(device: Device, tol: f32) {
     let mut p = policy_on("", device);
     for obs_path in observations() {
         let stem = obs_path.file_stem().unwrap().to_string_lossy().into_owned();
@@ -107,8 +123,8 @@ fn every_intermediate_matches_on(device: Device) {
             let err = max_err(&f32s(g), &wv);
             eprintln!("{stem}: {name:<22} max |Δ| {err:.2e}");
             assert!(
-                err <= TOL,
-                "{stem}: `{name}` differs by {err:e} (limit {TOL:e})"
+                err <= tol,
+                "{stem}: `{name}` differs by {err:e} (limit {tol:e})"
             );
             checked += 1;
         }

@@ -50,6 +50,20 @@ const FP32: Tol = Tol {
 
 const BF16: Tol = FP32;
 
+/// `[model] compute = "bf16"` on the bf16 checkpoint: X rounded to bf16 (2⁻⁹ relative) at
+/// every GEMM of the towers, the projector, the LLM and the head; attention, norms and
+/// activations in f32. Measured on AVX-512-BF16 (Zen 5) over the three observations:
+/// vision 6.8e-3 · scale, projector 6.6e-3, LLM / head input 1.9e-2, actions 4.1e-2
+/// (normalized) and 2.3e-2 absolute. The limits are about twice that; pairs of the wrong
+/// depths or a missed rounding give errors of the order of the values.
+const BF16_COMPUTE: Tol = Tol {
+    pixels: 1e-5,
+    vision: 1.5e-2,
+    hidden: 4e-2,
+    actions_abs: Some(8e-2),
+    actions_rel: 0.0,
+};
+
 fn max_abs(a: &[f32]) -> f32 {
     a.iter().fold(0.0f32, |m, x| m.max(x.abs()))
 }
@@ -181,4 +195,13 @@ fn bf16_fixture_matches_the_pytorch_reference() {
         panic!("fixture tiny-oft-bf16 is missing");
     }
     check_fixture("tiny-oft-bf16", BF16, cpu());
+}
+
+#[test]
+fn bf16_compute_stays_near_the_pytorch_reference() {
+    let what = "the OFT bf16 fixture with bf16 compute";
+    let Some(cpu) = ecovla_kernels::cpu::testing::bf16_compute_or_skip(what, 2) else {
+        return;
+    };
+    check_fixture("tiny-oft-bf16", BF16_COMPUTE, cpu);
 }

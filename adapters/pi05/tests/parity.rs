@@ -61,8 +61,26 @@ fn check(name: &str, got: &Tensor, want: &Tensor, tol: f32, relative: bool) -> f
 
 #[test]
 fn inspect_matches_lerobot_on_the_tiny_checkpoint() {
-    inspect_matches_lerobot_on(Device::cpu(Some(2)));
+    inspect_matches_lerobot_on(Device::cpu(Some(2)), 1.0);
 }
+
+/// `[model] compute = "bf16"`: X rounded to bf16 at every GEMM (SigLIP, the projector,
+/// Gemma and the expert); attention, norms and activations in f32. The limits are the f32
+/// ones times BF16_COMPUTE_FACTOR, about twice the largest difference measured on
+/// AVX-512-BF16 (Zen 5).
+#[test]
+fn bf16_compute_stays_near_lerobot() {
+    let what = "the π0.5 fixture with bf16 compute";
+    let Some(cpu) = ecovla_kernels::cpu::testing::bf16_compute_or_skip(what, 2) else {
+        return;
+    };
+    inspect_matches_lerobot_on(cpu, BF16_COMPUTE_FACTOR);
+}
+
+/// Measured (max |Δ|): vision 1.4e-3, projector 1.6e-3, prefix K/V 1.3e-2 (layer 0) and
+/// 2.5e-2 (layer 2), the first velocity 1.8e-2, actions 7.2e-3 (normalized) and 3.4e-3:
+/// at most 2.5e3 times the f32 limits.
+const BF16_COMPUTE_FACTOR: f32 = 5e3;
 
 /// The same checkpoint and limits on a GPU: the reference, not the CPU port, is the bar.
 #[test]
@@ -71,10 +89,11 @@ fn inspect_on_wgpu_matches_lerobot_on_the_tiny_checkpoint() {
     else {
         return;
     };
-    inspect_matches_lerobot_on(gpu);
+    inspect_matches_lerobot_on(gpu, 1.0);
 }
 
-fn inspect_matches_lerobot_on(device: Device) {
+/// Every intermediate within its f32 limit times `factor`.
+fn inspect_matches_lerobot_on(device: Device, factor: f32) {
     let mut policy = ecovla_pi05::build_policy(&config(), device).unwrap();
     for n in 0..2 {
         let obs = read_observation(&fixtures().join(format!("obs/obs{n}.json"))).unwrap();
@@ -124,7 +143,7 @@ fn inspect_matches_lerobot_on(device: Device) {
                 &format!("obs{n} {name}"),
                 get(name),
                 want.get(name).unwrap(),
-                tol,
+                tol * factor,
                 relative,
             );
             report.push(format!("{name} {err:.2e}"));

@@ -16,6 +16,7 @@ pub mod reduce;
 pub mod rope;
 pub mod sampler;
 pub mod softmax;
+pub mod testing;
 
 pub use context::Cpu;
 pub use gemm::{
