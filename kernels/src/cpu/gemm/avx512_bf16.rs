@@ -123,23 +123,13 @@ pub(crate) unsafe fn pack_b_lanes(dst: &mut [f32], kc: usize, lanes: &[Option<La
     // Words whose two depths both exist, in whole groups of 8.
     let w8 = kc / 2 / 8 * 8;
     for (g, group) in lanes.chunks_exact(8).enumerate() {
-        let dtype = group[0].map(|l| l.view.dtype());
-        let simd = group
-            .iter()
-            .all(|l| l.is_some_and(|l| Some(l.view.dtype()) == dtype));
-        if !simd {
+        let Some((dtype, src)) = pack::lane_group::<8>(group, kc) else {
             for (jj, lane) in group.iter().enumerate() {
                 pack::pack_lane_pairs(dst, kc, nr, g * 8 + jj, lane.as_ref(), 0);
             }
             continue;
-        }
-        let dtype = dtype.expect("a full group has a dtype");
+        };
         let sz = dtype.size_bytes();
-        let mut src = [std::ptr::null::<u8>(); 8];
-        for (s, lane) in src.iter_mut().zip(group) {
-            let lane = lane.expect("checked above");
-            *s = lane.view.bytes()[lane.start * sz..(lane.start + kc) * sz].as_ptr();
-        }
         let out = dst.as_mut_ptr();
         for kp in (0..w8).step_by(8) {
             // SAFETY: `2·(kp + 8) ≤ kc`, so each 16-element read stays in its checked

@@ -46,6 +46,29 @@ fn bf16_to_f32(bits: u16) -> f32 {
     f32::from_bits((bits as u32) << 16)
 }
 
+/// For the SIMD packers: the dtype of a group of `N` lanes that all exist and share it, and
+/// the first byte of each lane's run `[start, start + kc)` (bounds-checked here, once);
+/// `None` for any other group, which the scalar packers take.
+pub(crate) fn lane_group<const N: usize>(
+    group: &[Option<Lane<'_>>],
+    kc: usize,
+) -> Option<(FloatDType, [*const u8; N])> {
+    let dtype = group.first()?.as_ref()?.view.dtype();
+    if group.len() != N
+        || !group
+            .iter()
+            .all(|l| l.is_some_and(|l| l.view.dtype() == dtype))
+    {
+        return None;
+    }
+    let sz = dtype.size_bytes();
+    let mut src = [std::ptr::null::<u8>(); N];
+    for (s, lane) in src.iter_mut().zip(group.iter().flatten()) {
+        *s = lane.view.bytes()[lane.start * sz..(lane.start + kc) * sz].as_ptr();
+    }
+    Some((dtype, src))
+}
+
 /// Packs one B micro-panel from `lanes` (`None`: a zero column past the end).
 /// `dst` holds `kc · nr` floats, `lanes.len() == nr`.
 pub(crate) fn pack_b_lanes(dst: &mut [f32], kc: usize, lanes: &[Option<Lane<'_>>]) {
