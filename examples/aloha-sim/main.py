@@ -10,7 +10,8 @@ observation (`state` = `agent_pos`, `images.cam_high` = the top camera, padded-r
     MUJOCO_GL=egl python examples/aloha-sim/main.py --port 8000 --steps 60
 
 It prints one line per policy call and a summary (inference latency, EAP trigger rate,
-episode reward) and exits non-zero if the loop did not run. Needs `gym-aloha`,
+episode reward, the env steps after which MuJoCo's state became invalid and the arms were
+reset) and exits non-zero if the loop did not run. Needs `gym-aloha`,
 `openpi-client` and `typing_extensions` from PyPI, and an OpenGL for MuJoCo's renderer
 (`MUJOCO_GL=egl` with Mesa's libEGL, or `osmesa`).
 """
@@ -27,6 +28,7 @@ os.environ.setdefault("MUJOCO_GL", "egl")
 import gym_aloha  # noqa: F401,E402  (registers gym_aloha/*)
 import gymnasium  # noqa: E402
 import numpy as np  # noqa: E402
+from dm_control.rl.control import PhysicsError  # noqa: E402  (gym-aloha runs on dm_control)
 from openpi_client import action_chunk_broker, image_tools  # noqa: E402
 from openpi_client import websocket_client_policy as _websocket_client_policy  # noqa: E402
 from openpi_client.runtime import environment as _environment  # noqa: E402
@@ -45,12 +47,18 @@ class AlohaSimEnvironment(_environment.Environment):
         self._last_obs = None
         self._done = True
         self.reward = 0.0
+        self.steps = 0
+        # Env steps after which MuJoCo reported an invalid state (see apply_action).
+        self.physics_resets = []
 
     def reset(self):
-        gym_obs, _ = self._gym.reset(seed=int(self._rng.integers(2**32 - 1)))
-        self._last_obs = self._convert(gym_obs)
+        self._last_obs = self._convert(self._reset_sim())
         self._done = False
         self.reward = 0.0
+
+    def _reset_sim(self):
+        gym_obs, _ = self._gym.reset(seed=int(self._rng.integers(2**32 - 1)))
+        return gym_obs
 
     def is_episode_complete(self):
         return self._done
@@ -61,7 +69,17 @@ class AlohaSimEnvironment(_environment.Environment):
         return self._last_obs
 
     def apply_action(self, action):
-        gym_obs, reward, terminated, truncated, _ = self._gym.step(action["actions"])
+        self.steps += 1
+        try:
+            gym_obs, reward, terminated, truncated, _ = self._gym.step(action["actions"])
+        except PhysicsError as e:
+            # Joint targets that jump across their range from one 20 ms step to the next (a
+            # random-weight demo's chunks do) can drive MuJoCo's accelerations past what it
+            # integrates. Said loudly, counted in the summary, and the arms start over from a
+            # new initial state, so the loop keeps its --steps.
+            print(f"env step {self.steps}: the simulation became invalid ({e}); reset", flush=True)
+            self.physics_resets.append(self.steps)
+            gym_obs, reward, terminated, truncated = self._reset_sim(), 0.0, False, False
         self._last_obs = self._convert(gym_obs)
         self._done = terminated or truncated
         self.reward = max(self.reward, reward)
@@ -144,6 +162,7 @@ def main():
         "infer_ms_max": max(lat) if lat else None,
         "trigger_rate": (sum(c["triggered"] for c in stats.calls) / len(stats.calls)) if stats.calls else None,
         "episode_reward": float(env.reward),
+        "physics_resets": env.physics_resets,
         "wall_s": wall,
     }
     print("summary:", json.dumps(summary), flush=True)

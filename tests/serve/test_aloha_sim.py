@@ -37,6 +37,9 @@ def test_aloha_transfer_cube_closed_loop(serve, tmp_path):
     assert summary["infer_ms_median"] > 0
     # Step 0 always re-prunes; with the demo's window of 8 some later calls run sparse.
     assert 0 < summary["trigger_rate"] <= 1
+    # The random weights' chunks jump across the joint ranges; where MuJoCo gives up the
+    # runner resets the arms and says so (which steps depends on the machine's rounding).
+    assert all(0 < s <= summary["env_steps"] for s in summary["physics_resets"])
     code, _, err = s.stop()
     assert code == 0, err
     record = json.loads((s.json.parent / "run.client1.json").read_text())
