@@ -284,15 +284,8 @@ pub(crate) unsafe fn pack_a(
         }
         for kp in w8..kw {
             for i in 0..mr {
-                let r = r0 + i;
-                let at = |k: usize| {
-                    if k < kc {
-                        x[r * ldx + ks.start + k]
-                    } else {
-                        0.0
-                    }
-                };
-                panel[kp * mr + i] = pack::pair_word(at(2 * kp), at(2 * kp + 1));
+                let row = (r0 + i) * ldx + ks.start;
+                panel[kp * mr + i] = pack::run_word(kc, kp, |k| x[row + k]);
             }
         }
     }

@@ -16,7 +16,7 @@
 //! [`PanelFormat::Bf16Pairs`]: super::microkernel::PanelFormat::Bf16Pairs
 //!
 //! Weights are converted from their stored dtype here, and kept-index lists are applied
-//! here: the microkernels only ever see dense f32 panels.
+//! here: the microkernels only ever see dense panels, of f32 or of bf16 pairs.
 
 use std::ops::Range;
 
@@ -220,6 +220,14 @@ pub(crate) fn pair_word(lo: f32, hi: f32) -> f32 {
     f32::from_bits(bits(lo) | bits(hi) << 16)
 }
 
+/// Word `kp` of a run of `kc` depths whose depth `k` is `at(k)`: depths `2·kp` and
+/// `2·kp + 1`, the second zero past the end of the run.
+#[inline]
+pub(crate) fn run_word(kc: usize, kp: usize, at: impl Fn(usize) -> f32) -> f32 {
+    let hi = if 2 * kp + 1 < kc { at(2 * kp + 1) } else { 0.0 };
+    pair_word(at(2 * kp), hi)
+}
+
 /// [`pack_lane`] for a bf16-pair panel: `dst[kp·nr + j]` for words `kp` in
 /// `kp_from..⌈kc/2⌉` from one lane (zeros for `None`).
 pub(crate) fn pack_lane_pairs(
@@ -231,15 +239,7 @@ pub(crate) fn pack_lane_pairs(
     kp_from: usize,
 ) {
     for kp in kp_from..kc.div_ceil(2) {
-        dst[kp * nr + j] = lane.map_or(0.0, |l| {
-            let (k0, k1) = (l.start + 2 * kp, l.start + 2 * kp + 1);
-            let hi = if 2 * kp + 1 < kc {
-                element(l.view, k1)
-            } else {
-                0.0
-            };
-            pair_word(element(l.view, k0), hi)
-        });
+        dst[kp * nr + j] = lane.map_or(0.0, |l| run_word(kc, kp, |k| element(l.view, l.start + k)));
     }
 }
 
@@ -292,14 +292,7 @@ pub(crate) fn pack_a_pairs(
             let r = rows.start + p * mr + i;
             for kp in 0..kw {
                 panel[kp * mr + i] = if r < rows.end {
-                    let at = |k: usize| {
-                        if k < kc {
-                            x[r * ldx + ks.start + k]
-                        } else {
-                            0.0
-                        }
-                    };
-                    pair_word(at(2 * kp), at(2 * kp + 1))
+                    run_word(kc, kp, |k| x[r * ldx + ks.start + k])
                 } else {
                     0.0
                 };

@@ -525,6 +525,24 @@ pub(super) fn gated_tol(g: f64, gs: f64, u: f64, us: f64, want: f64) -> f64 {
     TOL * (1.13 * gs * (u.abs() + TOL * us) + (g.abs() + TOL * gs) * us) + 1e-6 * want.abs()
 }
 
+/// `h = act(gate)·up` element by element against the references of the gate and up
+/// products (values, scales), within [`gated_tol`].
+pub(super) fn assert_gated_close(
+    what: &str,
+    h: &[f32],
+    act: GateActivation,
+    (g_ref, g_sc): (&[f64], &[f64]),
+    (u_ref, u_sc): (&[f64], &[f64]),
+) {
+    for (i, &hi) in h.iter().enumerate() {
+        let (gr, ur) = (g_ref[i], u_ref[i]);
+        let want = act_f64(act, gr) * ur;
+        let tol = gated_tol(gr, g_sc[i], ur, u_sc[i], want);
+        let err = (hi as f64 - want).abs();
+        assert!(err <= tol, "{what}: {i}: got {hi}, want {want}");
+    }
+}
+
 #[test]
 fn gated_mlp_matches_reference_dense_and_sparse() {
     let cpus = cpus();
@@ -557,13 +575,7 @@ fn gated_mlp_matches_reference_dense_and_sparse() {
                     let mut e = vec![1.0f32; c];
                     let (g, u) = (gate.mat(), up.mat());
                     gated_mlp(cpu, &x, m, g, u, None, act, &mut h, Some(&mut e)).unwrap();
-                    for i in 0..m * c {
-                        let (gr, ur) = (g_ref[i], u_ref[i]);
-                        let want = act_f64(act, gr) * ur;
-                        let tol = gated_tol(gr, g_sc[i], ur, u_sc[i], want);
-                        let err = (h[i] as f64 - want).abs();
-                        assert!(err <= tol, "{what}: {i}: got {}, want {want}", h[i]);
-                    }
+                    assert_gated_close(&what, &h, act, (&g_ref, &g_sc), (&u_ref, &u_sc));
                     for (j, &ej) in e.iter().enumerate() {
                         let want: f64 =
                             1.0 + (0..m).map(|i| (h[i * c + j] as f64).powi(2)).sum::<f64>();

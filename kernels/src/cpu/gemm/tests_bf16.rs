@@ -5,7 +5,7 @@
 //! Skipped, saying why, on a CPU without AVX-512-BF16.
 
 use super::tests::{
-    act_f64, assert_close, gated_tol, kept_lists, rand_vec, reference, slice_rows, Stored, DTYPES,
+    assert_close, assert_gated_close, kept_lists, rand_vec, reference, slice_rows, Stored, DTYPES,
 };
 use super::*;
 use super::{gated_mlp, GateActivation};
@@ -97,32 +97,18 @@ fn bf16_gemm_matches_the_reference_on_rounded_operands() {
                 }
                 for kept in kept_lists(k, 0.4, 30 + si as u64) {
                     let kk = kept.len();
-                    let xk: Vec<f32> = (0..m)
-                        .flat_map(|i| kept.iter().map(move |&c| (i, c as usize)))
-                        .map(|(i, c)| x[i * k + c])
-                        .collect();
+                    let xk = rand_vec(m * kk, 60 + si as u64);
+                    let wt_vals = wt.as_mat().data.to_f32_vec();
+                    let sliced = Stored::new(&slice_rows(&wt_vals, n, &kept), kk, n, dtype);
                     let op = WeightOperand::Transposed {
                         wt: wt.as_mat(),
                         kept_cols: Some(&kept),
                     };
                     let mut ys = vec![f32::NAN; m * n];
                     gemm(cpu, &xk, m, op, None, &mut ys).unwrap();
-                    let wk: Vec<f32> = (0..n)
-                        .flat_map(|j| kept.iter().map(move |&c| (j, c as usize)))
-                        .map(|(j, c)| wv[j * k + c])
-                        .collect();
-                    let dense = Stored::new(&wk, n, kk, dtype);
-                    let dense_t = transpose(dense.mat()).unwrap();
                     let mut yd = vec![f32::NAN; m * n];
-                    gemm(
-                        cpu,
-                        &xk,
-                        m,
-                        WeightOperand::transposed(dense_t.as_mat()),
-                        None,
-                        &mut yd,
-                    )
-                    .unwrap();
+                    let op = WeightOperand::transposed(sliced.mat());
+                    gemm(cpu, &xk, m, op, None, &mut yd).unwrap();
                     assert_eq!(ys, yd, "{what} kept cols {kept:?}");
                 }
             }
@@ -153,13 +139,7 @@ fn bf16_gated_mlp_matches_the_reference_on_rounded_operands() {
                     let what = format!("bf16 gated {m}x{k}x{c} {dtype} {act:?} {cpu:?}");
                     let mut h = vec![f32::NAN; m * c];
                     gated_mlp(cpu, &x, m, gate.mat(), up.mat(), None, act, &mut h, None).unwrap();
-                    for i in 0..m * c {
-                        let (gr, ur) = (g_ref[i], u_ref[i]);
-                        let want = act_f64(act, gr) * ur;
-                        let tol = gated_tol(gr, g_sc[i], ur, u_sc[i], want);
-                        let err = (h[i] as f64 - want).abs();
-                        assert!(err <= tol, "{what}: {i}: got {}, want {want}", h[i]);
-                    }
+                    assert_gated_close(&what, &h, act, (&g_ref, &g_sc), (&u_ref, &u_sc));
                 }
             }
         }
