@@ -130,7 +130,6 @@ pub enum BenchDevice {
     Wgpu,
 }
 
-/// What the cases run on: the CPU kernels directly, or the device ops of a GPU.
 /// The CPU contexts of a run, on one thread pool: f32 compute, and bf16 compute where the
 /// CPU has it.
 struct CpuContexts {
@@ -146,6 +145,7 @@ impl CpuContexts {
     }
 }
 
+/// What the cases run on: the CPU kernels directly, or the device ops of a GPU.
 enum Target<'a> {
     Cpu(&'a CpuContexts),
     Gpu(ecovla_kernels::Device),
@@ -419,81 +419,45 @@ fn plan(args: &BenchKernelsArgs, sh: &Shapes, bf16_compute: bool) -> Vec<Plan> {
         runs: args.runs.max(1),
         numpy: None,
     };
+    // (weight dtype, compute) of the GEMM and gated-MLP cases: both dtypes in f32, then
+    // the bf16 weights once more multiplied in bf16.
+    let variants: Vec<(DType, &'static str)> = DTYPES
+        .iter()
+        .map(|&d| (d, "f32"))
+        .chain(bf16_compute.then_some((DType::BF16, "bf16")))
+        .collect();
     for (bi, &(h, i)) in sh.blocks.iter().enumerate() {
         for (k, n) in [(h, h), (h, i), (i, h)] {
-            for dtype in DTYPES {
-                push(bi, base("gemm", "row_major", k, n, dtype, "none", 0.0, n));
-                for r in RATIOS {
-                    let kept = kept_indices(n, r, 0).len();
-                    push(bi, base("gemm", "row_major", k, n, dtype, "rows", r, kept));
-                }
-                push(bi, base("gemm", "packed", k, n, dtype, "none", 0.0, n));
-                push(bi, base("gemm", "transposed", k, n, dtype, "none", 0.0, k));
-                for r in RATIOS {
-                    let kept = kept_indices(k, r, 0).len();
-                    push(bi, base("gemm", "transposed", k, n, dtype, "cols", r, kept));
-                }
-            }
-            if bf16_compute {
-                let bf16 = |case: Case| Case {
-                    compute: "bf16",
-                    ..case
+            for &(dtype, compute) in &variants {
+                let gemm_case = |layout, sparsity, ratio, kept| Case {
+                    compute,
+                    ..base("gemm", layout, k, n, dtype, sparsity, ratio, kept)
                 };
-                let dtype = DType::BF16;
-                push(
-                    bi,
-                    bf16(base("gemm", "row_major", k, n, dtype, "none", 0.0, n)),
-                );
+                push(bi, gemm_case("row_major", "none", 0.0, n));
                 for r in RATIOS {
-                    let kept = kept_indices(n, r, 0).len();
                     push(
                         bi,
-                        bf16(base("gemm", "row_major", k, n, dtype, "rows", r, kept)),
+                        gemm_case("row_major", "rows", r, kept_indices(n, r, 0).len()),
                     );
                 }
-                push(
-                    bi,
-                    bf16(base("gemm", "packed", k, n, dtype, "none", 0.0, n)),
-                );
-                push(
-                    bi,
-                    bf16(base("gemm", "transposed", k, n, dtype, "none", 0.0, k)),
-                );
+                push(bi, gemm_case("packed", "none", 0.0, n));
+                push(bi, gemm_case("transposed", "none", 0.0, k));
                 for r in RATIOS {
-                    let kept = kept_indices(k, r, 0).len();
                     push(
                         bi,
-                        bf16(base("gemm", "transposed", k, n, dtype, "cols", r, kept)),
+                        gemm_case("transposed", "cols", r, kept_indices(k, r, 0).len()),
                     );
                 }
             }
         }
-        for dtype in DTYPES {
-            push(
-                bi,
-                base("gated_mlp", "row_major", h, i, dtype, "none", 0.0, i),
-            );
-            for r in RATIOS {
-                let kept = kept_indices(i, r, 0).len();
-                push(
-                    bi,
-                    base("gated_mlp", "row_major", h, i, dtype, "rows", r, kept),
-                );
-            }
-        }
-        if bf16_compute {
-            let bf16 = |case: Case| Case {
-                compute: "bf16",
-                ..case
+        for &(dtype, compute) in &variants {
+            let gated_case = |sparsity, ratio, kept| Case {
+                compute,
+                ..base("gated_mlp", "row_major", h, i, dtype, sparsity, ratio, kept)
             };
-            let (op, dtype) = ("gated_mlp", DType::BF16);
-            push(bi, bf16(base(op, "row_major", h, i, dtype, "none", 0.0, i)));
+            push(bi, gated_case("none", 0.0, i));
             for r in RATIOS {
-                let kept = kept_indices(i, r, 0).len();
-                push(
-                    bi,
-                    bf16(base(op, "row_major", h, i, dtype, "rows", r, kept)),
-                );
+                push(bi, gated_case("rows", r, kept_indices(i, r, 0).len()));
             }
         }
     }

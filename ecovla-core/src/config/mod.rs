@@ -271,11 +271,7 @@ impl ModelConfig {
         match self.device {
             DeviceKind::Cpu => {
                 let cpu = ecovla_kernels::cpu::Cpu::new((self.threads > 0).then_some(self.threads));
-                let cpu = match compute {
-                    ecovla_kernels::Compute::F32 => cpu,
-                    _ => cpu.with_compute(compute)?,
-                };
-                Ok(ecovla_kernels::Device::from_cpu(cpu))
+                Ok(ecovla_kernels::Device::from_cpu(cpu.with_compute(compute)?))
             }
             DeviceKind::Wgpu if compute != ecovla_kernels::Compute::F32 => {
                 Err(KernelError::UnsupportedCompute {
