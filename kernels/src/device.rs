@@ -140,14 +140,12 @@ impl Device {
         }
     }
 
-    /// Runs a whole stage of ops. On the CPU, inside the kernel thread pool: a kernel
-    /// called from outside the pool hands its work over and sleeps until it comes back
-    /// (about 400 such calls per π0.5 action chunk), while calls from one of its workers
-    /// split the work between the workers directly. On a GPU, the stage's ops are recorded
-    /// into one batch that is submitted when the stage returns.
+    /// Runs a whole stage of ops. On the CPU, on the calling thread, which takes part in
+    /// every kernel's work with the team's workers (see [`Cpu::team`]). On a GPU, the
+    /// stage's ops are recorded into one batch that is submitted when the stage returns.
     pub fn install<R: Send>(&self, stage: impl FnOnce() -> R + Send) -> R {
         match &self.backend {
-            Backend::Cpu(c) => c.cpu.pool().install(stage),
+            Backend::Cpu(_) => stage(),
             Backend::Wgpu(g) => {
                 let r = stage();
                 g.flush();
@@ -196,10 +194,16 @@ impl Device {
                         .expect("the ISA and compute of a running context are supported");
                     Device::from_cpu(cpu)
                 });
-                use rayon::prelude::*;
-                c.cpu
-                    .pool()
-                    .install(|| parts.into_par_iter().map(|p| f(single, p)).collect())
+                let mut slots: Vec<(Option<T>, Option<R>)> =
+                    parts.into_iter().map(|p| (Some(p), None)).collect();
+                c.cpu.team().for_each_chunk_mut(&mut slots, 1, |_, slot| {
+                    let (part, result) = &mut slot[0];
+                    *result = part.take().map(|p| f(single, p));
+                });
+                slots
+                    .into_iter()
+                    .map(|(_, r)| r.expect("every part ran"))
+                    .collect()
             }
             Backend::Cpu(_) | Backend::Wgpu(_) => parts.into_iter().map(|p| f(self, p)).collect(),
         }

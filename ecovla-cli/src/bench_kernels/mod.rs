@@ -648,12 +648,9 @@ fn run_group(target: &Target<'_>, cases: &mut [Case], sh: &Shapes, runs: usize) 
         }
         Ok(times)
     };
-    // On a pool worker, as the engine runs its stages (`Device::install`): a kernel called
-    // from outside the pool would also time handing its work over and waking up again.
-    let mut times = match target {
-        Target::Cpu(cpus) => cpus.f32.pool().install(time_all)?,
-        Target::Gpu(_) => time_all()?,
-    };
+    // On the calling thread, which takes part in each kernel's work, as the engine's stages
+    // do (`Device::install`).
+    let mut times = time_all()?;
     for (case, t) in cases.iter_mut().zip(&mut times) {
         t.sort_by(f64::total_cmp);
         let (m, k, n) = (case.m, case.k, case.n);

@@ -20,8 +20,6 @@
 //! argument amplified by |a|; it only shows in the far negative tails (x < −4), where the
 //! results are below 1e-6·|x| (e.g. GELU-tanh(−9.3) ≈ 2e-31, 6e-6 relative).
 
-use rayon::prelude::*;
-
 use crate::cpu::Cpu;
 use crate::Isa;
 
@@ -58,10 +56,8 @@ pub fn activate(cpu: &Cpu, act: Activation, x: &mut [f32]) {
     if x.len() <= 2 * CHUNK || cpu.threads() == 1 {
         activate_simd(simd, act, x);
     } else {
-        cpu.pool().install(|| {
-            x.par_chunks_mut(CHUNK)
-                .for_each(|c| activate_simd(simd, act, c))
-        });
+        cpu.team()
+            .for_each_chunk_mut(x, CHUNK, |_, c| activate_simd(simd, act, c));
     }
 }
 

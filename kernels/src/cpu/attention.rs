@@ -31,8 +31,6 @@ mod avx2;
 
 use std::ops::Range;
 
-use rayon::prelude::*;
-
 use crate::cpu::activation::{exp1, Simd};
 use crate::cpu::disjoint::DisjointOut;
 use crate::cpu::gemm::microkernel::MicroKernel;
@@ -386,8 +384,11 @@ impl PackedKv {
         let kchunks = kp.chunks_mut(bk * d);
         let vchunks = vp.chunks_mut(bk * dpad);
         if cpu.threads() > 1 && n_kv * n_tiles > 1 && k.len() >= 16_384 {
-            let tiles: Vec<_> = kchunks.zip(vchunks).enumerate().collect();
-            cpu.pool().install(|| tiles.into_par_iter().for_each(pack));
+            let mut tiles: Vec<_> = kchunks.zip(vchunks).collect();
+            cpu.team().for_each_chunk_mut(&mut tiles, 1, |idx, t| {
+                let (kdst, vdst) = &mut t[0];
+                pack((idx, (kdst, vdst)))
+            });
         } else {
             kchunks.zip(vchunks).enumerate().for_each(pack);
         }
@@ -541,11 +542,12 @@ fn attend(
     };
     let macs = 2 * sq * sk * q_stride;
     if cpu.threads() > 1 && panels.len() > 1 && macs >= PARALLEL_MIN_MACS {
-        cpu.pool().install(|| {
-            panels
-                .par_iter()
-                .for_each_init(|| PanelState::new(ker.nr, plan.dpad), run)
-        });
+        let mut panels = panels;
+        cpu.team().for_each_init(
+            &mut panels,
+            || PanelState::new(ker.nr, plan.dpad),
+            |st, b| run(st, b),
+        );
     } else {
         let mut st = PanelState::new(ker.nr, plan.dpad);
         panels.iter().for_each(|b| run(&mut st, b));
@@ -697,10 +699,10 @@ impl Plan<'_> {
             s: vec![0.0; (sk + mr) * nr],
             softmax: ColumnSoftmax::new(nr),
         };
-        let work: Vec<_> = panels.iter().zip(probs.chunks_exact_mut(nr * sk)).collect();
+        let mut work: Vec<_> = panels.iter().zip(probs.chunks_exact_mut(nr * sk)).collect();
         if cpu.threads() > 1 && work.len() > 1 {
-            cpu.pool()
-                .install(|| work.into_par_iter().for_each_init(new_state, run));
+            cpu.team()
+                .for_each_init(&mut work, new_state, |st, (b, dst)| run(st, (b, dst)));
         } else {
             let mut st = new_state();
             work.into_iter().for_each(|w| run(&mut st, w));

@@ -1,12 +1,15 @@
+use std::sync::Arc;
+
+use super::team::Team;
 use crate::{Compute, Isa, KernelError};
 
 /// The execution context of the CPU kernels: which instruction set they use, the precision
-/// the GEMMs multiply in, and the thread pool they run on. Cheap to share by reference;
+/// the GEMMs multiply in, and the [`Team`] of threads they run on. Cheap to share by reference;
 /// build one per runtime.
 pub struct Cpu {
     isa: Isa,
     compute: Compute,
-    pool: std::sync::Arc<rayon::ThreadPool>,
+    team: Arc<Team>,
 }
 
 impl std::fmt::Debug for Cpu {
@@ -35,19 +38,14 @@ impl Cpu {
 
     fn build(isa: Isa, threads: Option<usize>) -> Self {
         let threads = threads.filter(|&t| t > 0).unwrap_or_else(default_threads);
-        let pool = rayon::ThreadPoolBuilder::new()
-            .num_threads(threads)
-            .thread_name(|i| format!("ecovla-kernel-{i}"))
-            .build()
-            .expect("building a rayon thread pool with a positive thread count");
         Self {
             isa,
             compute: Compute::F32,
-            pool: std::sync::Arc::new(pool),
+            team: Arc::new(Team::new(threads)),
         }
     }
 
-    /// A context on the same thread pool with the GEMMs multiplying in `compute`: an error
+    /// A context on the same threads with the GEMMs multiplying in `compute`: an error
     /// naming what is missing when this CPU cannot run it, or when the context's instruction
     /// set is not the one its kernel needs (bf16 runs on the AVX-512 context only).
     pub fn with_compute(&self, compute: Compute) -> Result<Self, KernelError> {
@@ -74,7 +72,7 @@ impl Cpu {
         Ok(Self {
             isa: self.isa,
             compute,
-            pool: self.pool.clone(),
+            team: self.team.clone(),
         })
     }
 
@@ -88,15 +86,13 @@ impl Cpu {
     }
 
     pub fn threads(&self) -> usize {
-        self.pool.current_num_threads()
+        self.team.threads()
     }
 
-    /// The pool the kernels run their parallel loops on. Run a whole stage inside
-    /// `pool().install(..)`: a kernel called from outside the pool hands its work over and
-    /// sleeps until it comes back (≈ 400 such calls per π0.5 action chunk), while nested
-    /// calls from one of its workers split the work between the workers directly.
-    pub fn pool(&self) -> &rayon::ThreadPool {
-        &self.pool
+    /// The threads the kernels split their parallel loops over: the calling thread and
+    /// workers that stay awake between calls (see [`Team`]).
+    pub fn team(&self) -> &Team {
+        &self.team
     }
 }
 

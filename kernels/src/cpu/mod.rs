@@ -1,4 +1,4 @@
-//! CPU kernels: runtime SIMD dispatch through [`Cpu::isa`], threads through [`Cpu`]'s pool.
+//! CPU kernels: runtime SIMD dispatch through [`Cpu::isa`], threads through [`Cpu`]'s team.
 //!
 //! Every kernel takes a `&Cpu` so that the instruction set and the thread count are chosen
 //! once, by whoever builds the context (the runtime from config, a test forcing each ISA).
@@ -16,6 +16,7 @@ pub mod reduce;
 pub mod rope;
 pub mod sampler;
 pub mod softmax;
+pub mod team;
 pub mod testing;
 
 pub use context::Cpu;
@@ -24,3 +25,4 @@ pub use gemm::{
     MlpWeights, OwnedMat, PackedWeight, WeightOperand,
 };
 pub use info::{CacheLevel, CpuInfo};
+pub use team::Team;

@@ -8,8 +8,6 @@
 //! formed in f64. `x̂ = x / sqrt(mean(x²) + eps)` for RMSNorm; LayerNorm uses two passes
 //! (mean, then the mean of squared deviations), so a large common offset does not cancel.
 
-use rayon::prelude::*;
-
 use crate::cpu::activation::Simd;
 use crate::cpu::Cpu;
 use crate::error::check_len;
@@ -200,14 +198,11 @@ where
             .zip(y.chunks_exact_mut(dim))
             .for_each(|(a, b)| f(a, b));
     } else {
-        cpu.pool().install(|| {
-            x.par_chunks(br * dim)
-                .zip(y.par_chunks_mut(br * dim))
-                .for_each(|(xa, ya)| {
-                    xa.chunks_exact(dim)
-                        .zip(ya.chunks_exact_mut(dim))
-                        .for_each(|(a, b)| f(a, b))
-                })
+        cpu.team().for_each_chunk_mut(y, br * dim, |i, ya| {
+            let xa = &x[i * br * dim..][..ya.len()];
+            xa.chunks_exact(dim)
+                .zip(ya.chunks_exact_mut(dim))
+                .for_each(|(a, b)| f(a, b))
         });
     }
 }
@@ -220,10 +215,8 @@ where
     if x.len() <= br * dim || cpu.threads() == 1 {
         x.chunks_exact_mut(dim).for_each(&f);
     } else {
-        cpu.pool().install(|| {
-            x.par_chunks_mut(br * dim)
-                .for_each(|xa| xa.chunks_exact_mut(dim).for_each(&f))
-        });
+        cpu.team()
+            .for_each_chunk_mut(x, br * dim, |_, xa| xa.chunks_exact_mut(dim).for_each(&f));
     }
 }
 

@@ -13,8 +13,6 @@
 
 use std::cell::RefCell;
 
-use rayon::prelude::*;
-
 use crate::cpu::gemm::{gemm, WeightOperand};
 use crate::cpu::Cpu;
 use crate::error::check_len;
@@ -96,7 +94,7 @@ fn fill_patches<const P: usize>(cpu: &Cpu, image: &[f32], g: &PatchGrid, patches
     let (h, w, pl) = (g.height, g.width, g.patch_len());
     let gw = g.grid().1;
     // One task per row of patches: it owns `gw` consecutive patch rows of the output.
-    let row_of_patches = |(gy, out): (usize, &mut [f32])| {
+    let row_of_patches = |gy: usize, out: &mut [f32]| {
         for (gx, dst) in out.chunks_exact_mut(pl).enumerate() {
             for c in 0..g.channels {
                 for ky in 0..p {
@@ -108,17 +106,13 @@ fn fill_patches<const P: usize>(cpu: &Cpu, image: &[f32], g: &PatchGrid, patches
         }
     };
     if cpu.threads() > 1 && patches.len() >= 65_536 {
-        cpu.pool().install(|| {
-            patches
-                .par_chunks_mut(gw * pl)
-                .enumerate()
-                .for_each(row_of_patches)
-        });
+        cpu.team()
+            .for_each_chunk_mut(patches, gw * pl, row_of_patches);
     } else {
         patches
             .chunks_mut(gw * pl)
             .enumerate()
-            .for_each(row_of_patches);
+            .for_each(|(gy, out)| row_of_patches(gy, out));
     }
 }
 

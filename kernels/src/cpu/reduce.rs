@@ -2,8 +2,6 @@
 //! - channel energy `ε_k += Σ_j X[j,k]²` over the rows of a row-major `rows × cols` buffer;
 //! - token-wise cosine similarity between two `N × D` feature sets (the similarity trigger).
 
-use rayon::prelude::*;
-
 use crate::cpu::activation::Simd;
 use crate::cpu::norm::{dispatch, fmadd};
 use crate::cpu::Cpu;
@@ -35,10 +33,8 @@ pub fn channel_energy(cpu: &Cpu, x: &[f32], out: &mut [f32]) -> Result<(), Kerne
             .enumerate()
             .for_each(|(b, o)| energy_block(simd, x, cols, b * COL_BLOCK, o));
     } else {
-        cpu.pool().install(|| {
-            out.par_chunks_mut(COL_BLOCK)
-                .enumerate()
-                .for_each(|(b, o)| energy_block(simd, x, cols, b * COL_BLOCK, o))
+        cpu.team().for_each_chunk_mut(out, COL_BLOCK, |b, o| {
+            energy_block(simd, x, cols, b * COL_BLOCK, o)
         });
     }
     Ok(())
@@ -94,11 +90,13 @@ pub fn token_cosine(
     if n * dim < 65_536 || cpu.threads() == 1 {
         rows.for_each(cos);
     } else {
-        cpu.pool().install(|| {
-            a.par_chunks_exact(dim)
-                .zip(b.par_chunks_exact(dim))
-                .zip(out.par_iter_mut())
-                .for_each(cos)
+        let per = n.div_ceil(4 * cpu.threads());
+        cpu.team().for_each_chunk_mut(out, per, |i, o| {
+            let r0 = i * per;
+            for (j, o) in o.iter_mut().enumerate() {
+                let r = (r0 + j) * dim..(r0 + j + 1) * dim;
+                cos(((&a[r.clone()], &b[r]), o));
+            }
         });
     }
     Ok((out.iter().map(|&v| v as f64).sum::<f64>() / n as f64) as f32)

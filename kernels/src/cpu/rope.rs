@@ -15,8 +15,6 @@
 //! Callers reproducing a bf16 reference that rounds the frequencies to bf16 (LeRobot π0.5)
 //! pass their own frequencies to [`RopeTable::with_inv_freq`].
 
-use rayon::prelude::*;
-
 use crate::cpu::Cpu;
 use crate::error::check_len;
 use crate::KernelError;
@@ -110,7 +108,7 @@ pub fn apply_rope(
     if row == 0 {
         return Ok(());
     }
-    let rotate = |(t, xt): (usize, &mut [f32])| {
+    let rotate = |t: usize, xt: &mut [f32]| {
         let (c, s) = table.row(t);
         for head in xt.chunks_exact_mut(d) {
             let (lo, hi) = head.split_at_mut(table.half);
@@ -123,10 +121,11 @@ pub fn apply_rope(
     };
     // The loop is elementwise and memory-bound; the baseline auto-vectorisation suffices.
     if x.len() < 65_536 || cpu.threads() == 1 {
-        x.chunks_exact_mut(row).enumerate().for_each(rotate);
+        x.chunks_exact_mut(row)
+            .enumerate()
+            .for_each(|(t, xt)| rotate(t, xt));
     } else {
-        cpu.pool()
-            .install(|| x.par_chunks_mut(row).enumerate().for_each(rotate));
+        cpu.team().for_each_chunk_mut(x, row, rotate);
     }
     Ok(())
 }

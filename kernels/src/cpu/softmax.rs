@@ -4,8 +4,6 @@
 //! A row whose entries are all `−inf` (everything masked) becomes all zeros, not NaN.
 //! `+inf` or NaN entries give NaN rows.
 
-use rayon::prelude::*;
-
 use crate::cpu::activation::{exp1, Simd};
 use crate::cpu::Cpu;
 use crate::error::check_len;
@@ -27,13 +25,12 @@ pub fn softmax_rows(cpu: &Cpu, x: &mut [f32], cols: usize) -> Result<(), KernelE
     if rows <= rows_per_task || cpu.threads() == 1 {
         x.chunks_exact_mut(cols).for_each(|r| softmax_row(simd, r));
     } else {
-        cpu.pool().install(|| {
-            x.par_chunks_mut(rows_per_task * cols).for_each(|block| {
+        cpu.team()
+            .for_each_chunk_mut(x, rows_per_task * cols, |_, block| {
                 block
                     .chunks_exact_mut(cols)
                     .for_each(|r| softmax_row(simd, r))
-            })
-        });
+            });
     }
     Ok(())
 }

@@ -15,7 +15,7 @@
 //! Threads split the B panels or the rows, whichever leaves the busiest thread the least
 //! work (see [`split_panels`]): M = 50 (π0.5's expert) and M = 300 or 605 with N ≥ 1024
 //! split the panels, so each thread packs only its own columns of B. Pack buffers are
-//! thread-local and reused across calls.
+//! thread-local and reused across calls; the parts run on [`Cpu::team`].
 
 use std::cell::RefCell;
 use std::ops::Range;
@@ -172,24 +172,22 @@ pub(crate) fn execute_with(
         return;
     }
     let split_panels = split_panels(prob.m.div_ceil(ker.mr), panels, threads);
-    cpu.pool().scope(|s| {
-        for t in 0..threads {
-            let (rows, pans) = if split_panels {
-                (0..prob.m, panels * t / threads..panels * (t + 1) / threads)
-            } else {
-                let per = prob.m.div_ceil(threads).next_multiple_of(ker.mr);
-                (
-                    (per * t).min(prob.m)..(per * (t + 1)).min(prob.m),
-                    0..panels,
-                )
-            };
-            if rows.is_empty() || pans.is_empty() {
-                continue;
-            }
-            // Each part covers a distinct set of rows or of panels (hence output columns),
-            // so the parts write disjoint regions of `out`.
-            s.spawn(move |_| with_bufs(|b| run_part(ker, prob, ptr, rows, pans, b)));
+    cpu.team().run(threads, |t| {
+        let (rows, pans) = if split_panels {
+            (0..prob.m, panels * t / threads..panels * (t + 1) / threads)
+        } else {
+            let per = prob.m.div_ceil(threads).next_multiple_of(ker.mr);
+            (
+                (per * t).min(prob.m)..(per * (t + 1)).min(prob.m),
+                0..panels,
+            )
+        };
+        if rows.is_empty() || pans.is_empty() {
+            return;
         }
+        // Each part covers a distinct set of rows or of panels (hence output columns),
+        // so the parts write disjoint regions of `out`.
+        with_bufs(|b| run_part(ker, prob, ptr, rows, pans, b))
     });
 }
 

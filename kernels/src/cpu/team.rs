@@ -1,0 +1,452 @@
+//! The threads the CPU kernels split their work over: the calling thread and `threads − 1`
+//! workers that stay awake between kernel calls.
+//!
+//! A model step is a few hundred kernel calls of 20 µs to 2 ms each, with a little serial
+//! work between them. A pool whose idle workers go to sleep at once (rayon's, which the
+//! kernels used before) wakes them through the OS on every call; on the 2-CPU guests we
+//! measure on a wake-up takes about as long as a 50 µs part, so a call of two such parts
+//! ran serially (49 µs of serial work then two 48 µs parts: 142 µs with rayon, 95 µs with
+//! this team, 97 µs ideal). Here the caller runs parts itself and the workers spin for
+//! [`SPIN`] after a call before they park, as OpenMP runtimes do with an active wait
+//! policy.
+//!
+//! Protocol of one [`Team::run`] (`parts` parts, each run exactly once):
+//! - The caller publishes the job (a pointer to a closure on its stack) and `parts`, then
+//!   a new *ticket* `epoch << 32 | 0`; the ticket's low half is the next unclaimed part.
+//! - Every thread (the caller included) claims parts by a compare-and-swap of the ticket
+//!   that keeps its epoch, runs each and counts it done. A part is dereferenced only after
+//!   its claim succeeded, and the caller returns only once all parts are done, so the job
+//!   outlives every use of it; a thread that sees a newer epoch or no part left stops.
+//! - A panicking part is caught, the others finish, and the caller resumes the panic.
+//!
+//! A call made while the team is busy (from inside a part, or from a second thread on the
+//! same context) runs its parts inline on its own thread.
+
+use std::any::Any;
+use std::panic::{catch_unwind, resume_unwind, AssertUnwindSafe};
+use std::sync::atomic::{AtomicBool, AtomicPtr, AtomicU64, AtomicUsize, Ordering};
+use std::sync::{Arc, Condvar, Mutex};
+use std::thread::JoinHandle;
+use std::time::{Duration, Instant};
+
+/// How long an idle worker spins for the next call before it parks.
+pub const SPIN: Duration = Duration::from_micros(200);
+
+/// Spins before the time is checked (an `Instant::now` costs about 20 ns).
+const SPINS_PER_CHECK: u32 = 64;
+
+/// The most parts one call may have (the ticket's low half).
+const MAX_PARTS: usize = u32::MAX as usize;
+
+type Part<'a> = dyn Fn(usize) + Sync + 'a;
+
+/// The job of one epoch, on the caller's stack.
+struct Job<'a> {
+    part: &'a Part<'a>,
+}
+
+struct Shared {
+    /// `epoch << 32 | next unclaimed part`.
+    ticket: AtomicU64,
+    /// `*const Job` of the current epoch.
+    job: AtomicPtr<()>,
+    /// Parts of the current epoch.
+    parts: AtomicUsize,
+    /// Parts of the current epoch that have finished.
+    done: AtomicUsize,
+    panic: Mutex<Option<Box<dyn Any + Send>>>,
+    /// Workers parked (or about to park) on `wake`.
+    sleepers: AtomicUsize,
+    lock: Mutex<()>,
+    wake: Condvar,
+    shutdown: AtomicBool,
+}
+
+fn epoch_of(ticket: u64) -> u32 {
+    (ticket >> 32) as u32
+}
+
+impl Shared {
+    /// Claims and runs parts of `epoch` until none is left.
+    fn work(&self, epoch: u32) {
+        let mut t = self.ticket.load(Ordering::Acquire);
+        loop {
+            if epoch_of(t) != epoch {
+                return;
+            }
+            let i = (t & u64::from(u32::MAX)) as usize;
+            // A newer `parts` means the epoch is over; either way nothing is claimed below.
+            if i >= self.parts.load(Ordering::Acquire) {
+                return;
+            }
+            match self
+                .ticket
+                .compare_exchange_weak(t, t + 1, Ordering::AcqRel, Ordering::Acquire)
+            {
+                Ok(_) => {}
+                Err(now) => {
+                    t = now;
+                    continue;
+                }
+            }
+            // SAFETY: part `i` of `epoch` is claimed and not yet done, so the caller of
+            // `epoch` is still waiting in `run` and its `Job` is alive; the acquire CAS on
+            // the ticket it published (after the job pointer) makes that pointer visible.
+            let job = unsafe { &*(self.job.load(Ordering::Acquire) as *const Job<'_>) };
+            if let Err(p) = catch_unwind(AssertUnwindSafe(|| (job.part)(i))) {
+                self.panic
+                    .lock()
+                    .unwrap_or_else(|e| e.into_inner())
+                    .get_or_insert(p);
+            }
+            self.done.fetch_add(1, Ordering::Release);
+            t = self.ticket.load(Ordering::Acquire);
+        }
+    }
+
+    /// Waits for an epoch other than `seen` (or shutdown): spins for [`SPIN`], then parks.
+    fn next_epoch(&self, seen: u32) -> Option<u32> {
+        let start = Instant::now();
+        let mut spins = 0u32;
+        loop {
+            if self.shutdown.load(Ordering::Acquire) {
+                return None;
+            }
+            let e = epoch_of(self.ticket.load(Ordering::Acquire));
+            if e != seen {
+                return Some(e);
+            }
+            spins += 1;
+            if spins.is_multiple_of(SPINS_PER_CHECK) && start.elapsed() > SPIN {
+                break;
+            }
+            std::hint::spin_loop();
+        }
+        let mut guard = self.lock.lock().unwrap_or_else(|e| e.into_inner());
+        // SeqCst with the caller's ticket store and sleeper check: either the caller sees
+        // this sleeper and notifies under the lock, or this load sees its new ticket.
+        self.sleepers.fetch_add(1, Ordering::SeqCst);
+        let woken = loop {
+            if self.shutdown.load(Ordering::SeqCst) {
+                break None;
+            }
+            let e = epoch_of(self.ticket.load(Ordering::SeqCst));
+            if e != seen {
+                break Some(e);
+            }
+            guard = self.wake.wait(guard).unwrap_or_else(|e| e.into_inner());
+        };
+        self.sleepers.fetch_sub(1, Ordering::SeqCst);
+        woken
+    }
+
+    fn notify_all(&self) {
+        let _guard = self.lock.lock().unwrap_or_else(|e| e.into_inner());
+        self.wake.notify_all();
+    }
+}
+
+/// The calling thread plus `threads − 1` workers (see the module docs).
+pub struct Team {
+    shared: Arc<Shared>,
+    /// Held by the call that owns the team; a call that cannot take it runs inline.
+    caller: Mutex<()>,
+    workers: Vec<JoinHandle<()>>,
+}
+
+impl std::fmt::Debug for Team {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("Team")
+            .field("threads", &self.threads())
+            .finish()
+    }
+}
+
+impl Team {
+    /// A team of `threads` threads (at least 1): the caller and `threads − 1` workers.
+    pub fn new(threads: usize) -> Self {
+        let shared = Arc::new(Shared {
+            ticket: AtomicU64::new(0),
+            job: AtomicPtr::new(std::ptr::null_mut()),
+            parts: AtomicUsize::new(0),
+            done: AtomicUsize::new(0),
+            panic: Mutex::new(None),
+            sleepers: AtomicUsize::new(0),
+            lock: Mutex::new(()),
+            wake: Condvar::new(),
+            shutdown: AtomicBool::new(false),
+        });
+        let workers = (1..threads.max(1))
+            .map(|i| {
+                let shared = shared.clone();
+                std::thread::Builder::new()
+                    .name(format!("ecovla-kernel-{i}"))
+                    .spawn(move || {
+                        let mut seen = 0;
+                        while let Some(epoch) = shared.next_epoch(seen) {
+                            seen = epoch;
+                            shared.work(epoch);
+                        }
+                    })
+                    .expect("spawning a kernel worker thread")
+            })
+            .collect();
+        Self {
+            shared,
+            caller: Mutex::new(()),
+            workers,
+        }
+    }
+
+    /// Threads a call splits over, the caller included.
+    pub fn threads(&self) -> usize {
+        self.workers.len() + 1
+    }
+
+    /// Runs `part(i)` for every `i < parts`, each once, on the caller and the workers;
+    /// returns when all have finished. Parts must not depend on which thread runs them.
+    pub fn run(&self, parts: usize, part: impl Fn(usize) + Sync) {
+        let inline = |part: &dyn Fn(usize)| (0..parts).for_each(part);
+        if parts <= 1 || self.workers.is_empty() || parts > MAX_PARTS {
+            return inline(&part);
+        }
+        let owner = match self.caller.try_lock() {
+            Ok(g) => g,
+            // A part's panic was resumed while the owner held it; the team is sound.
+            Err(std::sync::TryLockError::Poisoned(p)) => p.into_inner(),
+            Err(std::sync::TryLockError::WouldBlock) => return inline(&part),
+        };
+        let s = &*self.shared;
+        let job = Job { part: &part };
+        s.done.store(0, Ordering::Relaxed);
+        s.parts.store(parts, Ordering::Release);
+        s.job
+            .store(&job as *const Job<'_> as *mut (), Ordering::Release);
+        // Only the owner writes the epoch, so this load sees the last one.
+        let epoch = epoch_of(s.ticket.load(Ordering::Relaxed)).wrapping_add(1);
+        s.ticket.store(u64::from(epoch) << 32, Ordering::SeqCst);
+        if s.sleepers.load(Ordering::SeqCst) > 0 {
+            s.notify_all();
+        }
+        s.work(epoch);
+        let start = Instant::now();
+        let mut spins = 0u32;
+        while s.done.load(Ordering::Acquire) < parts {
+            spins = spins.wrapping_add(1);
+            if spins.is_multiple_of(SPINS_PER_CHECK) && start.elapsed() > SPIN {
+                std::thread::yield_now();
+            } else {
+                std::hint::spin_loop();
+            }
+        }
+        let panic = s.panic.lock().unwrap_or_else(|e| e.into_inner()).take();
+        drop(owner);
+        if let Some(p) = panic {
+            resume_unwind(p);
+        }
+    }
+
+    /// `f(i, chunk)` for the `chunk`-long pieces of `data` (the last may be shorter), in
+    /// parallel.
+    pub fn for_each_chunk_mut<T: Send>(
+        &self,
+        data: &mut [T],
+        chunk: usize,
+        f: impl Fn(usize, &mut [T]) + Sync,
+    ) {
+        assert!(chunk > 0, "for_each_chunk_mut: a chunk of 0 elements");
+        let len = data.len();
+        let base = SendPtr(data.as_mut_ptr());
+        self.run(len.div_ceil(chunk), |i| {
+            let start = i * chunk;
+            let n = chunk.min(len - start);
+            // SAFETY: part `i` alone gets elements `[i·chunk, i·chunk + n)` of `data`, which
+            // `run` borrows mutably until every part has finished.
+            let piece = unsafe { std::slice::from_raw_parts_mut(base.get().add(start), n) };
+            f(i, piece)
+        });
+    }
+}
+
+impl Team {
+    /// `f(&mut state, item)` for every item, in parallel: the items are split into about
+    /// eight contiguous runs per thread (claimed as threads come free, which evens out
+    /// uneven items), each with its own `init()` state.
+    pub fn for_each_init<T: Send, S>(
+        &self,
+        items: &mut [T],
+        init: impl Fn() -> S + Sync,
+        f: impl Fn(&mut S, &mut T) + Sync,
+    ) {
+        let per = items.len().div_ceil(8 * self.threads()).max(1);
+        self.for_each_chunk_mut(items, per, |_, run| {
+            let mut state = init();
+            run.iter_mut().for_each(|item| f(&mut state, item));
+        });
+    }
+}
+
+impl Drop for Team {
+    fn drop(&mut self) {
+        self.shared.shutdown.store(true, Ordering::SeqCst);
+        self.shared.notify_all();
+        for w in self.workers.drain(..) {
+            // A worker catches its parts' panics, so it only ends by returning.
+            let _ = w.join();
+        }
+    }
+}
+
+/// A raw pointer the parts of one call share, each using its own elements.
+struct SendPtr<T>(*mut T);
+
+impl<T> SendPtr<T> {
+    fn get(&self) -> *mut T {
+        self.0
+    }
+}
+
+// SAFETY: the parts dereference disjoint elements (see `for_each_chunk_mut`).
+unsafe impl<T: Send> Send for SendPtr<T> {}
+// SAFETY: as above.
+unsafe impl<T: Send> Sync for SendPtr<T> {}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn every_part_runs_once_across_many_calls() {
+        for threads in [1, 2, 3, 5] {
+            let team = Team::new(threads);
+            assert_eq!(team.threads(), threads);
+            for parts in [0, 1, 2, 3, 7, 64, 1000] {
+                for _ in 0..50 {
+                    let hits: Vec<AtomicUsize> = (0..parts).map(|_| AtomicUsize::new(0)).collect();
+                    team.run(parts, |i| {
+                        hits[i].fetch_add(1, Ordering::Relaxed);
+                    });
+                    assert!(hits.iter().all(|h| h.load(Ordering::Relaxed) == 1));
+                }
+            }
+        }
+    }
+
+    #[test]
+    fn parts_run_on_more_than_one_thread() {
+        let team = Team::new(2);
+        let ids = Mutex::new(std::collections::HashSet::new());
+        // Parts long enough that the worker, awake and spinning, claims some.
+        for _ in 0..20 {
+            team.run(8, |_| {
+                std::thread::sleep(Duration::from_millis(1));
+                ids.lock().unwrap().insert(std::thread::current().id());
+            });
+        }
+        assert_eq!(ids.lock().unwrap().len(), 2);
+    }
+
+    #[test]
+    fn a_parked_worker_wakes_for_the_next_call() {
+        let team = Team::new(2);
+        let ids = Mutex::new(std::collections::HashSet::new());
+        std::thread::sleep(SPIN * 20);
+        team.run(16, |_| {
+            std::thread::sleep(Duration::from_millis(2));
+            ids.lock().unwrap().insert(std::thread::current().id());
+        });
+        assert_eq!(
+            ids.lock().unwrap().len(),
+            2,
+            "the parked worker took no part"
+        );
+    }
+
+    #[test]
+    fn nested_and_concurrent_calls_run_inline_and_complete() {
+        let team = Arc::new(Team::new(2));
+        let total = AtomicUsize::new(0);
+        team.run(4, |_| {
+            team.run(3, |_| {
+                total.fetch_add(1, Ordering::Relaxed);
+            })
+        });
+        assert_eq!(total.load(Ordering::Relaxed), 12);
+        let callers: Vec<_> = (0..3)
+            .map(|_| {
+                let team = team.clone();
+                std::thread::spawn(move || {
+                    let n = AtomicUsize::new(0);
+                    for _ in 0..200 {
+                        team.run(5, |_| {
+                            n.fetch_add(1, Ordering::Relaxed);
+                        });
+                    }
+                    n.load(Ordering::Relaxed)
+                })
+            })
+            .collect();
+        for c in callers {
+            assert_eq!(c.join().unwrap(), 1000);
+        }
+    }
+
+    #[test]
+    fn a_panicking_part_reaches_the_caller_after_the_others_finish() {
+        let team = Team::new(2);
+        let finished = AtomicUsize::new(0);
+        let r = catch_unwind(AssertUnwindSafe(|| {
+            team.run(6, |i| {
+                if i == 2 {
+                    panic!("part 2 fails");
+                }
+                std::thread::sleep(Duration::from_millis(1));
+                finished.fetch_add(1, Ordering::Relaxed);
+            })
+        }));
+        let msg = r.unwrap_err();
+        assert_eq!(msg.downcast_ref::<&str>(), Some(&"part 2 fails"));
+        assert_eq!(finished.load(Ordering::Relaxed), 5);
+        // The team still works afterwards.
+        let n = AtomicUsize::new(0);
+        team.run(4, |_| {
+            n.fetch_add(1, Ordering::Relaxed);
+        });
+        assert_eq!(n.load(Ordering::Relaxed), 4);
+    }
+
+    #[test]
+    fn chunks_cover_the_slice_once() {
+        let team = Team::new(3);
+        let mut v = vec![0u32; 1003];
+        team.for_each_chunk_mut(&mut v, 10, |i, c| {
+            for (j, x) in c.iter_mut().enumerate() {
+                *x += (i * 10 + j) as u32;
+            }
+        });
+        assert!(v.iter().enumerate().all(|(i, &x)| x == i as u32));
+    }
+
+    #[test]
+    fn init_states_see_each_item_once() {
+        let team = Team::new(2);
+        let mut items: Vec<usize> = (0..37).collect();
+        let states = AtomicUsize::new(0);
+        team.for_each_init(
+            &mut items,
+            || states.fetch_add(1, Ordering::Relaxed),
+            |_, x| *x *= 2,
+        );
+        assert!(items.iter().enumerate().all(|(i, &x)| x == 2 * i));
+        assert!(states.load(Ordering::Relaxed) <= 16);
+    }
+
+    #[test]
+    fn dropping_the_team_ends_its_workers() {
+        for _ in 0..20 {
+            let team = Team::new(4);
+            team.run(8, |_| {});
+            drop(team);
+        }
+    }
+}
