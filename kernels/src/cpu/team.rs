@@ -332,34 +332,35 @@ mod tests {
         }
     }
 
+    /// Runs two parts, each waiting (up to 10 s) until both have started: only a call whose
+    /// second part runs on another thread finishes before the deadline. Returns the number
+    /// of threads seen.
+    fn two_parts_meet(team: &Team) -> usize {
+        let ids = Mutex::new(std::collections::HashSet::new());
+        team.run(2, |_| {
+            ids.lock().unwrap().insert(std::thread::current().id());
+            let start = Instant::now();
+            while ids.lock().unwrap().len() < 2 && start.elapsed() < Duration::from_secs(10) {
+                std::thread::sleep(Duration::from_micros(100));
+            }
+        });
+        let n = ids.lock().unwrap().len();
+        n
+    }
+
     #[test]
     fn parts_run_on_more_than_one_thread() {
         let team = Team::new(2);
-        let ids = Mutex::new(std::collections::HashSet::new());
-        // Parts long enough that the worker, awake and spinning, claims some.
-        for _ in 0..20 {
-            team.run(8, |_| {
-                std::thread::sleep(Duration::from_millis(1));
-                ids.lock().unwrap().insert(std::thread::current().id());
-            });
+        for _ in 0..5 {
+            assert_eq!(two_parts_meet(&team), 2);
         }
-        assert_eq!(ids.lock().unwrap().len(), 2);
     }
 
     #[test]
     fn a_parked_worker_wakes_for_the_next_call() {
         let team = Team::new(2);
-        let ids = Mutex::new(std::collections::HashSet::new());
         std::thread::sleep(SPIN * 20);
-        team.run(16, |_| {
-            std::thread::sleep(Duration::from_millis(2));
-            ids.lock().unwrap().insert(std::thread::current().id());
-        });
-        assert_eq!(
-            ids.lock().unwrap().len(),
-            2,
-            "the parked worker took no part"
-        );
+        assert_eq!(two_parts_meet(&team), 2, "the parked worker took no part");
     }
 
     #[test]
