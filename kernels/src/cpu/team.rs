@@ -29,6 +29,8 @@ use std::sync::{Arc, Condvar, Mutex};
 use std::thread::JoinHandle;
 use std::time::{Duration, Instant};
 
+use crate::cpu::disjoint::DisjointOut;
+
 /// How long an idle worker spins for the next call before it parks.
 pub const SPIN: Duration = Duration::from_micros(200);
 
@@ -256,7 +258,7 @@ impl Team {
     ) {
         assert!(chunk > 0, "for_each_chunk_mut: a chunk of 0 elements");
         let len = data.len();
-        let base = SendPtr(data.as_mut_ptr());
+        let base = DisjointOut(data.as_mut_ptr());
         self.run(len.div_ceil(chunk), |i| {
             let start = i * chunk;
             let n = chunk.min(len - start);
@@ -266,9 +268,7 @@ impl Team {
             f(i, piece)
         });
     }
-}
 
-impl Team {
     /// `f(&mut state, item)` for every item, in parallel: the items are split into about
     /// eight contiguous runs per thread (claimed as threads come free, which evens out
     /// uneven items), each with its own `init()` state.
@@ -296,20 +296,6 @@ impl Drop for Team {
         }
     }
 }
-
-/// A raw pointer the parts of one call share, each using its own elements.
-struct SendPtr<T>(*mut T);
-
-impl<T> SendPtr<T> {
-    fn get(&self) -> *mut T {
-        self.0
-    }
-}
-
-// SAFETY: the parts dereference disjoint elements (see `for_each_chunk_mut`).
-unsafe impl<T: Send> Send for SendPtr<T> {}
-// SAFETY: as above.
-unsafe impl<T: Send> Sync for SendPtr<T> {}
 
 #[cfg(test)]
 mod tests {
