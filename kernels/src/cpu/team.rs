@@ -23,6 +23,7 @@
 //! same context) runs its parts inline on its own thread.
 
 use std::any::Any;
+use std::ops::Range;
 use std::panic::{catch_unwind, resume_unwind, AssertUnwindSafe};
 use std::sync::atomic::{AtomicBool, AtomicPtr, AtomicU64, AtomicUsize, Ordering};
 use std::sync::{Arc, Condvar, Mutex};
@@ -30,6 +31,14 @@ use std::thread::JoinHandle;
 use std::time::{Duration, Instant};
 
 use crate::cpu::disjoint::DisjointOut;
+use balance::CallerShare;
+
+mod balance;
+
+thread_local! {
+    /// Whether this thread is a team's worker (the timing of [`Team::run_balanced`]).
+    static IS_WORKER: std::cell::Cell<bool> = const { std::cell::Cell::new(false) };
+}
 
 /// How long an idle worker spins for the next call before it parks.
 pub const SPIN: Duration = Duration::from_micros(200);
@@ -154,6 +163,8 @@ pub struct Team {
     /// Held by the call that owns the team; a call that cannot take it runs inline.
     caller: Mutex<()>,
     workers: Vec<JoinHandle<()>>,
+    /// How [`run_balanced`](Self::run_balanced) divides its units.
+    share: CallerShare,
 }
 
 impl std::fmt::Debug for Team {
@@ -184,6 +195,7 @@ impl Team {
                 std::thread::Builder::new()
                     .name(format!("ecovla-kernel-{i}"))
                     .spawn(move || {
+                        IS_WORKER.set(true);
                         let mut seen = 0;
                         while let Some(epoch) = shared.next_epoch(seen) {
                             seen = epoch;
@@ -197,6 +209,7 @@ impl Team {
             shared,
             caller: Mutex::new(()),
             workers,
+            share: CallerShare::default(),
         }
     }
 
@@ -246,6 +259,58 @@ impl Team {
         if let Some(p) = panic {
             resume_unwind(p);
         }
+    }
+
+    /// `part(range)` over contiguous ranges that cover `0..units`, one per thread (fewer
+    /// if there are fewer units): the boundary of the caller's range moves after each call
+    /// towards the side that ended first (see [`balance`]), so that a CPU slowed by
+    /// something else does not hold every call up.
+    /// For work of equal units whose parts have fixed costs that finer parts would repeat
+    /// (the GEMM's A packing); `part` must not depend on which ranges it is given.
+    pub fn run_balanced(&self, units: usize, part: impl Fn(Range<usize>) + Sync) {
+        let parts = self.threads().min(units);
+        if parts <= 1 {
+            if units > 0 {
+                part(0..units);
+            }
+            return;
+        }
+        let split = self.share.split(units, parts);
+        let start = Instant::now();
+        // Nanoseconds from `start`: when part 0 ended if the caller ran it, and when the
+        // last part a worker ran ended.
+        let caller_end = AtomicU64::new(0);
+        let worker_end = AtomicU64::new(0);
+        let workers_ran_all = AtomicBool::new(true);
+        self.run(parts, |i| {
+            part(split.range(i));
+            let end = start.elapsed().as_nanos() as u64;
+            match (i, IS_WORKER.get()) {
+                (0, false) => caller_end.store(end, Ordering::Relaxed),
+                (_, true) if i > 0 => {
+                    worker_end.fetch_max(end, Ordering::Relaxed);
+                }
+                _ => workers_ran_all.store(false, Ordering::Relaxed),
+            }
+        });
+        let (c, w) = (
+            caller_end.load(Ordering::Relaxed),
+            worker_end.load(Ordering::Relaxed),
+        );
+        // Only a call whose part 0 the caller ran and whose other parts the workers ran
+        // says something about their speeds (an inline call, or one whose parked worker
+        // left its part to the caller, does not).
+        if c > 0 && w > 0 && workers_ran_all.load(Ordering::Relaxed) {
+            self.share
+                .observe(Duration::from_nanos(c), Duration::from_nanos(w));
+        }
+    }
+
+    /// Moves the boundary of the next [`run_balanced`](Self::run_balanced) call as a
+    /// caller `rho` times as fast as the workers would (tests of kernels' uneven splits).
+    #[cfg(test)]
+    pub(crate) fn skew_next_split(&self, rho: f32) {
+        self.share.set_rho(rho);
     }
 
     /// `f(i, chunk)` for the `chunk`-long pieces of `data` (the last may be shorter), in
@@ -300,6 +365,47 @@ impl Drop for Team {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn balanced_ranges_cover_every_unit_once() {
+        for threads in [1, 2, 3] {
+            let team = Team::new(threads);
+            for units in 0..40 {
+                let seen: Vec<AtomicUsize> = (0..units).map(|_| AtomicUsize::new(0)).collect();
+                let calls = AtomicUsize::new(0);
+                team.run_balanced(units, |r| {
+                    assert!(!r.is_empty());
+                    calls.fetch_add(1, Ordering::Relaxed);
+                    r.for_each(|u| {
+                        seen[u].fetch_add(1, Ordering::Relaxed);
+                    });
+                });
+                assert!(seen.iter().all(|s| s.load(Ordering::Relaxed) == 1));
+                assert_eq!(calls.load(Ordering::Relaxed), threads.min(units));
+            }
+        }
+    }
+
+    /// Units that take ten times as long on the worker (sleeps, so that other tests'
+    /// threads competing for the CPUs do not blur the contrast): the caller's range grows
+    /// well past half, towards the bound of 3/4.
+    #[test]
+    fn a_slow_worker_gets_the_smaller_range() {
+        let team = Team::new(2);
+        let units = 24;
+        let caller_units = AtomicUsize::new(0);
+        for _ in 0..60 {
+            team.run_balanced(units, |r| {
+                let per_unit = Duration::from_micros(if IS_WORKER.get() { 200 } else { 20 });
+                if !IS_WORKER.get() {
+                    caller_units.store(r.len(), Ordering::Relaxed);
+                }
+                std::thread::sleep(per_unit * r.len() as u32);
+            });
+        }
+        let last = caller_units.load(Ordering::Relaxed);
+        assert!(last >= 16, "the caller's last range: {last} of {units}");
+    }
 
     #[test]
     fn every_part_runs_once_across_many_calls() {

@@ -15,7 +15,9 @@
 //! Threads split the B panels or the rows, whichever leaves the busiest thread the least
 //! work (see [`split_panels`]): M = 50 (π0.5's expert) and M = 300 or 605 with N ≥ 1024
 //! split the panels, so each thread packs only its own columns of B. Pack buffers are
-//! thread-local and reused across calls; the parts run on [`Cpu::team`].
+//! thread-local and reused across calls; the parts, one per thread, run on [`Cpu::team`]
+//! through [`Team::run_balanced`](crate::cpu::team::Team::run_balanced), which moves the
+//! boundary between them towards the thread that has been finishing first.
 
 use std::cell::RefCell;
 use std::ops::Range;
@@ -171,22 +173,25 @@ pub(crate) fn execute_with(
         with_bufs(|b| run_part(ker, prob, ptr, 0..prob.m, 0..panels, b));
         return;
     }
-    let split_panels = split_panels(prob.m.div_ceil(ker.mr), panels, threads);
-    cpu.team().run(threads, |t| {
+    let row_tiles = prob.m.div_ceil(ker.mr);
+    let split_panels = split_panels(row_tiles, panels, threads);
+    // One part per thread, of panels or of whole row tiles, its boundary moved towards
+    // the thread that has been finishing first (`Team::run_balanced`).
+    let units = if split_panels { panels } else { row_tiles };
+    cpu.team().run_balanced(units, |r| {
         let (rows, pans) = if split_panels {
-            (0..prob.m, panels * t / threads..panels * (t + 1) / threads)
+            (0..prob.m, r)
         } else {
-            let per = prob.m.div_ceil(threads).next_multiple_of(ker.mr);
             (
-                (per * t).min(prob.m)..(per * (t + 1)).min(prob.m),
+                (r.start * ker.mr).min(prob.m)..(r.end * ker.mr).min(prob.m),
                 0..panels,
             )
         };
         if rows.is_empty() || pans.is_empty() {
             return;
         }
-        // Each part covers a distinct set of rows or of panels (hence output columns),
-        // so the parts write disjoint regions of `out`.
+        // The ranges are disjoint, so each part covers a distinct set of rows or of panels
+        // (hence output columns), and the parts write disjoint regions of `out`.
         with_bufs(|b| run_part(ker, prob, ptr, rows, pans, b))
     });
 }

@@ -790,6 +790,51 @@ fn avx512_geometry_through_the_driver() {
     }
 }
 
+/// However unevenly the team splits a call (its boundary follows the slower CPU), the
+/// products are bit-for-bit those of one thread: each output element is one part's, in the
+/// same order of additions. Split by rows (257 × 65 × 257) and by panels (the others).
+#[test]
+fn uneven_thread_splits_give_the_same_bits() {
+    let shapes: &[(usize, usize, usize)] = &[(257, 65, 257), (7, 257, 257), (65, 800, 33)];
+    for isa in Isa::available() {
+        let one = Cpu::with_isa(isa, Some(1)).unwrap();
+        let two = Cpu::with_isa(isa, Some(2)).unwrap();
+        for (si, &(m, k, n)) in shapes.iter().enumerate() {
+            let x = rand_vec(m * k, 60 + si as u64);
+            let wv = rand_vec(n * k, 600 + si as u64);
+            let uv = rand_vec(n * k, 6000 + si as u64);
+            let w = Stored::new(&wv, n, k, FloatDType::F32);
+            let u = Stored::new(&uv, n, k, FloatDType::F32);
+            let wt = transpose(w.mat()).unwrap();
+            let [kept, _] = kept_lists(n, 0.6, 70 + si as u64);
+            let run = |cpu: &Cpu| {
+                let mut ys = Vec::new();
+                let mut y = vec![f32::NAN; m * n];
+                gemm(cpu, &x, m, WeightOperand::row_major(w.mat()), None, &mut y).unwrap();
+                ys.push(y);
+                let mut y = vec![f32::NAN; m * n];
+                let wt_op = WeightOperand::transposed(wt.as_mat());
+                gemm(cpu, &x, m, wt_op, None, &mut y).unwrap();
+                ys.push(y);
+                let mut h = vec![f32::NAN; m * kept.len()];
+                let act = GateActivation::Silu;
+                gated_mlp(cpu, &x, m, w.mat(), u.mat(), Some(&kept), act, &mut h, None).unwrap();
+                ys.push(h);
+                ys
+            };
+            let want = run(&one);
+            for rho in [1.0 / 3.0, 0.6, 1.0, 1.7, 3.0] {
+                two.team().skew_next_split(rho);
+                let got = run(&two);
+                for (i, (g, w)) in got.iter().zip(&want).enumerate() {
+                    let same = g.iter().zip(w).all(|(a, b)| a.to_bits() == b.to_bits());
+                    assert!(same, "{isa:?} {m}x{k}x{n} rho {rho}: product {i} differs");
+                }
+            }
+        }
+    }
+}
+
 /// Packed once, the weights give bit-for-bit the products of packing on every call: same
 /// microkernel, same blocking, same order of additions.
 #[test]
