@@ -1,6 +1,6 @@
 /// An output buffer that the parallel parts of one kernel call write through, each part
 /// its own disjoint region (GEMM: rows × columns of `Y`; attention: the rows of a panel;
-/// [`Team::for_each_chunk_mut`](super::team::Team::for_each_chunk_mut): one chunk each).
+/// the team's `for_each_chunk_mut`: one chunk each).
 /// The code that splits the work states why its regions are disjoint where it spawns the
 /// parts; everything else is a plain raw pointer.
 pub(crate) struct DisjointOut<T = f32>(pub *mut T);

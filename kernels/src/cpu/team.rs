@@ -21,6 +21,10 @@
 //!
 //! A call made while the team is busy (from inside a part, or from a second thread on the
 //! same context) runs its parts inline on its own thread.
+//!
+//! [`Team::run_balanced`] is `run` with one contiguous range of units per thread, whose
+//! boundary follows the thread that has been finishing later (see `team/balance.rs`): for
+//! work whose parts carry fixed costs that finer, dynamically claimed parts would repeat.
 
 use std::any::Any;
 use std::ops::Range;
@@ -263,7 +267,7 @@ impl Team {
 
     /// `part(range)` over contiguous ranges that cover `0..units`, one per thread (fewer
     /// if there are fewer units): the boundary of the caller's range moves after each call
-    /// towards the side that ended first (see [`balance`]), so that a CPU slowed by
+    /// towards the side that ended first (see `team/balance.rs`), so that a CPU slowed by
     /// something else does not hold every call up.
     /// For work of equal units whose parts have fixed costs that finer parts would repeat
     /// (the GEMM's A packing); `part` must not depend on which ranges it is given.
@@ -298,7 +302,7 @@ impl Team {
             worker_end.load(Ordering::Relaxed),
         );
         // Only a call whose part 0 the caller ran and whose other parts the workers ran
-        // says something about their speeds (an inline call, or one whose parked worker
+        // says where the boundary should move (an inline call, or one whose parked worker
         // left its part to the caller, does not).
         if c > 0 && w > 0 && workers_ran_all.load(Ordering::Relaxed) {
             self.share
