@@ -196,8 +196,7 @@ impl Device {
                 });
                 let mut slots: Vec<(Option<T>, Option<R>)> =
                     parts.into_iter().map(|p| (Some(p), None)).collect();
-                c.cpu.team().for_each_chunk_mut(&mut slots, 1, |_, slot| {
-                    let (part, result) = &mut slot[0];
+                c.cpu.team().for_each_mut(&mut slots, |_, (part, result)| {
                     *result = part.take().map(|p| f(single, p));
                 });
                 slots

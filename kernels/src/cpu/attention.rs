@@ -385,10 +385,8 @@ impl PackedKv {
         let vchunks = vp.chunks_mut(bk * dpad);
         if cpu.threads() > 1 && n_kv * n_tiles > 1 && k.len() >= 16_384 {
             let mut tiles: Vec<_> = kchunks.zip(vchunks).collect();
-            cpu.team().for_each_chunk_mut(&mut tiles, 1, |idx, t| {
-                let (kdst, vdst) = &mut t[0];
-                pack((idx, (kdst, vdst)))
-            });
+            cpu.team()
+                .for_each_mut(&mut tiles, |idx, (kdst, vdst)| pack((idx, (kdst, vdst))));
         } else {
             kchunks.zip(vchunks).enumerate().for_each(pack);
         }

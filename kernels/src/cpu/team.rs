@@ -338,6 +338,11 @@ impl Team {
         });
     }
 
+    /// `f(i, &mut items[i])` for every item, in parallel, one part per item.
+    pub fn for_each_mut<T: Send>(&self, items: &mut [T], f: impl Fn(usize, &mut T) + Sync) {
+        self.for_each_chunk_mut(items, 1, |i, one| f(i, &mut one[0]));
+    }
+
     /// `f(&mut state, item)` for every item, in parallel: the items are split into about
     /// eight contiguous runs per thread (claimed as threads come free, which evens out
     /// uneven items), each with its own `init()` state.
