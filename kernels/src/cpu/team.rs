@@ -396,24 +396,26 @@ mod tests {
     }
 
     /// Units that take ten times as long on the worker (sleeps, so that other tests'
-    /// threads competing for the CPUs do not blur the contrast): the caller's range grows
-    /// well past half, towards the bound of 3/4.
+    /// threads competing for the CPUs do not blur the contrast): part 0, the caller's,
+    /// grows well past half, towards the bound of 3/4. The test reads the boundary (the
+    /// length of the range starting at 0), not who ran it: on a loaded machine a worker
+    /// may claim part 0 of a call first, which that call then does not measure.
     #[test]
     fn a_slow_worker_gets_the_smaller_range() {
         let team = Team::new(2);
         let units = 24;
-        let caller_units = AtomicUsize::new(0);
+        let first_units = AtomicUsize::new(0);
         for _ in 0..60 {
             team.run_balanced(units, |r| {
                 let per_unit = Duration::from_micros(if IS_WORKER.get() { 200 } else { 20 });
-                if !IS_WORKER.get() {
-                    caller_units.store(r.len(), Ordering::Relaxed);
+                if r.start == 0 {
+                    first_units.store(r.len(), Ordering::Relaxed);
                 }
                 std::thread::sleep(per_unit * r.len() as u32);
             });
         }
-        let last = caller_units.load(Ordering::Relaxed);
-        assert!(last >= 16, "the caller's last range: {last} of {units}");
+        let last = first_units.load(Ordering::Relaxed);
+        assert!(last >= 16, "part 0's last range: {last} of {units}");
     }
 
     #[test]
