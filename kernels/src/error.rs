@@ -58,9 +58,9 @@ pub enum KernelError {
         index: u32,
         dim: usize,
     },
-    /// A forced instruction set is not available on this machine.
-    #[error("instruction set {0} is not supported on this CPU")]
-    UnsupportedIsa(Isa),
+    /// A forced instruction set this CPU (or device) cannot run.
+    #[error("instruction set {isa} {reason}; isa = \"auto\" picks the best this CPU has")]
+    UnsupportedIsa { isa: Isa, reason: String },
     /// A compute precision this CPU or device cannot run (see [`Compute`]).
     #[error("compute = \"{compute}\" {reason}; compute = \"f32\" runs everywhere")]
     UnsupportedCompute { compute: Compute, reason: String },

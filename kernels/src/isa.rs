@@ -33,12 +33,41 @@ impl Isa {
         self <= Isa::detect()
     }
 
+    /// The CPU features the kernels of `self` use (what [`Isa::detect`] checks).
+    pub const fn features(self) -> &'static [&'static str] {
+        match self {
+            Isa::Portable => &[],
+            Isa::Avx2Fma => &["avx2", "fma", "f16c"],
+            Isa::Avx512F => &["avx512f"],
+        }
+    }
+
+    /// The features of `self` this CPU does not report (empty where it runs). A CPU that
+    /// is not x86-64 reports none of them.
+    pub fn missing_features(self) -> Vec<&'static str> {
+        self.features()
+            .iter()
+            .copied()
+            .filter(|f| !feature_detected(f))
+            .collect()
+    }
+
+    /// Every instruction set, lowest first.
+    pub const ALL: [Isa; 3] = [Isa::Portable, Isa::Avx2Fma, Isa::Avx512F];
+
+    /// The instruction set a setting names: its [`name`](Self::name), or the short forms
+    /// `avx2` and `avx512`.
+    pub fn from_name(name: &str) -> Option<Isa> {
+        match name {
+            "avx2" => Some(Isa::Avx2Fma),
+            "avx512" => Some(Isa::Avx512F),
+            _ => Isa::ALL.into_iter().find(|i| i.name() == name),
+        }
+    }
+
     /// Every instruction set this CPU can run, lowest first (for tests that force each).
     pub fn available() -> Vec<Isa> {
-        [Isa::Portable, Isa::Avx2Fma, Isa::Avx512F]
-            .into_iter()
-            .filter(|i| i.is_supported())
-            .collect()
+        Isa::ALL.into_iter().filter(|i| i.is_supported()).collect()
     }
 
     pub const fn name(self) -> &'static str {
@@ -53,5 +82,53 @@ impl Isa {
 impl std::fmt::Display for Isa {
     fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
         f.write_str(self.name())
+    }
+}
+
+/// Whether this CPU reports the x86 feature `name` (one of those [`Isa::features`] lists).
+fn feature_detected(name: &str) -> bool {
+    #[cfg(target_arch = "x86_64")]
+    {
+        match name {
+            "avx2" => std::arch::is_x86_feature_detected!("avx2"),
+            "fma" => std::arch::is_x86_feature_detected!("fma"),
+            "f16c" => std::arch::is_x86_feature_detected!("f16c"),
+            "avx512f" => std::arch::is_x86_feature_detected!("avx512f"),
+            _ => false,
+        }
+    }
+    #[cfg(not(target_arch = "x86_64"))]
+    {
+        let _ = name;
+        false
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn names_and_short_forms_parse_back() {
+        for isa in Isa::ALL {
+            assert_eq!(Isa::from_name(isa.name()), Some(isa));
+        }
+        assert_eq!(Isa::from_name("avx2"), Some(Isa::Avx2Fma));
+        assert_eq!(Isa::from_name("avx512"), Some(Isa::Avx512F));
+        assert_eq!(Isa::from_name("sse4"), None);
+        assert_eq!(Isa::from_name("AVX2"), None);
+    }
+
+    #[test]
+    fn an_isa_runs_exactly_where_none_of_its_features_is_missing() {
+        for isa in Isa::ALL {
+            assert_eq!(
+                isa.is_supported(),
+                isa.missing_features().is_empty(),
+                "{isa}: missing {:?}",
+                isa.missing_features()
+            );
+        }
+        assert!(Isa::Portable.missing_features().is_empty());
     }
 }

@@ -52,6 +52,12 @@ pub struct ModelConfig {
     /// elsewhere, and with `device = "wgpu"`).
     #[serde(default, skip_serializing_if = "ComputeKind::is_default")]
     pub compute: ComputeKind,
+    /// The instruction set of the CPU kernels: `auto` (the best this CPU has), or one
+    /// forced lower — `avx2` on an AVX-512 machine measures the AVX2 kernels, or avoids
+    /// the AVX-512 clock drop of older Intel parts. A set the CPU lacks is an error naming
+    /// the missing features.
+    #[serde(default, skip_serializing_if = "IsaKind::is_default")]
+    pub isa: IsaKind,
     /// `[model.wgpu]`: which GPU `device = "wgpu"` opens (ignored on the CPU).
     #[serde(default, skip_serializing_if = "WgpuConfig::is_default")]
     pub wgpu: WgpuConfig,
@@ -230,6 +236,36 @@ impl ComputeKind {
     }
 }
 
+/// `[model] isa`: see [`ecovla_kernels::Isa`].
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Deserialize, Serialize)]
+#[serde(rename_all = "lowercase")]
+pub enum IsaKind {
+    /// The best instruction set this CPU has.
+    #[default]
+    Auto,
+    Avx512f,
+    /// AVX2 with FMA and F16C.
+    Avx2,
+    /// Plain Rust at the build's baseline target features.
+    Portable,
+}
+
+impl IsaKind {
+    fn is_default(&self) -> bool {
+        *self == IsaKind::default()
+    }
+
+    /// The forced instruction set (`None`: detect it).
+    pub fn kernels(self) -> Option<ecovla_kernels::Isa> {
+        match self {
+            IsaKind::Auto => None,
+            IsaKind::Avx512f => Some(ecovla_kernels::Isa::Avx512F),
+            IsaKind::Avx2 => Some(ecovla_kernels::Isa::Avx2Fma),
+            IsaKind::Portable => Some(ecovla_kernels::Isa::Portable),
+        }
+    }
+}
+
 /// `[model.wgpu]`: which adapter `device = "wgpu"` opens. (`[model] adapter` already names
 /// the model's architecture adapter, hence the table.)
 #[derive(Debug, Clone, PartialEq, Eq, Default, Deserialize, Serialize)]
@@ -261,18 +297,27 @@ pub enum GpuPower {
 }
 
 impl ModelConfig {
-    /// Opens the device `[model]` asks for: the CPU with `threads` workers computing in
-    /// `compute`, or the GPU `[model.wgpu]` selects (an error that lists the adapters found
-    /// when none matches). A compute the device cannot run is an error naming what is
-    /// missing.
+    /// Opens the device `[model]` asks for: the CPU with `threads` workers on the kernels
+    /// of `isa`, computing in `compute`, or the GPU `[model.wgpu]` selects (an error that
+    /// lists the adapters found when none matches). An instruction set or compute the
+    /// device cannot run is an error naming what is missing.
     pub fn open_device(&self) -> Result<ecovla_kernels::Device, ecovla_kernels::KernelError> {
+        use ecovla_kernels::cpu::Cpu;
         use ecovla_kernels::KernelError;
         let compute = self.compute.kernels();
         match self.device {
             DeviceKind::Cpu => {
-                let cpu = ecovla_kernels::cpu::Cpu::new((self.threads > 0).then_some(self.threads));
+                let threads = (self.threads > 0).then_some(self.threads);
+                let cpu = match self.isa.kernels() {
+                    None => Cpu::new(threads),
+                    Some(isa) => Cpu::with_isa(isa, threads)?,
+                };
                 Ok(ecovla_kernels::Device::from_cpu(cpu.with_compute(compute)?))
             }
+            DeviceKind::Wgpu if self.isa != IsaKind::Auto => Err(KernelError::UnsupportedIsa {
+                isa: self.isa.kernels().expect("not auto"),
+                reason: "is a CPU setting; the wgpu kernels run on the GPU".into(),
+            }),
             DeviceKind::Wgpu if compute != ecovla_kernels::Compute::F32 => {
                 Err(KernelError::UnsupportedCompute {
                     compute,

@@ -421,3 +421,44 @@ fn model_compute_parses_and_opens_only_where_it_runs() {
         "{msg}"
     );
 }
+
+#[test]
+fn model_isa_forces_the_kernels_or_names_what_the_cpu_lacks() {
+    use ecovla_kernels::Isa;
+    let c = parse("[model]\nadapter = \"x\"\nthreads = 1\n").unwrap();
+    assert_eq!(c.model.isa, IsaKind::Auto);
+    let auto = c.model.open_device().unwrap();
+    assert_eq!(auto.as_cpu().unwrap().isa(), Isa::detect());
+    for (name, isa) in [
+        ("portable", Isa::Portable),
+        ("avx2", Isa::Avx2Fma),
+        ("avx512f", Isa::Avx512F),
+    ] {
+        let c = parse(&format!(
+            "[model]\nadapter = \"x\"\nthreads = 1\nisa = \"{name}\"\n"
+        ))
+        .unwrap();
+        match c.model.open_device() {
+            Ok(device) => {
+                assert!(isa.is_supported(), "{name} opened where the CPU lacks it");
+                assert_eq!(device.as_cpu().unwrap().isa(), isa);
+                assert!(device.describe().contains(isa.name()), "{device:?}");
+            }
+            Err(e) => {
+                assert!(!isa.is_supported(), "{name}: {e}");
+                let msg = e.to_string();
+                assert!(
+                    msg.contains(isa.name()) && msg.contains(isa.features()[0]),
+                    "{msg}"
+                );
+            }
+        }
+    }
+    let c = parse("[model]\nadapter = \"x\"\ndevice = \"wgpu\"\nisa = \"avx2\"\n").unwrap();
+    let msg = c.model.open_device().unwrap_err().to_string();
+    assert!(msg.contains("avx2") && msg.contains("CPU setting"), "{msg}");
+
+    let (line, msg) = invalid("[model]\nadapter = \"x\"\nisa = \"sse4\"\n");
+    assert_eq!(line, 3);
+    assert!(msg.contains("sse4") && msg.contains("avx2"), "{msg}");
+}

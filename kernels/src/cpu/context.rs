@@ -30,8 +30,16 @@ impl Cpu {
 
     /// Forces an instruction set; an error if this CPU cannot run it.
     pub fn with_isa(isa: Isa, threads: Option<usize>) -> Result<Self, KernelError> {
-        if !isa.is_supported() {
-            return Err(KernelError::UnsupportedIsa(isa));
+        let missing = isa.missing_features();
+        if !missing.is_empty() {
+            return Err(KernelError::UnsupportedIsa {
+                isa,
+                reason: format!(
+                    "needs the CPU features {}, which this CPU does not report (its best is {})",
+                    missing.join(" + "),
+                    Isa::detect()
+                ),
+            });
         }
         Ok(Self::build(isa, threads))
     }
