@@ -4,7 +4,10 @@
 //!
 //! The child runs without `OPENBLAS_CORETYPE` and `OPENBLAS_L2_SIZE` (a machine may set
 //! them to pin OpenBLAS to a slower kernel or a wrong cache size) and with its BLAS pinned
-//! to ecovla's thread count; it reports which OpenBLAS kernel ran.
+//! to ecovla's thread count; it reports which OpenBLAS kernel ran. Where ecovla's kernels
+//! are forced to a lower instruction set (`bench kernels --isa avx2`), the child's
+//! OpenBLAS is pinned to the kernel of the same set (`coretype`), so that both sides use
+//! the same instructions on the same CPU.
 
 use std::path::PathBuf;
 use std::process::Command;
@@ -23,6 +26,8 @@ pub struct NumpyReference {
     pub script: PathBuf,
     pub threads: usize,
     pub runs: usize,
+    /// `OPENBLAS_CORETYPE` for the child (`None`: unset, OpenBLAS picks its kernel).
+    pub coretype: Option<&'static str>,
 }
 
 /// One timed shape.
@@ -65,24 +70,27 @@ impl NumpyReference {
                 what()
             );
         }
-        let out = Command::new(&self.python)
+        let mut child = Command::new(&self.python);
+        child
             .arg(&self.script)
             .args(["--threads", &self.threads.to_string()])
             .args(["--runs", &self.runs.max(1).to_string()])
             .args(["--m", &m.to_string()])
             .args(["--only", &format!("{k},{n}")])
-            .env_remove("OPENBLAS_CORETYPE")
             .env_remove("OPENBLAS_L2_SIZE")
             .env("OPENBLAS_NUM_THREADS", self.threads.to_string())
-            .env("OMP_NUM_THREADS", self.threads.to_string())
-            .output()
-            .with_context(|| {
-                format!(
-                    "{}: cannot start {} (pass --python PATH: a Python with numpy)",
-                    what(),
-                    self.python.display()
-                )
-            })?;
+            .env("OMP_NUM_THREADS", self.threads.to_string());
+        match self.coretype {
+            Some(core) => child.env("OPENBLAS_CORETYPE", core),
+            None => child.env_remove("OPENBLAS_CORETYPE"),
+        };
+        let out = child.output().with_context(|| {
+            format!(
+                "{}: cannot start {} (pass --python PATH: a Python with numpy)",
+                what(),
+                self.python.display()
+            )
+        })?;
         if !out.status.success() {
             let stderr = String::from_utf8_lossy(&out.stderr);
             let tail: Vec<&str> = stderr.lines().rev().take(8).collect();
@@ -140,6 +148,7 @@ mod tests {
             script: DEFAULT_SCRIPT.into(),
             threads: 1,
             runs: 1,
+            coretype: None,
         };
         let e = format!("{:#}", r.gemm(4, 4, 4).unwrap_err());
         assert!(
@@ -175,8 +184,18 @@ mod tests {
             script: DEFAULT_SCRIPT.into(),
             threads: 1,
             runs: 2,
+            coretype: None,
         };
         let f = r.gemm(7, 16, 24).unwrap();
         assert!(f.gflops > 0.0 && !f.library.is_empty(), "{f:?}");
+        // A pinned kernel is the one that runs (OpenBLAS names it; another BLAS ignores it).
+        if f.library.to_lowercase().contains("openblas") {
+            let pinned = NumpyReference {
+                coretype: Some("Haswell"),
+                ..r
+            };
+            let f = pinned.gemm(7, 16, 24).unwrap();
+            assert!(f.library.contains("Haswell"), "{f:?}");
+        }
     }
 }

@@ -40,7 +40,7 @@ use ecovla_kernels::cpu::{
     gated_mlp, gemm, gemm_packed, transpose, Cpu, GateActivation, OwnedMat, PackedWeight,
     WeightOperand,
 };
-use ecovla_kernels::{FloatDType as DType, MatRef, WeightView};
+use ecovla_kernels::{FloatDType as DType, Isa, MatRef, WeightView};
 use serde::Serialize;
 
 use crate::numpy_reference::{NumpyFigure, NumpyReference};
@@ -58,6 +58,11 @@ pub struct BenchKernelsArgs {
     /// worker threads (default: ECOVLA_THREADS, else one per logical CPU)
     #[arg(long)]
     pub threads: Option<usize>,
+    /// the CPU kernels' instruction set instead of the best this CPU has: `avx2` measures
+    /// the AVX2 kernels on an AVX-512 machine (and pins `--compare numpy`'s OpenBLAS to its
+    /// AVX2 kernel, Haswell); `avx512f`, `portable`
+    #[arg(long, value_parser = parse_isa)]
+    pub isa: Option<Isa>,
     /// small shapes only (a smoke test)
     #[arg(long)]
     pub quick: bool,
@@ -92,6 +97,25 @@ pub struct BenchKernelsArgs {
     /// the numpy reference script
     #[arg(long, default_value = crate::numpy_reference::DEFAULT_SCRIPT)]
     pub numpy_script: PathBuf,
+}
+
+/// An instruction set by name (`avx512f`, `avx2`, `portable`).
+fn parse_isa(s: &str) -> Result<Isa, String> {
+    Isa::from_name(s).ok_or_else(|| {
+        format!(
+            "`{s}` is not an instruction set: expected {}",
+            Isa::ALL.map(Isa::name).join(", ")
+        )
+    })
+}
+
+/// The OpenBLAS kernel that uses the instruction set `isa` forces (`None`: OpenBLAS picks
+/// the best its CPU has, as it does when ecovla picks too).
+fn openblas_coretype(isa: Option<Isa>) -> Option<&'static str> {
+    match isa {
+        Some(Isa::Avx2Fma) => Some("Haswell"),
+        Some(Isa::Avx512F | Isa::Portable) | None => None,
+    }
 }
 
 /// `HIDDEN x INTERMEDIATE`, both positive.
@@ -138,10 +162,15 @@ struct CpuContexts {
 }
 
 impl CpuContexts {
-    fn new(threads: Option<usize>) -> Self {
-        let f32 = Cpu::new(threads);
+    /// On `isa` (`None`: the best this CPU has); an error naming the missing features when
+    /// the CPU cannot run it. bf16 compute runs on the AVX-512 kernels only.
+    fn new(threads: Option<usize>, isa: Option<Isa>) -> Result<Self> {
+        let f32 = match isa {
+            None => Cpu::new(threads),
+            Some(isa) => Cpu::with_isa(isa, threads).context("--isa")?,
+        };
         let bf16 = f32.with_compute(ecovla_kernels::Compute::Bf16).ok();
-        Self { f32, bf16 }
+        Ok(Self { f32, bf16 })
     }
 }
 
@@ -758,7 +787,7 @@ fn row(c: &Case, rel: &str) -> String {
 }
 
 pub fn run(args: &BenchKernelsArgs) -> Result<()> {
-    let cpus = CpuContexts::new(args.threads);
+    let cpus = CpuContexts::new(args.threads, args.isa)?;
     let cpu = &cpus.f32;
     let sh = shapes_for(args);
     let bf16_compute = args.device == BenchDevice::Cpu && cpus.bf16.is_some();
@@ -811,6 +840,7 @@ pub fn run(args: &BenchKernelsArgs) -> Result<()> {
         script: args.numpy_script.clone(),
         threads: cpu.threads(),
         runs: args.runs,
+        coretype: openblas_coretype(args.isa),
     });
     let mut numpy_library: Option<String> = None;
     let mut done: Vec<Case> = Vec::with_capacity(plans.len());
@@ -1056,6 +1086,56 @@ mod tests {
         assert!(!cases.is_empty());
         assert!(cases.iter().all(|c| c["m"] == 5), "{cases:?}");
         assert!(Wrap::try_parse_from(["x", "--m", "0"]).is_err());
+    }
+
+    #[test]
+    fn isa_forces_the_kernels_and_pins_openblas_alike() {
+        for isa in Isa::ALL {
+            let path = std::env::temp_dir().join(format!(
+                "ecovla-bench-isa-{}-{}.json",
+                isa.name().replace('+', "-"),
+                std::process::id()
+            ));
+            let w = Wrap::parse_from([
+                "x",
+                "--quick",
+                "--runs",
+                "1",
+                "--threads",
+                "1",
+                "--filter",
+                "gemm row_major",
+                "--isa",
+                isa.name(),
+                "--json",
+                path.to_str().unwrap(),
+            ]);
+            assert_eq!(w.args.isa, Some(isa));
+            match run(&w.args) {
+                Ok(()) => {
+                    assert!(isa.is_supported(), "{isa} ran where the CPU lacks it");
+                    let v: serde_json::Value =
+                        serde_json::from_str(&std::fs::read_to_string(&path).unwrap()).unwrap();
+                    let _ = std::fs::remove_file(&path);
+                    assert_eq!(v["isa"], isa.name());
+                }
+                Err(e) => {
+                    assert!(!isa.is_supported(), "{isa}: {e:#}");
+                    let msg = format!("{e:#}");
+                    assert!(
+                        msg.contains("--isa") && msg.contains(isa.features()[0]),
+                        "{msg}"
+                    );
+                }
+            }
+        }
+        assert_eq!(
+            Wrap::parse_from(["x", "--isa", "avx2"]).args.isa,
+            Some(Isa::Avx2Fma)
+        );
+        assert_refused("--isa", &["sse4", "AVX2", ""], "avx2+fma");
+        assert_eq!(openblas_coretype(Some(Isa::Avx2Fma)), Some("Haswell"));
+        assert_eq!(openblas_coretype(None), None);
     }
 
     /// Each of `values` after `flag` is refused with an error that states `form`.
