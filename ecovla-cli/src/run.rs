@@ -51,7 +51,7 @@ pub fn run(args: &RunArgs) -> anyhow::Result<()> {
     let summary_model = loaded.policy.summary();
     let cfg = &loaded.config;
     println!(
-        "ecovla run: {} ({}), method {}, ratio {}, {} orchestration, {} threads",
+        "ecovla run: {} ({}), method {}, ratio {}, {} orchestration, on {}",
         cfg.model.adapter,
         cfg.model
             .path
@@ -60,7 +60,7 @@ pub fn run(args: &RunArgs) -> anyhow::Result<()> {
         cfg.pruning.method.name(),
         cfg.pruning.ratio,
         orchestration_name(cfg),
-        loaded.device.threads()
+        loaded.device.describe()
     );
     println!("episode: {}", episode.describe());
     if args.dump_pruning.is_some() || args.report.is_some() {
@@ -91,6 +91,7 @@ pub fn run(args: &RunArgs) -> anyhow::Result<()> {
         method: cfg.pruning.method.name().into(),
         orchestration: orchestration_name(cfg).into(),
         threads: loaded.device.threads(),
+        device: loaded.device.describe(),
         episode: episode.describe(),
         episode_phases: episode.phases(steps),
         config: Some(serde_json::to_value(cfg)?),

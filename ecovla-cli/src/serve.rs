@@ -48,6 +48,7 @@ pub fn run(args: &ServeArgs) -> anyhow::Result<()> {
         method: config.pruning.method.name().into(),
         orchestration: orchestration_name(&config).into(),
         threads: first.device.threads(),
+        device: first.device.describe(),
         config: Some(serde_json::to_value(&config)?),
     };
     let spare = std::sync::Mutex::new(Some(first.policy));

@@ -26,6 +26,10 @@ pub struct RunRecord {
     pub method: String,
     pub orchestration: String,
     pub threads: usize,
+    /// Where it ran: `cpu (avx512f, 2 threads)`, `wgpu (<adapter>, vulkan)` (empty in
+    /// records written before it was recorded).
+    #[serde(default, skip_serializing_if = "String::is_empty")]
+    pub device: String,
     /// The episode in words (`synthetic (seed 0, 100 frames, …)`, `folder …`).
     pub episode: String,
     /// The scene phases of a synthetic episode, in order; empty for a recorded one.

@@ -78,7 +78,14 @@ pub fn page(run: &RunRecord, sections: &[Section]) -> String {
             format!("{} — {}", run.model.adapter, run.model.description),
         ),
         ("episode", run.episode.clone()),
-        ("threads", run.threads.to_string()),
+        (
+            "device",
+            if run.device.is_empty() {
+                format!("{} threads", run.threads)
+            } else {
+                run.device.clone()
+            },
+        ),
         (
             "steps · triggers",
             format!(

@@ -50,6 +50,8 @@ pub struct ServerSettings {
     pub method: String,
     pub orchestration: String,
     pub threads: usize,
+    /// Where the policies run (`Device::describe`).
+    pub device: String,
     /// The resolved config, recorded in each client's run record.
     pub config: Option<serde_json::Value>,
 }

@@ -328,6 +328,7 @@ pub(crate) fn record(
         method: s.method.clone(),
         orchestration: s.orchestration.clone(),
         threads: s.threads,
+        device: s.device.clone(),
         episode: format!("served: client {id} ({peer})"),
         episode_phases: Vec::new(),
         config: s.config.clone(),

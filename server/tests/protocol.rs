@@ -73,6 +73,7 @@ async fn metadata_requests_errors_and_healthz() {
         method: "eap".into(),
         orchestration: "interleaved".into(),
         threads: 1,
+        device: "cpu (test, 1 thread)".into(),
         config: None,
     };
     let (stop_tx, stop_rx) = tokio::sync::oneshot::channel::<()>();
