@@ -239,10 +239,24 @@ def toml_dump(d: dict, prefix: str = "") -> str:
     return out
 
 
-def dense_config(cfg: dict, threads: int) -> str:
-    """The config run dense (`method = "none"`) on `threads` workers."""
+# `--isa avx2`: what caps each side at AVX2 + FMA on a CPU with more (AVX-512). ecovla
+# reads `[model] isa`; torch reads these when it loads: ATen's own vectorized kernels
+# (ATEN_CPU_CAPABILITY), oneDNN's JIT kernels (ONEDNN_MAX_CPU_ISA) and MKL's GEMMs
+# (MKL_ENABLE_INSTRUCTIONS).
+TORCH_AVX2_ENV = {
+    "ATEN_CPU_CAPABILITY": "avx2",
+    "ONEDNN_MAX_CPU_ISA": "AVX2",
+    "MKL_ENABLE_INSTRUCTIONS": "AVX2",
+}
+
+
+def dense_config(cfg: dict, threads: int, isa: str = "auto") -> str:
+    """The config run dense (`method = "none"`) on `threads` workers, with the CPU
+    kernels' instruction set `isa` (`auto`: the config's own)."""
     cfg = json.loads(json.dumps(cfg))  # deep copy
     cfg["model"]["threads"] = threads
+    if isa != "auto":
+        cfg["model"]["isa"] = isa
     cfg.setdefault("pruning", {})["method"] = "none"
     cfg.pop("tokens", None)  # no token reduction: the dense step
     return toml_dump(cfg)
@@ -941,6 +955,15 @@ def main(argv=None) -> int:
         help="OMP_WAIT_POLICY for torch's OpenMP workers (default passive; inherit: leave "
         "the environment's). See the docstring",
     )
+    ap.add_argument(
+        "--isa",
+        choices=("auto", "avx2"),
+        default="auto",
+        help="auto: each side runs the best its libraries pick on this CPU; avx2: both are "
+        "capped at AVX2 + FMA (ecovla `[model] isa = \"avx2\"`; torch via "
+        + ", ".join(f"{k}={v}" for k, v in TORCH_AVX2_ENV.items())
+        + "), to measure the AVX2 paths on an AVX-512 machine",
+    )
     args = ap.parse_args(argv)
     if args.threads < 1 or args.rounds < 1 or args.steps < 1 or args.warmup < 0:
         ap.error("--threads, --rounds and --steps must be ≥ 1, --warmup ≥ 0")
@@ -950,6 +973,8 @@ def main(argv=None) -> int:
         version = check_binary(args.ecovla)
         if args.omp_wait_policy != "inherit":  # read when torch loads libgomp
             os.environ["OMP_WAIT_POLICY"] = args.omp_wait_policy.upper()
+        if args.isa == "avx2":  # read when torch loads
+            os.environ.update(TORCH_AVX2_ENV)
         torch, transformers, timm = import_torch()
     except UsageError as e:
         print(f"error: {e}", file=sys.stderr)
@@ -966,6 +991,8 @@ def main(argv=None) -> int:
         "transformers": transformers.__version__,
         "timm": timm.__version__,
         "torch_threads": torch.get_num_threads(),
+        "isa": args.isa,
+        "torch_cpu_capability": torch.backends.cpu.get_cpu_capability(),
         "omp_wait_policy": os.environ.get("OMP_WAIT_POLICY", "unset (libgomp: active)"),
         "rounds": args.rounds,
         "steps": args.steps,
@@ -975,13 +1002,14 @@ def main(argv=None) -> int:
           f"{torch.get_num_threads()})")
     print(f"{version}; torch {torch.__version__}, transformers {transformers.__version__}, "
           f"timm {timm.__version__}")
+    print(f"isa: {args.isa} (torch CPU capability {torch.backends.cpu.get_cpu_capability()})")
     results = {}
     try:
         for name, path, cfg in configs:
             with tempfile.TemporaryDirectory(prefix="ecovla-torch-ref-") as tmp:
                 work = Path(tmp)
                 dense = work / f"{name}-dense.toml"
-                dense.write_text(dense_config(cfg, args.threads))
+                dense.write_text(dense_config(cfg, args.threads, args.isa))
                 shapes = probe_layout(args.ecovla, dense, work)
                 first = ecovla_round(args.ecovla, dense, 1, 0, work)
                 rec = first["record"]
