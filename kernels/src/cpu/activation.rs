@@ -52,18 +52,25 @@ impl Activation {
 /// Applies `act` to every element of `x`, in place, on `cpu`'s ISA and threads.
 pub fn activate(cpu: &Cpu, act: Activation, x: &mut [f32]) {
     const CHUNK: usize = 1 << 14;
-    let simd = Simd::for_isa(cpu.isa());
+    let isa = cpu.isa();
     if x.len() <= 2 * CHUNK || cpu.threads() == 1 {
-        activate_simd(simd, act, x);
+        activate_with_isa(isa, act, x);
     } else {
         cpu.team()
-            .for_each_chunk_mut(x, CHUNK, |_, c| activate_simd(simd, act, c));
+            .for_each_chunk_mut(x, CHUNK, |_, c| activate_with_isa(isa, act, c));
     }
 }
 
 /// Applies `act` in place on the calling thread with the given ISA (for kernels that fuse an
 /// activation into their own tiles). An ISA this CPU lacks falls back to the best it has.
+/// The AVX-512 path computes lane for lane what the AVX2 path does, so the results do not
+/// depend on which of the two runs.
 pub fn activate_with_isa(isa: Isa, act: Activation, x: &mut [f32]) {
+    #[cfg(target_arch = "x86_64")]
+    if isa >= Isa::Avx512F && std::arch::is_x86_feature_detected!("avx512f") {
+        // SAFETY: AVX-512F was detected just above.
+        return unsafe { avx512::activate(act, x) };
+    }
     activate_simd(Simd::for_isa(isa), act, x);
 }
 
@@ -85,7 +92,9 @@ pub fn gelu_tanh(cpu: &Cpu, x: &mut [f32]) {
 
 /// The vector path a kernel takes, resolved once per call from the context's [`Isa`].
 /// `Avx2` is chosen only when AVX2 and FMA are detected at run time, which makes the
-/// `target_feature` functions behind it sound to call. AVX-512 machines take the AVX2 path.
+/// `target_feature` functions behind it sound to call. AVX-512 machines take the AVX2 path
+/// of the kernels that dispatch on it; the activations have a 16-lane path of their own
+/// ([`activate_with_isa`]).
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
 pub(crate) enum Simd {
     Scalar,
@@ -476,37 +485,218 @@ pub(crate) mod avx512 {
 
     use super::*;
 
+    /// [`super::avx2::each`] for 16-lane vectors.
+    macro_rules! each {
+        ($n:expr, |$i:ident| $e:expr) => {{
+            let mut out = [_mm512_setzero_ps(); $n];
+            for $i in 0..$n {
+                out[$i] = $e;
+            }
+            out
+        }};
+    }
+
     /// `e^x` lane-wise: [`super::avx2::exp8`] on 16 lanes (the same operations, so the
     /// same results).
     #[inline]
     #[target_feature(enable = "avx512f")]
     pub(crate) unsafe fn exp16(x: __m512) -> __m512 {
+        exp16x([x])[0]
+    }
+
+    /// [`exp16`] on `N` vectors side by side.
+    #[inline]
+    #[target_feature(enable = "avx512f")]
+    unsafe fn exp16x<const N: usize>(x: [__m512; N]) -> [__m512; N] {
         // min/max return their second operand when either is NaN: NaN propagates.
-        let x = _mm512_min_ps(_mm512_set1_ps(EXP_HI), x);
-        let x = _mm512_max_ps(_mm512_set1_ps(EXP_LO), x);
-        let n = _mm512_roundscale_ps::<{ _MM_FROUND_TO_NEAREST_INT | _MM_FROUND_NO_EXC }>(
-            _mm512_mul_ps(x, _mm512_set1_ps(LOG2E)),
-        );
-        let r = _mm512_fnmadd_ps(n, _mm512_set1_ps(LN2_HI), x);
-        let r = _mm512_fnmadd_ps(n, _mm512_set1_ps(LN2_LO), r);
-        let mut p = _mm512_set1_ps(EXP_C[0]);
+        let x = each!(N, |i| _mm512_min_ps(_mm512_set1_ps(EXP_HI), x[i]));
+        let x = each!(N, |i| _mm512_max_ps(_mm512_set1_ps(EXP_LO), x[i]));
+        let n = each!(N, |i| _mm512_roundscale_ps::<
+            { _MM_FROUND_TO_NEAREST_INT | _MM_FROUND_NO_EXC },
+        >(_mm512_mul_ps(x[i], _mm512_set1_ps(LOG2E))));
+        let r = each!(N, |i| _mm512_fnmadd_ps(n[i], _mm512_set1_ps(LN2_HI), x[i]));
+        let r = each!(N, |i| _mm512_fnmadd_ps(n[i], _mm512_set1_ps(LN2_LO), r[i]));
+        let mut p = [_mm512_set1_ps(EXP_C[0]); N];
         for &c in &EXP_C[1..] {
-            p = _mm512_fmadd_ps(p, r, _mm512_set1_ps(c));
+            p = each!(N, |i| _mm512_fmadd_ps(p[i], r[i], _mm512_set1_ps(c)));
         }
         let one = _mm512_set1_ps(1.0);
-        let p = _mm512_fmadd_ps(_mm512_fmadd_ps(p, r, one), r, one);
-        let ni = _mm512_cvtps_epi32(n);
-        let n1 = _mm512_srai_epi32::<1>(ni);
-        let n2 = _mm512_sub_epi32(ni, n1);
+        let p = each!(N, |i| _mm512_fmadd_ps(p[i], r[i], one));
+        let p = each!(N, |i| _mm512_fmadd_ps(p[i], r[i], one));
         let bias = _mm512_set1_epi32(127);
-        let s1 = _mm512_castsi512_ps(_mm512_slli_epi32::<23>(_mm512_add_epi32(n1, bias)));
-        let s2 = _mm512_castsi512_ps(_mm512_slli_epi32::<23>(_mm512_add_epi32(n2, bias)));
-        _mm512_mul_ps(_mm512_mul_ps(p, s1), s2)
+        each!(N, |i| {
+            let ni = _mm512_cvtps_epi32(n[i]);
+            let n1 = _mm512_srai_epi32::<1>(ni);
+            let n2 = _mm512_sub_epi32(ni, n1);
+            let s1 = _mm512_castsi512_ps(_mm512_slli_epi32::<23>(_mm512_add_epi32(n1, bias)));
+            let s2 = _mm512_castsi512_ps(_mm512_slli_epi32::<23>(_mm512_add_epi32(n2, bias)));
+            _mm512_mul_ps(_mm512_mul_ps(p[i], s1), s2)
+        })
+    }
+
+    #[inline]
+    #[target_feature(enable = "avx512f")]
+    unsafe fn relu16x<const N: usize>(x: [__m512; N]) -> [__m512; N] {
+        // max(x, 0) with 0 second: NaN maps to 0, as on the AVX2 path.
+        each!(N, |i| _mm512_max_ps(x[i], _mm512_setzero_ps()))
+    }
+
+    #[inline]
+    #[target_feature(enable = "avx512f")]
+    unsafe fn silu16x<const N: usize>(x: [__m512; N]) -> [__m512; N] {
+        let e = exp16x(each!(N, |i| _mm512_sub_ps(_mm512_setzero_ps(), x[i])));
+        each!(N, |i| _mm512_div_ps(
+            x[i],
+            _mm512_add_ps(_mm512_set1_ps(1.0), e[i])
+        ))
+    }
+
+    #[inline]
+    #[target_feature(enable = "avx512f")]
+    unsafe fn gelu_tanh16x<const N: usize>(x: [__m512; N]) -> [__m512; N] {
+        let x3 = each!(N, |i| _mm512_mul_ps(_mm512_mul_ps(x[i], x[i]), x[i]));
+        let inner = each!(N, |i| _mm512_fmadd_ps(
+            _mm512_set1_ps(GELU_TANH_C),
+            x3[i],
+            x[i]
+        ));
+        let e = exp16x(each!(N, |i| _mm512_mul_ps(
+            _mm512_set1_ps(-2.0 * SQRT_2_OVER_PI),
+            inner[i]
+        )));
+        each!(N, |i| _mm512_div_ps(
+            x[i],
+            _mm512_add_ps(_mm512_set1_ps(1.0), e[i])
+        ))
+    }
+
+    #[inline]
+    #[target_feature(enable = "avx512f")]
+    unsafe fn gelu_erf16x<const N: usize>(x: [__m512; N]) -> [__m512; N] {
+        let abs_mask = _mm512_castsi512_ps(_mm512_set1_epi32(0x7fff_ffff));
+        let one = _mm512_set1_ps(1.0);
+        let half = _mm512_set1_ps(0.5);
+        let z = each!(N, |i| _mm512_mul_ps(
+            _mm512_and_ps(x[i], abs_mask),
+            _mm512_set1_ps(FRAC_1_SQRT_2)
+        ));
+        let t = each!(N, |i| _mm512_div_ps(one, _mm512_fmadd_ps(half, z[i], one)));
+        let mut p = [_mm512_set1_ps(ERFC_P[0]); N];
+        for &c in &ERFC_P[1..] {
+            p = each!(N, |i| _mm512_fmadd_ps(p[i], t[i], _mm512_set1_ps(c)));
+        }
+        // −x²/2 + P(t) with a single rounding.
+        let arg = each!(N, |i| _mm512_fmadd_ps(
+            _mm512_mul_ps(_mm512_set1_ps(-0.5), x[i]),
+            x[i],
+            p[i]
+        ));
+        let e = exp16x(arg);
+        each!(N, |i| {
+            let e = _mm512_mul_ps(t[i], e[i]);
+            let pos = _mm512_mul_ps(x[i], _mm512_fnmadd_ps(half, e, one));
+            let neg = _mm512_mul_ps(_mm512_mul_ps(half, x[i]), e);
+            // NaN compares false and takes `neg`, which is NaN too, as on the AVX2 path.
+            let is_pos = _mm512_cmp_ps_mask::<_CMP_GE_OQ>(x[i], _mm512_setzero_ps());
+            _mm512_mask_blend_ps(is_pos, neg, pos)
+        })
+    }
+
+    /// Applies a lane-group function to a slice in place: eight vectors at a time (as the
+    /// AVX2 path), then single vectors, then the tail as one vector whose missing lanes a
+    /// masked load fills with zeros and a masked store leaves out.
+    macro_rules! map_lanes {
+        ($x:expr, $f:ident) => {{
+            const GROUP: usize = 8;
+            let x: &mut [f32] = $x;
+            let mut groups = x.chunks_exact_mut(16 * GROUP);
+            for g in &mut groups {
+                let v: [__m512; GROUP] = each!(GROUP, |i| _mm512_loadu_ps(g.as_ptr().add(16 * i)));
+                let y = $f(v);
+                for (i, yi) in y.iter().enumerate() {
+                    _mm512_storeu_ps(g.as_mut_ptr().add(16 * i), *yi);
+                }
+            }
+            let mut chunks = groups.into_remainder().chunks_exact_mut(16);
+            for c in &mut chunks {
+                let [y] = $f([_mm512_loadu_ps(c.as_ptr())]);
+                _mm512_storeu_ps(c.as_mut_ptr(), y);
+            }
+            let rem = chunks.into_remainder();
+            if !rem.is_empty() {
+                let k: __mmask16 = (1u16 << rem.len()) - 1;
+                let [y] = $f([_mm512_maskz_loadu_ps(k, rem.as_ptr())]);
+                _mm512_mask_storeu_ps(rem.as_mut_ptr(), k, y);
+            }
+        }};
+    }
+
+    /// In-place activation. Caller guarantees AVX-512F.
+    #[target_feature(enable = "avx512f")]
+    pub(crate) unsafe fn activate(act: Activation, x: &mut [f32]) {
+        // Full loads and stores stay inside `chunks_exact_mut` chunks; the tail's masked
+        // ones touch only its `rem.len() < 16` elements.
+        match act {
+            Activation::Relu => map_lanes!(x, relu16x),
+            Activation::Silu => map_lanes!(x, silu16x),
+            Activation::GeluErf => map_lanes!(x, gelu_erf16x),
+            Activation::GeluTanh => map_lanes!(x, gelu_tanh16x),
+        }
     }
 
     #[cfg(test)]
     mod tests {
         use super::*;
+
+        #[test]
+        fn activations_equal_the_avx2_path_bit_for_bit() {
+            if !(std::arch::is_x86_feature_detected!("avx512f")
+                && std::arch::is_x86_feature_detected!("avx2")
+                && std::arch::is_x86_feature_detected!("fma"))
+            {
+                eprintln!("SKIPPED: this CPU has no AVX-512F to compare with AVX2");
+                return;
+            }
+            // Dense over the range that matters, both tails, the special values, and a
+            // length that leaves groups, single vectors and a 13-lane tail.
+            let mut xs: Vec<f32> = vec![
+                f32::NEG_INFINITY,
+                f32::INFINITY,
+                f32::NAN,
+                0.0,
+                -0.0,
+                1e-30,
+                -1e-30,
+                f32::MAX,
+                f32::MIN,
+                -87.5,
+                88.9,
+                -120.0,
+                9.3,
+                -9.3,
+            ];
+            xs.extend((0..20_000).map(|i| -40.0 + i as f32 * 0.004));
+            xs.truncate(16 * 8 * 150 + 16 * 3 + 13);
+            for act in [
+                Activation::Relu,
+                Activation::Silu,
+                Activation::GeluErf,
+                Activation::GeluTanh,
+            ] {
+                let (mut a, mut b) = (xs.clone(), xs.clone());
+                // SAFETY: AVX-512F, AVX2 and FMA were detected above.
+                unsafe {
+                    activate(act, &mut a);
+                    super::super::avx2::activate(act, &mut b);
+                }
+                for ((x, a), b) in xs.iter().zip(&a).zip(&b) {
+                    assert!(
+                        a.to_bits() == b.to_bits() || (a.is_nan() && b.is_nan()),
+                        "{act:?}({x}): avx512 {a}, avx2 {b}"
+                    );
+                }
+            }
+        }
 
         #[test]
         fn exp16_equals_exp8_lane_for_lane() {

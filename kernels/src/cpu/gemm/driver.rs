@@ -313,8 +313,7 @@ fn run_part(
         Epilogue::Store { .. } => None,
     };
     let has_bias = matches!(prob.epi, Epilogue::Store { bias: Some(_), .. });
-    // The AVX2 epilogue needs AVX2+FMA, which every SIMD kernel's CPU has.
-    let simd_epilogue = ker.use_simd_pack();
+    let lanes = ker.epilogue_lanes();
 
     if has_bias {
         let cols = pans.start * cpp..(pans.end * cpp).min(ldo);
@@ -392,7 +391,7 @@ fn run_part(
                                         )
                                     };
                                 }
-                                gated_tile(act, st, lds, cpp, &mut outs[..mrv], simd_epilogue);
+                                gated_tile(act, st, lds, cpp, &mut outs[..mrv], lanes);
                             }
                             continue;
                         }

@@ -8,6 +8,7 @@ use std::ops::Range;
 use std::sync::OnceLock;
 
 use super::blocking::Blocking;
+use super::epilogue::EpilogueLanes;
 use super::pack::{self, Lane};
 use super::tile::KernelFn;
 use super::{avx2, avx512, avx512_bf16, portable};
@@ -41,6 +42,9 @@ pub(crate) struct MicroKernel {
     /// Pack B with the AVX2/F16C packers and run the AVX2 gated epilogue (when the CPU has
     /// AVX2, FMA and F16C).
     pub simd_pack: bool,
+    /// Run the gated epilogue at 16 lanes (an AVX-512 kernel, whose `nr / 2` gate lanes a
+    /// row are one zmm register).
+    pub wide_epilogue: bool,
     pub format: PanelFormat,
 }
 
@@ -59,6 +63,7 @@ static PORTABLE: MicroKernel = MicroKernel {
     run: portable::kernel::<{ portable::MR }, { portable::NR }>,
     edge: None,
     simd_pack: false,
+    wide_epilogue: false,
     format: PanelFormat::F32,
 };
 
@@ -79,6 +84,7 @@ static AVX2: MicroKernel = MicroKernel {
     run: avx2::kernel::<{ avx2::MR }>,
     edge: Some(&avx2::EDGE),
     simd_pack: true,
+    wide_epilogue: false,
     format: PanelFormat::F32,
 };
 
@@ -100,6 +106,7 @@ static AVX512: MicroKernel = MicroKernel {
     run: avx512::kernel::<{ avx512::MR }>,
     edge: Some(&avx512::EDGE),
     simd_pack: true,
+    wide_epilogue: true,
     format: PanelFormat::F32,
 };
 
@@ -120,6 +127,7 @@ static AVX512_BF16: MicroKernel = MicroKernel {
     run: avx512_bf16::kernel::<{ avx512_bf16::MR }>,
     edge: Some(&avx512_bf16::EDGE),
     simd_pack: true,
+    wide_epilogue: true,
     format: PanelFormat::Bf16Pairs,
 };
 
@@ -155,6 +163,18 @@ impl MicroKernel {
             Some(edge) if rows < self.mr => edge[rows - 1],
             _ => self.run,
         }
+    }
+
+    /// The gated epilogue's vector width on this CPU.
+    pub(crate) fn epilogue_lanes(&self) -> EpilogueLanes {
+        if !self.use_simd_pack() {
+            return EpilogueLanes::Scalar;
+        }
+        #[cfg(target_arch = "x86_64")]
+        if self.wide_epilogue && std::arch::is_x86_feature_detected!("avx512f") {
+            return EpilogueLanes::Avx512;
+        }
+        EpilogueLanes::Avx2
     }
 
     /// Whether the AVX2/F16C packers and the AVX2+FMA epilogue may run.

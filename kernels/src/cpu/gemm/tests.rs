@@ -603,7 +603,7 @@ fn gated_mlp_matches_reference_dense_and_sparse() {
 
 #[test]
 fn gated_epilogue_handles_extreme_gates() {
-    use super::epilogue::gated_tile;
+    use super::epilogue::{gated_tile, EpilogueLanes};
     let gates = [
         -1e20, -100.0, -87.5, -30.0, -5.0, -0.3, 0.0, 1e-3, 0.7, 5.0, 30.0, 89.0, 100.0, 1e20,
         -2.5, 2.5,
@@ -621,14 +621,32 @@ fn gated_epilogue_handles_extreme_gates() {
             s[i * lds + h + j] = 1.5 - g.signum() + 0.25 * i as f32;
         }
     }
+    // Every vector width this CPU runs; AVX-512's results are AVX2's bit for bit.
+    let mut widths = vec![EpilogueLanes::Scalar];
+    if Isa::detect() >= Isa::Avx2Fma {
+        widths.push(EpilogueLanes::Avx2);
+    }
+    if Isa::detect() >= Isa::Avx512F {
+        widths.push(EpilogueLanes::Avx512);
+    }
     for act in [GateActivation::Silu, GateActivation::GeluTanh] {
-        for simd in [false, Isa::detect() >= Isa::Avx2Fma] {
+        for &simd in &widths {
             for cols in [h, 13, 3] {
                 for rows in [1, 3, 6, 7, 13] {
                     let mut outs = vec![vec![f32::NAN; cols]; rows];
                     let mut refs: Vec<&mut [f32]> =
                         outs.iter_mut().map(|o| o.as_mut_slice()).collect();
                     gated_tile(act, &s, lds, h, &mut refs, simd);
+                    if simd == EpilogueLanes::Avx512 {
+                        let mut avx2 = vec![vec![f32::NAN; cols]; rows];
+                        let mut r: Vec<&mut [f32]> =
+                            avx2.iter_mut().map(|o| o.as_mut_slice()).collect();
+                        gated_tile(act, &s, lds, h, &mut r, EpilogueLanes::Avx2);
+                        let bits = |o: &Vec<Vec<f32>>| -> Vec<u32> {
+                            o.iter().flatten().map(|v| v.to_bits()).collect()
+                        };
+                        assert_eq!(bits(&outs), bits(&avx2), "{act:?} cols={cols} rows={rows}");
+                    }
                     for (i, out) in outs.iter().enumerate() {
                         let si = &s[i * lds..];
                         // The same row alone: rows run side by side give the same bits.
@@ -637,14 +655,14 @@ fn gated_epilogue_handles_extreme_gates() {
                         assert_eq!(
                             out.iter().map(|v| v.to_bits()).collect::<Vec<_>>(),
                             alone.iter().map(|v| v.to_bits()).collect::<Vec<_>>(),
-                            "{act:?} simd={simd} rows={rows} row {i}"
+                            "{act:?} {simd:?} rows={rows} row {i}"
                         );
                         for j in 0..cols {
                             let want = act_f64(act, si[j] as f64) * si[h + j] as f64;
                             let err = (out[j] as f64 - want).abs();
                             assert!(
                                 err <= 2e-6 * want.abs() + 1e-30,
-                                "{act:?} simd={simd} row {i} g={}: got {}, want {want}",
+                                "{act:?} {simd:?} row {i} g={}: got {}, want {want}",
                                 si[j],
                                 out[j]
                             );
@@ -715,6 +733,7 @@ fn avx512_geometry_through_the_driver() {
         run: super::portable::kernel::<12, 32>,
         edge: None,
         simd_pack: real.simd_pack,
+        wide_epilogue: real.wide_epilogue,
         format: real.format,
     }));
     let shapes = [
@@ -1075,6 +1094,7 @@ fn every_blocking_gives_the_product() {
                 run: real.run,
                 edge: real.edge,
                 simd_pack: real.simd_pack,
+                wide_epilogue: real.wide_epilogue,
                 format: real.format,
             }));
             for (si, &(m, k, n)) in shapes.iter().enumerate() {
