@@ -266,9 +266,9 @@ impl Team {
     }
 
     /// `part(range)` over contiguous ranges that cover `0..units`, one per thread (fewer
-    /// if there are fewer units): the boundary of the caller's range moves after each call
-    /// towards the side that ended first (see `team/balance.rs`), so that a CPU slowed by
-    /// something else does not hold every call up.
+    /// if there are fewer units): after each call the side that ended first gets more units
+    /// in the next (see `team/balance.rs`), so that a CPU slowed by something else does
+    /// not hold every call up.
     /// For work of equal units whose parts have fixed costs that finer parts would repeat
     /// (the GEMM's A packing); `part` must not depend on which ranges it is given.
     pub fn run_balanced(&self, units: usize, part: impl Fn(Range<usize>) + Sync) {

@@ -16,8 +16,8 @@
 //! work (see [`split_panels`]): M = 50 (π0.5's expert) and M = 300 or 605 with N ≥ 1024
 //! split the panels, so each thread packs only its own columns of B. Pack buffers are
 //! thread-local and reused across calls; the parts, one per thread, run on [`Cpu::team`]
-//! through [`Team::run_balanced`](crate::cpu::team::Team::run_balanced), which moves the
-//! boundary between them towards the thread that has been finishing first.
+//! through [`Team::run_balanced`](crate::cpu::team::Team::run_balanced), which gives more
+//! units to the thread that has been finishing first.
 
 use std::cell::RefCell;
 use std::ops::Range;
@@ -175,8 +175,8 @@ pub(crate) fn execute_with(
     }
     let row_tiles = prob.m.div_ceil(ker.mr);
     let split_panels = split_panels(row_tiles, panels, threads);
-    // One part per thread, of panels or of whole row tiles, its boundary moved towards
-    // the thread that has been finishing first (`Team::run_balanced`).
+    // One part per thread, of panels or of whole row tiles; the thread that has been
+    // finishing first gets more of them (`Team::run_balanced`).
     let units = if split_panels { panels } else { row_tiles };
     cpu.team().run_balanced(units, |r| {
         let (rows, pans) = if split_panels {
