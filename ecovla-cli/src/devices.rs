@@ -4,9 +4,10 @@
 
 use std::path::PathBuf;
 
+use ecovla_core::config::IsaKind;
 use ecovla_kernels::cpu::{Cpu, CpuInfo};
 use ecovla_kernels::wgpu::{adapters, AdapterEntry};
-use ecovla_kernels::Compute;
+use ecovla_kernels::{Compute, Isa};
 use serde::Serialize;
 
 #[derive(clap::Args, Debug)]
@@ -28,6 +29,8 @@ pub struct CpuEntry {
     info: CpuInfo,
     isa: String,
     threads: usize,
+    /// The `[model] isa` values this CPU runs, best first (`auto` picks the first).
+    isas: Vec<&'static str>,
     compute: Vec<&'static str>,
 }
 
@@ -37,6 +40,7 @@ impl CpuEntry {
             info: info.clone(),
             isa: cpu.isa().to_string(),
             threads: cpu.threads(),
+            isas: isa_settings(),
             compute: Compute::available()
                 .into_iter()
                 .map(Compute::name)
@@ -52,6 +56,15 @@ struct Devices {
     gpus: Vec<AdapterEntry>,
 }
 
+/// The `[model] isa` values this CPU runs, best first.
+fn isa_settings() -> Vec<&'static str> {
+    Isa::available()
+        .into_iter()
+        .rev()
+        .map(|isa| IsaKind::forcing(isa).name())
+        .collect()
+}
+
 pub fn run(args: &DevicesArgs) -> anyhow::Result<()> {
     let info = CpuInfo::detect();
     let cpu = Cpu::new(args.threads);
@@ -60,6 +73,11 @@ pub fn run(args: &DevicesArgs) -> anyhow::Result<()> {
         "     kernels run {} on {} thread(s)",
         cpu.isa(),
         cpu.threads()
+    );
+    println!(
+        "     [model] isa: auto ({}), {}",
+        Isa::detect(),
+        isa_settings().join(", ")
     );
     let missing = Compute::Bf16.missing_features();
     println!(
@@ -109,6 +127,18 @@ mod tests {
         assert_eq!(cpu["threads"], 2);
         assert_eq!(cpu["isa"], ecovla_kernels::Isa::detect().name());
         assert!(cpu["features"].is_array());
+        // Every listed setting opens where it is listed, best first, ending with portable.
+        let isas: Vec<&str> = cpu["isas"]
+            .as_array()
+            .unwrap()
+            .iter()
+            .map(|c| c.as_str().unwrap())
+            .collect();
+        assert_eq!(isas.last(), Some(&"portable"), "{isas:?}");
+        assert_eq!(
+            isas[0],
+            IsaKind::forcing(ecovla_kernels::Isa::detect()).name()
+        );
         let compute: Vec<&str> = cpu["compute"]
             .as_array()
             .unwrap()

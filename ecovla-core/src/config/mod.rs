@@ -255,6 +255,25 @@ impl IsaKind {
         *self == IsaKind::default()
     }
 
+    /// The setting that forces `isa`.
+    pub fn forcing(isa: ecovla_kernels::Isa) -> IsaKind {
+        match isa {
+            ecovla_kernels::Isa::Avx512F => IsaKind::Avx512f,
+            ecovla_kernels::Isa::Avx2Fma => IsaKind::Avx2,
+            ecovla_kernels::Isa::Portable => IsaKind::Portable,
+        }
+    }
+
+    /// Its value in the TOML.
+    pub fn name(self) -> &'static str {
+        match self {
+            IsaKind::Auto => "auto",
+            IsaKind::Avx512f => "avx512f",
+            IsaKind::Avx2 => "avx2",
+            IsaKind::Portable => "portable",
+        }
+    }
+
     /// The forced instruction set (`None`: detect it).
     pub fn kernels(self) -> Option<ecovla_kernels::Isa> {
         match self {

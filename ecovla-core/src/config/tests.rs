@@ -458,6 +458,15 @@ fn model_isa_forces_the_kernels_or_names_what_the_cpu_lacks() {
     let msg = c.model.open_device().unwrap_err().to_string();
     assert!(msg.contains("avx2") && msg.contains("CPU setting"), "{msg}");
 
+    for isa in Isa::ALL {
+        let kind = IsaKind::forcing(isa);
+        assert_eq!(kind.kernels(), Some(isa));
+        let c = parse(&format!(
+            "[model]\nadapter = \"x\"\nisa = \"{}\"\n",
+            kind.name()
+        ));
+        assert_eq!(c.unwrap().model.isa, kind);
+    }
     let (line, msg) = invalid("[model]\nadapter = \"x\"\nisa = \"sse4\"\n");
     assert_eq!(line, 3);
     assert!(msg.contains("sse4") && msg.contains("avx2"), "{msg}");
