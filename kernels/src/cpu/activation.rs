@@ -255,6 +255,99 @@ pub(crate) fn exp_slice(simd: Simd, x: &mut [f32]) {
     }
 }
 
+/// Defines `unsafe fn name(args) -> Ret { body }` for each primitive, with the width's target
+/// features `$tf` and `#[inline]`: the one place a width names its intrinsics.
+#[cfg(target_arch = "x86_64")]
+macro_rules! lane_primitives {
+    ($tf:literal, $($name:ident($($arg:ident: $ty:ty),*) -> $ret:ty => $body:expr),* $(,)?) => {
+        $(
+            #[inline]
+            #[target_feature(enable = $tf)]
+            unsafe fn $name($($arg: $ty),*) -> $ret {
+                $body
+            }
+        )*
+    };
+}
+
+/// The lane-group functions of one vector width, written once: `exp_x`, `relu_x`, `silu_x`,
+/// `gelu_tanh_x` and `gelu_erf_x` on `N` vectors `V` side by side (see `avx2::each`), from
+/// the width's primitives (`lane_primitives!`), compiled with its target features `$tf`.
+/// Every width runs the same operations in the same order, so a lane's result does not
+/// depend on the width.
+#[cfg(target_arch = "x86_64")]
+macro_rules! lane_group_fns {
+    ($tf:literal) => {
+        /// `e^x` lane-wise on `N` vectors; see the module docs for accuracy.
+        #[inline]
+        #[target_feature(enable = $tf)]
+        unsafe fn exp_x<const N: usize>(x: [V; N]) -> [V; N] {
+            // min/max return their second operand when either is NaN: NaN propagates.
+            let x = each!(N, |i| min(splat(EXP_HI), x[i]));
+            let x = each!(N, |i| max(splat(EXP_LO), x[i]));
+            let n = each!(N, |i| round_nearest(mul(x[i], splat(LOG2E))));
+            let r = each!(N, |i| fnmadd(n[i], splat(LN2_HI), x[i]));
+            let r = each!(N, |i| fnmadd(n[i], splat(LN2_LO), r[i]));
+            let mut p = [splat(EXP_C[0]); N];
+            for &c in &EXP_C[1..] {
+                p = each!(N, |i| fmadd(p[i], r[i], splat(c)));
+            }
+            let one = splat(1.0);
+            let p = each!(N, |i| fmadd(p[i], r[i], one));
+            let p = each!(N, |i| fmadd(p[i], r[i], one));
+            each!(N, |i| {
+                let (s1, s2) = pow2_halves(n[i]);
+                mul(mul(p[i], s1), s2)
+            })
+        }
+
+        #[inline]
+        #[target_feature(enable = $tf)]
+        unsafe fn relu_x<const N: usize>(x: [V; N]) -> [V; N] {
+            // max(x, 0) with 0 second: NaN maps to 0, like the scalar `x > 0 ? x : 0`.
+            each!(N, |i| max(x[i], zero()))
+        }
+
+        #[inline]
+        #[target_feature(enable = $tf)]
+        unsafe fn silu_x<const N: usize>(x: [V; N]) -> [V; N] {
+            let e = exp_x(each!(N, |i| sub(zero(), x[i])));
+            each!(N, |i| div(x[i], add(splat(1.0), e[i])))
+        }
+
+        #[inline]
+        #[target_feature(enable = $tf)]
+        unsafe fn gelu_tanh_x<const N: usize>(x: [V; N]) -> [V; N] {
+            let x3 = each!(N, |i| mul(mul(x[i], x[i]), x[i]));
+            let inner = each!(N, |i| fmadd(splat(GELU_TANH_C), x3[i], x[i]));
+            let e = exp_x(each!(N, |i| mul(splat(-2.0 * SQRT_2_OVER_PI), inner[i])));
+            each!(N, |i| div(x[i], add(splat(1.0), e[i])))
+        }
+
+        #[inline]
+        #[target_feature(enable = $tf)]
+        unsafe fn gelu_erf_x<const N: usize>(x: [V; N]) -> [V; N] {
+            let one = splat(1.0);
+            let half = splat(0.5);
+            let z = each!(N, |i| mul(abs(x[i]), splat(FRAC_1_SQRT_2)));
+            let t = each!(N, |i| div(one, fmadd(half, z[i], one)));
+            let mut p = [splat(ERFC_P[0]); N];
+            for &c in &ERFC_P[1..] {
+                p = each!(N, |i| fmadd(p[i], t[i], splat(c)));
+            }
+            // −x²/2 + P(t) with a single rounding.
+            let arg = each!(N, |i| fmadd(mul(splat(-0.5), x[i]), x[i], p[i]));
+            let e = exp_x(arg);
+            each!(N, |i| {
+                let e = mul(t[i], e[i]);
+                let pos = mul(x[i], fnmadd(half, e, one));
+                let neg = mul(mul(half, x[i]), e);
+                select_nonnegative(x[i], pos, neg)
+            })
+        }
+    };
+}
+
 #[cfg(target_arch = "x86_64")]
 pub(crate) mod avx2 {
     //! AVX2+FMA versions, 8 lanes. Tails go through a zero-padded 8-lane buffer so every
@@ -271,7 +364,7 @@ pub(crate) mod avx2 {
     /// for lane the arithmetic does not depend on `N`.
     macro_rules! each {
         ($n:expr, |$i:ident| $e:expr) => {{
-            let mut out = [_mm256_setzero_ps(); $n];
+            let mut out = [std::arch::x86_64::_mm256_setzero_ps(); $n];
             for $i in 0..$n {
                 out[$i] = $e;
             }
@@ -284,38 +377,40 @@ pub(crate) mod avx2 {
     #[inline]
     #[target_feature(enable = "avx2,fma")]
     pub(crate) unsafe fn exp8(x: __m256) -> __m256 {
-        exp8x([x])[0]
+        exp_x([x])[0]
     }
 
-    /// [`exp8`] on `N` vectors side by side.
-    #[inline]
-    #[target_feature(enable = "avx2,fma")]
-    unsafe fn exp8x<const N: usize>(x: [__m256; N]) -> [__m256; N] {
-        // min/max return their second operand when either is NaN: NaN propagates.
-        let x = each!(N, |i| _mm256_min_ps(_mm256_set1_ps(EXP_HI), x[i]));
-        let x = each!(N, |i| _mm256_max_ps(_mm256_set1_ps(EXP_LO), x[i]));
-        let n = each!(N, |i| _mm256_round_ps::<
-            { _MM_FROUND_TO_NEAREST_INT | _MM_FROUND_NO_EXC },
-        >(_mm256_mul_ps(x[i], _mm256_set1_ps(LOG2E))));
-        let r = each!(N, |i| _mm256_fnmadd_ps(n[i], _mm256_set1_ps(LN2_HI), x[i]));
-        let r = each!(N, |i| _mm256_fnmadd_ps(n[i], _mm256_set1_ps(LN2_LO), r[i]));
-        let mut p = [_mm256_set1_ps(EXP_C[0]); N];
-        for &c in &EXP_C[1..] {
-            p = each!(N, |i| _mm256_fmadd_ps(p[i], r[i], _mm256_set1_ps(c)));
-        }
-        let one = _mm256_set1_ps(1.0);
-        let p = each!(N, |i| _mm256_fmadd_ps(p[i], r[i], one));
-        let p = each!(N, |i| _mm256_fmadd_ps(p[i], r[i], one));
-        let bias = _mm256_set1_epi32(127);
-        each!(N, |i| {
-            let ni = _mm256_cvtps_epi32(n[i]);
+    /// The vector of this width, and the primitives [`lane_group_fns`] builds on.
+    type V = __m256;
+    lane_primitives! {
+        "avx2,fma",
+        splat(x: f32) -> V => _mm256_set1_ps(x),
+        zero() -> V => _mm256_setzero_ps(),
+        add(a: V, b: V) -> V => _mm256_add_ps(a, b),
+        sub(a: V, b: V) -> V => _mm256_sub_ps(a, b),
+        mul(a: V, b: V) -> V => _mm256_mul_ps(a, b),
+        div(a: V, b: V) -> V => _mm256_div_ps(a, b),
+        fmadd(a: V, b: V, c: V) -> V => _mm256_fmadd_ps(a, b, c),
+        fnmadd(a: V, b: V, c: V) -> V => _mm256_fnmadd_ps(a, b, c),
+        min(a: V, b: V) -> V => _mm256_min_ps(a, b),
+        max(a: V, b: V) -> V => _mm256_max_ps(a, b),
+        abs(x: V) -> V => _mm256_and_ps(x, _mm256_castsi256_ps(_mm256_set1_epi32(0x7fff_ffff))),
+        round_nearest(x: V) -> V => _mm256_round_ps::<{ _MM_FROUND_TO_NEAREST_INT | _MM_FROUND_NO_EXC }>(x),
+        select_nonnegative(x: V, pos: V, neg: V) -> V => {
+            _mm256_blendv_ps(neg, pos, _mm256_cmp_ps::<_CMP_GE_OQ>(x, _mm256_setzero_ps()))
+        },
+        pow2_halves(n: V) -> (V, V) => {
+            let ni = _mm256_cvtps_epi32(n);
             let n1 = _mm256_srai_epi32::<1>(ni);
             let n2 = _mm256_sub_epi32(ni, n1);
-            let s1 = _mm256_castsi256_ps(_mm256_slli_epi32::<23>(_mm256_add_epi32(n1, bias)));
-            let s2 = _mm256_castsi256_ps(_mm256_slli_epi32::<23>(_mm256_add_epi32(n2, bias)));
-            _mm256_mul_ps(_mm256_mul_ps(p[i], s1), s2)
-        })
+            let bias = _mm256_set1_epi32(127);
+            (
+                _mm256_castsi256_ps(_mm256_slli_epi32::<23>(_mm256_add_epi32(n1, bias))),
+                _mm256_castsi256_ps(_mm256_slli_epi32::<23>(_mm256_add_epi32(n2, bias))),
+            )
+        },
     }
+    lane_group_fns!("avx2,fma");
 
     /// `e^x` lane-wise for `x ≤ 0` — a score minus its running maximum, the softmax's only
     /// argument — cheaper than [`exp8`]: one exponent scaling instead of two, and a degree-5
@@ -346,73 +441,6 @@ pub(crate) mod avx2 {
             _mm256_set1_epi32(127),
         )));
         _mm256_and_ps(_mm256_mul_ps(p, scale), keep)
-    }
-
-    #[inline]
-    #[target_feature(enable = "avx2,fma")]
-    unsafe fn relu8x<const N: usize>(x: [__m256; N]) -> [__m256; N] {
-        // max(x, 0) with 0 second: NaN maps to 0, like the scalar `x > 0 ? x : 0`.
-        each!(N, |i| _mm256_max_ps(x[i], _mm256_setzero_ps()))
-    }
-
-    #[inline]
-    #[target_feature(enable = "avx2,fma")]
-    unsafe fn silu8x<const N: usize>(x: [__m256; N]) -> [__m256; N] {
-        let e = exp8x(each!(N, |i| _mm256_sub_ps(_mm256_setzero_ps(), x[i])));
-        each!(N, |i| _mm256_div_ps(
-            x[i],
-            _mm256_add_ps(_mm256_set1_ps(1.0), e[i])
-        ))
-    }
-
-    #[inline]
-    #[target_feature(enable = "avx2,fma")]
-    unsafe fn gelu_tanh8x<const N: usize>(x: [__m256; N]) -> [__m256; N] {
-        let x3 = each!(N, |i| _mm256_mul_ps(_mm256_mul_ps(x[i], x[i]), x[i]));
-        let inner = each!(N, |i| _mm256_fmadd_ps(
-            _mm256_set1_ps(GELU_TANH_C),
-            x3[i],
-            x[i]
-        ));
-        let e = exp8x(each!(N, |i| _mm256_mul_ps(
-            _mm256_set1_ps(-2.0 * SQRT_2_OVER_PI),
-            inner[i]
-        )));
-        each!(N, |i| _mm256_div_ps(
-            x[i],
-            _mm256_add_ps(_mm256_set1_ps(1.0), e[i])
-        ))
-    }
-
-    #[inline]
-    #[target_feature(enable = "avx2,fma")]
-    unsafe fn gelu_erf8x<const N: usize>(x: [__m256; N]) -> [__m256; N] {
-        let abs_mask = _mm256_castsi256_ps(_mm256_set1_epi32(0x7fff_ffff));
-        let one = _mm256_set1_ps(1.0);
-        let half = _mm256_set1_ps(0.5);
-        let z = each!(N, |i| _mm256_mul_ps(
-            _mm256_and_ps(x[i], abs_mask),
-            _mm256_set1_ps(FRAC_1_SQRT_2)
-        ));
-        let t = each!(N, |i| _mm256_div_ps(one, _mm256_fmadd_ps(half, z[i], one)));
-        let mut p = [_mm256_set1_ps(ERFC_P[0]); N];
-        for &c in &ERFC_P[1..] {
-            p = each!(N, |i| _mm256_fmadd_ps(p[i], t[i], _mm256_set1_ps(c)));
-        }
-        // −x²/2 + P(t) with a single rounding.
-        let arg = each!(N, |i| _mm256_fmadd_ps(
-            _mm256_mul_ps(_mm256_set1_ps(-0.5), x[i]),
-            x[i],
-            p[i]
-        ));
-        let e = exp8x(arg);
-        each!(N, |i| {
-            let e = _mm256_mul_ps(t[i], e[i]);
-            let pos = _mm256_mul_ps(x[i], _mm256_fnmadd_ps(half, e, one));
-            let neg = _mm256_mul_ps(_mm256_mul_ps(half, x[i]), e);
-            let is_pos = _mm256_cmp_ps::<_CMP_GE_OQ>(x[i], _mm256_setzero_ps());
-            _mm256_blendv_ps(neg, pos, is_pos)
-        })
     }
 
     /// Applies a lane-group function to a slice in place: eight vectors at a time (the best
@@ -451,10 +479,10 @@ pub(crate) mod avx2 {
     pub(crate) unsafe fn activate(act: Activation, x: &mut [f32]) {
         // Loads and stores stay inside `chunks_exact_mut` chunks or the local buffer.
         match act {
-            Activation::Relu => map_lanes!(x, relu8x),
-            Activation::Silu => map_lanes!(x, silu8x),
-            Activation::GeluErf => map_lanes!(x, gelu_erf8x),
-            Activation::GeluTanh => map_lanes!(x, gelu_tanh8x),
+            Activation::Relu => map_lanes!(x, relu_x),
+            Activation::Silu => map_lanes!(x, silu_x),
+            Activation::GeluErf => map_lanes!(x, gelu_erf_x),
+            Activation::GeluTanh => map_lanes!(x, gelu_tanh_x),
         }
     }
 
@@ -462,7 +490,7 @@ pub(crate) mod avx2 {
     #[cfg(test)]
     #[target_feature(enable = "avx2,fma")]
     pub(crate) unsafe fn exp_inplace(x: &mut [f32]) {
-        map_lanes!(x, exp8x)
+        map_lanes!(x, exp_x)
     }
 
     /// `x[i] = e^{x[i]}` in place with [`exp8_nonpositive`]. Caller guarantees AVX2 and FMA.
@@ -488,119 +516,55 @@ pub(crate) mod avx512 {
     /// [`super::avx2::each`] for 16-lane vectors.
     macro_rules! each {
         ($n:expr, |$i:ident| $e:expr) => {{
-            let mut out = [_mm512_setzero_ps(); $n];
+            let mut out = [std::arch::x86_64::_mm512_setzero_ps(); $n];
             for $i in 0..$n {
                 out[$i] = $e;
             }
             out
         }};
     }
+    pub(crate) use each;
 
     /// `e^x` lane-wise: [`super::avx2::exp8`] on 16 lanes (the same operations, so the
     /// same results).
     #[inline]
     #[target_feature(enable = "avx512f")]
     pub(crate) unsafe fn exp16(x: __m512) -> __m512 {
-        exp16x([x])[0]
+        exp_x([x])[0]
     }
 
-    /// [`exp16`] on `N` vectors side by side.
-    #[inline]
-    #[target_feature(enable = "avx512f")]
-    unsafe fn exp16x<const N: usize>(x: [__m512; N]) -> [__m512; N] {
-        // min/max return their second operand when either is NaN: NaN propagates.
-        let x = each!(N, |i| _mm512_min_ps(_mm512_set1_ps(EXP_HI), x[i]));
-        let x = each!(N, |i| _mm512_max_ps(_mm512_set1_ps(EXP_LO), x[i]));
-        let n = each!(N, |i| _mm512_roundscale_ps::<
-            { _MM_FROUND_TO_NEAREST_INT | _MM_FROUND_NO_EXC },
-        >(_mm512_mul_ps(x[i], _mm512_set1_ps(LOG2E))));
-        let r = each!(N, |i| _mm512_fnmadd_ps(n[i], _mm512_set1_ps(LN2_HI), x[i]));
-        let r = each!(N, |i| _mm512_fnmadd_ps(n[i], _mm512_set1_ps(LN2_LO), r[i]));
-        let mut p = [_mm512_set1_ps(EXP_C[0]); N];
-        for &c in &EXP_C[1..] {
-            p = each!(N, |i| _mm512_fmadd_ps(p[i], r[i], _mm512_set1_ps(c)));
-        }
-        let one = _mm512_set1_ps(1.0);
-        let p = each!(N, |i| _mm512_fmadd_ps(p[i], r[i], one));
-        let p = each!(N, |i| _mm512_fmadd_ps(p[i], r[i], one));
-        let bias = _mm512_set1_epi32(127);
-        each!(N, |i| {
-            let ni = _mm512_cvtps_epi32(n[i]);
+    /// The vector of this width, and the primitives [`lane_group_fns`] builds on.
+    type V = __m512;
+    lane_primitives! {
+        "avx512f",
+        splat(x: f32) -> V => _mm512_set1_ps(x),
+        zero() -> V => _mm512_setzero_ps(),
+        add(a: V, b: V) -> V => _mm512_add_ps(a, b),
+        sub(a: V, b: V) -> V => _mm512_sub_ps(a, b),
+        mul(a: V, b: V) -> V => _mm512_mul_ps(a, b),
+        div(a: V, b: V) -> V => _mm512_div_ps(a, b),
+        fmadd(a: V, b: V, c: V) -> V => _mm512_fmadd_ps(a, b, c),
+        fnmadd(a: V, b: V, c: V) -> V => _mm512_fnmadd_ps(a, b, c),
+        min(a: V, b: V) -> V => _mm512_min_ps(a, b),
+        max(a: V, b: V) -> V => _mm512_max_ps(a, b),
+        abs(x: V) -> V => _mm512_and_ps(x, _mm512_castsi512_ps(_mm512_set1_epi32(0x7fff_ffff))),
+        round_nearest(x: V) -> V => _mm512_roundscale_ps::<{ _MM_FROUND_TO_NEAREST_INT | _MM_FROUND_NO_EXC }>(x),
+        // NaN compares false and takes `neg`, as `blendv` does on the AVX2 path.
+        select_nonnegative(x: V, pos: V, neg: V) -> V => {
+            _mm512_mask_blend_ps(_mm512_cmp_ps_mask::<_CMP_GE_OQ>(x, _mm512_setzero_ps()), neg, pos)
+        },
+        pow2_halves(n: V) -> (V, V) => {
+            let ni = _mm512_cvtps_epi32(n);
             let n1 = _mm512_srai_epi32::<1>(ni);
             let n2 = _mm512_sub_epi32(ni, n1);
-            let s1 = _mm512_castsi512_ps(_mm512_slli_epi32::<23>(_mm512_add_epi32(n1, bias)));
-            let s2 = _mm512_castsi512_ps(_mm512_slli_epi32::<23>(_mm512_add_epi32(n2, bias)));
-            _mm512_mul_ps(_mm512_mul_ps(p[i], s1), s2)
-        })
+            let bias = _mm512_set1_epi32(127);
+            (
+                _mm512_castsi512_ps(_mm512_slli_epi32::<23>(_mm512_add_epi32(n1, bias))),
+                _mm512_castsi512_ps(_mm512_slli_epi32::<23>(_mm512_add_epi32(n2, bias))),
+            )
+        },
     }
-
-    #[inline]
-    #[target_feature(enable = "avx512f")]
-    unsafe fn relu16x<const N: usize>(x: [__m512; N]) -> [__m512; N] {
-        // max(x, 0) with 0 second: NaN maps to 0, as on the AVX2 path.
-        each!(N, |i| _mm512_max_ps(x[i], _mm512_setzero_ps()))
-    }
-
-    #[inline]
-    #[target_feature(enable = "avx512f")]
-    unsafe fn silu16x<const N: usize>(x: [__m512; N]) -> [__m512; N] {
-        let e = exp16x(each!(N, |i| _mm512_sub_ps(_mm512_setzero_ps(), x[i])));
-        each!(N, |i| _mm512_div_ps(
-            x[i],
-            _mm512_add_ps(_mm512_set1_ps(1.0), e[i])
-        ))
-    }
-
-    #[inline]
-    #[target_feature(enable = "avx512f")]
-    unsafe fn gelu_tanh16x<const N: usize>(x: [__m512; N]) -> [__m512; N] {
-        let x3 = each!(N, |i| _mm512_mul_ps(_mm512_mul_ps(x[i], x[i]), x[i]));
-        let inner = each!(N, |i| _mm512_fmadd_ps(
-            _mm512_set1_ps(GELU_TANH_C),
-            x3[i],
-            x[i]
-        ));
-        let e = exp16x(each!(N, |i| _mm512_mul_ps(
-            _mm512_set1_ps(-2.0 * SQRT_2_OVER_PI),
-            inner[i]
-        )));
-        each!(N, |i| _mm512_div_ps(
-            x[i],
-            _mm512_add_ps(_mm512_set1_ps(1.0), e[i])
-        ))
-    }
-
-    #[inline]
-    #[target_feature(enable = "avx512f")]
-    unsafe fn gelu_erf16x<const N: usize>(x: [__m512; N]) -> [__m512; N] {
-        let abs_mask = _mm512_castsi512_ps(_mm512_set1_epi32(0x7fff_ffff));
-        let one = _mm512_set1_ps(1.0);
-        let half = _mm512_set1_ps(0.5);
-        let z = each!(N, |i| _mm512_mul_ps(
-            _mm512_and_ps(x[i], abs_mask),
-            _mm512_set1_ps(FRAC_1_SQRT_2)
-        ));
-        let t = each!(N, |i| _mm512_div_ps(one, _mm512_fmadd_ps(half, z[i], one)));
-        let mut p = [_mm512_set1_ps(ERFC_P[0]); N];
-        for &c in &ERFC_P[1..] {
-            p = each!(N, |i| _mm512_fmadd_ps(p[i], t[i], _mm512_set1_ps(c)));
-        }
-        // −x²/2 + P(t) with a single rounding.
-        let arg = each!(N, |i| _mm512_fmadd_ps(
-            _mm512_mul_ps(_mm512_set1_ps(-0.5), x[i]),
-            x[i],
-            p[i]
-        ));
-        let e = exp16x(arg);
-        each!(N, |i| {
-            let e = _mm512_mul_ps(t[i], e[i]);
-            let pos = _mm512_mul_ps(x[i], _mm512_fnmadd_ps(half, e, one));
-            let neg = _mm512_mul_ps(_mm512_mul_ps(half, x[i]), e);
-            // NaN compares false and takes `neg`, which is NaN too, as on the AVX2 path.
-            let is_pos = _mm512_cmp_ps_mask::<_CMP_GE_OQ>(x[i], _mm512_setzero_ps());
-            _mm512_mask_blend_ps(is_pos, neg, pos)
-        })
-    }
+    lane_group_fns!("avx512f");
 
     /// Applies a lane-group function to a slice in place: eight vectors at a time (as the
     /// AVX2 path), then single vectors, then the tail as one vector whose missing lanes a
@@ -637,10 +601,10 @@ pub(crate) mod avx512 {
         // Full loads and stores stay inside `chunks_exact_mut` chunks; the tail's masked
         // ones touch only its `rem.len() < 16` elements.
         match act {
-            Activation::Relu => map_lanes!(x, relu16x),
-            Activation::Silu => map_lanes!(x, silu16x),
-            Activation::GeluErf => map_lanes!(x, gelu_erf16x),
-            Activation::GeluTanh => map_lanes!(x, gelu_tanh16x),
+            Activation::Relu => map_lanes!(x, relu_x),
+            Activation::Silu => map_lanes!(x, silu_x),
+            Activation::GeluErf => map_lanes!(x, gelu_erf_x),
+            Activation::GeluTanh => map_lanes!(x, gelu_tanh_x),
         }
     }
 

@@ -244,16 +244,8 @@ unsafe fn gated_rows_avx512<const R: usize>(
     h: usize,
     outs: &mut [&mut [f32]],
 ) {
+    use crate::cpu::activation::avx512::each;
     use std::arch::x86_64::*;
-    macro_rules! each {
-        ($n:expr, |$i:ident| $e:expr) => {{
-            let mut out = [_mm512_setzero_ps(); $n];
-            for $i in 0..$n {
-                out[$i] = $e;
-            }
-            out
-        }};
-    }
     let cols = outs.iter().map(|o| o.len()).max().unwrap_or(0);
     for c0 in (0..cols).step_by(16) {
         // SAFETY: `c0 + 16 ≤ h` and row `i` starts at `i·lds`, so both loads of every row
