@@ -11,21 +11,14 @@ pub enum Isa {
 }
 
 impl Isa {
-    /// The best instruction set this CPU supports.
+    /// The best instruction set this CPU supports: the highest of [`Isa::ALL`] none of whose
+    /// [`features`](Self::features) is missing.
     pub fn detect() -> Isa {
-        #[cfg(target_arch = "x86_64")]
-        {
-            if std::arch::is_x86_feature_detected!("avx512f") {
-                return Isa::Avx512F;
-            }
-            if std::arch::is_x86_feature_detected!("avx2")
-                && std::arch::is_x86_feature_detected!("fma")
-                && std::arch::is_x86_feature_detected!("f16c")
-            {
-                return Isa::Avx2Fma;
-            }
-        }
-        Isa::Portable
+        Isa::ALL
+            .into_iter()
+            .rev()
+            .find(|isa| isa.features().iter().all(|f| feature_detected(f)))
+            .unwrap_or(Isa::Portable)
     }
 
     /// Whether this CPU can run `self`.
@@ -33,7 +26,7 @@ impl Isa {
         self <= Isa::detect()
     }
 
-    /// The CPU features the kernels of `self` use (what [`Isa::detect`] checks).
+    /// The CPU features the kernels of `self` use; [`Isa::detect`] checks these.
     pub const fn features(self) -> &'static [&'static str] {
         match self {
             Isa::Portable => &[],

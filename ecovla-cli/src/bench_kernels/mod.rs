@@ -165,10 +165,7 @@ impl CpuContexts {
     /// On `isa` (`None`: the best this CPU has); an error naming the missing features when
     /// the CPU cannot run it. bf16 compute runs on the AVX-512 kernels only.
     fn new(threads: Option<usize>, isa: Option<Isa>) -> Result<Self> {
-        let f32 = match isa {
-            None => Cpu::new(threads),
-            Some(isa) => Cpu::with_isa(isa, threads).context("--isa")?,
-        };
+        let f32 = Cpu::open(isa, threads).context("--isa")?;
         let bf16 = f32.with_compute(ecovla_kernels::Compute::Bf16).ok();
         Ok(Self { f32, bf16 })
     }

@@ -327,10 +327,7 @@ impl ModelConfig {
         match self.device {
             DeviceKind::Cpu => {
                 let threads = (self.threads > 0).then_some(self.threads);
-                let cpu = match self.isa.kernels() {
-                    None => Cpu::new(threads),
-                    Some(isa) => Cpu::with_isa(isa, threads)?,
-                };
+                let cpu = Cpu::open(self.isa.kernels(), threads)?;
                 Ok(ecovla_kernels::Device::from_cpu(cpu.with_compute(compute)?))
             }
             DeviceKind::Wgpu if self.isa != IsaKind::Auto => Err(KernelError::UnsupportedIsa {

@@ -28,6 +28,15 @@ impl Cpu {
         Self::build(Isa::detect(), threads)
     }
 
+    /// The kernels of `isa` where one is forced, else the best of this machine (as
+    /// [`Cpu::new`]); an error if this CPU cannot run the forced one.
+    pub fn open(isa: Option<Isa>, threads: Option<usize>) -> Result<Self, KernelError> {
+        match isa {
+            None => Ok(Self::new(threads)),
+            Some(isa) => Self::with_isa(isa, threads),
+        }
+    }
+
     /// Forces an instruction set; an error if this CPU cannot run it.
     pub fn with_isa(isa: Isa, threads: Option<usize>) -> Result<Self, KernelError> {
         let missing = isa.missing_features();
