@@ -180,7 +180,7 @@ impl CogactConfig {
                 }
             }
             if let Some(h) = args.num_heads {
-                if h == 0 || hidden % h != 0 {
+                if h == 0 || !hidden.is_multiple_of(h) {
                     return Err(LoadError::key(
                         path,
                         "action_model_args.num_heads",

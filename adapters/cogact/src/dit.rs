@@ -303,7 +303,7 @@ impl Dit {
     /// Loads every tensor the forward pass reads (`history_embedder` is dead: upstream
     /// asserts no action history).
     pub fn load(ckpt: &Checkpoint, prefix: &str, cfg: DitConfig) -> Result<Self, ModelError> {
-        if cfg.heads == 0 || cfg.hidden % cfg.heads != 0 {
+        if cfg.heads == 0 || !cfg.hidden.is_multiple_of(cfg.heads) {
             return Err(ModelError::Input {
                 what: "DiT heads".into(),
                 expected: format!("a divisor of the width {}", cfg.hidden),

@@ -311,7 +311,7 @@ impl Pi05Config {
             action_dim,
             discrete_state_input,
         };
-        if cfg.image_size % cfg.patch_size != 0 {
+        if !cfg.image_size.is_multiple_of(cfg.patch_size) {
             return Err(Pi05Error::key(
                 file,
                 "image_resolution",
