@@ -13,8 +13,9 @@
 //!           microkernel (mr × nr tile)
 //! ```
 //! Threads split the B panels or the rows, whichever leaves the busiest thread the least
-//! work (see [`split_panels`]): M = 50 (π0.5's expert) and M = 300 or 605 with N ≥ 1024
-//! split the panels, so each thread packs only its own columns of B. Pack buffers are
+//! work, packing included (see [`split_panels`]): M = 50 (π0.5's expert) and M = 300 or
+//! 605 with N ≥ 1024 split the panels, so each thread packs only its own columns of B; a
+//! ViT's N = 128 projections split the rows, so each thread packs only its own rows of A. Pack buffers are
 //! thread-local and reused across calls; the parts, one per thread, run on [`Cpu::team`]
 //! through [`Team::run_balanced`](crate::cpu::team::Team::run_balanced), which gives more
 //! units to the thread that has been finishing first.
@@ -174,7 +175,7 @@ pub(crate) fn execute_with(
         return;
     }
     let row_tiles = prob.m.div_ceil(ker.mr);
-    let split_panels = split_panels(row_tiles, panels, threads);
+    let split_panels = split_panels(row_tiles, panels, threads, ker.mr, ker.nr);
     // One part per thread, of panels or of whole row tiles; the thread that has been
     // finishing first gets more of them (`Team::run_balanced`).
     let units = if split_panels { panels } else { row_tiles };
@@ -197,14 +198,28 @@ pub(crate) fn execute_with(
 }
 
 /// Whether `threads` threads split a product of `row_tiles` rows of `mr`-row tiles and
-/// `panels` B panels by panels (else by rows): the split whose busiest thread has the
-/// least work, counted in tiles, with packing one B panel counted as one tile. Split by
-/// panels, a thread computes and packs `⌈panels/threads⌉` panels; split by rows, it
-/// computes `⌈row_tiles/threads⌉` tile rows of every panel and packs all of B. Ties go to
+/// `panels` B panels (`nr` wide) by panels (else by rows): the split whose busiest thread
+/// has the least work. Split by panels, a thread computes `⌈panels/threads⌉` panels of
+/// every row tile, packs those B panels and packs all of A; split by rows, it computes
+/// `⌈row_tiles/threads⌉` tile rows of every panel, packs all of B and packs only its A
+/// micro-panels. Work is counted in tiles: packing one B panel (`nr` floats per depth)
+/// as one tile, packing one A micro-panel (`mr` floats per depth) as ¾ · `mr/nr` tile.
+/// The ¾ is measured (Zen 5, AVX-512 and AVX2, alternating both rules call by call): the
+/// A-pack term turns the few-panel ViT projections (N = 128 or 192, 2–3 panels a thread)
+/// to the rows, 7–15 % faster, and leaves the LLM's N = 512 projections (8 panels a
+/// thread) on the panels, which counting an A float like a B float would not. Ties go to
 /// the panels.
-pub(crate) fn split_panels(row_tiles: usize, panels: usize, threads: usize) -> bool {
-    let by_panels = panels.div_ceil(threads) * (row_tiles + 1);
-    let by_rows = row_tiles.div_ceil(threads) * panels + panels;
+pub(crate) fn split_panels(
+    row_tiles: usize,
+    panels: usize,
+    threads: usize,
+    mr: usize,
+    nr: usize,
+) -> bool {
+    let (row_part, panel_part) = (row_tiles.div_ceil(threads), panels.div_ceil(threads));
+    // In units of ¼ · mr/nr tile (one tile: 4·nr; one A micro-panel: 3·mr).
+    let by_panels = 4 * nr * panel_part * (row_tiles + 1) + 3 * mr * row_tiles;
+    let by_rows = 4 * nr * (row_part * panels + panels) + 3 * mr * row_part;
     by_panels <= by_rows
 }
 

@@ -1173,16 +1173,21 @@ fn threads_split_what_balances_their_work() {
     let (mr, nr) = (6, 16);
     for m in [50usize, 300, 605] {
         for n in [1024, 2816, 4096, 11008] {
-            assert!(split_panels(m.div_ceil(mr), n / nr, 2), "{m}×{n}");
+            assert!(split_panels(m.div_ceil(mr), n / nr, 2, mr, nr), "{m}×{n}");
             assert!(
-                split_panels(m.div_ceil(mr), n / nr, 16),
+                split_panels(m.div_ceil(mr), n / nr, 16, mr, nr),
                 "{m}×{n} 16 threads"
             );
         }
     }
     // 5 panels over 2 threads is 3 against 2; 605 rows split 51 against 50 tiles.
-    assert!(!split_panels(605usize.div_ceil(mr), 5, 2));
+    assert!(!split_panels(605usize.div_ceil(mr), 5, 2, mr, nr));
     // One panel: the rows; fewer row tiles than threads: the panels.
-    assert!(!split_panels(43, 1, 2));
-    assert!(split_panels(1, 8, 2));
+    assert!(!split_panels(43, 1, 2, mr, nr));
+    assert!(split_panels(1, 8, 2, mr, nr));
+    // The AVX-512 tile (12 × 32): a 128-wide ViT's out projection (261 × 128 · 128ᵀ, 4
+    // panels; 2 a thread do not repay each thread packing all of A) splits the rows;
+    // OFT-mini's LLM projections (600 × 512 · 512ᵀ, 16 panels) the panels.
+    assert!(!split_panels(261usize.div_ceil(12), 128 / 32, 2, 12, 32));
+    assert!(split_panels(600usize.div_ceil(12), 512 / 32, 2, 12, 32));
 }
