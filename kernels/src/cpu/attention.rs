@@ -220,8 +220,10 @@ pub fn attention(
 ) -> Result<(), KernelError> {
     const OP: &str = "attention";
     params.layout.validate()?;
-    let own = PackedKv::pack_for(OP, cpu, &params.layout, k, v, sk)?;
-    attend(OP, cpu, params, q, sq, &[&own], out, energy, received)
+    with_own_kv(|own| {
+        own.repack(OP, cpu, &params.layout, k, v, sk)?;
+        attend(OP, cpu, params, q, sq, &[own], out, energy, received)
+    })
 }
 
 /// [`attention`] over the keys of `prefix` (packed once, e.g. a prefix K/V cache that every
@@ -244,18 +246,35 @@ pub fn attention_with_prefix(
     const OP: &str = "attention_with_prefix";
     params.layout.validate()?;
     prefix.check(OP, cpu, &params.layout)?;
-    let own = PackedKv::pack_for(OP, cpu, &params.layout, k, v, sk)?;
-    attend(
-        OP,
-        cpu,
-        params,
-        q,
-        sq,
-        &[prefix, &own],
-        out,
-        energy,
-        received,
-    )
+    with_own_kv(|own| {
+        own.repack(OP, cpu, &params.layout, k, v, sk)?;
+        attend(
+            OP,
+            cpu,
+            params,
+            q,
+            sq,
+            &[prefix, own],
+            out,
+            energy,
+            received,
+        )
+    })
+}
+
+/// Runs `f` on the calling thread's buffers for the keys and values a call packs for
+/// itself. They are kept across calls, so a step's attention allocates nothing once they
+/// have grown to its largest layer. Allocating them per call cost a fresh mapping, zero
+/// pages and a TLB shootdown per call, about 5 % of a 128-wide ViT's attention in perf.
+/// The price is the largest K/V packed on each calling thread, held until it exits.
+fn with_own_kv<R>(f: impl FnOnce(&mut PackedKv) -> R) -> R {
+    thread_local! {
+        static OWN: std::cell::RefCell<PackedKv> = std::cell::RefCell::new(PackedKv::empty());
+    }
+    OWN.with(|cell| match cell.try_borrow_mut() {
+        Ok(mut own) => f(&mut own),
+        Err(_) => f(&mut PackedKv::empty()),
+    })
 }
 
 /// Keys and values packed for the attention microkernel of one ISA (the layouts of
@@ -335,6 +354,36 @@ impl PackedKv {
         v: &[f32],
         sk: usize,
     ) -> Result<Self, KernelError> {
+        let mut packed = Self::empty();
+        packed.repack(op, cpu, layout, k, v, sk)?;
+        Ok(packed)
+    }
+
+    /// No keys, no buffers.
+    fn empty() -> Self {
+        Self {
+            isa: Isa::Portable,
+            n_kv: 0,
+            d: 0,
+            sk: 0,
+            n_tiles: 0,
+            bk: 0,
+            kp: Vec::new(),
+            vp: Vec::new(),
+        }
+    }
+
+    /// Packs `sk` keys and values for `layout` on `cpu`'s ISA into `self`, reusing its
+    /// buffers (every float is rewritten, the padding with zeros, as a fresh pack has it).
+    fn repack(
+        &mut self,
+        op: &'static str,
+        cpu: &Cpu,
+        layout: &HeadLayout<'_>,
+        k: &[f32],
+        v: &[f32],
+        sk: usize,
+    ) -> Result<(), KernelError> {
         let d = layout.head_dim;
         let n_kv = layout.n_kv_present();
         let kv_stride = n_kv * d;
@@ -345,14 +394,25 @@ impl PackedKv {
         let dpad = d.next_multiple_of(mr);
         let bk = tile_keys(sk, mr);
         let n_tiles = sk.div_ceil(bk);
-        let mut kp = vec![0.0f32; n_kv * n_tiles * bk * d];
-        let mut vp = vec![0.0f32; n_kv * n_tiles * bk * dpad];
+        let (mut kp, mut vp) = (std::mem::take(&mut self.kp), std::mem::take(&mut self.vp));
+        // Stale floats of an earlier call stay until overwritten: each tile zeroes its own
+        // padding below.
+        kp.resize(n_kv * n_tiles * bk * d, 0.0);
+        vp.resize(n_kv * n_tiles * bk * dpad, 0.0);
         let simd = SoftmaxLanes::for_isa(cpu.isa()).avx2_moves() && mr == 6;
         // One key tile of one slot: its K panels and its V panels.
         let pack = |(idx, (kdst, vdst)): (usize, (&mut [f32], &mut [f32]))| {
             let (slot, j0) = (idx / n_tiles, (idx % n_tiles) * bk);
             let keys = (sk - j0).min(bk);
             let at = |jj: usize| (j0 + jj) * kv_stride + slot * d;
+            // The padding is zero: a partial tile's keys past `keys` (in every K and V
+            // panel), and the channels past `d` of the last V channel panel.
+            if keys < bk {
+                kdst.fill(0.0);
+                vdst.fill(0.0);
+            } else if dpad > d {
+                vdst[(dpad / mr - 1) * bk * mr..].fill(0.0);
+            }
             if simd {
                 #[cfg(target_arch = "x86_64")]
                 for kr in 0..keys.div_ceil(mr) {
@@ -390,7 +450,7 @@ impl PackedKv {
         } else {
             kchunks.zip(vchunks).enumerate().for_each(pack);
         }
-        Ok(Self {
+        *self = Self {
             isa: cpu.isa(),
             n_kv,
             d,
@@ -399,7 +459,8 @@ impl PackedKv {
             bk,
             kp,
             vp,
-        })
+        };
+        Ok(())
     }
 
     /// That a call on `cpu` with `layout` can read it.
@@ -1935,6 +1996,33 @@ mod tests {
             k_groups: &groups,
         };
         assert!(block.for_queries(2..4).is_none(), "past the query groups");
+    }
+
+    /// The keys a call packs for itself go into buffers the calling thread keeps: a call
+    /// after a larger one (stale floats where its padding lies: a partial key tile,
+    /// channels past `d`) computes the bits a fresh thread does.
+    #[test]
+    fn reused_pack_buffers_leave_no_stale_padding() {
+        let run = |cpu: &Cpu, (sq, sk, nkv, d): (usize, usize, usize, usize), amp: f32| {
+            let p = AttentionParams::new(HeadLayout::dense(nkv, nkv, d), Mask::Full);
+            let q = data(sq * nkv * d, 30 + d as u64, amp);
+            let k = data(sk * nkv * d, 31 + sk as u64, amp);
+            let v = data(sk * nkv * d, 32 + sk as u64, amp);
+            let mut out = vec![0.0; sq * nkv * d];
+            attention(cpu, &p, &q, &k, &v, sq, sk, &mut out, None, None).unwrap();
+            out
+        };
+        let big = (40, 300, 4, 64);
+        // A partial last tile and 20 channels (padded to 24 for mr 6 and 12); whole
+        // tiles of 96 keys with the channel padding only.
+        for small in [(9, 37, 2, 20), (5, 192, 3, 20)] {
+            for cpu in cpus() {
+                let fresh =
+                    std::thread::scope(|s| s.spawn(|| run(&cpu, small, 1.0)).join()).unwrap();
+                run(&cpu, big, 1e3);
+                assert_eq!(run(&cpu, small, 1.0), fresh, "{cpu:?} {small:?}");
+            }
+        }
     }
 
     #[test]
