@@ -15,10 +15,10 @@
 //! Threads split the B panels or the rows, whichever leaves the busiest thread the least
 //! work, packing included (see [`split_panels`]): M = 50 (π0.5's expert) and M = 300 or
 //! 605 with N ≥ 1024 split the panels, so each thread packs only its own columns of B; a
-//! ViT's N = 128 projections split the rows, so each thread packs only its own rows of A. Pack buffers are
-//! thread-local and reused across calls; the parts, one per thread, run on [`Cpu::team`]
-//! through [`Team::run_balanced`](crate::cpu::team::Team::run_balanced), which gives more
-//! units to the thread that has been finishing first.
+//! ViT's N = 128 projections split the rows, so each thread packs only its own rows of A.
+//! Pack buffers are thread-local and reused across calls; the parts, one per thread, run
+//! on [`Cpu::team`] through [`Team::run_balanced`](crate::cpu::team::Team::run_balanced),
+//! which gives more units to the thread that has been finishing first.
 
 use std::cell::RefCell;
 use std::ops::Range;
@@ -217,7 +217,7 @@ pub(crate) fn split_panels(
     nr: usize,
 ) -> bool {
     let (row_part, panel_part) = (row_tiles.div_ceil(threads), panels.div_ceil(threads));
-    // In units of ¼ · mr/nr tile (one tile: 4·nr; one A micro-panel: 3·mr).
+    // In units of 1/(4·nr) tile: a tile is 4·nr of them, an A micro-panel 3·mr.
     let by_panels = 4 * nr * panel_part * (row_tiles + 1) + 3 * mr * row_tiles;
     let by_rows = 4 * nr * (row_part * panels + panels) + 3 * mr * row_part;
     by_panels <= by_rows
