@@ -264,10 +264,12 @@ pub fn attention_with_prefix(
 
 /// Runs `f` on the calling thread's buffers for the keys and values a call packs for
 /// itself. They are kept across calls, so a step's attention allocates nothing once they
-/// have grown to its largest layer. Allocated per call, they cost a fresh mapping, its
-/// zero pages and its unmapping's TLB shootdown every call: a 128-wide ViT's attention
-/// took 1.5 × the time it takes with them kept. The price is the largest K/V packed on
-/// each calling thread, held until the thread exits.
+/// have grown to its largest layer. Allocated per call, they could cost a fresh mapping,
+/// its zero pages and its unmapping's TLB shootdown every call: in `bench kernels`, which
+/// calls one shape back to back, a 128-wide ViT's attention took 1.5 × the time it takes
+/// with them kept (inside a model's step, where the heap stays warm, the two were within
+/// noise). The price is the largest K/V packed on each calling thread, held until the
+/// thread exits.
 fn with_own_kv<R>(f: impl FnOnce(&mut PackedKv) -> R) -> R {
     thread_local! {
         static OWN: std::cell::RefCell<PackedKv> = std::cell::RefCell::new(PackedKv::empty());
