@@ -341,25 +341,14 @@ impl PackedKv {
     ) -> Result<Self, KernelError> {
         let layout = HeadLayout::dense(n_kv_heads, n_kv_heads, head_dim);
         layout.validate()?;
-        Self::pack_for("PackedKv::pack", cpu, &layout, k, v, sk)
+        let mut packed = Self::empty();
+        packed.repack("PackedKv::pack", cpu, &layout, k, v, sk)?;
+        Ok(packed)
     }
 
     /// Keys held.
     pub fn tokens(&self) -> usize {
         self.sk
-    }
-
-    fn pack_for(
-        op: &'static str,
-        cpu: &Cpu,
-        layout: &HeadLayout<'_>,
-        k: &[f32],
-        v: &[f32],
-        sk: usize,
-    ) -> Result<Self, KernelError> {
-        let mut packed = Self::empty();
-        packed.repack(op, cpu, layout, k, v, sk)?;
-        Ok(packed)
     }
 
     /// No keys, no buffers.
