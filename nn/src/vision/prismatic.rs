@@ -87,11 +87,19 @@ impl Projector {
         })
     }
 
-    /// `y = projector(x)` (`y` resized to `m × llm_hidden`).
-    fn forward(&self, device: &Device, x: View<'_>, y: &mut Tensor) -> Result<(), ModelError> {
+    /// `y = projector(x)` (`y` resized to `m × llm_hidden`); `hidden` holds the two inner
+    /// activations.
+    fn forward(
+        &self,
+        device: &Device,
+        x: View<'_>,
+        hidden: &mut [Tensor; 2],
+        y: &mut Tensor,
+    ) -> Result<(), ModelError> {
         let m = x.row_count();
-        let mut a = Tensor::zeros(device, &[m, self.fc[0].out_features()])?;
-        let mut b = Tensor::zeros(device, &[m, self.fc[1].out_features()])?;
+        let [a, b] = hidden;
+        a.resize(device, &[m, self.fc[0].out_features()])?;
+        b.resize(device, &[m, self.fc[1].out_features()])?;
         let err = |w: &'static str| ModelError::kernel(format!("projector.{w}"));
         self.fc[0]
             .forward(device, x, None, a.view_mut())
@@ -118,10 +126,12 @@ impl Projector {
 }
 
 /// Scratch of [`PrismaticVision::forward`], kept by its caller across steps: per
-/// (image, tower) pass, the tower's workspace and its feature map.
+/// (image, tower) pass, the tower's workspace and its feature map; the projector's two
+/// inner activations.
 #[derive(Debug, Default)]
 pub struct PrismaticWorkspace {
     parts: Vec<(VitWorkspace, Tensor)>,
+    projector: [Tensor; 2],
 }
 
 /// DINOv2 + SigLIP + projector over checkpoint weights.
@@ -248,7 +258,8 @@ impl PrismaticVision {
             )
             .map_err(ModelError::kernel("vision.features"))?;
         }
-        self.projector.forward(device, features.view(), projected)
+        self.projector
+            .forward(device, features.view(), &mut ws.projector, projected)
     }
 
     /// FLOPs of `n_images` images through both towers and the projector.
