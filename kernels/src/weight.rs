@@ -5,7 +5,7 @@
 //! bf16 checkpoint stays bf16), and then **prepared** once for the device that runs it
 //! ([`Param::prepare`]). What preparing means is the backend's business:
 //!
-//! | role | CPU, [`Packing::InPlace`] | CPU, [`Packing::Pack`] |
+//! | role | CPU, [`Packing::InPlace`] | CPU, [`Packing::Pack`] (and [`Packing::PackIfNoLarger`] where that is no larger) |
 //! | --- | --- | --- |
 //! | [`Role::Linear`], [`Role::LinearTransposed`] | read in place; kept rows / channels gathered while each call packs | packed once into the microkernel's f32 panels (twice a bf16 weight's size); calls with kept rows or channels still gather in place |
 //! | [`Role::Values`] | converted to f32 once | the same |
@@ -23,7 +23,7 @@ use crate::cpu::gemm::{transpose, PackedWeight, WeightOperand};
 use crate::device::{Backend, Device};
 use crate::tensor::Tensor;
 use crate::wgpu::{Gpu, GpuWeight};
-use crate::{FloatDType, KernelError, MatRef, WeightView};
+use crate::{Compute, FloatDType, KernelError, MatRef, WeightView};
 
 /// How a backend may prepare a GEMM weight (see the module docs).
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
@@ -35,6 +35,30 @@ pub enum Packing {
     /// Pack it once for the device's microkernel: for layers that always run dense and run
     /// many times per step (an action expert's Euler steps).
     Pack,
+    /// [`Pack`](Packing::Pack) where the packed panels take no more memory than the stored
+    /// weight (f32 weights on an f32 context; any weights on a context computing in bf16,
+    /// whose panels are bf16 pairs), else [`InPlace`](Packing::InPlace): for layers that
+    /// always run dense but once per step (vision towers, projectors). Packing spares them
+    /// the per-call packing, a tenth of a ViT's time at 256 rows, but is not worth doubling
+    /// a bf16 checkpoint's footprint on an f32 context.
+    PackIfNoLarger,
+}
+
+impl Packing {
+    /// Whether a CPU context computing in `compute` packs a weight stored as `stored`.
+    pub fn packs(self, stored: FloatDType, compute: Compute) -> bool {
+        match self {
+            Packing::InPlace => false,
+            Packing::Pack => true,
+            Packing::PackIfNoLarger => {
+                let packed = match compute {
+                    Compute::F32 => FloatDType::F32,
+                    Compute::Bf16 => FloatDType::BF16,
+                };
+                packed.size_bytes() <= stored.size_bytes()
+            }
+        }
+    }
 }
 
 /// How an op reads a [`Weight`].
@@ -308,16 +332,16 @@ impl Param for Weight {
                 self.gpu = Some(w);
                 return Ok(());
             }
-            Backend::Cpu(c) => match (self.role, packing) {
+            Backend::Cpu(c) => match (self.role, packing.packs(self.dtype(), c.cpu.compute())) {
                 (Role::Values, _) => CpuForm::F32(self.stored.to_f32_vec()?.into()),
-                (Role::Table, _) | (_, Packing::InPlace) => CpuForm::InPlace,
-                (Role::Linear, Packing::Pack) => {
+                (Role::Table, _) | (_, false) => CpuForm::InPlace,
+                (Role::Linear, true) => {
                     let (rows, cols) = self.dims();
                     let w = MatRef::new(self.stored.weight_view()?, rows, cols)?;
                     let p = PackedWeight::pack(&c.cpu, WeightOperand::row_major(w))?;
                     CpuForm::Packed(Arc::new(p))
                 }
-                (Role::LinearTransposed, Packing::Pack) => {
+                (Role::LinearTransposed, true) => {
                     let (rows, cols) = self.dims();
                     let wt = MatRef::new(self.stored.weight_view()?, rows, cols)?;
                     let p = PackedWeight::pack(&c.cpu, WeightOperand::transposed(wt))?;
@@ -399,15 +423,15 @@ impl Param for GateUp {
     fn prepare(&mut self, device: &Device, packing: Packing) -> Result<(), KernelError> {
         self.gate.prepare(device, Packing::InPlace)?;
         self.up.prepare(device, Packing::InPlace)?;
-        self.packed = match (device.backend(), packing) {
-            (Backend::Cpu(c), Packing::Pack) => {
+        self.packed = match device.backend() {
+            Backend::Cpu(c) if packing.packs(self.gate.dtype(), c.cpu.compute()) => {
                 let (gate, up) = (
                     self.gate.cpu_mat("GateUp::prepare")?,
                     self.up.cpu_mat("GateUp::prepare")?,
                 );
                 Some(Arc::new(PackedWeight::pack_gated(&c.cpu, gate, up, None)?))
             }
-            (Backend::Cpu(_), Packing::InPlace) | (Backend::Wgpu(_), _) => None,
+            Backend::Cpu(_) | Backend::Wgpu(_) => None,
         };
         Ok(())
     }

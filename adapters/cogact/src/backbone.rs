@@ -167,7 +167,11 @@ pub fn build_backbone(
         x: Tensor::default(),
         prompt_cache: None,
     };
-    prepare(&mut backbone, device, Packing::InPlace)?;
+    // The parts `CogactBackbone::visit` visits. The towers and the projector always run
+    // dense: packed where that takes no more memory. The LLM is pruned (kept rows gathered
+    // per call): in place.
+    prepare(&mut backbone.vision, device, Packing::PackIfNoLarger)?;
+    prepare(&mut backbone.llm, device, Packing::InPlace)?;
     Ok(backbone)
 }
 

@@ -240,7 +240,12 @@ pub fn build_model(
         prompt_cache: None,
         _keep: ckpt._keep,
     };
-    prepare(&mut backbone, device, Packing::InPlace)?;
+    // The parts `OftBackbone::visit` visits. The towers and the projector always run dense:
+    // packed where that takes no more memory. The LLM is pruned (kept rows gathered per
+    // call), the proprio projector and the head run once per step on a few rows: in place.
+    prepare(&mut backbone.vision, device, Packing::PackIfNoLarger)?;
+    prepare(&mut backbone.proprio, device, Packing::InPlace)?;
+    prepare(&mut backbone.llm, device, Packing::InPlace)?;
     prepare(&mut head, device, Packing::InPlace)?;
     Ok((backbone, head))
 }

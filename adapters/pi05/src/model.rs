@@ -272,9 +272,13 @@ pub fn build_model(
         _keep: ckpt._keep,
         cfg,
     };
-    // The prefix is pruned (kept rows gathered per call) and the vision tower runs once per
-    // camera per step: their weights are read in place.
-    prepare(&mut backbone, device, Packing::InPlace)?;
+    // The parts `Pi05Backbone::visit` visits. The vision tower and its projector always run
+    // dense, once per camera per step: packed where that takes no more memory. The prefix
+    // is pruned (kept rows gathered per call) and the embedding is a table: in place.
+    prepare(&mut backbone.vision, device, Packing::PackIfNoLarger)?;
+    prepare(&mut backbone.projector, device, Packing::PackIfNoLarger)?;
+    prepare(&mut backbone.embed, device, Packing::InPlace)?;
+    prepare(&mut backbone.layers, device, Packing::InPlace)?;
     Ok((backbone, expert))
 }
 

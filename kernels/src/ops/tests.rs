@@ -4,7 +4,8 @@
 use super::*;
 use crate::cpu::{self, Cpu};
 use crate::{
-    DType, Device, GateUp, Indices, Isa, KernelError, MatRef, Packing, Param, Tensor, Weight,
+    Compute, DType, Device, FloatDType, GateUp, Indices, Isa, KernelError, MatRef, Packing, Param,
+    Tensor, Weight,
 };
 
 fn values(n: usize, seed: u64) -> Vec<f32> {
@@ -45,6 +46,71 @@ fn bits(v: &[f32]) -> Vec<u32> {
     v.iter().map(|x| x.to_bits()).collect()
 }
 
+/// `PackIfNoLarger` packs a weight exactly where its panels take no more memory than the
+/// stored tensor: f32 weights on an f32 context, any weights on a bf16-computing one.
+#[test]
+fn pack_if_no_larger_packs_only_where_the_panels_are_no_larger_than_the_weight() {
+    assert!(!Packing::InPlace.packs(FloatDType::F32, Compute::F32));
+    assert!(Packing::Pack.packs(FloatDType::BF16, Compute::F32));
+    let (n, k) = (40, 24);
+    let vals = values(n * k, 11);
+    let f32_weight = Tensor::from_f32(vec![n, k], &vals).unwrap();
+    let bf16_weight = bf16_tensor(vec![n, k], &vals);
+    let f16_weight = Tensor::from_f16(
+        vec![n, k],
+        &vals
+            .iter()
+            .map(|&x| half::f16::from_f32(x))
+            .collect::<Vec<_>>(),
+    )
+    .unwrap();
+    for compute in [Compute::F32, Compute::Bf16] {
+        let cpu = match Cpu::new(Some(1)).with_compute(compute) {
+            Ok(cpu) => cpu,
+            Err(e) => {
+                println!("skipping compute {compute}: {e}");
+                continue;
+            }
+        };
+        let dev = Device::from_cpu(cpu);
+        for (stored, t) in [
+            (FloatDType::F32, &f32_weight),
+            (FloatDType::BF16, &bf16_weight),
+            (FloatDType::F16, &f16_weight),
+        ] {
+            let want = match compute {
+                Compute::F32 => stored == FloatDType::F32,
+                Compute::Bf16 => true,
+            };
+            assert_eq!(Packing::PackIfNoLarger.packs(stored, compute), want);
+            let linear = prepared(
+                Weight::linear("w", t.clone()).unwrap(),
+                &dev,
+                Packing::PackIfNoLarger,
+            );
+            let gate_up = {
+                let mut g = GateUp::new(
+                    Weight::linear("gate", t.clone()).unwrap(),
+                    Weight::linear("up", t.clone()).unwrap(),
+                )
+                .unwrap();
+                g.prepare(&dev, Packing::PackIfNoLarger).unwrap();
+                g
+            };
+            for (what, bytes) in [
+                ("linear", linear.prepared_bytes()),
+                ("gate/up", gate_up.prepared_bytes()),
+            ] {
+                assert_eq!(
+                    bytes > 0,
+                    want,
+                    "{what} {stored:?} on {compute}: {bytes} bytes"
+                );
+            }
+        }
+    }
+}
+
 #[test]
 fn linear_is_the_gemm_it_dispatches_to_for_every_form_of_its_weight() {
     let (m, k, n) = (7, 65, 33);
@@ -66,7 +132,7 @@ fn linear_is_the_gemm_it_dispatches_to_for_every_form_of_its_weight() {
             );
             let view = wt.weight_view().unwrap();
             let mat = MatRef::new(view, n, k).unwrap();
-            for packing in [Packing::InPlace, Packing::Pack] {
+            for packing in [Packing::InPlace, Packing::Pack, Packing::PackIfNoLarger] {
                 let w = prepared(Weight::linear("w", wt.clone()).unwrap(), &dev, packing);
                 for kept in [None, Some(&kept_rows)] {
                     let cols = kept.map_or(n, |k| k.len());
@@ -184,7 +250,7 @@ fn gated_mlp_packed_or_in_place_gives_the_kernels_bits_and_energies() {
         let ut = bf16_tensor(vec![c, d], &u);
         let gm = MatRef::new(gt.weight_view().unwrap(), c, d).unwrap();
         let um = MatRef::new(ut.weight_view().unwrap(), c, d).unwrap();
-        for packing in [Packing::InPlace, Packing::Pack] {
+        for packing in [Packing::InPlace, Packing::Pack, Packing::PackIfNoLarger] {
             let mut w = GateUp::new(
                 Weight::linear("g", gt.clone()).unwrap(),
                 Weight::linear("u", ut.clone()).unwrap(),
