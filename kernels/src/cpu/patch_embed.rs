@@ -13,7 +13,7 @@
 
 use std::cell::RefCell;
 
-use crate::cpu::gemm::{gemm, WeightOperand};
+use crate::cpu::gemm::{gemm, gemm_packed, PackedWeight, WeightOperand};
 use crate::cpu::Cpu;
 use crate::error::check_len;
 use crate::{KernelError, MatRef, WeightView};
@@ -123,26 +123,50 @@ thread_local! {
     static PATCHES: RefCell<Vec<f32>> = const { RefCell::new(Vec::new()) };
 }
 
+/// The Conv2d weight `[D, C, p, p]` of [`patch_embed`]: as stored, a row-major
+/// `D × (C·p·p)` matrix in its stored dtype, or packed once for the microkernel.
+#[derive(Clone, Copy, Debug)]
+pub enum PatchWeight<'a> {
+    Stored(MatRef<'a>),
+    Packed(&'a PackedWeight),
+}
+
+impl PatchWeight<'_> {
+    /// `(D, C·p·p)`.
+    fn dims(&self) -> (usize, usize) {
+        match self {
+            PatchWeight::Stored(w) => (w.rows, w.cols),
+            PatchWeight::Packed(p) => (p.n(), p.k()),
+        }
+    }
+}
+
+impl<'a> From<MatRef<'a>> for PatchWeight<'a> {
+    fn from(w: MatRef<'a>) -> Self {
+        PatchWeight::Stored(w)
+    }
+}
+
 /// The patch-embedding convolution: `out[n, d] = Σ_{c,ky,kx} W[d,c,ky,kx] · patch_n + b[d]`.
 ///
-/// `weight` is the Conv2d weight `[D, C, p, p]` in its stored dtype, as a row-major
-/// `D × (C·p·p)` matrix; `bias` has `D` entries. `out` is `num_patches × D`.
+/// `bias` has `D` entries. `out` is `num_patches × D`.
 pub fn patch_embed(
     cpu: &Cpu,
     image: &[f32],
     g: &PatchGrid,
-    weight: MatRef<'_>,
+    weight: PatchWeight<'_>,
     bias: Option<WeightView<'_>>,
     out: &mut [f32],
 ) -> Result<(), KernelError> {
     const OP: &str = "patch_embed";
     g.validate(OP)?;
-    if weight.cols != g.patch_len() {
+    let (d, cols) = weight.dims();
+    if cols != g.patch_len() {
         return Err(KernelError::Shape {
             op: OP,
             detail: format!(
                 "weight has {} columns, a {}-channel {}×{} patch has {}",
-                weight.cols,
+                cols,
                 g.channels,
                 g.patch,
                 g.patch,
@@ -150,10 +174,10 @@ pub fn patch_embed(
             ),
         });
     }
-    check_len(OP, "out", g.num_patches() * weight.rows, out.len())?;
+    check_len(OP, "out", g.num_patches() * d, out.len())?;
     let bias = match bias {
         Some(b) => {
-            check_len(OP, "bias", weight.rows, b.len())?;
+            check_len(OP, "bias", d, b.len())?;
             Some(b.to_f32_vec())
         }
         None => None,
@@ -165,14 +189,13 @@ pub fn patch_embed(
         }
         let patches = &mut patches[..n];
         im2col_patches(cpu, image, g, patches)?;
-        gemm(
-            cpu,
-            patches,
-            g.num_patches(),
-            WeightOperand::row_major(weight),
-            bias.as_deref(),
-            out,
-        )
+        let (np, bias) = (g.num_patches(), bias.as_deref());
+        match weight {
+            PatchWeight::Stored(w) => {
+                gemm(cpu, patches, np, WeightOperand::row_major(w), bias, out)
+            }
+            PatchWeight::Packed(p) => gemm_packed(cpu, patches, np, p, bias, out),
+        }
     };
     PATCHES.with(|cell| match cell.try_borrow_mut() {
         Ok(mut patches) => embed(&mut patches),
@@ -295,7 +318,7 @@ mod tests {
                         &cpu,
                         &img,
                         &g,
-                        wm,
+                        wm.into(),
                         Some(WeightView::from_f32(&b32)),
                         &mut out,
                     )
@@ -346,13 +369,21 @@ mod tests {
         let w = vec![0.0; 2 * 12];
         let wm = MatRef::f32(&w, 2, 12).unwrap();
         let mut out = vec![0.0; 4 * 2];
-        assert!(patch_embed(&cpu, &img, &g, wm, None, &mut out).is_ok());
-        assert!(patch_embed(&cpu, &img[1..], &g, wm, None, &mut out).is_err());
-        assert!(patch_embed(&cpu, &img, &g, wm, None, &mut out[1..]).is_err());
+        assert!(patch_embed(&cpu, &img, &g, wm.into(), None, &mut out).is_ok());
+        assert!(patch_embed(&cpu, &img[1..], &g, wm.into(), None, &mut out).is_err());
+        assert!(patch_embed(&cpu, &img, &g, wm.into(), None, &mut out[1..]).is_err());
         let bad_w = MatRef::f32(&w, 3, 8).unwrap();
-        assert!(patch_embed(&cpu, &img, &g, bad_w, None, &mut out).is_err());
+        assert!(patch_embed(&cpu, &img, &g, bad_w.into(), None, &mut out).is_err());
         let b = [0.0f32; 3];
-        assert!(patch_embed(&cpu, &img, &g, wm, Some(WeightView::from_f32(&b)), &mut out).is_err());
+        assert!(patch_embed(
+            &cpu,
+            &img,
+            &g,
+            wm.into(),
+            Some(WeightView::from_f32(&b)),
+            &mut out
+        )
+        .is_err());
         let tiny = PatchGrid { height: 1, ..g };
         assert!(im2col_patches(&cpu, &img[..12], &tiny, &mut []).is_err());
         let zero = PatchGrid { patch: 0, ..g };

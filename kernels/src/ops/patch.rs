@@ -1,6 +1,6 @@
 //! ViT patch embedding: `Conv2d(C, D, kernel = stride = p)` as im2col + GEMM.
 
-use crate::cpu::patch_embed::{patch_embed as cpu_patch_embed, PatchGrid};
+use crate::cpu::patch_embed::{patch_embed as cpu_patch_embed, PatchGrid, PatchWeight};
 use crate::device::{Backend, Device};
 use crate::tensor::{View, ViewMut};
 use crate::weight::Weight;
@@ -26,7 +26,10 @@ pub fn patch_embed(
             crate::wgpu::patch::patch_embed(g, &img, grid, w, weight.dims(), b, o)
         }
         Backend::Cpu(c) => {
-            let w = weight.cpu_mat(OP)?;
+            let w = match weight.cpu_packed() {
+                Some(p) if p.isa() == c.cpu.isa() => PatchWeight::Packed(p),
+                _ => PatchWeight::Stored(weight.cpu_mat(OP)?),
+            };
             let b = bias.map(|b| b.cpu_view(OP)).transpose()?;
             let (img, o) = (image.host_f32(OP, "image")?, out.host_f32(OP, "out")?);
             cpu_patch_embed(&c.cpu, img, grid, w, b, o)

@@ -468,32 +468,43 @@ fn norms_rope_and_patches_match_their_kernels() {
             patch: 4,
         };
         let img = Tensor::from_f32(vec![3, 10, 14], &values(3 * 140, 16)).unwrap();
-        let pw = bf16_tensor(vec![5, 48], &values(5 * 48, 17));
-        let w = prepared(
-            Weight::linear("patch", pw.clone()).unwrap(),
-            &dev,
-            Packing::InPlace,
-        );
         let b = prepared(
             Weight::values("pb", Tensor::from_f32(vec![5], &values(5, 18)).unwrap()).unwrap(),
             &dev,
             Packing::InPlace,
         );
         let np = grid.num_patches();
-        let mut out = Tensor::zeros(&dev, &[np, 5]).unwrap();
-        patch_embed(&dev, img.view(), &grid, &w, Some(&b), out.view_mut()).unwrap();
-        let mut wp = vec![0.0; np * 5];
         let bv = values(5, 18);
-        cpu::patch_embed::patch_embed(
-            &cpu,
-            &img.to_f32_vec().unwrap(),
-            &grid,
-            MatRef::new(pw.weight_view().unwrap(), 5, 48).unwrap(),
-            Some(crate::WeightView::from_f32(&bv)),
-            &mut wp,
-        )
-        .unwrap();
-        assert_eq!(bits(&out.to_f32_vec().unwrap()), bits(&wp));
+        let pv = values(5 * 48, 17);
+        let stored = [
+            Tensor::from_f32(vec![5, 48], &pv).unwrap(),
+            bf16_tensor(vec![5, 48], &pv),
+        ];
+        for (pw, packing) in stored.iter().flat_map(|t| {
+            [Packing::InPlace, Packing::Pack, Packing::PackIfNoLarger].map(|p| (t, p))
+        }) {
+            let w = prepared(Weight::linear("patch", pw.clone()).unwrap(), &dev, packing);
+            let mut out = Tensor::zeros(&dev, &[np, 5]).unwrap();
+            patch_embed(&dev, img.view(), &grid, &w, Some(&b), out.view_mut()).unwrap();
+            let mut wp = vec![0.0; np * 5];
+            cpu::patch_embed::patch_embed(
+                &cpu,
+                &img.to_f32_vec().unwrap(),
+                &grid,
+                MatRef::new(pw.weight_view().unwrap(), 5, 48)
+                    .unwrap()
+                    .into(),
+                Some(crate::WeightView::from_f32(&bv)),
+                &mut wp,
+            )
+            .unwrap();
+            assert_eq!(
+                bits(&out.to_f32_vec().unwrap()),
+                bits(&wp),
+                "{} {packing:?}",
+                pw.dtype()
+            );
+        }
     }
 }
 
