@@ -235,9 +235,11 @@ impl PrismaticVision {
         // Each (image, tower) pass is an independent part: on the CPU they run one per
         // thread on one-thread devices, since whole passes scale across threads better
         // than the towers' M = 256 GEMMs do. Results do not depend on the thread count.
-        // Part `j` is image `j / 2` through DINOv2 (even `j`) or SigLIP (odd `j`).
+        // Part `j` is image `j / 2` through DINOv2 (even `j`) or SigLIP (odd `j`), handed
+        // out longest first.
         ws.parts.resize_with(2 * n_images, Default::default);
-        let parts: Vec<_> = ws.parts.iter_mut().enumerate().collect();
+        let mut parts: Vec<_> = ws.parts.iter_mut().enumerate().collect();
+        longest_first(&mut parts, [self.dino.flops(), self.siglip.flops()]);
         let results = device.map_parts(parts, |d, (j, (tower_ws, out))| {
             let (tower, first_plane, dim) = if j % 2 == 1 {
                 (&self.siglip, 3, ds)
@@ -270,10 +272,39 @@ impl PrismaticVision {
     }
 }
 
+/// Orders the passes `(j, _)` (image `j / 2`, DINOv2 for even `j`, SigLIP for odd) as
+/// threads should claim them, given each tower's FLOPs per image: the costlier tower's
+/// passes first, images in order (the sort is stable). Threads claim parts as they come
+/// free, so in plain part order two images with SigLIP-so400m at 1.34 × DINOv2-L's FLOPs
+/// (the real towers) leave the thread that drew DINOv2 idle for the last 0.68 of a DINOv2
+/// pass while the other runs its second SigLIP; longest first, both finish together.
+fn longest_first<T>(parts: &mut [(usize, T)], tower_flops: [u64; 2]) {
+    parts.sort_by_key(|(j, _)| std::cmp::Reverse(tower_flops[j % 2]));
+}
+
 impl Module for PrismaticVision {
     fn visit(&mut self, v: &mut dyn ModuleVisitor) -> Result<(), ModelError> {
         self.dino.visit(v)?;
         self.siglip.visit(v)?;
         self.projector.fc.visit(v)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::longest_first;
+
+    #[test]
+    fn the_costlier_towers_passes_are_claimed_first() {
+        let order = |n_images: usize, flops: [u64; 2]| {
+            let mut parts: Vec<(usize, ())> = (0..2 * n_images).map(|j| (j, ())).collect();
+            longest_first(&mut parts, flops);
+            parts.into_iter().map(|(j, ())| j).collect::<Vec<_>>()
+        };
+        assert_eq!(order(2, [157, 210]), [1, 3, 0, 2]);
+        assert_eq!(order(2, [210, 157]), [0, 2, 1, 3]);
+        assert_eq!(order(2, [100, 100]), [0, 1, 2, 3]);
+        assert_eq!(order(1, [157, 210]), [1, 0]);
+        assert_eq!(order(3, [1, 2]), [1, 3, 5, 0, 2, 4]);
     }
 }
