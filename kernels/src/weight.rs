@@ -20,6 +20,7 @@
 use std::sync::Arc;
 
 use crate::cpu::gemm::{transpose, PackedWeight, WeightOperand};
+use crate::cpu::Cpu;
 use crate::device::{Backend, Device};
 use crate::tensor::Tensor;
 use crate::wgpu::{Gpu, GpuWeight};
@@ -258,10 +259,11 @@ impl Weight {
         MatRef::new(self.stored.weight_view()?, rows, cols)
     }
 
-    /// The packed panels, when it was packed for the CPU.
-    pub(crate) fn cpu_packed(&self) -> Option<&PackedWeight> {
+    /// The packed panels, when it was packed for the CPU and for `cpu`'s ISA (a context of
+    /// another ISA reads the stored weight).
+    pub(crate) fn cpu_packed(&self, cpu: &Cpu) -> Option<&PackedWeight> {
         match &self.cpu {
-            Some(CpuForm::Packed(p)) => Some(p),
+            Some(CpuForm::Packed(p)) if p.isa() == cpu.isa() => Some(p),
             _ => None,
         }
     }
@@ -410,8 +412,10 @@ impl GateUp {
         self.gate.dims()
     }
 
-    pub(crate) fn cpu_packed(&self) -> Option<&PackedWeight> {
-        self.packed.as_deref()
+    /// The interleaved packed panels, when packed for `cpu`'s ISA (see
+    /// [`Weight::cpu_packed`]).
+    pub(crate) fn cpu_packed(&self, cpu: &Cpu) -> Option<&PackedWeight> {
+        self.packed.as_deref().filter(|p| p.isa() == cpu.isa())
     }
 }
 

@@ -69,10 +69,8 @@ pub fn linear(
             let ys = y.host_f32(OP, "y")?;
             let bias = bias.map(|b| b.cpu_f32(OP)).transpose()?;
             let kept = host_indices(kept);
-            if let (Some(p), None) = (w.cpu_packed(), kept) {
-                if p.isa() == cpu.isa() {
-                    return gemm_packed(cpu, xs, m, p, bias, ys);
-                }
+            if let (Some(p), None) = (w.cpu_packed(cpu), kept) {
+                return gemm_packed(cpu, xs, m, p, bias, ys);
             }
             let mat = w.cpu_mat(OP)?;
             let operand = match w.role() {
@@ -133,10 +131,8 @@ pub fn gated_mlp(
             let hs = h.host_f32(OP, "h")?;
             let e = energy.map(|e| e.host_f32(OP, "energy")).transpose()?;
             let kept = host_indices(kept);
-            match (w.cpu_packed(), kept) {
-                (Some(p), None) if p.isa() == cpu.isa() => {
-                    gated_mlp_packed(cpu, xs, m, p, act, hs, e)
-                }
+            match (w.cpu_packed(cpu), kept) {
+                (Some(p), None) => gated_mlp_packed(cpu, xs, m, p, act, hs, e),
                 _ => cpu_gated_mlp(
                     cpu,
                     xs,

@@ -26,9 +26,9 @@ pub fn patch_embed(
             crate::wgpu::patch::patch_embed(g, &img, grid, w, weight.dims(), b, o)
         }
         Backend::Cpu(c) => {
-            let w = match weight.cpu_packed() {
-                Some(p) if p.isa() == c.cpu.isa() => PatchWeight::Packed(p),
-                _ => PatchWeight::Stored(weight.cpu_mat(OP)?),
+            let w = match weight.cpu_packed(&c.cpu) {
+                Some(p) => PatchWeight::Packed(p),
+                None => PatchWeight::Stored(weight.cpu_mat(OP)?),
             };
             let b = bias.map(|b| b.cpu_view(OP)).transpose()?;
             let (img, o) = (image.host_f32(OP, "image")?, out.host_f32(OP, "out")?);
