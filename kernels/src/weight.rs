@@ -19,12 +19,13 @@
 
 use std::sync::Arc;
 
+use crate::cpu::gemm::microkernel::MicroKernel;
 use crate::cpu::gemm::{transpose, PackedWeight, WeightOperand};
 use crate::cpu::Cpu;
 use crate::device::{Backend, Device};
 use crate::tensor::Tensor;
 use crate::wgpu::{Gpu, GpuWeight};
-use crate::{Compute, FloatDType, KernelError, MatRef, WeightView};
+use crate::{FloatDType, KernelError, MatRef, WeightView};
 
 /// How a backend may prepare a GEMM weight (see the module docs).
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
@@ -40,23 +41,21 @@ pub enum Packing {
     /// weight (f32 weights on an f32 context; any weights on a context computing in bf16,
     /// whose panels are bf16 pairs), else [`InPlace`](Packing::InPlace): for layers that
     /// always run dense but once per step (vision towers, projectors). Packing spares them
-    /// the per-call packing, a tenth of a ViT's time at 256 rows, but is not worth doubling
-    /// a bf16 checkpoint's footprint on an f32 context.
+    /// the per-call packing (2–3 % of OFT-mini's towers inside a step, in
+    /// `docs/performance.md`), which is not worth doubling a bf16 checkpoint's footprint on
+    /// an f32 context.
     PackIfNoLarger,
 }
 
 impl Packing {
-    /// Whether a CPU context computing in `compute` packs a weight stored as `stored`.
-    pub fn packs(self, stored: FloatDType, compute: Compute) -> bool {
+    /// Whether `cpu` packs a weight stored as `stored`: for `PackIfNoLarger`, whether its
+    /// microkernel's panels hold an element in no more bytes than the stored dtype.
+    pub fn packs(self, stored: FloatDType, cpu: &Cpu) -> bool {
         match self {
             Packing::InPlace => false,
             Packing::Pack => true,
             Packing::PackIfNoLarger => {
-                let packed = match compute {
-                    Compute::F32 => FloatDType::F32,
-                    Compute::Bf16 => FloatDType::BF16,
-                };
-                packed.size_bytes() <= stored.size_bytes()
+                MicroKernel::for_cpu(cpu).packed_element_bytes() <= stored.size_bytes()
             }
         }
     }
@@ -334,7 +333,7 @@ impl Param for Weight {
                 self.gpu = Some(w);
                 return Ok(());
             }
-            Backend::Cpu(c) => match (self.role, packing.packs(self.dtype(), c.cpu.compute())) {
+            Backend::Cpu(c) => match (self.role, packing.packs(self.dtype(), &c.cpu)) {
                 (Role::Values, _) => CpuForm::F32(self.stored.to_f32_vec()?.into()),
                 (Role::Table, _) | (_, false) => CpuForm::InPlace,
                 (Role::Linear, true) => {
@@ -428,7 +427,7 @@ impl Param for GateUp {
         self.gate.prepare(device, Packing::InPlace)?;
         self.up.prepare(device, Packing::InPlace)?;
         self.packed = match device.backend() {
-            Backend::Cpu(c) if packing.packs(self.gate.dtype(), c.cpu.compute()) => {
+            Backend::Cpu(c) if packing.packs(self.gate.dtype(), &c.cpu) => {
                 let (gate, up) = (
                     self.gate.cpu_mat("GateUp::prepare")?,
                     self.up.cpu_mat("GateUp::prepare")?,

@@ -50,8 +50,9 @@ fn bits(v: &[f32]) -> Vec<u32> {
 /// stored tensor: f32 weights on an f32 context, any weights on a bf16-computing one.
 #[test]
 fn pack_if_no_larger_packs_only_where_the_panels_are_no_larger_than_the_weight() {
-    assert!(!Packing::InPlace.packs(FloatDType::F32, Compute::F32));
-    assert!(Packing::Pack.packs(FloatDType::BF16, Compute::F32));
+    let f32_cpu = Cpu::new(Some(1));
+    assert!(!Packing::InPlace.packs(FloatDType::F32, &f32_cpu));
+    assert!(Packing::Pack.packs(FloatDType::BF16, &f32_cpu));
     let (n, k) = (40, 24);
     let vals = values(n * k, 11);
     let f32_weight = Tensor::from_f32(vec![n, k], &vals).unwrap();
@@ -72,7 +73,7 @@ fn pack_if_no_larger_packs_only_where_the_panels_are_no_larger_than_the_weight()
                 continue;
             }
         };
-        let dev = Device::from_cpu(cpu);
+        let dev = Device::from_cpu(Cpu::new(Some(1)).with_compute(compute).unwrap());
         for (stored, t) in [
             (FloatDType::F32, &f32_weight),
             (FloatDType::BF16, &bf16_weight),
@@ -82,7 +83,7 @@ fn pack_if_no_larger_packs_only_where_the_panels_are_no_larger_than_the_weight()
                 Compute::F32 => stored == FloatDType::F32,
                 Compute::Bf16 => true,
             };
-            assert_eq!(Packing::PackIfNoLarger.packs(stored, compute), want);
+            assert_eq!(Packing::PackIfNoLarger.packs(stored, &cpu), want);
             let linear = prepared(
                 Weight::linear("w", t.clone()).unwrap(),
                 &dev,

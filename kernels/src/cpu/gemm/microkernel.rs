@@ -140,6 +140,11 @@ impl MicroKernel {
         })
     }
 
+    /// Bytes one weight element takes in the packed panels (f32: 4; bf16 pairs: 2).
+    pub(crate) fn packed_element_bytes(&self) -> usize {
+        std::mem::size_of::<f32>() / self.depths_per_word()
+    }
+
     /// Depths one panel word holds.
     fn depths_per_word(&self) -> usize {
         match self.format {
