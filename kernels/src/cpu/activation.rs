@@ -533,6 +533,35 @@ pub(crate) mod avx512 {
         exp_x([x])[0]
     }
 
+    /// [`super::avx2::exp8_nonpositive`] on 16 lanes (the same operations, so the same
+    /// results): `e^x` for `x ≤ 0`, the softmax's argument; exactly 0 below 2^−126 and for
+    /// `−inf`, NaN propagates.
+    #[inline]
+    #[target_feature(enable = "avx512f")]
+    pub(crate) unsafe fn exp16_nonpositive(x: __m512) -> __m512 {
+        let lo = _mm512_set1_ps(EXP_NONPOS_LO);
+        // Set for x ≥ lo and for NaN (unordered), so NaN is not masked to 0.
+        let keep = _mm512_cmp_ps_mask::<_CMP_NLT_UQ>(x, lo);
+        // NaN stays NaN (max returns its second operand).
+        let x = _mm512_max_ps(lo, x);
+        // t = x·log2e + 1.5·2²³: its low mantissa bits hold n = round(x·log2e) ∈ [−126, 0].
+        let magic = _mm512_set1_ps(ROUND_MAGIC);
+        let t = _mm512_fmadd_ps(x, _mm512_set1_ps(LOG2E), magic);
+        let n = _mm512_sub_ps(t, magic);
+        let r = _mm512_fnmadd_ps(n, _mm512_set1_ps(LN2_HI), x);
+        let r = _mm512_fnmadd_ps(n, _mm512_set1_ps(LN2_LO), r);
+        let mut p = _mm512_set1_ps(EXP_NONPOS_C[0]);
+        for &c in &EXP_NONPOS_C[1..] {
+            p = _mm512_fmadd_ps(p, r, _mm512_set1_ps(c));
+        }
+        // 2^n: (bits(t) + 127) << 23 keeps only n + 127 ∈ [1, 127] in the exponent field.
+        let scale = _mm512_castsi512_ps(_mm512_slli_epi32::<23>(_mm512_add_epi32(
+            _mm512_castps_si512(t),
+            _mm512_set1_epi32(127),
+        )));
+        _mm512_maskz_mov_ps(keep, _mm512_mul_ps(p, scale))
+    }
+
     /// The vector of this width, and the primitives [`lane_group_fns`] builds on.
     type V = __m512;
     lane_primitives! {
@@ -696,6 +725,56 @@ pub(crate) mod avx512 {
                     _mm512_storeu_ps(a.as_mut_ptr(), exp16(_mm512_loadu_ps(chunk.as_ptr())));
                     for h in 0..2 {
                         let v = super::super::avx2::exp8(_mm256_loadu_ps(chunk[8 * h..].as_ptr()));
+                        _mm256_storeu_ps(b[8 * h..].as_mut_ptr(), v);
+                    }
+                }
+                for ((x, a), b) in chunk.iter().zip(a).zip(b) {
+                    assert!(
+                        a.to_bits() == b.to_bits() || (a.is_nan() && b.is_nan()),
+                        "exp({x}): avx512 {a}, avx2 {b}"
+                    );
+                }
+            }
+        }
+        #[test]
+        fn exp16_nonpositive_equals_exp8_nonpositive_lane_for_lane() {
+            if !(std::arch::is_x86_feature_detected!("avx512f")
+                && std::arch::is_x86_feature_detected!("avx2")
+                && std::arch::is_x86_feature_detected!("fma"))
+            {
+                eprintln!("SKIPPED: this CPU has no AVX-512F to compare with AVX2");
+                return;
+            }
+            // The contract's range x ≤ 0, densely, its cut-off, and the special values.
+            let mut xs: Vec<f32> = (0..8192).map(|i| -100.0 + i as f32 * 0.01221).collect();
+            xs.extend([
+                f32::NEG_INFINITY,
+                f32::NAN,
+                0.0,
+                -0.0,
+                -1e-30,
+                -87.33,
+                -87.34,
+                -87.329,
+                -86.0,
+                -0.3465736,
+                -0.3465735,
+                f32::MIN,
+                -1e-7,
+                -20.0,
+                -3.0,
+                -0.5,
+            ]);
+            assert!(xs.len().is_multiple_of(16));
+            for chunk in xs.chunks_exact(16) {
+                let (mut a, mut b) = ([0.0f32; 16], [0.0f32; 16]);
+                // SAFETY: AVX-512F, AVX2 and FMA were detected; 16-float buffers.
+                unsafe {
+                    let v = exp16_nonpositive(_mm512_loadu_ps(chunk.as_ptr()));
+                    _mm512_storeu_ps(a.as_mut_ptr(), v);
+                    for h in 0..2 {
+                        let x = _mm256_loadu_ps(chunk[8 * h..].as_ptr());
+                        let v = super::super::avx2::exp8_nonpositive(x);
                         _mm256_storeu_ps(b[8 * h..].as_mut_ptr(), v);
                     }
                 }

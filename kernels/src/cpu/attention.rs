@@ -391,7 +391,7 @@ impl PackedKv {
         // padding below.
         kp.resize(n_kv * n_tiles * bk * d, 0.0);
         vp.resize(n_kv * n_tiles * bk * dpad, 0.0);
-        let simd = SoftmaxLanes::for_isa(cpu.isa()).avx2_moves() && mr == 6;
+        let simd = SoftmaxLanes::for_isa(cpu.isa()).avx2_moves() && matches!(mr, 6 | 12);
         // One key tile of one slot: its K panels and its V panels.
         let pack = |(idx, (kdst, vdst)): (usize, (&mut [f32], &mut [f32]))| {
             let (slot, j0) = (idx / n_tiles, (idx % n_tiles) * bk);
@@ -410,10 +410,11 @@ impl PackedKv {
                 for kr in 0..keys.div_ceil(mr) {
                     let n = (keys - kr * mr).min(mr);
                     let rows = &k[at(kr * mr)..at(kr * mr + n - 1) + d];
-                    // SAFETY: AVX2 (`avx2_moves`); key j of the panel is `d` floats at
-                    // `j·kv_stride` inside `rows`; the panel's `d × 6` floats lie in `kdst`.
+                    // SAFETY: AVX2 (`avx2_moves`), `mr` 6 or 12; key j of the panel is `d`
+                    // floats at `j·kv_stride` inside `rows`; the panel's `d × mr` floats lie
+                    // in `kdst`.
                     unsafe {
-                        avx2::pack_key_panel6(&mut kdst[kr * d * mr..], n, d, |j| {
+                        avx2::pack_key_panel(&mut kdst[kr * d * mr..], mr, n, d, |j| {
                             rows[j * kv_stride..][..d].as_ptr()
                         })
                     };
@@ -785,8 +786,8 @@ impl Plan<'_> {
             #[cfg(target_arch = "x86_64")]
             {
                 let src = |n: usize| row(&pairs[n]).as_ptr();
-                // SAFETY: AVX2 (`avx2_moves`), `nr` = 16; each row holds `d` floats, and
-                // `qb` a depth-d panel of `nr` columns.
+                // SAFETY: AVX2 (`avx2_moves`), `nr` 16 or 32; each row holds `d` floats,
+                // and `qb` a depth-d panel of `nr` columns.
                 unsafe { avx2::put_columns(qb, nr, pairs.len(), d, self.scale, src) };
             }
             #[cfg(not(target_arch = "x86_64"))]
@@ -887,8 +888,8 @@ impl Plan<'_> {
         }
         if self.lanes.avx2_moves() {
             #[cfg(target_arch = "x86_64")]
-            // SAFETY: AVX2 (`avx2_moves`), `nr` = 16; `acc` is `dpad × nr`, and each row
-            // `dst(n)` holds `d` floats of this panel's own.
+            // SAFETY: AVX2 (`avx2_moves`), `nr` 16 or 32; `acc` is `dpad × nr`, and each
+            // row `dst(n)` holds `d` floats of this panel's own.
             unsafe {
                 avx2::take_columns(&ps.acc, nr, rows, d, &ps.inv, dst)
             };
@@ -1015,9 +1016,15 @@ enum SoftmaxLanes {
 
 impl SoftmaxLanes {
     /// Whether the panels are filled and emptied by the AVX2 transposes (`avx2.rs`): on the
-    /// AVX2 context (`mr` 6, `nr` 16). The AVX-512 context keeps the scalar moves.
+    /// AVX2 context (`mr` 6, `nr` 16), and on the AVX-512 one (`mr` 12, `nr` 32) where the
+    /// CPU has AVX2, as every AVX-512 CPU does.
     fn avx2_moves(self) -> bool {
-        matches!(self, Self::Avx2)
+        match self {
+            Self::Avx2 => true,
+            #[cfg(target_arch = "x86_64")]
+            Self::Avx512 => std::arch::is_x86_feature_detected!("avx2"),
+            _ => false,
+        }
     }
 
     fn for_isa(isa: Isa) -> Self {
@@ -1106,14 +1113,15 @@ impl ColumnSoftmax {
     }
 
     /// [`Self::update_scalar`] 16 columns at a time (AVX-512's `nr` = 32): the steps of
-    /// [`Self::update_avx2`], with the general `exp16` (equal lane for lane to `exp8`).
+    /// [`Self::update_avx2`], with its softmax exp on 16 lanes (`exp16_nonpositive`, equal
+    /// lane for lane to `exp8_nonpositive`).
     ///
     /// # Safety
     /// AVX-512F is available.
     #[cfg(target_arch = "x86_64")]
     #[target_feature(enable = "avx512f")]
     unsafe fn update_avx512(&mut self, s: &mut [f32], acc: &mut [f32]) {
-        use crate::cpu::activation::avx512::exp16;
+        use crate::cpu::activation::avx512::exp16_nonpositive;
         use std::arch::x86_64::*;
         let nr = self.m.len();
         debug_assert!(nr.is_multiple_of(16));
@@ -1132,11 +1140,11 @@ impl ColumnSoftmax {
                 let m_new = _mm512_max_ps(m_old, tmax);
                 let none = _mm512_cmp_ps_mask::<_CMP_EQ_OQ>(m_new, neg_inf);
                 let shift = _mm512_mask_blend_ps(none, m_new, _mm512_setzero_ps());
-                let corr = exp16(_mm512_sub_ps(m_old, shift));
+                let corr = exp16_nonpositive(_mm512_sub_ps(m_old, shift));
                 let mut sum = _mm512_setzero_ps();
                 for jj in 0..nk {
                     let p = s.as_mut_ptr().add(jj * nr + g);
-                    let e = exp16(_mm512_sub_ps(_mm512_loadu_ps(p), shift));
+                    let e = exp16_nonpositive(_mm512_sub_ps(_mm512_loadu_ps(p), shift));
                     _mm512_storeu_ps(p, e);
                     sum = _mm512_add_ps(sum, e);
                 }

@@ -114,39 +114,68 @@ pub(super) unsafe fn take_columns(
     }
 }
 
-/// One A panel of 6 keys (the AVX2 microkernel's `mr`): `dst[c·6 + j] = src(j)[c]` for
-/// `j < keys`, `c < d`; lanes `keys .. 6` are written 0.
+/// Lanes `0 .. w` of `v` to `o .. o + w`, `w ≤ 8`: one store for the widths the key
+/// panels take (8 and 4 for `mr` 12, 6 for `mr` 6).
 ///
 /// # Safety
-/// AVX2 is available; `keys ≤ 6`, `dst.len() ≥ 6·d`, and each `src(j)` (`j < keys`) is
-/// valid for `d` reads.
+/// AVX2 is available and `o` is valid for `w` writes.
 #[target_feature(enable = "avx2")]
-pub(super) unsafe fn pack_key_panel6(
-    dst: &mut [f32],
-    keys: usize,
-    d: usize,
-    src: impl Fn(usize) -> *const f32,
-) {
-    assert!(keys <= 6 && dst.len() >= 6 * d);
-    let d8 = d / 8 * 8;
-    let at: [*const f32; 6] =
-        std::array::from_fn(|j| if j < keys { src(j) } else { std::ptr::null() });
-    for c0 in (0..d8).step_by(8) {
-        // SAFETY: `c0 + 8 ≤ d` floats of each present key; each channel's 6 floats at
-        // `(c0 + c)·6` lie below `6·d`.
-        unsafe {
-            for (c, v) in rows_transposed(&at[..keys], c0).into_iter().enumerate() {
-                let o = dst.as_mut_ptr().add((c0 + c) * 6);
+#[inline]
+unsafe fn store_lanes(o: *mut f32, v: __m256, w: usize) {
+    // SAFETY: `o .. o + w` is writable (caller contract); each arm writes exactly `w`.
+    unsafe {
+        match w {
+            8 => _mm256_storeu_ps(o, v),
+            4 => _mm_storeu_ps(o, _mm256_castps256_ps128(v)),
+            6 => {
                 _mm_storeu_ps(o, _mm256_castps256_ps128(v));
                 let hi = _mm_castps_si128(_mm256_extractf128_ps::<1>(v));
                 std::ptr::write_unaligned(o.add(4) as *mut i64, _mm_cvtsi128_si64(hi));
             }
+            _ => {
+                let mut lanes = [0.0f32; 8];
+                _mm256_storeu_ps(lanes.as_mut_ptr(), v);
+                std::ptr::copy_nonoverlapping(lanes.as_ptr(), o, w);
+            }
         }
     }
-    for c in d8..d {
-        for (j, &p) in at.iter().enumerate().take(keys) {
-            // SAFETY: `c < d` (caller contract).
-            dst[c * 6 + j] = unsafe { *p.add(c) };
+}
+
+/// One A panel of `mr` keys (the microkernel's `mr`, at most 16): `dst[c·mr + j] =
+/// src(j)[c]` for `j < keys`, `c < d`, in groups of 8 keys. Lanes `keys .. mr` of a group
+/// that holds a key are written 0; the caller has zeroed the groups past the last key.
+///
+/// # Safety
+/// AVX2 is available; `keys ≤ mr ≤ 16`, `dst.len() ≥ mr·d`, and each `src(j)`
+/// (`j < keys`) is valid for `d` reads.
+#[target_feature(enable = "avx2")]
+pub(super) unsafe fn pack_key_panel(
+    dst: &mut [f32],
+    mr: usize,
+    keys: usize,
+    d: usize,
+    src: impl Fn(usize) -> *const f32,
+) {
+    assert!(keys <= mr && mr <= 16 && dst.len() >= mr * d);
+    let d8 = d / 8 * 8;
+    for k0 in (0..keys).step_by(8) {
+        let (w, n) = ((mr - k0).min(8), (keys - k0).min(8));
+        let at: [*const f32; 8] =
+            std::array::from_fn(|j| if j < n { src(k0 + j) } else { std::ptr::null() });
+        for c0 in (0..d8).step_by(8) {
+            // SAFETY: `c0 + 8 ≤ d` floats of each present key; channel `c0 + c`'s `w`
+            // floats at `(c0 + c)·mr + k0`, `k0 + w ≤ mr`, lie below `mr·d`.
+            unsafe {
+                for (c, v) in rows_transposed(&at[..n], c0).into_iter().enumerate() {
+                    store_lanes(dst.as_mut_ptr().add((c0 + c) * mr + k0), v, w);
+                }
+            }
+        }
+        for c in d8..d {
+            for (j, &p) in at.iter().enumerate().take(n) {
+                // SAFETY: `c < d` (caller contract).
+                dst[c * mr + k0 + j] = unsafe { *p.add(c) };
+            }
         }
     }
 }
