@@ -525,14 +525,6 @@ pub(crate) mod avx512 {
     }
     pub(crate) use each;
 
-    /// `e^x` lane-wise: [`super::avx2::exp8`] on 16 lanes (the same operations, so the
-    /// same results).
-    #[inline]
-    #[target_feature(enable = "avx512f")]
-    pub(crate) unsafe fn exp16(x: __m512) -> __m512 {
-        exp_x([x])[0]
-    }
-
     /// [`super::avx2::exp8_nonpositive`] on 16 lanes (the same operations, so the same
     /// results): `e^x` for `x ≤ 0`, the softmax's argument; exactly 0 below 2^−126 and for
     /// `−inf`, NaN propagates.
@@ -692,7 +684,7 @@ pub(crate) mod avx512 {
         }
 
         #[test]
-        fn exp16_equals_exp8_lane_for_lane() {
+        fn the_16_lane_exp_equals_exp8_lane_for_lane() {
             if !(std::arch::is_x86_feature_detected!("avx512f")
                 && std::arch::is_x86_feature_detected!("avx2")
                 && std::arch::is_x86_feature_detected!("fma"))
@@ -722,7 +714,8 @@ pub(crate) mod avx512 {
                 let (mut a, mut b) = ([0.0f32; 16], [0.0f32; 16]);
                 // SAFETY: AVX-512F, AVX2 and FMA were detected; 16-float buffers.
                 unsafe {
-                    _mm512_storeu_ps(a.as_mut_ptr(), exp16(_mm512_loadu_ps(chunk.as_ptr())));
+                    let [v] = exp_x([_mm512_loadu_ps(chunk.as_ptr())]);
+                    _mm512_storeu_ps(a.as_mut_ptr(), v);
                     for h in 0..2 {
                         let v = super::super::avx2::exp8(_mm256_loadu_ps(chunk[8 * h..].as_ptr()));
                         _mm256_storeu_ps(b[8 * h..].as_mut_ptr(), v);

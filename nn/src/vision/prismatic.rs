@@ -126,12 +126,13 @@ impl Projector {
 }
 
 /// Scratch of [`PrismaticVision::forward`], kept by its caller across steps: per
-/// (image, tower) pass, the tower's workspace and its feature map; the projector's two
-/// inner activations.
+/// (image, tower) pass, the tower's workspace and its feature map; per chunk of the
+/// projector's rows, its two inner activations and (when there are several chunks) its
+/// output.
 #[derive(Debug, Default)]
 pub struct PrismaticWorkspace {
     parts: Vec<(VitWorkspace, Tensor)>,
-    projector: [Tensor; 2],
+    projector: Vec<([Tensor; 2], Tensor)>,
 }
 
 /// DINOv2 + SigLIP + projector over checkpoint weights.
@@ -260,8 +261,34 @@ impl PrismaticVision {
             )
             .map_err(ModelError::kernel("vision.features"))?;
         }
-        self.projector
-            .forward(device, features.view(), &mut ws.projector, projected)
+        // The projector is row-wise, so its rows are cut into one chunk per worker, each a
+        // part as the passes are: one fork and join for the projector instead of one per
+        // op (three GEMMs and two GELUs on M = 512 for two images). Row `i` of a chunk gets
+        // the bits row `i` of the whole would (the kernels' per-row arithmetic does not
+        // depend on M or on the thread count).
+        let m = n_images * np;
+        let chunks = device.threads().clamp(1, m);
+        ws.projector.resize_with(chunks, Default::default);
+        if chunks == 1 {
+            let (hidden, _) = &mut ws.projector[0];
+            return self
+                .projector
+                .forward(device, features.view(), hidden, projected);
+        }
+        let rows = |c: usize| c * m / chunks..(c + 1) * m / chunks;
+        let features = &*features;
+        let parts: Vec<_> = ws.projector.iter_mut().enumerate().collect();
+        let results = device.map_parts(parts, |d, (c, (hidden, out))| {
+            self.projector
+                .forward(d, features.rows(rows(c))?, hidden, out)
+        });
+        results.into_iter().collect::<Result<(), ModelError>>()?;
+        projected.resize(device, &[m, self.cfg.llm_hidden])?;
+        for (c, (_, out)) in ws.projector.iter().enumerate() {
+            ops::copy(device, out.view(), projected.rows_mut(rows(c))?)
+                .map_err(ModelError::kernel("projector.out"))?;
+        }
+        Ok(())
     }
 
     /// FLOPs of `n_images` images through both towers and the projector.
