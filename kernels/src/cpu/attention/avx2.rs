@@ -2,7 +2,9 @@
 //! 8 × 8 register transposes: the scalar loops they replace stored one float per cycle
 //! at a stride, which on short sequences (a DiT's 17 tokens) cost more than the products.
 //! Each does exactly the arithmetic of the scalar path it stands for (the same products,
-//! or none), so results are bit for bit those of the scalar loops.
+//! or none), so results are bit for bit those of the scalar loops. The AVX2 (`mr` 6,
+//! `nr` 16) and the AVX-512 (`mr` 12, `nr` 32) contexts both take them: 8-lane groups
+//! cover either tile.
 
 use std::arch::x86_64::*;
 

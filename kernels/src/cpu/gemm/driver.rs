@@ -16,6 +16,9 @@
 //! work, packing included (see [`split_panels`]): M = 50 (π0.5's expert) and M = 300 or
 //! 605 with N ≥ 1024 split the panels, so each thread packs only its own columns of B; a
 //! ViT's N = 128 projections split the rows, so each thread packs only its own rows of A.
+//! Split by panels, every thread reads all of A: where A is large ([`SHARED_A_MIN`]) the
+//! threads first pack it together, once, into one buffer that all their parts read
+//! ([`SharedA`]), instead of each packing all of it.
 //! Pack buffers are thread-local and reused across calls; the parts, one per thread, run
 //! on [`Cpu::team`] through [`Team::run_balanced`](crate::cpu::team::Team::run_balanced),
 //! which gives more units to the thread that has been finishing first.
@@ -130,6 +133,50 @@ struct Bufs {
 
 thread_local! {
     static BUFS: RefCell<Bufs> = RefCell::new(Bufs::default());
+    /// The calling thread's [`SharedA`] buffer, apart from `BUFS`: the caller runs a part
+    /// too, which borrows `BUFS` while the shared A is held.
+    static SHARED_A: RefCell<AlignedBuf> = RefCell::new(AlignedBuf::default());
+}
+
+/// All of A packed for one call, read by every part: depth block `pc` holds the `panels`
+/// micro-panels of `words(kcb) × mr`, one after another, at offset `words(pc) · panels ·
+/// mr`; panel `p` is rows `p·mr ..` (the last zero-padded), exactly what each part's own
+/// packing of those rows and depths would hold.
+#[derive(Clone, Copy)]
+struct SharedA<'a> {
+    data: &'a [f32],
+    panels: usize,
+}
+
+/// A split by panels packs A once for all threads from this many elements of A on
+/// (OFT-mini's M = 600 × K = 512 has 307 200); below it (π0.5's expert, M = 50) a part's
+/// own packing is cheaper than the extra fork and join.
+pub(crate) const SHARED_A_MIN: usize = 1 << 16;
+
+/// Packs all of A (`m × k`, row-major) into `dst` in [`SharedA`]'s layout, the threads
+/// of `cpu` each taking whole micro-panels of every depth block.
+fn pack_shared_a(ker: &MicroKernel, cpu: &Cpu, x: &[f32], m: usize, k: usize, dst: &mut [f32]) {
+    let (mr, kc) = (ker.mr, ker.blocking().kc);
+    let panels = m.div_ceil(mr);
+    // Units of `group` panels of one depth block, a few per thread.
+    let group = panels.div_ceil(4 * cpu.threads()).max(1);
+    let groups = panels.div_ceil(group);
+    let blocks = k.div_ceil(kc);
+    let base = DisjointOut(dst.as_mut_ptr());
+    cpu.team().run(blocks * groups, |u| {
+        let (b, g) = (u / groups, u % groups);
+        let (pc, kcb) = (b * kc, kc.min(k - b * kc));
+        let kw = ker.words(kcb);
+        let p0 = g * group;
+        let n = group.min(panels - p0);
+        let off = ker.words(pc) * panels * mr + p0 * kw * mr;
+        // SAFETY: unit (b, g) alone writes panels p0 .. p0 + n of block b, a range of
+        // `dst` (sized `words(k) · panels · mr`) that no other unit covers; `run` returns
+        // only when every unit has finished.
+        let panel_run = unsafe { std::slice::from_raw_parts_mut(base.get().add(off), n * kw * mr) };
+        let rows = p0 * mr..((p0 + n) * mr).min(m);
+        ker.pack_a(panel_run, x, k, rows, pc..pc + kcb);
+    });
 }
 
 fn with_bufs<R>(f: impl FnOnce(&mut Bufs) -> R) -> R {
@@ -171,13 +218,43 @@ pub(crate) fn execute_with(
     let threads = cpu.threads();
     let ptr = DisjointOut(out.as_mut_ptr());
     if threads == 1 || prob.m * prob.k * prob.ncols < PARALLEL_MIN_MACS {
-        with_bufs(|b| run_part(ker, prob, ptr, 0..prob.m, 0..panels, b));
+        with_bufs(|b| run_part(ker, prob, ptr, 0..prob.m, 0..panels, None, b));
         return;
     }
     let row_tiles = prob.m.div_ceil(ker.mr);
     let split_panels = split_panels(row_tiles, panels, threads, ker.mr, ker.nr);
-    // One part per thread, of panels or of whole row tiles; the thread that has been
-    // finishing first gets more of them (`Team::run_balanced`).
+    if split_panels && prob.m * prob.k >= SHARED_A_MIN {
+        SHARED_A.with(|cell| match cell.try_borrow_mut() {
+            Ok(mut buf) => {
+                let a = buf.get(ker.words(prob.k) * row_tiles * ker.mr);
+                pack_shared_a(ker, cpu, prob.x, prob.m, prob.k, a);
+                let shared = SharedA {
+                    data: a,
+                    panels: row_tiles,
+                };
+                run_parts(ker, cpu, prob, ptr, panels, row_tiles, true, Some(shared));
+            }
+            // Only a GEMM called from inside another's part could find it held.
+            Err(_) => run_parts(ker, cpu, prob, ptr, panels, row_tiles, true, None),
+        });
+        return;
+    }
+    run_parts(ker, cpu, prob, ptr, panels, row_tiles, split_panels, None);
+}
+
+/// The threaded call: one part per thread, of panels or of whole row tiles; the thread
+/// that has been finishing first gets more of them (`Team::run_balanced`).
+#[allow(clippy::too_many_arguments)]
+fn run_parts(
+    ker: &MicroKernel,
+    cpu: &Cpu,
+    prob: &Problem<'_>,
+    ptr: DisjointOut,
+    panels: usize,
+    row_tiles: usize,
+    split_panels: bool,
+    shared_a: Option<SharedA<'_>>,
+) {
     let units = if split_panels { panels } else { row_tiles };
     cpu.team().run_balanced(units, |r| {
         let (rows, pans) = if split_panels {
@@ -193,7 +270,7 @@ pub(crate) fn execute_with(
         }
         // The ranges are disjoint, so each part covers a distinct set of rows or of panels
         // (hence output columns), and the parts write disjoint regions of `out`.
-        with_bufs(|b| run_part(ker, prob, ptr, rows, pans, b))
+        with_bufs(|b| run_part(ker, prob, ptr, rows, pans, shared_a, b))
     });
 }
 
@@ -309,13 +386,15 @@ pub(crate) fn pack_all(
     (data, panels)
 }
 
-/// One thread's part: output rows `rows`, B panels `pans`.
+/// One thread's part: output rows `rows`, B panels `pans`; A from `shared_a` (which
+/// then holds all rows, and `rows` starts at 0) or packed here.
 fn run_part(
     ker: &MicroKernel,
     prob: &Problem<'_>,
     out: DisjointOut,
     rows: Range<usize>,
     pans: Range<usize>,
+    shared_a: Option<SharedA<'_>>,
     bufs: &mut Bufs,
 ) {
     let (mr, nr) = (ker.mr, ker.nr);
@@ -345,9 +424,11 @@ fn run_part(
     let jn_max = nc_panels.min(pans.len());
     let packed = matches!(prob.b, BSource::Packed { .. });
     let bbuf = bufs.b.get(if packed { 0 } else { kw_max * nr * jn_max });
-    let abuf = bufs
-        .a
-        .get(kw_max * blk.mc.min(rows.len().next_multiple_of(mr)));
+    let abuf = bufs.a.get(if shared_a.is_some() {
+        0
+    } else {
+        kw_max * blk.mc.min(rows.len().next_multiple_of(mr))
+    });
     // Gated: partial sums of this part's current B block, `rows_pad × lds`, full tiles only.
     let lds = jn_max * nr;
     let scratch = if gated.is_some() {
@@ -375,8 +456,18 @@ fn run_part(
             for ic in rows.clone().step_by(blk.mc) {
                 let mcb = blk.mc.min(rows.end - ic);
                 let apanels = mcb.div_ceil(mr);
-                let abuf = &mut abuf[..apanels * mr * kw];
-                ker.pack_a(abuf, prob.x, prob.k, ic..ic + mcb, pc..pc + kcb);
+                let abuf: &[f32] = match shared_a {
+                    Some(sa) => {
+                        // `ic` is a multiple of `mc`, so of `mr`: its first panel.
+                        let block = &sa.data[ker.words(pc) * sa.panels * mr..];
+                        &block[(ic / mr) * kw * mr..][..apanels * mr * kw]
+                    }
+                    None => {
+                        let abuf = &mut abuf[..apanels * mr * kw];
+                        ker.pack_a(abuf, prob.x, prob.k, ic..ic + mcb, pc..pc + kcb);
+                        abuf
+                    }
+                };
                 for jr in 0..jn {
                     let bp = bblock[jr * kw * nr..].as_ptr();
                     let col0 = (jc + jr) * cpp;

@@ -811,13 +811,31 @@ fn avx512_geometry_through_the_driver() {
 
 /// However unevenly the team splits a call (its boundary follows the slower CPU), the
 /// products are bit-for-bit those of one thread: each output element is one part's, in the
-/// same order of additions. Split by rows (257 × 65 × 257) and by panels (the others).
+/// same order of additions. Split by rows (257 × 65 × 257) and by panels (the others);
+/// 130 × 900 × 1000 splits by panels with an A large enough to be packed once for both
+/// threads (`driver::SHARED_A_MIN`), over three depth blocks and an edge panel of rows.
 #[test]
 fn uneven_thread_splits_give_the_same_bits() {
-    let shapes: &[(usize, usize, usize)] = &[(257, 65, 257), (7, 257, 257), (65, 800, 33)];
+    use super::driver;
+    use super::microkernel::MicroKernel;
+    let shapes: &[(usize, usize, usize)] = &[
+        (257, 65, 257),
+        (7, 257, 257),
+        (65, 800, 33),
+        (130, 900, 1000),
+    ];
     for isa in Isa::available() {
         let one = Cpu::with_isa(isa, Some(1)).unwrap();
         let two = Cpu::with_isa(isa, Some(2)).unwrap();
+        let ker = MicroKernel::for_cpu(&two);
+        let (m, k, n): (usize, usize, usize) = (130, 900, 1000);
+        assert!(
+            m * k >= driver::SHARED_A_MIN
+                && driver::split_panels(m.div_ceil(ker.mr), n.div_ceil(ker.nr), 2, ker.mr, ker.nr)
+                && k > 2 * ker.blocking().kc
+                && !m.is_multiple_of(ker.mr),
+            "{isa:?}: {m}×{k}×{n} no longer takes the shared-A path it is here to test"
+        );
         for (si, &(m, k, n)) in shapes.iter().enumerate() {
             let x = rand_vec(m * k, 60 + si as u64);
             let wv = rand_vec(n * k, 600 + si as u64);
