@@ -258,6 +258,15 @@ impl Weight {
         MatRef::new(self.stored.weight_view()?, rows, cols)
     }
 
+    /// Whether ops on `device` read this weight from panels packed once, so that a call
+    /// packs none of it: prepared with a packing that packed it, for the device's ISA.
+    /// False on a GPU, which reads the weight as uploaded.
+    pub fn packed_for(&self, device: &Device) -> bool {
+        device
+            .as_cpu()
+            .is_some_and(|cpu| self.cpu_packed(cpu).is_some())
+    }
+
     /// The packed panels, when it was packed for the CPU and for `cpu`'s ISA (a context of
     /// another ISA reads the stored weight).
     pub(crate) fn cpu_packed(&self, cpu: &Cpu) -> Option<&PackedWeight> {

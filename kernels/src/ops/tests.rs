@@ -108,6 +108,12 @@ fn pack_if_no_larger_packs_only_where_the_panels_are_no_larger_than_the_weight()
                     "{what} {stored:?} on {compute}: {bytes} bytes"
                 );
             }
+            assert_eq!(linear.packed_for(&dev), want, "{stored:?} on {compute}");
+            // Panels are for one ISA: a device of another reads the stored weight.
+            if let Some(other) = Isa::available().into_iter().find(|&i| i != cpu.isa()) {
+                let other = Device::cpu_with_isa(other, Some(1)).unwrap();
+                assert!(!linear.packed_for(&other), "{stored:?} on {other:?}");
+            }
         }
     }
 }

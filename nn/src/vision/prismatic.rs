@@ -115,6 +115,11 @@ impl Projector {
             .map_err(err("fc3"))
     }
 
+    /// Whether every layer reads panels packed once on `device` (see `Weight::packed_for`).
+    fn packed_for(&self, device: &Device) -> bool {
+        self.fc.iter().all(|l| l.weight().packed_for(device))
+    }
+
     fn flops(&self, m: usize) -> u64 {
         let gelu = 8 * m as u64 * (self.fc[0].out_features() + self.fc[1].out_features()) as u64;
         self.fc
@@ -265,9 +270,15 @@ impl PrismaticVision {
         // part as the passes are: one fork and join for the projector instead of one per
         // op (three GEMMs and two GELUs on M = 512 for two images). Row `i` of a chunk gets
         // the bits row `i` of the whole would (the kernels' per-row arithmetic does not
-        // depend on M or on the thread count).
+        // depend on M or on the thread count). Only where its weights are packed once: read
+        // in place (a bf16 checkpoint on an f32 context), every chunk would pack all of
+        // them where the team's ops pack each panel once, so the ops run on the team.
         let m = n_images * np;
-        let chunks = device.threads().clamp(1, m);
+        let chunks = if self.projector.packed_for(device) {
+            device.threads().clamp(1, m)
+        } else {
+            1
+        };
         ws.projector.resize_with(chunks, Default::default);
         if chunks == 1 {
             let (hidden, _) = &mut ws.projector[0];

@@ -564,7 +564,6 @@ fn fused_backbone_is_concat_of_both_towers_then_projector() {
     };
     let (v, h, l) = (cfg.vision_dim(), cfg.projector_hidden(), cfg.llm_hidden);
     assert_eq!((v, h), (60, 240));
-    let dev = Device::cpu(Some(2));
     let n_images = 2;
     let plane = 3 * 42 * 42;
     let pixels = values(n_images * 2 * plane, "pixels", 2.0);
@@ -593,30 +592,46 @@ fn fused_backbone_is_concat_of_both_towers_then_projector() {
         w.linear(names[1], l, h, Store::F32);
         w.linear(names[2], l, l, Store::F32);
         let ckpt = w.write(dir.path(), Store::F32, &[]);
-        let mut model = if native {
-            PrismaticVision::load_with_prefixes(&ckpt, dp, sp, pp, cfg).unwrap()
-        } else {
-            PrismaticVision::load(&ckpt, cfg).unwrap()
-        };
-        assert_eq!(model.patches_per_image(), 9);
-
-        prepare(&mut model, &dev, Packing::InPlace).unwrap();
-        let (mut features, mut projected) = (Tensor::default(), Tensor::default());
-        let pixel_values = Tensor::from_f32(vec![n_images * 6, 42, 42], &pixels).unwrap();
-        model
-            .forward(
-                &dev,
-                &pixel_values,
-                n_images,
-                &mut Default::default(),
-                &mut features,
-                &mut projected,
-            )
-            .unwrap();
-        let (features, projected) = (
-            features.to_f32_vec().unwrap(),
-            projected.to_f32_vec().unwrap(),
-        );
+        // Packed, two threads run the projector as one part per chunk of rows; in place,
+        // or on one thread, as ops over the whole team. Every way gives the same bits.
+        let mut runs = Vec::new();
+        for (threads, packing) in [
+            (2, Packing::InPlace),
+            (2, Packing::PackIfNoLarger),
+            (1, Packing::PackIfNoLarger),
+        ] {
+            let dev = Device::cpu(Some(threads));
+            let mut model = if native {
+                PrismaticVision::load_with_prefixes(&ckpt, dp, sp, pp, cfg).unwrap()
+            } else {
+                PrismaticVision::load(&ckpt, cfg).unwrap()
+            };
+            assert_eq!(model.patches_per_image(), 9);
+            prepare(&mut model, &dev, packing).unwrap();
+            let (mut features, mut projected) = (Tensor::default(), Tensor::default());
+            let pixel_values = Tensor::from_f32(vec![n_images * 6, 42, 42], &pixels).unwrap();
+            model
+                .forward(
+                    &dev,
+                    &pixel_values,
+                    n_images,
+                    &mut Default::default(),
+                    &mut features,
+                    &mut projected,
+                )
+                .unwrap();
+            assert!(model.flops(2) > model.flops(1));
+            runs.push((
+                features.to_f32_vec().unwrap(),
+                projected.to_f32_vec().unwrap(),
+            ));
+        }
+        let bits = |v: &[f32]| v.iter().map(|x| x.to_bits()).collect::<Vec<_>>();
+        for (i, run) in runs.iter().enumerate().skip(1) {
+            assert_eq!(bits(&run.0), bits(&runs[0].0), "features, run {i}");
+            assert_eq!(bits(&run.1), bits(&runs[0].1), "projector, run {i}");
+        }
+        let (features, projected) = runs.swap_remove(0);
         let mut want = Vec::new();
         for image in pixels.chunks_exact(2 * plane) {
             let a = reference_vit(&w, dp, &cfg.dino, &image[..plane]);
@@ -636,7 +651,6 @@ fn fused_backbone_is_concat_of_both_towers_then_projector() {
             &projected,
             &reference_projector(&w, names, &want, m),
         );
-        assert!(model.flops(2) > model.flops(1));
     }
 }
 
