@@ -16,8 +16,8 @@
 //! work, packing included (see [`split_panels`]): M = 50 (π0.5's expert) and M = 300 or
 //! 605 with N ≥ 1024 split the panels, so each thread packs only its own columns of B; a
 //! ViT's N = 128 projections split the rows, so each thread packs only its own rows of A.
-//! Split by panels, every thread reads all of A: where A is large ([`SHARED_A_MIN`]) the
-//! threads first pack it together, once, into one buffer that all their parts read
+//! Split by panels, every thread reads all of A: where A is large but cache-sized
+//! ([`SHARED_A_MIN`], [`SHARED_A_MAX`]) the threads first pack it together, once, into one buffer that all their parts read
 //! ([`SharedA`]), instead of each packing all of it.
 //! Pack buffers are thread-local and reused across calls; the parts, one per thread, run
 //! on [`Cpu::team`] through [`Team::run_balanced`](crate::cpu::team::Team::run_balanced),
@@ -152,6 +152,13 @@ struct SharedA<'a> {
 /// (OFT-mini's M = 600 × K = 512 has 307 200); below it (π0.5's expert, M = 50) a part's
 /// own packing is cheaper than the extra fork and join.
 pub(crate) const SHARED_A_MIN: usize = 1 << 16;
+/// ... and up to this many (8 MiB of f32; OFT-mini's largest, 600 × 1376, is 825 600,
+/// π0.5-mini's down projection, 816 × 3072, is past it): past it the
+/// packed A no longer waits in the last-level cache between its packing and the parts'
+/// reads, and the extra pass through memory (Llama-2-7B's down projection at M = 605
+/// would write and read 27 MB) can cost what the second packing did. Not yet timed at
+/// that size.
+pub(crate) const SHARED_A_MAX: usize = 1 << 21;
 
 /// Packs all of A (`m × k`, row-major) into `dst` in [`SharedA`]'s layout, the threads
 /// of `cpu` each taking whole micro-panels of every depth block.
@@ -223,7 +230,7 @@ pub(crate) fn execute_with(
     }
     let row_tiles = prob.m.div_ceil(ker.mr);
     let split_panels = split_panels(row_tiles, panels, threads, ker.mr, ker.nr);
-    if split_panels && prob.m * prob.k >= SHARED_A_MIN {
+    if split_panels && (SHARED_A_MIN..=SHARED_A_MAX).contains(&(prob.m * prob.k)) {
         SHARED_A.with(|cell| match cell.try_borrow_mut() {
             Ok(mut buf) => {
                 let a = buf.get(ker.words(prob.k) * row_tiles * ker.mr);

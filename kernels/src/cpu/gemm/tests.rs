@@ -830,7 +830,7 @@ fn uneven_thread_splits_give_the_same_bits() {
         let ker = MicroKernel::for_cpu(&two);
         let (m, k, n): (usize, usize, usize) = (130, 900, 1000);
         assert!(
-            m * k >= driver::SHARED_A_MIN
+            (driver::SHARED_A_MIN..=driver::SHARED_A_MAX).contains(&(m * k))
                 && driver::split_panels(m.div_ceil(ker.mr), n.div_ceil(ker.nr), 2, ker.mr, ker.nr)
                 && k > 2 * ker.blocking().kc
                 && !m.is_multiple_of(ker.mr),
