@@ -17,6 +17,11 @@
 //!   that keeps its epoch, runs each and counts it done. A part is dereferenced only after
 //!   its claim succeeded, and the caller returns only once all parts are done, so the job
 //!   outlives every use of it; a thread that sees a newer epoch or no part left stops.
+//! - Before it returns, the caller *closes* the epoch: the ticket becomes `epoch << 32 |
+//!   CLOSED`, past any part. A worker still in this epoch's `work` may next read the
+//!   following call's `parts`, published after the close; without it, that worker's
+//!   compare-and-swap on the old ticket would still succeed and claim a part of the new
+//!   job a second time (seen: a part run twice, a worker on a freed job).
 //! - A panicking part is caught, the others finish, and the caller resumes the panic.
 //!
 //! A call made while the team is busy (from inside a part, or from a second thread on the
@@ -50,8 +55,11 @@ pub const SPIN: Duration = Duration::from_micros(200);
 /// Spins before the time is checked (an `Instant::now` costs about 20 ns).
 const SPINS_PER_CHECK: u32 = 64;
 
-/// The most parts one call may have (the ticket's low half).
-const MAX_PARTS: usize = u32::MAX as usize;
+/// The low half of a closed epoch's ticket: no part has this index.
+const CLOSED: u64 = u32::MAX as u64;
+
+/// The most parts one call may have (the ticket's low half, below [`CLOSED`]).
+const MAX_PARTS: usize = u32::MAX as usize - 1;
 
 type Part<'a> = dyn Fn(usize) + Sync + 'a;
 
@@ -90,7 +98,8 @@ impl Shared {
                 return;
             }
             let i = (t & u64::from(u32::MAX)) as usize;
-            // A newer `parts` means the epoch is over; either way nothing is claimed below.
+            // A closed epoch's index (`CLOSED`) is past any `parts`; a `parts` newer than
+            // `t` was published after the close, so the compare-and-swap below fails.
             if i >= self.parts.load(Ordering::Acquire) {
                 return;
             }
@@ -258,6 +267,11 @@ impl Team {
                 std::hint::spin_loop();
             }
         }
+        // Every part is claimed and done: close the epoch before the next call publishes
+        // its `parts` (see the module docs). A worker whose compare-and-swap saw the open
+        // ticket fails against this one; one that reads the next `parts` has seen it.
+        s.ticket
+            .store(u64::from(epoch) << 32 | CLOSED, Ordering::SeqCst);
         let panic = s.panic.lock().unwrap_or_else(|e| e.into_inner()).take();
         drop(owner);
         if let Some(p) = panic {
@@ -430,6 +444,31 @@ mod tests {
                         hits[i].fetch_add(1, Ordering::Relaxed);
                     });
                     assert!(hits.iter().all(|h| h.load(Ordering::Relaxed) == 1));
+                }
+            }
+        }
+    }
+
+    /// A worker still in the last call's `work` when the next call publishes more parts
+    /// must not claim one through the old ticket: calls of 1 to 6 parts back to back, each
+    /// part counted, each count 1 when its call returns.
+    #[test]
+    fn back_to_back_calls_of_growing_part_counts_run_each_part_once() {
+        for threads in [2, 3, 5] {
+            let team = Team::new(threads);
+            let hits: Vec<AtomicUsize> = (0..6).map(|_| AtomicUsize::new(0)).collect();
+            for round in 0..1_000_000usize {
+                let parts = 1 + round % 6;
+                team.run(parts, |i| {
+                    hits[i].fetch_add(1, Ordering::Relaxed);
+                });
+                for (i, h) in hits.iter().enumerate() {
+                    let n = h.swap(0, Ordering::Relaxed);
+                    let want = usize::from(i < parts);
+                    assert_eq!(
+                        n, want,
+                        "{threads} threads, round {round}: part {i} ran {n}×"
+                    );
                 }
             }
         }
