@@ -151,7 +151,7 @@ const EXP_C: [f32; 6] = [
     1.0 / 6.0,
     0.5,
 ];
-// The softmax's e^x for x ≤ 0 (`avx2::exp8_nonpositive`): below this, e^x < 2^−126.
+// The softmax's e^x for x ≤ 0 (`exp_nonpositive_x`): below this, e^x < 2^−126.
 #[cfg(target_arch = "x86_64")]
 const EXP_NONPOS_LO: f32 = -87.33;
 // e^r ≈ 1 + r·(1 + r·(c2 + r·(c3 + r·(c4 + r·c5)))) on |r| ≤ ln2/2, minimax in relative
@@ -270,8 +270,8 @@ macro_rules! lane_primitives {
     };
 }
 
-/// The lane-group functions of one vector width, written once: `exp_x`, `relu_x`, `silu_x`,
-/// `gelu_tanh_x` and `gelu_erf_x` on `N` vectors `V` side by side (see `avx2::each`), from
+/// The lane-group functions of one vector width, written once: `exp_x`,
+/// `exp_nonpositive_x`, `relu_x`, `silu_x`, `gelu_tanh_x` and `gelu_erf_x` on `N` vectors `V` side by side (see `avx2::each`), from
 /// the width's primitives (`lane_primitives!`), compiled with its target features `$tf`.
 /// Every width runs the same operations in the same order, so a lane's result does not
 /// depend on the width.
@@ -299,6 +299,35 @@ macro_rules! lane_group_fns {
                 let (s1, s2) = pow2_halves(n[i]);
                 mul(mul(p[i], s1), s2)
             })
+        }
+
+        /// `e^x` lane-wise for `x ≤ 0` — a score minus its running maximum, the softmax's
+        /// only argument — cheaper than `exp_x`: one exponent scaling instead of two, and a
+        /// degree-5 minimax polynomial (relative error ≤ 1.1e-7 on the reduced range, about
+        /// 2 ulp after f32 rounding) instead of degree 7. Results below 2^−126
+        /// (`x < −87.33`, and `−inf`: a masked score) are exactly 0; NaN propagates.
+        /// `x > 0` is outside the contract.
+        #[inline]
+        #[target_feature(enable = $tf)]
+        unsafe fn exp_nonpositive_x<const N: usize>(x: [V; N]) -> [V; N] {
+            let lo = splat(EXP_NONPOS_LO);
+            // NaN stays NaN (max returns its second operand).
+            let xc = each!(N, |i| max(lo, x[i]));
+            // t = x·log2e + 1.5·2²³: its low mantissa bits hold n = round(x·log2e) ∈ [−126, 0].
+            let magic = splat(ROUND_MAGIC);
+            let t = each!(N, |i| fmadd(xc[i], splat(LOG2E), magic));
+            let n = each!(N, |i| sub(t[i], magic));
+            let r = each!(N, |i| fnmadd(n[i], splat(LN2_HI), xc[i]));
+            let r = each!(N, |i| fnmadd(n[i], splat(LN2_LO), r[i]));
+            let mut p = [splat(EXP_NONPOS_C[0]); N];
+            for &c in &EXP_NONPOS_C[1..] {
+                p = each!(N, |i| fmadd(p[i], r[i], splat(c)));
+            }
+            each!(N, |i| zero_below(
+                x[i],
+                lo,
+                mul(p[i], pow2_of_rounded(t[i]))
+            ))
         }
 
         #[inline]
@@ -409,38 +438,26 @@ pub(crate) mod avx2 {
                 _mm256_castsi256_ps(_mm256_slli_epi32::<23>(_mm256_add_epi32(n2, bias))),
             )
         },
+        // `v` where `x ≥ lo` or `x` is NaN (unordered, so NaN is not masked to 0), else 0.
+        zero_below(x: V, lo: V, v: V) -> V => _mm256_and_ps(v, _mm256_cmp_ps::<_CMP_NLT_UQ>(x, lo)),
+        // 2^n from t = n + 1.5·2²³: (bits(t) + 127) << 23 keeps only n + 127 in the exponent
+        // field, for n + 127 ∈ [1, 254].
+        pow2_of_rounded(t: V) -> V => {
+            _mm256_castsi256_ps(_mm256_slli_epi32::<23>(_mm256_add_epi32(
+                _mm256_castps_si256(t),
+                _mm256_set1_epi32(127),
+            )))
+        },
     }
     lane_group_fns!("avx2,fma");
 
-    /// `e^x` lane-wise for `x ≤ 0` — a score minus its running maximum, the softmax's only
-    /// argument — cheaper than [`exp8`]: one exponent scaling instead of two, and a degree-5
-    /// minimax polynomial (relative error ≤ 1.1e-7 on the reduced range, about 2 ulp after
-    /// f32 rounding) instead of degree 7. Results below 2^−126 (`x < −87.33`, and `−inf`:
-    /// a masked score) are exactly 0; NaN propagates. `x > 0` is outside the contract.
+    /// `e^x` lane-wise for `x ≤ 0`, the softmax's argument (`exp_nonpositive_x`, see
+    /// [`lane_group_fns`]): about 2 ulp, exactly 0 below 2^−126 and for `−inf`, NaN
+    /// propagates.
     #[inline]
     #[target_feature(enable = "avx2,fma")]
     pub(crate) unsafe fn exp8_nonpositive(x: __m256) -> __m256 {
-        let lo = _mm256_set1_ps(EXP_NONPOS_LO);
-        // True for x ≥ lo and for NaN (unordered), so NaN is not masked to 0.
-        let keep = _mm256_cmp_ps::<_CMP_NLT_UQ>(x, lo);
-        // NaN stays NaN (max returns its second operand).
-        let x = _mm256_max_ps(lo, x);
-        // t = x·log2e + 1.5·2²³: its low mantissa bits hold n = round(x·log2e) ∈ [−126, 0].
-        let magic = _mm256_set1_ps(ROUND_MAGIC);
-        let t = _mm256_fmadd_ps(x, _mm256_set1_ps(LOG2E), magic);
-        let n = _mm256_sub_ps(t, magic);
-        let r = _mm256_fnmadd_ps(n, _mm256_set1_ps(LN2_HI), x);
-        let r = _mm256_fnmadd_ps(n, _mm256_set1_ps(LN2_LO), r);
-        let mut p = _mm256_set1_ps(EXP_NONPOS_C[0]);
-        for &c in &EXP_NONPOS_C[1..] {
-            p = _mm256_fmadd_ps(p, r, _mm256_set1_ps(c));
-        }
-        // 2^n: (bits(t) + 127) << 23 keeps only n + 127 ∈ [1, 127] in the exponent field.
-        let scale = _mm256_castsi256_ps(_mm256_slli_epi32::<23>(_mm256_add_epi32(
-            _mm256_castps_si256(t),
-            _mm256_set1_epi32(127),
-        )));
-        _mm256_and_ps(_mm256_mul_ps(p, scale), keep)
+        exp_nonpositive_x([x])[0]
     }
 
     /// Applies a lane-group function to a slice in place: eight vectors at a time (the best
@@ -497,12 +514,7 @@ pub(crate) mod avx2 {
     #[cfg(test)]
     #[target_feature(enable = "avx2,fma")]
     pub(crate) unsafe fn exp_nonpositive_inplace(x: &mut [f32]) {
-        #[inline]
-        #[target_feature(enable = "avx2,fma")]
-        unsafe fn exp8_nonpositive_x<const N: usize>(x: [__m256; N]) -> [__m256; N] {
-            each!(N, |i| exp8_nonpositive(x[i]))
-        }
-        map_lanes!(x, exp8_nonpositive_x)
+        map_lanes!(x, exp_nonpositive_x)
     }
 }
 
@@ -526,32 +538,11 @@ pub(crate) mod avx512 {
     pub(crate) use each;
 
     /// [`super::avx2::exp8_nonpositive`] on 16 lanes (the same operations, so the same
-    /// results): `e^x` for `x ≤ 0`, the softmax's argument; exactly 0 below 2^−126 and for
-    /// `−inf`, NaN propagates.
+    /// results): `e^x` for `x ≤ 0`, the softmax's argument.
     #[inline]
     #[target_feature(enable = "avx512f")]
     pub(crate) unsafe fn exp16_nonpositive(x: __m512) -> __m512 {
-        let lo = _mm512_set1_ps(EXP_NONPOS_LO);
-        // Set for x ≥ lo and for NaN (unordered), so NaN is not masked to 0.
-        let keep = _mm512_cmp_ps_mask::<_CMP_NLT_UQ>(x, lo);
-        // NaN stays NaN (max returns its second operand).
-        let x = _mm512_max_ps(lo, x);
-        // t = x·log2e + 1.5·2²³: its low mantissa bits hold n = round(x·log2e) ∈ [−126, 0].
-        let magic = _mm512_set1_ps(ROUND_MAGIC);
-        let t = _mm512_fmadd_ps(x, _mm512_set1_ps(LOG2E), magic);
-        let n = _mm512_sub_ps(t, magic);
-        let r = _mm512_fnmadd_ps(n, _mm512_set1_ps(LN2_HI), x);
-        let r = _mm512_fnmadd_ps(n, _mm512_set1_ps(LN2_LO), r);
-        let mut p = _mm512_set1_ps(EXP_NONPOS_C[0]);
-        for &c in &EXP_NONPOS_C[1..] {
-            p = _mm512_fmadd_ps(p, r, _mm512_set1_ps(c));
-        }
-        // 2^n: (bits(t) + 127) << 23 keeps only n + 127 ∈ [1, 127] in the exponent field.
-        let scale = _mm512_castsi512_ps(_mm512_slli_epi32::<23>(_mm512_add_epi32(
-            _mm512_castps_si512(t),
-            _mm512_set1_epi32(127),
-        )));
-        _mm512_maskz_mov_ps(keep, _mm512_mul_ps(p, scale))
+        exp_nonpositive_x([x])[0]
     }
 
     /// The vector of this width, and the primitives [`lane_group_fns`] builds on.
@@ -583,6 +574,15 @@ pub(crate) mod avx512 {
                 _mm512_castsi512_ps(_mm512_slli_epi32::<23>(_mm512_add_epi32(n1, bias))),
                 _mm512_castsi512_ps(_mm512_slli_epi32::<23>(_mm512_add_epi32(n2, bias))),
             )
+        },
+        zero_below(x: V, lo: V, v: V) -> V => {
+            _mm512_maskz_mov_ps(_mm512_cmp_ps_mask::<_CMP_NLT_UQ>(x, lo), v)
+        },
+        pow2_of_rounded(t: V) -> V => {
+            _mm512_castsi512_ps(_mm512_slli_epi32::<23>(_mm512_add_epi32(
+                _mm512_castps_si512(t),
+                _mm512_set1_epi32(127),
+            )))
         },
     }
     lane_group_fns!("avx512f");
