@@ -87,13 +87,13 @@ impl ReuseState {
         self.stream.resize(device, &[s, d])?;
         ops::copy(device, x.view(), self.stream.view_mut())
             .map_err(ModelError::kernel("token_reuse.stream"))?;
-        let rope_of = |rows: &[usize]| {
-            let ids: Vec<i64> = rows.iter().map(|&p| seq.positions[p]).collect();
-            Rope::new(device, &ids, seq.head_dim, seq.rope_theta)
-                .map_err(ModelError::kernel("token_reuse.rope"))
-        };
+        let err = || ModelError::kernel("token_reuse.rope");
+        // Row `p` of the whole sequence's table is row `p`'s position; a cut's table is
+        // rows of it.
+        let whole = Rope::new(device, seq.positions, seq.head_dim, seq.rope_theta).map_err(err())?;
+        let rope_of = |rows: &[usize]| whole.rows(device, rows).map_err(err());
         let mut rows: Vec<usize> = (0..s).collect();
-        let mut rope = rope_of(&rows)?;
+        let mut rope = whole.clone();
         let k_groups: Vec<u32> = (0..s as u32).collect();
         let mut q_groups = k_groups.clone();
         let mut next_cut = 0;

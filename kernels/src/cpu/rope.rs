@@ -92,6 +92,29 @@ impl RopeTable {
         let r = t * self.half..(t + 1) * self.half;
         (&self.cos[r.clone()], &self.sin[r])
     }
+
+    /// The table whose row `i` is row `rows[i]` of this one: the same values the positions
+    /// of those rows would give, without their cos and sin again (a shortened sequence's
+    /// kept positions, rows of the table of `0..seq`).
+    pub fn rows(&self, rows: &[usize]) -> Result<Self, KernelError> {
+        if let Some(&r) = rows.iter().find(|&&r| r >= self.len()) {
+            return Err(KernelError::Shape {
+                op: "RopeTable::rows",
+                detail: format!("row {r} of a table of {} positions", self.len()),
+            });
+        }
+        let gather = |v: &[f32]| -> Vec<f32> {
+            rows.iter()
+                .flat_map(|&r| &v[r * self.half..(r + 1) * self.half])
+                .copied()
+                .collect()
+        };
+        Ok(Self {
+            half: self.half,
+            cos: gather(&self.cos),
+            sin: gather(&self.sin),
+        })
+    }
 }
 
 /// Rotates `x` (`[table.len() × n_heads × table.head_dim()]`) in place: token `t` uses row `t`
@@ -223,6 +246,30 @@ mod tests {
         assert!(
             (dot_at(5, 5) - q.iter().zip(&k).map(|(a, b)| (a * b) as f64).sum::<f64>()).abs()
                 < 1e-5
+        );
+    }
+
+    /// Rows of the table of `0..seq` are bit for bit the table of those positions (what a
+    /// shortened sequence's kept positions read), in any order, repeats included; a row
+    /// past the table is an error that names it.
+    #[test]
+    fn rows_of_a_table_equal_the_table_of_their_positions() {
+        let (d, theta) = (24, 500_000.0);
+        let all: Vec<i64> = (0..700).collect();
+        let table = RopeTable::new(&all, d, theta).unwrap();
+        let rows = [0usize, 1, 5, 256, 257, 511, 699, 3, 3];
+        let pos: Vec<i64> = rows.iter().map(|&r| r as i64).collect();
+        let want = RopeTable::new(&pos, d, theta).unwrap();
+        let got = table.rows(&rows).unwrap();
+        assert_eq!((got.len(), got.head_dim()), (rows.len(), d));
+        let bits = |v: &[f32]| v.iter().map(|x| x.to_bits()).collect::<Vec<_>>();
+        assert_eq!(bits(&got.cos), bits(&want.cos));
+        assert_eq!(bits(&got.sin), bits(&want.sin));
+        assert!(table.rows(&[]).unwrap().is_empty());
+        let err = table.rows(&[2, 700]).unwrap_err().to_string();
+        assert!(
+            err.contains("row 700") && err.contains("700 positions"),
+            "{err}"
         );
     }
 

@@ -45,6 +45,12 @@ impl Rope {
         Self::on_device(device, RopeTable::with_inv_freq(positions, inv_freq)?)
     }
 
+    /// The table whose row `i` is row `rows[i]` of this one, for `device` (bit for bit
+    /// what [`Rope::new`] gives for those rows' positions, without computing them again).
+    pub fn rows(&self, device: &Device, rows: &[usize]) -> Result<Rope, KernelError> {
+        Self::on_device(device, self.table.rows(rows)?)
+    }
+
     /// Positions (rows).
     pub fn len(&self) -> usize {
         self.table.len()

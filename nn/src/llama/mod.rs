@@ -372,16 +372,18 @@ impl Llama {
         };
         let split = probe.map_or(n_layers, |(l, _)| l + 1);
         let probe_row = probe.map(|(_, q)| [q]);
-        // The last layer computes only the read rows (at RoPE positions `positions`).
-        let (head_dim, theta) = (self.shape.head_dim, self.shape.rope_theta);
-        let last_reads = |positions: &[i64], rows: Range<usize>| -> Result<_, ModelError> {
-            let rope = Rope::new(device, positions, head_dim, theta)
-                .map_err(ModelError::kernel("llm.rope"))?;
-            Ok((rows, rope))
+        // The last layer computes only the read rows (at RoPE positions `positions`). Every
+        // table below is rows of the one of `0..s`: position `p` is its row `p`.
+        let rope_rows = |positions: &[usize]| {
+            rope.rows(device, positions)
+                .map_err(ModelError::kernel("llm.rope"))
+        };
+        let last_reads = |positions: &[usize], rows: Range<usize>| -> Result<_, ModelError> {
+            Ok((rows, rope_rows(positions)?))
         };
         let unreduced_read = match (&read, probe) {
             (Some(r), None) => {
-                let positions: Vec<i64> = (r.start as i64..r.end as i64).collect();
+                let positions: Vec<usize> = r.clone().collect();
                 Some(last_reads(&positions, r.clone())?)
             }
             _ => None,
@@ -397,8 +399,8 @@ impl Llama {
         let mut stream = &mut *x;
         if probe.is_some() {
             let kept = keep_tokens(device, tokens, &self.ws, x, &mut self.kept_x)?;
-            let positions: Vec<i64> = kept.positions.iter().map(|&p| p as i64).collect();
-            let kept_rope = self.rope_table(device, &positions)?;
+            let positions = &kept.positions;
+            let kept_rope = rope_rows(positions)?;
             let reduced_read = match read_rows(read.clone(), Some(kept))? {
                 Some(rows) if split < n_layers => Some(last_reads(&positions[rows.clone()], rows)?),
                 _ => None,
