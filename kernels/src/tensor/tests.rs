@@ -148,3 +148,47 @@ fn views_select_rows_and_reshape_only_within_their_region() {
     );
     assert!(View::host(&host, 4).is_err());
 }
+
+/// A tensor's rows (or some of them) split into two views written at once from two
+/// threads: each writes only its own rows; a split past the end, of a read-only tensor or
+/// of a GPU tensor is an error that says which.
+#[test]
+fn split_rows_at_gives_two_views_written_at_once() {
+    let dev = Device::cpu(Some(1));
+    let mut t = Tensor::zeros(&dev, &[5, 3]).unwrap();
+    let (top, bottom) = t.rows_mut(1..5).unwrap().split_rows_at(1).unwrap();
+    assert_eq!((top.shape(), bottom.shape()), ((1, 3), (3, 3)));
+    std::thread::scope(|s| {
+        s.spawn(move || top.host_f32("test", "top").unwrap().fill(1.0));
+        s.spawn(move || bottom.host_f32("test", "bottom").unwrap().fill(2.0));
+    });
+    let want = [[0.0; 3], [1.0; 3], [2.0; 3], [2.0; 3], [2.0; 3]].concat();
+    assert_eq!(t.to_f32_vec().unwrap(), want);
+    // Either half may be empty.
+    let (none, all) = t.view_mut().split_rows_at(0).unwrap();
+    assert_eq!((none.shape(), all.shape()), ((0, 3), (5, 3)));
+    let mut host = [0.0f32; 6];
+    let (a, b) = ViewMut::host(&mut host, 2)
+        .unwrap()
+        .split_rows_at(3)
+        .unwrap();
+    assert_eq!((a.len(), b.len()), (6, 0));
+    let e = t
+        .view_mut()
+        .split_rows_at(6)
+        .map(|_| ())
+        .unwrap_err()
+        .to_string();
+    assert!(
+        e.contains("ViewMut::split_rows_at: rows 6..6 of a tensor of shape [5, 3]"),
+        "{e}"
+    );
+    let mut ro = Tensor::from_bytes(vec![2, 1], DType::F32, vec![0; 8]).unwrap();
+    let e = ro
+        .view_mut()
+        .split_rows_at(1)
+        .map(|_| ())
+        .unwrap_err()
+        .to_string();
+    assert!(e.contains("read-only tensor"), "{e}");
+}

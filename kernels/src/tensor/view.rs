@@ -337,6 +337,62 @@ impl<'a> ViewMut<'a> {
         Ok(ViewMut { rows, cols, ..self })
     }
 
+    /// Rows `..row` and rows `row..` of this region as two views that can be written at
+    /// the same time (by two threads, as `slice::split_at_mut` gives). Host memory only:
+    /// the halves are host views, so a view of a GPU tensor or of read-only checkpoint
+    /// data is an error that says so.
+    pub fn split_rows_at(self, row: usize) -> Result<(Self, Self), TensorError> {
+        const OP: &str = "ViewMut::split_rows_at";
+        let (rows, cols) = (self.rows, self.cols);
+        if row > rows {
+            return Err(TensorError::Rows {
+                op: OP,
+                start: row,
+                end: row,
+                shape: vec![rows, cols],
+            });
+        }
+        let data: &'a mut [f32] = match self.src {
+            SrcMut::Host(d) => d,
+            SrcMut::Tensor(t) => match t.storage_mut() {
+                Storage::F32(v) => v,
+                Storage::Gpu(_) => {
+                    return Err(TensorError::Device {
+                        op: OP,
+                        detail: "a view of a GPU tensor: its rows are split only in host memory"
+                            .into(),
+                    })
+                }
+                Storage::Shared { .. } => {
+                    return Err(TensorError::Device {
+                        op: OP,
+                        detail: "a read-only tensor (checkpoint data) where an output is needed"
+                            .into(),
+                    })
+                }
+            },
+        };
+        let len = data.len();
+        let region = data
+            .get_mut(self.offset..self.offset + rows * cols)
+            .ok_or_else(|| TensorError::Device {
+                op: OP,
+                detail: format!(
+                    "elements {}..{} of a buffer of {len} (a stale view)",
+                    self.offset,
+                    self.offset + rows * cols
+                ),
+            })?;
+        let (top, bottom) = region.split_at_mut(row * cols);
+        let host = |d: &'a mut [f32], rows: usize| ViewMut {
+            src: SrcMut::Host(d),
+            offset: 0,
+            rows,
+            cols,
+        };
+        Ok((host(top, row), host(bottom, rows - row)))
+    }
+
     /// A shorter-lived view of the same region (to pass it to an op and keep this one).
     pub fn reborrow(&mut self) -> ViewMut<'_> {
         ViewMut {

@@ -10,7 +10,7 @@ use ecovla_core::flops::linear_flops;
 use ecovla_core::model::{Module, ModuleVisitor};
 use ecovla_core::ModelError;
 use ecovla_kernels::ops::{self, Activation};
-use ecovla_kernels::{Device, Tensor, View};
+use ecovla_kernels::{Device, Tensor, View, ViewMut};
 
 use super::vit::{VitConfig, VitEncoder, VitWorkspace};
 use crate::linear::Linear;
@@ -87,14 +87,14 @@ impl Projector {
         })
     }
 
-    /// `y = projector(x)` (`y` resized to `m × llm_hidden`); `hidden` holds the two inner
+    /// `y = projector(x)` (`y`: `m × llm_hidden`); `hidden` holds the two inner
     /// activations.
     fn forward(
         &self,
         device: &Device,
         x: View<'_>,
         hidden: &mut [Tensor; 2],
-        y: &mut Tensor,
+        y: ViewMut<'_>,
     ) -> Result<(), ModelError> {
         let m = x.row_count();
         let [a, b] = hidden;
@@ -109,9 +109,8 @@ impl Projector {
             .forward(device, a.view(), None, b.view_mut())
             .map_err(err("fc2"))?;
         ops::activate(device, Activation::GeluErf, b.view_mut()).map_err(err("fc2.act"))?;
-        y.resize(device, &[m, self.fc[2].out_features()])?;
         self.fc[2]
-            .forward(device, b.view(), None, y.view_mut())
+            .forward(device, b.view(), None, y)
             .map_err(err("fc3"))
     }
 
@@ -132,12 +131,11 @@ impl Projector {
 
 /// Scratch of [`PrismaticVision::forward`], kept by its caller across steps: per
 /// (image, tower) pass, the tower's workspace and its feature map; per chunk of the
-/// projector's rows, its two inner activations and (when there are several chunks) its
-/// output.
+/// projector's rows, its two inner activations.
 #[derive(Debug, Default)]
 pub struct PrismaticWorkspace {
     parts: Vec<(VitWorkspace, Tensor)>,
-    projector: Vec<([Tensor; 2], Tensor)>,
+    projector: Vec<[Tensor; 2]>,
 }
 
 /// DINOv2 + SigLIP + projector over checkpoint weights.
@@ -280,26 +278,30 @@ impl PrismaticVision {
             1
         };
         ws.projector.resize_with(chunks, Default::default);
+        projected.resize(device, &[m, self.cfg.llm_hidden])?;
         if chunks == 1 {
-            let (hidden, _) = &mut ws.projector[0];
+            let hidden = &mut ws.projector[0];
             return self
                 .projector
-                .forward(device, features.view(), hidden, projected);
+                .forward(device, features.view(), hidden, projected.view_mut());
         }
+        // Chunk `c` is rows `c·m/chunks ..`, written in place through its own view.
         let rows = |c: usize| c * m / chunks..(c + 1) * m / chunks;
+        let mut outs = Vec::with_capacity(chunks);
+        let mut rest = projected.view_mut();
+        for c in 0..chunks - 1 {
+            let (chunk, tail) = rest.split_rows_at(rows(c).len())?;
+            outs.push(chunk);
+            rest = tail;
+        }
+        outs.push(rest);
         let features = &*features;
-        let parts: Vec<_> = ws.projector.iter_mut().enumerate().collect();
+        let parts: Vec<_> = ws.projector.iter_mut().zip(outs).enumerate().collect();
         let results = device.map_parts(parts, |d, (c, (hidden, out))| {
             self.projector
                 .forward(d, features.rows(rows(c))?, hidden, out)
         });
-        results.into_iter().collect::<Result<(), ModelError>>()?;
-        projected.resize(device, &[m, self.cfg.llm_hidden])?;
-        for (c, (_, out)) in ws.projector.iter().enumerate() {
-            ops::copy(device, out.view(), projected.rows_mut(rows(c))?)
-                .map_err(ModelError::kernel("projector.out"))?;
-        }
-        Ok(())
+        results.into_iter().collect()
     }
 
     /// FLOPs of `n_images` images through both towers and the projector.

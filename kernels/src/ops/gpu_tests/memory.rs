@@ -120,3 +120,25 @@ fn dropping_a_weight_drops_its_bind_groups() {
     drop(b);
     assert_eq!(cached_bind_groups(&dev), both - 2);
 }
+
+/// A GPU tensor's rows do not split into host views: the error says why, and the tensor
+/// is unchanged.
+#[test]
+fn a_gpu_tensor_view_does_not_split() {
+    let Some(dev) = own_gpu() else { return };
+    let mut t = Tensor::from_f32(vec![2, 2], &[1.0, 2.0, 3.0, 4.0])
+        .unwrap()
+        .to_device(&dev)
+        .unwrap();
+    let e = t
+        .view_mut()
+        .split_rows_at(1)
+        .map(|_| ())
+        .unwrap_err()
+        .to_string();
+    assert!(
+        e.contains("split_rows_at") && e.contains("GPU tensor"),
+        "{e}"
+    );
+    assert_eq!(t.to_f32_vec().unwrap(), [1.0, 2.0, 3.0, 4.0]);
+}
