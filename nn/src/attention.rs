@@ -14,7 +14,7 @@ use ecovla_core::eap::{
 use ecovla_core::model::{BlockPass, Module, ModuleVisitor, PrunableBlock};
 use ecovla_core::ModelError;
 use ecovla_kernels::ops::{
-    self, AttentionParams, Heads, KvCache, KvHeads, Mask, ReceivedAttention, Rope,
+    self, AttentionParams, Heads, KvCache, KvHeads, LinearProduct, Mask, ReceivedAttention, Rope,
 };
 use ecovla_kernels::{Device, Indices, KernelError, Tensor, View, ViewMut};
 
@@ -234,7 +234,9 @@ impl AttentionBlock {
             |what: &str| ModelError::kernel(format!("layer{}.attn.{what}", self.descriptor.layer));
         let (kept, energy) = pass.split();
         let heads = self.call_heads(kept, ctx)?;
-        self.project_keys_values(device, h, ctx, &heads, ws)?;
+        // Queries of every row read the same input as the keys and values: one call.
+        let q_with_kv = ctx.queries.is_none();
+        self.project_keys_values(device, h, ctx, &heads, q_with_kv, ws)?;
         let CallHeads {
             channels,
             n_q,
@@ -256,10 +258,12 @@ impl AttentionBlock {
             }
         };
         let (tokens, s) = (h.row_count(), h_q.row_count());
-        ws.q.resize(device, &[s, n_q * hd])?;
-        self.q
-            .forward(device, h_q, channels, ws.q.view_mut())
-            .map_err(err("q_proj"))?;
+        if !q_with_kv {
+            ws.q.resize(device, &[s, n_q * hd])?;
+            self.q
+                .forward(device, h_q, channels, ws.q.view_mut())
+                .map_err(err("q_proj"))?;
+        }
         if let Some(rope) = q_rope {
             ops::apply_rope(device, ws.q.view_mut(), n_q, rope).map_err(err("rope(q)"))?;
         }
@@ -355,7 +359,7 @@ impl AttentionBlock {
         ws: &mut AttentionWorkspace,
     ) -> Result<(), ModelError> {
         let heads = self.call_heads(pass.kept(), ctx)?;
-        self.project_keys_values(device, h, ctx, &heads, ws)
+        self.project_keys_values(device, h, ctx, &heads, false, ws)
     }
 
     /// The heads a call with `kept` runs.
@@ -381,27 +385,45 @@ impl AttentionBlock {
         })
     }
 
-    /// k and v of every token of `h` into `ws.k` / `ws.v`, RoPE applied to k.
+    /// k and v of every token of `h` into `ws.k` / `ws.v`, RoPE applied to k; with
+    /// `with_q`, q of every token into `ws.q` too (no RoPE yet), in one call over `h`.
     fn project_keys_values(
         &self,
         device: &Device,
         h: View<'_>,
         ctx: &AttentionContext<'_>,
         heads: &CallHeads<'_>,
+        with_q: bool,
         ws: &mut AttentionWorkspace,
     ) -> Result<(), ModelError> {
         let err =
             |what: &str| ModelError::kernel(format!("layer{}.attn.{what}", self.descriptor.layer));
-        let (s, width) = (h.row_count(), heads.n_kv * self.cfg.head_dim);
+        let hd = self.cfg.head_dim;
+        let (s, width) = (h.row_count(), heads.n_kv * hd);
         ws.k.resize(device, &[s, width])?;
         ws.v.resize(device, &[s, width])?;
         let kv_rows = heads.channels.filter(|_| heads.kv_pruned);
-        self.k
-            .forward(device, h, kv_rows, ws.k.view_mut())
-            .map_err(err("k_proj"))?;
-        self.v
-            .forward(device, h, kv_rows, ws.v.view_mut())
-            .map_err(err("v_proj"))?;
+        fn product<'a>(
+            l: &'a Linear,
+            kept: Option<&'a Indices>,
+            y: ViewMut<'a>,
+        ) -> LinearProduct<'a> {
+            let (w, bias) = l.weights();
+            LinearProduct { w, bias, kept, y }
+        }
+        if with_q {
+            ws.q.resize(device, &[s, heads.n_q * hd])?;
+        }
+        let q = with_q.then(|| product(&self.q, heads.channels, ws.q.view_mut()));
+        let products = q
+            .into_iter()
+            .chain([
+                product(&self.k, kv_rows, ws.k.view_mut()),
+                product(&self.v, kv_rows, ws.v.view_mut()),
+            ])
+            .collect();
+        let what = if with_q { "qkv_proj" } else { "kv_proj" };
+        ops::linear_shared_input(device, h, products).map_err(err(what))?;
         if let Some(rope) = ctx.rope {
             ops::apply_rope(device, ws.k.view_mut(), heads.n_kv, rope).map_err(err("rope(k)"))?;
         }

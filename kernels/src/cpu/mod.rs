@@ -21,8 +21,8 @@ pub mod testing;
 
 pub use context::Cpu;
 pub use gemm::{
-    gated_mlp, gated_mlp_packed, gemm, gemm_packed, mlp_block, transpose, GateActivation,
-    MlpWeights, OwnedMat, PackedWeight, WeightOperand,
+    gated_mlp, gated_mlp_packed, gemm, gemm_packed, gemm_shared_input, mlp_block, transpose,
+    GateActivation, GemmProduct, MlpWeights, OwnedMat, PackedWeight, WeightOperand,
 };
 pub use info::{CacheLevel, CpuInfo};
 pub use team::Team;

@@ -1,8 +1,9 @@
 //! GEMM ops: `y = x·Wᵀ (+ b)` with kept rows or channels, and the fused gated MLP.
 
 use super::host_indices;
-use crate::cpu::gemm::{gated_mlp as cpu_gated_mlp, gated_mlp_packed, gemm, gemm_packed};
-use crate::cpu::gemm::{GateActivation, WeightOperand};
+use crate::cpu::gemm::{gated_mlp as cpu_gated_mlp, gated_mlp_packed, gemm_shared_input};
+use crate::cpu::gemm::{GateActivation, GemmProduct, WeightOperand};
+use crate::cpu::Cpu;
 use crate::device::{Backend, Device};
 use crate::error::check_len;
 use crate::indices::Indices;
@@ -63,28 +64,78 @@ pub fn linear(
             gpu::linear(g, &xs, m, gw, bias, kept, ys)
         }
         Backend::Cpu(c) => {
-            let cpu = &c.cpu;
-            let m = x.row_count();
             let xs = x.host_f32(OP, "x")?;
-            let ys = y.host_f32(OP, "y")?;
-            let bias = bias.map(|b| b.cpu_f32(OP)).transpose()?;
-            let kept = host_indices(kept);
-            if let (Some(p), None) = (w.cpu_packed(cpu), kept) {
-                return gemm_packed(cpu, xs, m, p, bias, ys);
-            }
-            let mat = w.cpu_mat(OP)?;
-            let operand = match w.role() {
-                Role::Linear => WeightOperand::RowMajor {
-                    w: mat,
-                    kept_rows: kept,
-                },
-                Role::LinearTransposed => WeightOperand::Transposed {
-                    wt: mat,
-                    kept_cols: kept,
-                },
-                role => return Err(not_a_gemm_operand(w, role)),
-            };
-            gemm(cpu, xs, m, operand, bias, ys)
+            let p = cpu_product(OP, &c.cpu, xs, x.row_count(), w, bias, kept, y)?;
+            gemm_shared_input(&c.cpu, vec![p])
+        }
+    }
+}
+
+/// The CPU product of [`linear`]: from the weight's panels when it is packed for `cpu`
+/// and nothing is kept, else from its stored matrix with the kept indices.
+#[allow(clippy::too_many_arguments)]
+fn cpu_product<'a>(
+    op: &'static str,
+    cpu: &Cpu,
+    xs: &'a [f32],
+    m: usize,
+    w: &'a Weight,
+    bias: Option<&'a Weight>,
+    kept: Option<&'a Indices>,
+    y: ViewMut<'a>,
+) -> Result<GemmProduct<'a>, KernelError> {
+    let ys = y.host_f32(op, "y")?;
+    let bias = bias.map(|b| b.cpu_f32(op)).transpose()?;
+    let kept = host_indices(kept);
+    if let (Some(p), None) = (w.cpu_packed(cpu), kept) {
+        return GemmProduct::packed(op, cpu, xs, m, p, bias, ys);
+    }
+    let mat = w.cpu_mat(op)?;
+    let operand = match w.role() {
+        Role::Linear => WeightOperand::RowMajor {
+            w: mat,
+            kept_rows: kept,
+        },
+        Role::LinearTransposed => WeightOperand::Transposed {
+            wt: mat,
+            kept_cols: kept,
+        },
+        role => return Err(not_a_gemm_operand(w, role)),
+    };
+    GemmProduct::new(op, xs, m, operand, bias, ys)
+}
+
+/// One product of [`linear_shared_input`]: `y = x·Wᵀ (+ bias)` on the kept rows or
+/// channels, as [`linear`] takes them.
+pub struct LinearProduct<'a> {
+    pub w: &'a Weight,
+    pub bias: Option<&'a Weight>,
+    pub kept: Option<&'a Indices>,
+    pub y: ViewMut<'a>,
+}
+
+/// [`linear`] of several weights over one `x`: an attention layer's q, k and v. The
+/// results are bit for bit those of one `linear` each. On the CPU, where the threads split
+/// the products' panels, `x` is packed once for all of them and one fork and join splits
+/// every product's panels (`cpu::gemm_shared_input`); on a GPU they run one after another.
+pub fn linear_shared_input(
+    device: &Device,
+    x: View<'_>,
+    products: Vec<LinearProduct<'_>>,
+) -> Result<(), KernelError> {
+    const OP: &str = "linear_shared_input";
+    match device.backend() {
+        Backend::Wgpu(_) => products
+            .into_iter()
+            .try_for_each(|p| linear(device, x, p.w, p.bias, p.kept, p.y)),
+        Backend::Cpu(c) => {
+            let cpu = &c.cpu;
+            let (xs, m) = (x.host_f32(OP, "x")?, x.row_count());
+            let products = products
+                .into_iter()
+                .map(|p| cpu_product(OP, cpu, xs, m, p.w, p.bias, p.kept, p.y))
+                .collect::<Result<Vec<_>, _>>()?;
+            gemm_shared_input(cpu, products)
         }
     }
 }

@@ -37,7 +37,7 @@ pub use elementwise::{
     activate, add, add_scaled, add_values, axpy, concat_cols, copy, copy_values, embedding, fill,
     scale, scatter_rows, select_rows,
 };
-pub use linear::{gated_mlp, linear};
+pub use linear::{gated_mlp, linear, linear_shared_input, LinearProduct};
 pub use norm::{ada_rms_norm, gated_residual_add, layer_norm, modulate, rms_norm, Gain};
 pub use patch::patch_embed;
 pub use reduce::{channel_energy, token_cosine};

@@ -249,6 +249,73 @@ pub(crate) fn execute_with(
     run_parts(ker, cpu, prob, ptr, panels, row_tiles, split_panels, None);
 }
 
+/// Runs products that read the same `x` (`m × k`), writing `outs[i]` for `probs[i]`.
+/// Where one call over all their panels would split them by panels over a shared A
+/// (`SHARED_A_MIN ..= SHARED_A_MAX`), A is packed once and one balanced split runs over
+/// the panels of every product, product after product: one packing, one fork and join
+/// and one boundary instead of one each. Otherwise each runs as [`execute`]. Each output
+/// element is computed as `execute` computes it, so the bits do not change.
+pub(crate) fn execute_shared_input(cpu: &Cpu, probs: &[Problem<'_>], mut outs: Vec<&mut [f32]>) {
+    let ker = MicroKernel::for_cpu(cpu);
+    let separately = |outs: Vec<&mut [f32]>| {
+        for (prob, out) in probs.iter().zip(outs) {
+            execute_with(ker, cpu, prob, out);
+        }
+    };
+    let Some(first) = probs.first() else { return };
+    let (x, m, k) = (first.x, first.m, first.k);
+    debug_assert!(probs.iter().all(|p| p.m == m && std::ptr::eq(p.x, x)));
+    debug_assert!(probs
+        .iter()
+        .zip(&outs)
+        .all(|(p, o)| o.len() == p.m * p.ncols));
+    let panels: Vec<usize> = probs
+        .iter()
+        .map(|p| p.ncols.div_ceil(p.cols_per_panel(ker.nr)))
+        .collect();
+    let total: usize = panels.iter().sum();
+    let row_tiles = m.div_ceil(ker.mr);
+    let macs: usize = probs.iter().map(|p| m * p.k * p.ncols).sum();
+    let one_call = cpu.threads() > 1
+        && macs >= PARALLEL_MIN_MACS
+        && probs.iter().all(|p| p.k == k && p.ncols > 0)
+        && k > 0
+        && split_panels(row_tiles, total, cpu.threads(), ker.mr, ker.nr)
+        && (SHARED_A_MIN..=SHARED_A_MAX).contains(&(m * k));
+    if !one_call {
+        return separately(outs);
+    }
+    SHARED_A.with(|cell| match cell.try_borrow_mut() {
+        Ok(mut buf) => {
+            let a = buf.get(ker.words(k) * row_tiles * ker.mr);
+            pack_shared_a(ker, cpu, x, m, k, a);
+            let shared = SharedA {
+                data: a,
+                panels: row_tiles,
+            };
+            let ptrs: Vec<DisjointOut> = outs
+                .iter_mut()
+                .map(|o| DisjointOut(o.as_mut_ptr()))
+                .collect();
+            // Product `i` holds the panels `first[i] .. first[i] + panels[i]` of the call.
+            cpu.team().run_balanced(total, |r| {
+                let mut first = 0;
+                for ((prob, &n), &ptr) in probs.iter().zip(&panels).zip(&ptrs) {
+                    let pans = r.start.max(first) - first..r.end.min(first + n).max(first) - first;
+                    if !pans.is_empty() {
+                        // Disjoint ranges of the call's panels: disjoint columns of each
+                        // product's output.
+                        with_bufs(|b| run_part(ker, prob, ptr, 0..m, pans, Some(shared), b));
+                    }
+                    first += n;
+                }
+            });
+        }
+        // Only a GEMM called from inside another's part could find it held.
+        Err(_) => separately(outs),
+    });
+}
+
 /// The threaded call: one part per thread, of panels or of whole row tiles; the thread
 /// that has been finishing first gets more of them (`Team::run_balanced`).
 #[allow(clippy::too_many_arguments)]

@@ -172,27 +172,73 @@ pub fn gemm(
     bias: Option<&[f32]>,
     y: &mut [f32],
 ) -> Result<(), KernelError> {
-    const OP: &str = "gemm";
-    let (k, n) = w.dims();
-    let b = w.source(OP)?;
-    let (full_n, bias_kept) = match w {
-        WeightOperand::RowMajor { w, kept_rows } => (w.rows, kept_rows),
-        WeightOperand::Transposed { wt, .. } => (wt.cols, None),
-    };
-    check_len(OP, "x", checked_area(OP, m, k)?, x.len())?;
-    check_len(OP, "y", checked_area(OP, m, n)?, y.len())?;
-    if let Some(bias) = bias {
-        check_len(OP, "bias", full_n, bias.len())?;
+    let p = GemmProduct::new("gemm", x, m, w, bias, y)?;
+    driver::execute(cpu, &p.prob, p.y);
+    Ok(())
+}
+
+/// One product `y = x · Wᵀ (+ bias)`, checked, for [`gemm_shared_input`].
+pub struct GemmProduct<'a> {
+    prob: Problem<'a>,
+    y: &'a mut [f32],
+}
+
+impl<'a> GemmProduct<'a> {
+    /// The product [`gemm`] computes, its lengths and kept indices checked (errors name
+    /// `op`).
+    pub fn new(
+        op: &'static str,
+        x: &'a [f32],
+        m: usize,
+        w: WeightOperand<'a>,
+        bias: Option<&'a [f32]>,
+        y: &'a mut [f32],
+    ) -> Result<Self, KernelError> {
+        let (k, n) = w.dims();
+        let b = w.source(op)?;
+        let (full_n, bias_kept) = match w {
+            WeightOperand::RowMajor { w, kept_rows } => (w.rows, kept_rows),
+            WeightOperand::Transposed { wt, .. } => (wt.cols, None),
+        };
+        check_len(op, "x", checked_area(op, m, k)?, x.len())?;
+        check_len(op, "y", checked_area(op, m, n)?, y.len())?;
+        if let Some(bias) = bias {
+            check_len(op, "bias", full_n, bias.len())?;
+        }
+        let epi = Epilogue::Store { bias, bias_kept };
+        let prob = Problem {
+            x,
+            m,
+            k,
+            b,
+            ncols: n,
+            epi,
+        };
+        Ok(Self { prob, y })
     }
-    let prob = Problem {
-        x,
-        m,
-        k,
-        b,
-        ncols: n,
-        epi: Epilogue::Store { bias, bias_kept },
-    };
-    driver::execute(cpu, &prob, y);
+}
+
+/// Several products of one input `x` (the q, k and v projections of an attention layer),
+/// bit for bit what [`gemm`] gives for each. Where the threads would split each product's
+/// panels over an A packed once, all of them run as one call: A is packed once for all,
+/// and one fork and join splits the panels of every product (see
+/// `driver::execute_shared_input`).
+pub fn gemm_shared_input(cpu: &Cpu, products: Vec<GemmProduct<'_>>) -> Result<(), KernelError> {
+    const OP: &str = "gemm_shared_input";
+    if let Some(first) = products.first() {
+        let (x, m) = (first.prob.x, first.prob.m);
+        if let Some(i) = products
+            .iter()
+            .position(|p| p.prob.m != m || !std::ptr::eq(p.prob.x, x))
+        {
+            return Err(KernelError::Shape {
+                op: OP,
+                detail: format!("product {i} reads another input than product 0"),
+            });
+        }
+    }
+    let (probs, ys): (Vec<_>, Vec<_>) = products.into_iter().map(|p| (p.prob, p.y)).unzip();
+    driver::execute_shared_input(cpu, &probs, ys);
     Ok(())
 }
 

@@ -145,26 +145,42 @@ pub fn gemm_packed(
     bias: Option<&[f32]>,
     y: &mut [f32],
 ) -> Result<(), KernelError> {
-    const OP: &str = "gemm_packed";
-    let b = w.source(OP, cpu, false)?;
-    check_len(OP, "x", checked_area(OP, m, w.k)?, x.len())?;
-    check_len(OP, "y", checked_area(OP, m, w.n)?, y.len())?;
-    if let Some(bias) = bias {
-        check_len(OP, "bias", w.n, bias.len())?;
-    }
-    let prob = Problem {
-        x,
-        m,
-        k: w.k,
-        b,
-        ncols: w.n,
-        epi: Epilogue::Store {
+    let p = super::GemmProduct::packed("gemm_packed", cpu, x, m, w, bias, y)?;
+    driver::execute(cpu, &p.prob, p.y);
+    Ok(())
+}
+
+impl<'a> super::GemmProduct<'a> {
+    /// The product [`gemm_packed`] computes on `cpu`, checked.
+    pub fn packed(
+        op: &'static str,
+        cpu: &Cpu,
+        x: &'a [f32],
+        m: usize,
+        w: &'a PackedWeight,
+        bias: Option<&'a [f32]>,
+        y: &'a mut [f32],
+    ) -> Result<Self, KernelError> {
+        let b = w.source(op, cpu, false)?;
+        check_len(op, "x", checked_area(op, m, w.k)?, x.len())?;
+        check_len(op, "y", checked_area(op, m, w.n)?, y.len())?;
+        if let Some(bias) = bias {
+            check_len(op, "bias", w.n, bias.len())?;
+        }
+        let epi = Epilogue::Store {
             bias,
             bias_kept: None,
-        },
-    };
-    driver::execute(cpu, &prob, y);
-    Ok(())
+        };
+        let prob = Problem {
+            x,
+            m,
+            k: w.k,
+            b,
+            ncols: w.n,
+            epi,
+        };
+        Ok(Self { prob, y })
+    }
 }
 
 /// The gated product on a packed gate/up operand (see `gated_mlp_packed`).

@@ -1209,3 +1209,110 @@ fn threads_split_what_balances_their_work() {
     assert!(!split_panels(261usize.div_ceil(12), 128 / 32, 2, 12, 32));
     assert!(split_panels(600usize.div_ceil(12), 512 / 32, 2, 12, 32));
 }
+
+/// Products of one input (an attention layer's q, k and v: kept rows, a bias, stored
+/// transposed or packed) run together give bit for bit what one `gemm` each gives, on
+/// every ISA, on one thread and on two however unevenly the call's panels split (the
+/// boundary then falls inside any of the products). The first two shapes take the
+/// one-call path over a shared A, the last runs the products one by one. Products of
+/// different inputs are an error.
+#[test]
+fn products_of_one_input_equal_separate_products() {
+    use super::driver;
+    use super::microkernel::MicroKernel;
+    // (m, k, [n of each product]).
+    let shapes: &[(usize, usize, [usize; 3])] = &[
+        (130, 512, [384, 128, 128]),
+        (300, 520, [512, 520, 512]),
+        (37, 65, [63, 7, 7]),
+    ];
+    for isa in Isa::available() {
+        let one = Cpu::with_isa(isa, Some(1)).unwrap();
+        let two = Cpu::with_isa(isa, Some(2)).unwrap();
+        let ker = MicroKernel::for_cpu(&two);
+        for (si, &(m, k, ns)) in shapes.iter().enumerate() {
+            let one_call = (driver::SHARED_A_MIN..=driver::SHARED_A_MAX).contains(&(m * k))
+                && driver::split_panels(
+                    m.div_ceil(ker.mr),
+                    ns.iter().map(|n| n.div_ceil(ker.nr)).sum(),
+                    2,
+                    ker.mr,
+                    ker.nr,
+                );
+            assert_eq!(one_call, si < 2, "{isa:?} {m}x{k}: not the path it tests");
+            let seed = 90 + 10 * si as u64;
+            let x = rand_vec(m * k, seed);
+            let ws: Vec<Vec<f32>> = ns
+                .iter()
+                .map(|&n| rand_vec(n * k, seed + 1 + n as u64))
+                .collect();
+            let stored: Vec<Stored> = ns
+                .iter()
+                .zip(&ws)
+                .map(|(&n, w)| Stored::new(w, n, k, FloatDType::BF16))
+                .collect();
+            let wt = transpose(stored[1].mat()).unwrap();
+            let bias = rand_vec(ns[0], seed + 7);
+            let [kept, _] = kept_lists(ns[0], 0.7, seed + 8);
+            for cpu in [&one, &two] {
+                let packed =
+                    PackedWeight::pack(cpu, WeightOperand::row_major(stored[2].mat())).unwrap();
+                let q = WeightOperand::RowMajor {
+                    w: stored[0].mat(),
+                    kept_rows: Some(&kept),
+                };
+                let kt = WeightOperand::transposed(wt.as_mat());
+                let widths = [kept.len(), ns[1], ns[2]];
+                let mut want: Vec<Vec<f32>> =
+                    widths.iter().map(|n| vec![f32::NAN; m * n]).collect();
+                gemm(cpu, &x, m, q, Some(&bias), &mut want[0]).unwrap();
+                gemm(cpu, &x, m, kt, None, &mut want[1]).unwrap();
+                gemm_packed(cpu, &x, m, &packed, None, &mut want[2]).unwrap();
+                for rho in [1.0, 0.3, 2.5] {
+                    let mut got: Vec<Vec<f32>> =
+                        widths.iter().map(|n| vec![f32::NAN; m * n]).collect();
+                    let [g0, g1, g2] = &mut got[..] else {
+                        unreachable!()
+                    };
+                    let products = vec![
+                        GemmProduct::new("test", &x, m, q, Some(&bias), g0).unwrap(),
+                        GemmProduct::new("test", &x, m, kt, None, g1).unwrap(),
+                        GemmProduct::packed("test", cpu, &x, m, &packed, None, g2).unwrap(),
+                    ];
+                    cpu.team().skew_next_split(rho);
+                    gemm_shared_input(cpu, products).unwrap();
+                    for (i, (g, w)) in got.iter().zip(&want).enumerate() {
+                        let same = g.iter().zip(w).all(|(a, b)| a.to_bits() == b.to_bits());
+                        assert!(same, "{cpu:?} {m}x{k} rho {rho}: product {i} differs");
+                    }
+                }
+            }
+        }
+    }
+    let cpu = Cpu::with_isa(Isa::Portable, Some(2)).unwrap();
+    let (x, other) = (vec![1.0f32; 8], vec![1.0f32; 8]);
+    let w = Stored::new(&[1.0; 4], 2, 2, FloatDType::F32);
+    let (mut y0, mut y1) = (vec![0.0f32; 8], vec![0.0f32; 8]);
+    let products = vec![
+        GemmProduct::new(
+            "test",
+            &x,
+            4,
+            WeightOperand::row_major(w.mat()),
+            None,
+            &mut y0,
+        )
+        .unwrap(),
+        GemmProduct::new(
+            "test",
+            &other,
+            4,
+            WeightOperand::row_major(w.mat()),
+            None,
+            &mut y1,
+        )
+        .unwrap(),
+    ];
+    let e = gemm_shared_input(&cpu, products).unwrap_err().to_string();
+    assert!(e.contains("product 1 reads another input"), "{e}");
+}
