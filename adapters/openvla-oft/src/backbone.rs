@@ -240,13 +240,14 @@ pub fn build_model(
         prompt_cache: None,
         _keep: ckpt._keep,
     };
-    // The parts `OftBackbone::visit` visits. The towers and the projector always run dense:
-    // packed where that takes no more memory. The LLM is pruned (kept rows gathered per
-    // call), the proprio projector and the head run once per step on a few rows: in place.
+    // The parts `OftBackbone::visit` visits. The towers, the projectors and the head always
+    // run dense: packed where that takes no more memory (the head's M = 8 rows per call
+    // would otherwise pack all of its weights every step for 8 rows each). The LLM is
+    // pruned (kept rows gathered per call): in place.
     prepare(&mut backbone.vision, device, Packing::PackIfNoLarger)?;
-    prepare(&mut backbone.proprio, device, Packing::InPlace)?;
+    prepare(&mut backbone.proprio, device, Packing::PackIfNoLarger)?;
     prepare(&mut backbone.llm, device, Packing::InPlace)?;
-    prepare(&mut head, device, Packing::InPlace)?;
+    prepare(&mut head, device, Packing::PackIfNoLarger)?;
     Ok((backbone, head))
 }
 
