@@ -173,22 +173,11 @@ fn split_rows_at_gives_two_views_written_at_once() {
         .split_rows_at(3)
         .unwrap();
     assert_eq!((a.len(), b.len()), (6, 0));
-    let e = t
-        .view_mut()
-        .split_rows_at(6)
-        .map(|_| ())
-        .unwrap_err()
-        .to_string();
-    assert!(
-        e.contains("ViewMut::split_rows_at: rows 6..6 of a tensor of shape [5, 3]"),
-        "{e}"
-    );
+    let split_error = |v: ViewMut<'_>, row| v.split_rows_at(row).map(|_| ()).unwrap_err();
+    let e = split_error(t.view_mut(), 6).to_string();
+    let want = "ViewMut::split_rows_at: rows 6..6 of a tensor of shape [5, 3]";
+    assert!(e.contains(want), "{e}");
     let mut ro = Tensor::from_bytes(vec![2, 1], DType::F32, vec![0; 8]).unwrap();
-    let e = ro
-        .view_mut()
-        .split_rows_at(1)
-        .map(|_| ())
-        .unwrap_err()
-        .to_string();
+    let e = split_error(ro.view_mut(), 1).to_string();
     assert!(e.contains("read-only tensor"), "{e}");
 }
