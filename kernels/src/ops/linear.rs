@@ -131,9 +131,18 @@ pub fn linear_shared_input(
         Backend::Cpu(c) => {
             let cpu = &c.cpu;
             let (xs, m) = (x.host_f32(OP, "x")?, x.row_count());
+            // An error names the weight it is about: the products share one op name.
             let products = products
                 .into_iter()
-                .map(|p| cpu_product(OP, cpu, xs, m, p.w, p.bias, p.kept, p.y))
+                .map(|p| {
+                    cpu_product(OP, cpu, xs, m, p.w, p.bias, p.kept, p.y).map_err(|e| match e {
+                        KernelError::Weight { .. } => e,
+                        e => KernelError::Weight {
+                            name: crate::weight::Param::name(p.w).to_string(),
+                            detail: e.to_string(),
+                        },
+                    })
+                })
                 .collect::<Result<Vec<_>, _>>()?;
             gemm_shared_input(cpu, products)
         }

@@ -193,6 +193,117 @@ fn linear_is_the_gemm_it_dispatches_to_for_every_form_of_its_weight() {
     }
 }
 
+/// q, k and v over one input give the bits of one `linear` each, on every ISA at two
+/// threads, at a size that runs them as one call (packed or read in place, with kept rows
+/// and a bias) and at one that runs them one by one; a product's error names its weight.
+#[test]
+fn linear_shared_input_is_one_linear_each() {
+    for (m, k, ns) in [
+        (130usize, 512usize, [384usize, 128, 128]),
+        (7, 65, [33, 9, 9]),
+    ] {
+        let x = Tensor::from_f32(vec![m, k], &values(m * k, 11)).unwrap();
+        let kept: Vec<u32> = (0..ns[0] as u32).filter(|c| c % 4 != 1).collect();
+        for (dev, _) in devices() {
+            for packing in [Packing::InPlace, Packing::Pack] {
+                let ws: Vec<Weight> = ns
+                    .iter()
+                    .enumerate()
+                    .map(|(i, &n)| {
+                        let t = Tensor::from_f32(vec![n, k], &values(n * k, 20 + i as u64));
+                        prepared(Weight::linear("w", t.unwrap()).unwrap(), &dev, packing)
+                    })
+                    .collect();
+                let bias_t = Tensor::from_f32(vec![ns[0]], &values(ns[0], 30)).unwrap();
+                let bias = prepared(Weight::values("b", bias_t).unwrap(), &dev, packing);
+                let idx = Indices::new(&dev, &kept);
+                let widths = [kept.len(), ns[1], ns[2]];
+                let mut want: Vec<Tensor> = widths
+                    .iter()
+                    .map(|&n| Tensor::zeros(&dev, &[m, n]).unwrap())
+                    .collect();
+                let mut got = want.clone();
+                linear(
+                    &dev,
+                    x.view(),
+                    &ws[0],
+                    Some(&bias),
+                    Some(&idx),
+                    want[0].view_mut(),
+                )
+                .unwrap();
+                for i in 1..3 {
+                    linear(&dev, x.view(), &ws[i], None, None, want[i].view_mut()).unwrap();
+                }
+                let [g0, g1, g2] = &mut got[..] else {
+                    unreachable!()
+                };
+                let products = vec![
+                    LinearProduct {
+                        w: &ws[0],
+                        bias: Some(&bias),
+                        kept: Some(&idx),
+                        y: g0.view_mut(),
+                    },
+                    LinearProduct {
+                        w: &ws[1],
+                        bias: None,
+                        kept: None,
+                        y: g1.view_mut(),
+                    },
+                    LinearProduct {
+                        w: &ws[2],
+                        bias: None,
+                        kept: None,
+                        y: g2.view_mut(),
+                    },
+                ];
+                linear_shared_input(&dev, x.view(), products).unwrap();
+                for (g, w) in got.iter().zip(&want) {
+                    let what = format!("{m}x{k} {dev:?} {packing:?}");
+                    assert_eq!(
+                        bits(&g.to_f32_vec().unwrap()),
+                        bits(&w.to_f32_vec().unwrap()),
+                        "{what}"
+                    );
+                }
+            }
+        }
+    }
+    let dev = Device::cpu(Some(2));
+    let x = Tensor::zeros(&dev, &[2, 4]).unwrap();
+    let w = |name: &str| {
+        let t = Tensor::from_f32(vec![3, 4], &[0.5; 12]).unwrap();
+        prepared(Weight::linear(name, t).unwrap(), &dev, Packing::InPlace)
+    };
+    let (q, k) = (w("layers.0.q_proj.weight"), w("layers.0.k_proj.weight"));
+    let (mut yq, mut yk) = (
+        Tensor::zeros(&dev, &[2, 3]).unwrap(),
+        Tensor::zeros(&dev, &[2, 2]).unwrap(),
+    );
+    let products = vec![
+        LinearProduct {
+            w: &q,
+            bias: None,
+            kept: None,
+            y: yq.view_mut(),
+        },
+        LinearProduct {
+            w: &k,
+            bias: None,
+            kept: None,
+            y: yk.view_mut(),
+        },
+    ];
+    let e = linear_shared_input(&dev, x.view(), products)
+        .unwrap_err()
+        .to_string();
+    assert!(
+        e.contains("layers.0.k_proj.weight") && e.contains("`y`"),
+        "{e}"
+    );
+}
+
 #[test]
 fn an_unprepared_or_misused_weight_is_an_error_naming_it() {
     let dev = Device::cpu(Some(1));
