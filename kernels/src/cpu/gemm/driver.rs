@@ -17,8 +17,10 @@
 //! 605 with N ≥ 1024 split the panels, so each thread packs only its own columns of B; a
 //! ViT's N = 128 projections split the rows, so each thread packs only its own rows of A.
 //! Split by panels, every thread reads all of A: where A is large but cache-sized
-//! ([`SHARED_A_MIN`], [`SHARED_A_MAX`]) the threads first pack it together, once, into one buffer that all their parts read
-//! ([`SharedA`]), instead of each packing all of it.
+//! ([`SHARED_A_MIN`], [`SHARED_A_MAX`]) the threads first pack it together, once, into one
+//! buffer that all their parts read ([`SharedA`]), instead of each packing all of it.
+//! Products of one A (an attention layer's q, k and v) can share that packing and one
+//! split of all their panels ([`execute_shared_input`]).
 //! Pack buffers are thread-local and reused across calls; the parts, one per thread, run
 //! on [`Cpu::team`] through [`Team::run_balanced`](crate::cpu::team::Team::run_balanced),
 //! which gives more units to the thread that has been finishing first.

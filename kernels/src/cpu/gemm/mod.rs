@@ -10,6 +10,9 @@
 //!   transposed once at load with [`transpose`]), with an optional list of kept input
 //!   channels (down/o pruning). X then holds only the kept channels, in list order.
 //!
+//! [`gemm_shared_input`] runs several products of one `X` (q, k and v) as one call where
+//! that saves packing `X` and a fork and join per product, with the same bits.
+//!
 //! The instruction set is the one of the [`Cpu`] context: AVX-512F, AVX2+FMA or portable.
 
 pub(crate) mod avx2;
