@@ -65,8 +65,8 @@ pub fn linear(
         }
         Backend::Cpu(c) => {
             let xs = x.host_f32(OP, "x")?;
-            let p = cpu_product(OP, &c.cpu, xs, x.row_count(), w, bias, kept, y)?;
-            gemm_shared_input(&c.cpu, vec![p])
+            cpu_product(OP, &c.cpu, xs, x.row_count(), w, bias, kept, y)?.run(&c.cpu);
+            Ok(())
         }
     }
 }

@@ -175,8 +175,7 @@ pub fn gemm(
     bias: Option<&[f32]>,
     y: &mut [f32],
 ) -> Result<(), KernelError> {
-    let p = GemmProduct::new("gemm", x, m, w, bias, y)?;
-    driver::execute(cpu, &p.prob, p.y);
+    GemmProduct::new("gemm", x, m, w, bias, y)?.run(cpu);
     Ok(())
 }
 
@@ -219,6 +218,11 @@ impl<'a> GemmProduct<'a> {
         };
         Ok(Self { prob, y })
     }
+
+    /// Computes the product on `cpu`'s threads.
+    pub fn run(self, cpu: &Cpu) {
+        driver::execute(cpu, &self.prob, self.y);
+    }
 }
 
 /// Several products of one input `x` (the q, k and v projections of an attention layer),
@@ -239,6 +243,10 @@ pub fn gemm_shared_input(cpu: &Cpu, products: Vec<GemmProduct<'_>>) -> Result<()
                 detail: format!("product {i} reads another input than product 0"),
             });
         }
+    }
+    if products.len() == 1 {
+        products.into_iter().for_each(|p| p.run(cpu));
+        return Ok(());
     }
     let (probs, ys): (Vec<_>, Vec<_>) = products.into_iter().map(|p| (p.prob, p.y)).unzip();
     driver::execute_shared_input(cpu, &probs, ys);

@@ -145,8 +145,7 @@ pub fn gemm_packed(
     bias: Option<&[f32]>,
     y: &mut [f32],
 ) -> Result<(), KernelError> {
-    let p = super::GemmProduct::packed("gemm_packed", cpu, x, m, w, bias, y)?;
-    driver::execute(cpu, &p.prob, p.y);
+    super::GemmProduct::packed("gemm_packed", cpu, x, m, w, bias, y)?.run(cpu);
     Ok(())
 }
 
