@@ -90,6 +90,37 @@ fn bad(op: &'static str, operand: &'static str, detail: String) -> KernelError {
     }
 }
 
+/// Why a writable view has no region in host memory.
+enum NoHostRegion {
+    Gpu,
+    ReadOnly,
+    Stale {
+        start: usize,
+        end: usize,
+        len: usize,
+    },
+}
+
+impl std::fmt::Display for NoHostRegion {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        match self {
+            // Ops name their own remedy (`on_gpu`); this is what a host-only split says.
+            NoHostRegion::Gpu => {
+                f.write_str("a view of a GPU tensor, whose rows split only in host memory")
+            }
+            NoHostRegion::ReadOnly => {
+                f.write_str("a read-only tensor (checkpoint data) where an output is needed")
+            }
+            NoHostRegion::Stale { start, end, len } => {
+                write!(
+                    f,
+                    "elements {start}..{end} of a buffer of {len} (a stale view)"
+                )
+            }
+        }
+    }
+}
+
 /// A GPU tensor given to an op of a host device.
 fn on_gpu(op: &'static str, operand: &'static str) -> KernelError {
     bad(
@@ -352,37 +383,10 @@ impl<'a> ViewMut<'a> {
                 shape: vec![rows, cols],
             });
         }
-        let data: &'a mut [f32] = match self.src {
-            SrcMut::Host(d) => d,
-            SrcMut::Tensor(t) => match t.storage_mut() {
-                Storage::F32(v) => v,
-                Storage::Gpu(_) => {
-                    return Err(TensorError::Device {
-                        op: OP,
-                        detail: "a view of a GPU tensor: its rows are split only in host memory"
-                            .into(),
-                    })
-                }
-                Storage::Shared { .. } => {
-                    return Err(TensorError::Device {
-                        op: OP,
-                        detail: "a read-only tensor (checkpoint data) where an output is needed"
-                            .into(),
-                    })
-                }
-            },
-        };
-        let len = data.len();
-        let region = data
-            .get_mut(self.offset..self.offset + rows * cols)
-            .ok_or_else(|| TensorError::Device {
-                op: OP,
-                detail: format!(
-                    "elements {}..{} of a buffer of {len} (a stale view)",
-                    self.offset,
-                    self.offset + rows * cols
-                ),
-            })?;
+        let region = self.host_region().map_err(|e| TensorError::Device {
+            op: OP,
+            detail: e.to_string(),
+        })?;
         let (top, bottom) = region.split_at_mut(row * cols);
         let host = |d: &'a mut [f32], rows: usize| ViewMut {
             src: SrcMut::Host(d),
@@ -446,31 +450,24 @@ impl<'a> ViewMut<'a> {
         op: &'static str,
         operand: &'static str,
     ) -> Result<&'a mut [f32], KernelError> {
+        self.host_region().map_err(|e| match e {
+            NoHostRegion::Gpu => on_gpu(op, operand),
+            e => bad(op, operand, e.to_string()),
+        })
+    }
+
+    /// The region's elements in host memory, or why it has none.
+    fn host_region(self) -> Result<&'a mut [f32], NoHostRegion> {
         let data: &'a mut [f32] = match self.src {
             SrcMut::Host(d) => d,
             SrcMut::Tensor(t) => match t.storage_mut() {
                 Storage::F32(v) => v,
-                Storage::Gpu(_) => return Err(on_gpu(op, operand)),
-                Storage::Shared { .. } => {
-                    return Err(bad(
-                        op,
-                        operand,
-                        "a read-only tensor (checkpoint data) where an output is needed".into(),
-                    ))
-                }
+                Storage::Gpu(_) => return Err(NoHostRegion::Gpu),
+                Storage::Shared { .. } => return Err(NoHostRegion::ReadOnly),
             },
         };
-        let end = self.offset + self.rows * self.cols;
-        let len = data.len();
-        data.get_mut(self.offset..end).ok_or_else(|| {
-            bad(
-                op,
-                operand,
-                format!(
-                    "elements {}..{end} of a buffer of {len} (a stale view)",
-                    self.offset
-                ),
-            )
-        })
+        let (start, end, len) = (self.offset, self.offset + self.rows * self.cols, data.len());
+        data.get_mut(start..end)
+            .ok_or(NoHostRegion::Stale { start, end, len })
     }
 }
