@@ -232,38 +232,23 @@ pub(crate) fn execute_with(
     }
     let row_tiles = prob.m.div_ceil(ker.mr);
     let split_panels = split_panels(row_tiles, panels, threads, ker.mr, ker.nr);
-    if split_panels && (SHARED_A_MIN..=SHARED_A_MAX).contains(&(prob.m * prob.k)) {
-        SHARED_A.with(|cell| match cell.try_borrow_mut() {
-            Ok(mut buf) => {
-                let a = buf.get(ker.words(prob.k) * row_tiles * ker.mr);
-                pack_shared_a(ker, cpu, prob.x, prob.m, prob.k, a);
-                let shared = SharedA {
-                    data: a,
-                    panels: row_tiles,
-                };
-                run_parts(ker, cpu, prob, ptr, panels, row_tiles, true, Some(shared));
-            }
-            // Only a GEMM called from inside another's part could find it held.
-            Err(_) => run_parts(ker, cpu, prob, ptr, panels, row_tiles, true, None),
-        });
+    if split_panels
+        && (SHARED_A_MIN..=SHARED_A_MAX).contains(&(prob.m * prob.k))
+        && run_on_shared_a(ker, cpu, std::slice::from_ref(prob), &[ptr], &[panels])
+    {
         return;
     }
-    run_parts(ker, cpu, prob, ptr, panels, row_tiles, split_panels, None);
+    run_parts(ker, cpu, prob, ptr, panels, row_tiles, split_panels);
 }
 
 /// Runs products that read the same `x` (`m × k`), writing `outs[i]` for `probs[i]`.
 /// Where one call over all their panels would split them by panels over a shared A
-/// (`SHARED_A_MIN ..= SHARED_A_MAX`), A is packed once and one balanced split runs over
-/// the panels of every product, product after product: one packing, one fork and join
-/// and one boundary instead of one each. Otherwise each runs as [`execute`]. Each output
-/// element is computed as `execute` computes it, so the bits do not change.
+/// (`SHARED_A_MIN ..= SHARED_A_MAX`), they run as that one call ([`run_on_shared_a`]):
+/// one packing, one fork and join and one boundary instead of one each. Otherwise each
+/// runs as [`execute`]. Each output element is computed as `execute` computes it, so the
+/// bits do not change.
 pub(crate) fn execute_shared_input(cpu: &Cpu, probs: &[Problem<'_>], mut outs: Vec<&mut [f32]>) {
     let ker = MicroKernel::for_cpu(cpu);
-    let separately = |outs: Vec<&mut [f32]>| {
-        for (prob, out) in probs.iter().zip(outs) {
-            execute_with(ker, cpu, prob, out);
-        }
-    };
     let Some(first) = probs.first() else { return };
     let (x, m, k) = (first.x, first.m, first.k);
     debug_assert!(probs.iter().all(|p| p.m == m && std::ptr::eq(p.x, x)));
@@ -275,52 +260,73 @@ pub(crate) fn execute_shared_input(cpu: &Cpu, probs: &[Problem<'_>], mut outs: V
         .iter()
         .map(|p| p.ncols.div_ceil(p.cols_per_panel(ker.nr)))
         .collect();
-    let total: usize = panels.iter().sum();
-    let row_tiles = m.div_ceil(ker.mr);
     let macs: usize = probs.iter().map(|p| m * p.k * p.ncols).sum();
     let one_call = cpu.threads() > 1
         && macs >= PARALLEL_MIN_MACS
         && probs.iter().all(|p| p.k == k && p.ncols > 0)
         && k > 0
-        && split_panels(row_tiles, total, cpu.threads(), ker.mr, ker.nr)
+        && split_panels(
+            m.div_ceil(ker.mr),
+            panels.iter().sum(),
+            cpu.threads(),
+            ker.mr,
+            ker.nr,
+        )
         && (SHARED_A_MIN..=SHARED_A_MAX).contains(&(m * k));
-    if !one_call {
-        return separately(outs);
-    }
-    SHARED_A.with(|cell| match cell.try_borrow_mut() {
-        Ok(mut buf) => {
-            let a = buf.get(ker.words(k) * row_tiles * ker.mr);
-            pack_shared_a(ker, cpu, x, m, k, a);
-            let shared = SharedA {
-                data: a,
-                panels: row_tiles,
-            };
-            let ptrs: Vec<DisjointOut> = outs
-                .iter_mut()
-                .map(|o| DisjointOut(o.as_mut_ptr()))
-                .collect();
-            // Product `i` holds the panels `first[i] .. first[i] + panels[i]` of the call.
-            cpu.team().run_balanced(total, |r| {
-                let mut first = 0;
-                for ((prob, &n), &ptr) in probs.iter().zip(&panels).zip(&ptrs) {
-                    let pans = r.start.max(first) - first..r.end.min(first + n).max(first) - first;
-                    if !pans.is_empty() {
-                        // Disjoint ranges of the call's panels: disjoint columns of each
-                        // product's output.
-                        with_bufs(|b| run_part(ker, prob, ptr, 0..m, pans, Some(shared), b));
-                    }
-                    first += n;
-                }
-            });
+    let ptrs: Vec<DisjointOut> = outs
+        .iter_mut()
+        .map(|o| DisjointOut(o.as_mut_ptr()))
+        .collect();
+    if !(one_call && run_on_shared_a(ker, cpu, probs, &ptrs, &panels)) {
+        for (prob, out) in probs.iter().zip(outs) {
+            execute_with(ker, cpu, prob, out);
         }
-        // Only a GEMM called from inside another's part could find it held.
-        Err(_) => separately(outs),
-    });
+    }
+}
+
+/// Packs the A that `probs` share once, into the calling thread's [`SHARED_A`], then runs
+/// one balanced split over the panels of all of them, product after product (`panels[i]`
+/// of product `i`, written through `outs[i]`). Returns false, having run nothing, when
+/// that buffer is held: only a GEMM called from inside another's part finds it so.
+fn run_on_shared_a(
+    ker: &MicroKernel,
+    cpu: &Cpu,
+    probs: &[Problem<'_>],
+    outs: &[DisjointOut],
+    panels: &[usize],
+) -> bool {
+    let (x, m, k) = (probs[0].x, probs[0].m, probs[0].k);
+    let row_tiles = m.div_ceil(ker.mr);
+    SHARED_A.with(|cell| {
+        let Ok(mut buf) = cell.try_borrow_mut() else {
+            return false;
+        };
+        let a = buf.get(ker.words(k) * row_tiles * ker.mr);
+        pack_shared_a(ker, cpu, x, m, k, a);
+        let shared = SharedA {
+            data: a,
+            panels: row_tiles,
+        };
+        // Product `i` holds the panels `first .. first + panels[i]` of the call.
+        cpu.team().run_balanced(panels.iter().sum(), |r| {
+            let mut first = 0;
+            for ((prob, &n), &out) in probs.iter().zip(panels).zip(outs) {
+                let pans = r.start.max(first) - first..r.end.min(first + n).max(first) - first;
+                if !pans.is_empty() {
+                    // Disjoint ranges of the call's panels: disjoint columns of each
+                    // product's output.
+                    with_bufs(|b| run_part(ker, prob, out, 0..m, pans, Some(shared), b));
+                }
+                first += n;
+            }
+        });
+        true
+    })
 }
 
 /// The threaded call: one part per thread, of panels or of whole row tiles; the thread
-/// that has been finishing first gets more of them (`Team::run_balanced`).
-#[allow(clippy::too_many_arguments)]
+/// that has been finishing first gets more of them (`Team::run_balanced`); each part
+/// packs its own A.
 fn run_parts(
     ker: &MicroKernel,
     cpu: &Cpu,
@@ -329,7 +335,6 @@ fn run_parts(
     panels: usize,
     row_tiles: usize,
     split_panels: bool,
-    shared_a: Option<SharedA<'_>>,
 ) {
     let units = if split_panels { panels } else { row_tiles };
     cpu.team().run_balanced(units, |r| {
@@ -346,7 +351,7 @@ fn run_parts(
         }
         // The ranges are disjoint, so each part covers a distinct set of rows or of panels
         // (hence output columns), and the parts write disjoint regions of `out`.
-        with_bufs(|b| run_part(ker, prob, ptr, rows, pans, shared_a, b))
+        with_bufs(|b| run_part(ker, prob, ptr, rows, pans, None, b))
     });
 }
 
