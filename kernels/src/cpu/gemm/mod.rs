@@ -179,6 +179,14 @@ pub fn gemm(
     Ok(())
 }
 
+/// A product's bias: one value per stored output feature (`entries`), gathered through
+/// `kept` where output rows are kept.
+struct ProductBias<'a> {
+    values: &'a [f32],
+    entries: usize,
+    kept: Option<&'a [u32]>,
+}
+
 /// One product `y = x · Wᵀ (+ bias)`, checked, for [`gemm_shared_input`].
 pub struct GemmProduct<'a> {
     prob: Problem<'a>,
@@ -202,12 +210,33 @@ impl<'a> GemmProduct<'a> {
             WeightOperand::RowMajor { w, kept_rows } => (w.rows, kept_rows),
             WeightOperand::Transposed { wt, .. } => (wt.cols, None),
         };
+        let bias = bias.map(|values| ProductBias {
+            values,
+            entries: full_n,
+            kept: bias_kept,
+        });
+        Self::checked(op, x, m, (k, n), b, bias, y)
+    }
+
+    /// `y[m × n] = x[m × k] · B (+ bias)` once the lengths check.
+    fn checked(
+        op: &'static str,
+        x: &'a [f32],
+        m: usize,
+        (k, n): (usize, usize),
+        b: driver::BSource<'a>,
+        bias: Option<ProductBias<'a>>,
+        y: &'a mut [f32],
+    ) -> Result<Self, KernelError> {
         check_len(op, "x", checked_area(op, m, k)?, x.len())?;
         check_len(op, "y", checked_area(op, m, n)?, y.len())?;
-        if let Some(bias) = bias {
-            check_len(op, "bias", full_n, bias.len())?;
+        if let Some(b) = &bias {
+            check_len(op, "bias", b.entries, b.values.len())?;
         }
-        let epi = Epilogue::Store { bias, bias_kept };
+        let epi = Epilogue::Store {
+            bias: bias.as_ref().map(|b| b.values),
+            bias_kept: bias.and_then(|b| b.kept),
+        };
         let prob = Problem {
             x,
             m,

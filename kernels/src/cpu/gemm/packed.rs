@@ -161,24 +161,12 @@ impl<'a> super::GemmProduct<'a> {
         y: &'a mut [f32],
     ) -> Result<Self, KernelError> {
         let b = w.source(op, cpu, false)?;
-        check_len(op, "x", checked_area(op, m, w.k)?, x.len())?;
-        check_len(op, "y", checked_area(op, m, w.n)?, y.len())?;
-        if let Some(bias) = bias {
-            check_len(op, "bias", w.n, bias.len())?;
-        }
-        let epi = Epilogue::Store {
-            bias,
-            bias_kept: None,
-        };
-        let prob = Problem {
-            x,
-            m,
-            k: w.k,
-            b,
-            ncols: w.n,
-            epi,
-        };
-        Ok(Self { prob, y })
+        let bias = bias.map(|values| super::ProductBias {
+            values,
+            entries: w.n,
+            kept: None,
+        });
+        Self::checked(op, x, m, (w.k, w.n), b, bias, y)
     }
 }
 
