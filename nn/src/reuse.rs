@@ -90,10 +90,12 @@ impl ReuseState {
         let err = || ModelError::kernel("token_reuse.rope");
         // Row `p` of the whole sequence's table is row `p`'s position; a cut's table is
         // rows of it.
-        let whole = Rope::new(device, seq.positions, seq.head_dim, seq.rope_theta).map_err(err())?;
-        let rope_of = |rows: &[usize]| whole.rows(device, rows).map_err(err());
+        let whole_rope =
+            Rope::new(device, seq.positions, seq.head_dim, seq.rope_theta).map_err(err())?;
+        let rope_of = |rows: &[usize]| whole_rope.rows(device, rows).map_err(err());
         let mut rows: Vec<usize> = (0..s).collect();
-        let mut rope = whole.clone();
+        // The table of `rows`: `whole_rope` until the first cut.
+        let mut cut_rope: Option<Rope> = None;
         let k_groups: Vec<u32> = (0..s as u32).collect();
         let mut q_groups = k_groups.clone();
         let mut next_cut = 0;
@@ -109,7 +111,7 @@ impl ReuseState {
                     ops::select_rows(device, self.stream.view(), &picks, self.spare.view_mut())
                         .map_err(ModelError::kernel("token_reuse"))?;
                     std::mem::swap(&mut self.stream, &mut self.spare);
-                    rope = rope_of(&kept)?;
+                    cut_rope = Some(rope_of(&kept)?);
                     q_groups = kept.iter().map(|&p| p as u32).collect();
                     rows = kept;
                 }
@@ -161,7 +163,8 @@ impl ReuseState {
                 (Some(_), None) => LayerOutputs::KeysValues,
                 (None, _) => LayerOutputs::All,
             };
-            let mut ctx = AttentionContext::new(Some(&rope), mask);
+            let rope = cut_rope.as_ref().unwrap_or(&whole_rope);
+            let mut ctx = AttentionContext::new(Some(rope), mask);
             ctx.key_valid = seq.key_valid;
             ctx.received_from = &stat;
             if whole {
